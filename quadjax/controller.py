@@ -1,0 +1,141 @@
+r"""Observer-based adaptive fuzzy backstepping controller (paper Eqs 18, 21, 41-46, SPEC 2).
+
+Per subsystem :math:`i`, with desired :math:`x_{1d,i}` and its rate, and the observer's
+estimates :math:`\hat x_{1i}, \hat x_{2i}` (velocities are not measured):
+
+.. math::
+    z_{1i} = x_{1d,i} - \hat x_{1i},\quad \alpha_i = \dot x_{1d,i} + c_{1i} z_{1i},\quad
+    z_{2i} = \alpha_i - \hat x_{2i}
+
+.. math::
+    u_i = \Theta_i^\top \varphi_i(x_{F,i}) + \hat\epsilon_i \tanh(z_{2i}/\iota_i) + c_{2i} z_{2i}
+
+.. math::
+    \dot\Theta_i = \gamma_i z_{2i}\varphi_i - \sigma_{1i}\Theta_i,\qquad
+    \dot{\hat\epsilon}_i = \eta_i z_{2i}\tanh(z_{2i}/\iota_i) - \sigma_{2i}\hat\epsilon_i
+
+Fuzzy inputs (paper Sec. 5): :math:`(\hat x_{1i}, \hat x_{2i})` for the angles,
+:math:`(z_{1i}, \dot x_{1d,i} - \hat x_{2i})` for the positions.
+
+Order inside one step: the position loops (z, x, y) give :math:`u_4, u_5, u_6`; the
+virtual control (Eq 18, with :math:`\hat\psi`) turns :math:`u_5, u_6` into
+:math:`(\phi_d, \theta_d)`; the attitude loops give :math:`u_1, u_2, u_3`.
+
+Resolution (SPEC 2): the attitude loops need the rate of :math:`(\phi_d, \theta_d)`, which
+the paper never defines. Default: a second-order command filter per angle,
+:math:`\ddot r = \omega_n^2(r_d - r) - 2\zeta\omega_n\dot r`, whose :math:`(r, \dot r)` are the
+attitude loops' reference and rate; option: a backward difference of :math:`r_d` (zero at
+the first step). All laws are integrated by explicit Euler at dt.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from quadjax import fuzzy
+from quadjax.params import Gains, RefDerivative
+
+
+class ControllerState(NamedTuple):
+    theta_fuzzy: jax.Array  # (6, 9) fuzzy weights Theta_i
+    epsilon_hat: jax.Array  # (6,) robust-term gains
+    r: jax.Array  # (2,) command-filter output for (phi_d, theta_d) [rad]
+    r_dot: jax.Array  # (2,) its rate [rad/s]
+    rd_prev: jax.Array  # (2,) previous (phi_d, theta_d), for the backward difference
+
+
+class ControlInfo(NamedTuple):
+    phi_d: jax.Array  # () raw desired roll from Eq 18 [rad]
+    theta_d: jax.Array  # () raw desired pitch [rad]
+    z1: jax.Array  # (6,) tracking errors
+    z2: jax.Array  # (6,) velocity errors
+
+
+def init(dtype=None) -> ControllerState:
+    z2 = jnp.zeros((2,), dtype)
+    return ControllerState(jnp.zeros((6, 9), dtype), jnp.zeros((6,), dtype), z2, z2, z2)
+
+
+def _loops(x1d, x1d_dot, x1hat, x2hat, theta, eps, g: Gains, centres, widths, position: bool):
+    """Backstepping, fuzzy, robust and PD terms for a group of subsystems (vectorised)."""
+    z1 = x1d - x1hat
+    alpha = x1d_dot + g.c1 * z1
+    z2 = alpha - x2hat
+    if position:
+        phi = fuzzy.basis(z1, x1d_dot - x2hat, centres, widths)
+    else:
+        phi = fuzzy.basis(x1hat, x2hat, centres, widths)
+    robust = jnp.tanh(z2 / g.iota)
+    u = jnp.sum(theta * phi, axis=-1) + eps * robust + g.c2 * z2
+    dtheta = g.gamma[:, None] * z2[:, None] * phi - g.sigma1[:, None] * theta
+    deps = g.eta * z2 * robust - g.sigma2 * eps
+    return u, dtheta, deps, z1, z2
+
+
+def virtual_control(u5, u6, psi, gravity):
+    """Eq 18: desired (phi_d, theta_d) from the virtual x, y inputs and the yaw estimate."""
+    theta_d = jnp.arctan((u5 * jnp.cos(psi) + u6 * jnp.sin(psi)) / gravity)
+    phi_d = jnp.arctan(jnp.cos(theta_d) * (u5 * jnp.sin(psi) - u6 * jnp.cos(psi)) / gravity)
+    return phi_d, theta_d
+
+
+def step(
+    state: ControllerState,
+    x1hat,
+    x2hat,
+    psi_d,
+    psi_d_dot,
+    pos_d,
+    pos_d_dot,
+    gains: Gains,
+    gravity,
+    dt,
+    first_step,
+    ref_derivative: RefDerivative = RefDerivative.FILTER,
+    filter_wn: float = 20.0,
+    filter_zeta: float = 1.0,
+):
+    """One controller step.
+
+    ``pos_d``, ``pos_d_dot`` are (3,) in subsystem order (z, x, y). Returns
+    ``(u, new_state, info)`` with ``u = (u1, u2, u3, u4)`` the commanded inputs [N].
+    """
+    centres, widths = fuzzy.centres_and_widths(x1hat.dtype)
+    g_att = jax.tree_util.tree_map(lambda a: a[:3], gains)
+    g_pos = jax.tree_util.tree_map(lambda a: a[3:], gains)
+
+    u_pos, dth_pos, deps_pos, z1_pos, z2_pos = _loops(
+        pos_d, pos_d_dot, x1hat[3:], x2hat[3:], state.theta_fuzzy[3:], state.epsilon_hat[3:],
+        g_pos, centres[3:], widths[3:], position=True,
+    )  # fmt: skip
+    u4, u5, u6 = u_pos[0], u_pos[1], u_pos[2]
+    phi_d, theta_d = virtual_control(u5, u6, x1hat[2], gravity)
+    rd = jnp.stack([phi_d, theta_d])
+
+    if RefDerivative(ref_derivative) is RefDerivative.FILTER:
+        r, r_dot = state.r, state.r_dot
+        r_next = r + dt * r_dot
+        r_dot_next = r_dot + dt * (filter_wn**2 * (rd - r) - 2 * filter_zeta * filter_wn * r_dot)
+    else:
+        r = rd
+        r_dot = jnp.where(first_step, 0.0, (rd - state.rd_prev) / dt)
+        r_next, r_dot_next = rd, r_dot
+
+    att_d = jnp.concatenate([r, psi_d[None]])
+    att_d_dot = jnp.concatenate([r_dot, psi_d_dot[None]])
+    u_att, dth_att, deps_att, z1_att, z2_att = _loops(
+        att_d, att_d_dot, x1hat[:3], x2hat[:3], state.theta_fuzzy[:3], state.epsilon_hat[:3],
+        g_att, centres[:3], widths[:3], position=False,
+    )  # fmt: skip
+
+    dtheta = jnp.concatenate([dth_att, dth_pos])
+    deps = jnp.concatenate([deps_att, deps_pos])
+    new_state = ControllerState(
+        state.theta_fuzzy + dt * dtheta, state.epsilon_hat + dt * deps, r_next, r_dot_next, rd
+    )
+    u = jnp.stack([u_att[0], u_att[1], u_att[2], u4])
+    info = ControlInfo(phi_d, theta_d, jnp.concatenate([z1_att, z1_pos]), jnp.concatenate([z2_att, z2_pos]))
+    return u, new_state, info

@@ -1,0 +1,42 @@
+r"""Fuzzy basis functions (paper Eqs 30-32, SPEC 2), in the separable softmax form.
+
+Each subsystem has two inputs, each with three Gaussian sets
+:math:`\mu(v) = \exp(-((v - c)/s)^2/2)`, and nine product rules normalised by their sum:
+
+.. math::
+    \varphi_{ab} = \frac{\mu_a(v_1)\mu_b(v_2)}{\sum_{a'b'}\mu_{a'}(v_1)\mu_{b'}(v_2)}
+    = p_a q_b,\qquad p = \mathrm{softmax}(\log\mu(v_1)),\ q = \mathrm{softmax}(\log\mu(v_2)).
+
+The softmax form is exact and never gives 0/0: the naive ratio underflows for inputs far
+from every centre (for example :math:`\psi_d = \pi/3` with centres at +-0.26).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+ANGLE_CENTRES = (-0.26, 0.0, 0.26)
+ANGLE_WIDTH = 0.1
+POSITION_CENTRES = (-10.0, 0.0, 10.0)
+POSITION_WIDTH = 4.0
+
+
+def centres_and_widths(dtype=None):
+    """Centres (6, 3) and widths (6,) for the subsystems (phi, theta, psi, z, x, y)."""
+    c = jnp.asarray([ANGLE_CENTRES] * 3 + [POSITION_CENTRES] * 3, dtype=dtype)
+    s = jnp.asarray([ANGLE_WIDTH] * 3 + [POSITION_WIDTH] * 3, dtype=dtype)
+    return c, s
+
+
+def normalised_sets(v, centres, width):
+    """Normalised memberships of ``v`` (...,) in three sets: (..., 3), summing to 1."""
+    log_mu = -0.5 * ((v[..., None] - centres) / width[..., None]) ** 2
+    return jax.nn.softmax(log_mu, axis=-1)
+
+
+def basis(v1, v2, centres, width):
+    """The nine rule activations (..., 9) for inputs ``v1``, ``v2`` (...,): sum to 1."""
+    p = normalised_sets(v1, centres, width)
+    q = normalised_sets(v2, centres, width)
+    return (p[..., :, None] * q[..., None, :]).reshape(*p.shape[:-1], 9)

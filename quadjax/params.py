@@ -1,0 +1,180 @@
+r"""Parameters as frozen pytrees, with the paper's values (Yacef et al. 2016, Sec. 5) as defaults.
+
+Traced parameters (everything a user may vary without recompiling: physical constants,
+gains, wind, battery, reference parameters, initial conditions) are ``NamedTuple`` pytrees
+of arrays. Static choices (step size, duration, integrator, saturation mode, which
+subsystems run) live in :class:`SimConfig`, a frozen hashable dataclass that ``jax.jit``
+takes as a static argument.
+
+Subsystem order everywhere: ``i = 0..5`` is :math:`(\phi, \theta, \psi, z, x, y)`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+SUBSYSTEMS = ("phi", "theta", "psi", "z", "x", "y")
+GAIN_NAMES = ("c1", "c2", "gamma", "sigma1", "iota", "eta", "sigma2", "k1", "k2")
+
+
+class PhysParams(NamedTuple):
+    """Quadrotor physical constants (SPEC 1). Scalars, SI units."""
+
+    m: float = 0.486  # mass [kg]
+    l: float = 0.25  # arm length [m]
+    ix: float = 0.0038  # inertia [kg m^2]
+    iy: float = 0.0038
+    iz: float = 0.0076
+    ir: float = 3.357e-5  # rotor inertia [kg m^2]
+    b: float = 2.984e-5  # thrust coefficient [N s^2]
+    d: float = 3.232e-7  # drag coefficient [N m s^2]
+    g: float = 9.81  # gravity [m/s^2]
+    f_max: float = 8.0  # rotor-force limit [N]
+
+    def scale_inertia(self, fx, fy=None, fz=None) -> PhysParams:
+        """Return a copy with (Ix, Iy, Iz) multiplied by per-axis factors."""
+        fy = fx if fy is None else fy
+        fz = fx if fz is None else fz
+        return self._replace(ix=self.ix * fx, iy=self.iy * fy, iz=self.iz * fz)
+
+
+def _arr6(*values) -> np.ndarray:
+    return np.asarray(values, dtype=np.float64)
+
+
+class Gains(NamedTuple):
+    """Controller (SPEC 2) and observer (SPEC 3) gains, each an array of 6, one per subsystem."""
+
+    c1: np.ndarray = _arr6(0.3, 0.4, 1.0, 3.0, 5.0, 3.0)  # (6,) backstepping, position error
+    c2: np.ndarray = _arr6(0.6, 0.8, 2.0, 6.0, 10.0, 6.0)  # (6,) backstepping, velocity error
+    gamma: np.ndarray = _arr6(0.9, 0.9, 0.9, 1.8, 0.9, 0.9)  # (6,) fuzzy adaptation rate
+    sigma1: np.ndarray = _arr6(*[0.01] * 6)  # (6,) sigma-modification of Theta
+    iota: np.ndarray = _arr6(*[0.001] * 6)  # (6,) robust-term boundary layer
+    eta: np.ndarray = _arr6(*[0.03] * 6)  # (6,) robust-term adaptation rate
+    sigma2: np.ndarray = _arr6(*[0.01] * 6)  # (6,) sigma-modification of epsilon_hat
+    k1: np.ndarray = _arr6(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)  # (6,) observer gain
+    k2: np.ndarray = _arr6(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)  # (6,) observer gain
+
+
+class WindParams(NamedTuple):
+    """Dryden gust (SPEC 4). Lengths [m], intensities [m/s], airspeed [m/s].
+
+    Defaults are the paper's numbers (h = 3 put straight into the feet formulas); use
+    :func:`quadjax.wind.wind_params_from_altitude` for the formulas with units handled.
+    """
+
+    l_u: float = 23.568
+    l_v: float = 23.568
+    l_w: float = 3.0
+    sigma_u: float = 0.68
+    sigma_v: float = 0.68
+    sigma_w: float = 0.34
+    airspeed: float = 3.4  # resolution: V = mean wind speed W20 for a near-hover vehicle
+    scale: float = 1.0  # gust-scale factor (the paper's Fig. 10 looks like about 0.15)
+    k_w: float = 1.0  # acceleration coupling [1/s] (resolution: a linear-drag reading)
+
+
+class BatteryParams(NamedTuple):
+    """Li-ion pack, datasheet values (SPEC 5). Defaults: 6S1P, 3.6 V cells, 1.55 Ah."""
+
+    v_nom: float = 21.6  # nominal voltage [V]
+    q: float = 1.55  # capacity [Ah]
+    v_full_ratio: float = 1.164  # V_full / V_nom
+    v_exp_ratio: float = 1.080  # V_exp / V_nom
+    q_nom_ratio: float = 0.904  # Q_nom / Q
+    q_exp_ratio: float = 0.049  # Q_exp / Q
+    r_ratio: float = 0.01  # R = r_ratio * V_nom / Q [Ohm]
+    tau: float = 30.0  # current-filter response time [s]
+    kappa: float = 0.8  # energy efficiency, I = P / (kappa V)
+    v_cutoff: float = 18.0  # cut-off voltage [V] (3.0 V per cell)
+    soc0: float = 100.0  # initial state of charge [%]
+
+
+class InitialConditions(NamedTuple):
+    """Initial plant and observer states (paper Sec. 5). Each (6,)."""
+
+    x1: np.ndarray = _arr6(0.0, 0.0, 0.0, 1.0, 0.0, 0.0)
+    x2: np.ndarray = _arr6(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    x1hat: np.ndarray = _arr6(0.0, 0.0, 0.179, 2.0, 0.0, 0.0)
+    x2hat: np.ndarray = _arr6(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+class Params(NamedTuple):
+    """Everything traced that one closed-loop flight depends on."""
+
+    plant: PhysParams = PhysParams()  # the true vehicle
+    nominal: PhysParams = PhysParams()  # the model the observer knows
+    gains: Gains = Gains()
+    wind: WindParams = WindParams()
+    battery: BatteryParams = BatteryParams()
+    init: InitialConditions = InitialConditions()
+    reference: tuple = ()  # parameters of the reference function (a pytree)
+
+
+class Integrator(str, enum.Enum):
+    """Plant integrator (static)."""
+
+    EULER = "euler"  # the paper's setting, the default
+    RK4 = "rk4"
+
+
+class Saturation(str, enum.Enum):
+    """Rotor-force saturation to [0, F_max] (static)."""
+
+    HARD = "hard"
+    SMOOTH = "smooth"  # softplus-smoothed clip, for gradients
+
+
+class RefDerivative(str, enum.Enum):
+    """How the attitude loops get the rate of (phi_d, theta_d) (static)."""
+
+    FILTER = "filter"  # resolution: 2nd-order command filter, wn = 20 rad/s, zeta = 1
+    BACKWARD = "backward"  # backward difference (r_d(k) - r_d(k-1)) / dt
+
+
+class GustCoupling(str, enum.Enum):
+    """How the gust enters the translational dynamics (static)."""
+
+    ACCELERATION = "acceleration"  # resolution (default): w_{4..6} = k_w * gust
+    KINEMATIC = "kinematic"  # position rate = velocity + gust
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static simulation settings. Hashable: ``jax.jit`` compiles once per distinct config."""
+
+    dt: float = 1e-3  # step [s]
+    duration: float = 60.0  # flight length [s]
+    integrator: Integrator = Integrator.EULER
+    saturation: Saturation = Saturation.HARD
+    smooth_sharpness: float = 20.0  # [1/N], for Saturation.SMOOTH
+    ref_derivative: RefDerivative = RefDerivative.FILTER
+    filter_wn: float = 20.0  # command-filter natural frequency [rad/s]
+    filter_zeta: float = 1.0
+    wind: bool = False  # run the Dryden gust
+    coupling: GustCoupling = GustCoupling.ACCELERATION
+    record_every: int = 10  # record one sample every this many steps (0: record nothing)
+    t_transient: float = 10.0  # metrics (rms, max) are taken over t >= t_transient
+    divergence_bound: float = 1e3  # |state| above this (or non-finite) flags divergence
+    reference_period: float | None = None  # repeat the reference with this period [s]
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration / self.dt))
+
+    def replace(self, **changes) -> SimConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def as_arrays(tree, dtype=None):
+    """Every leaf of a params pytree as a JAX array of ``dtype`` (default: JAX's float)."""
+    import jax
+
+    dtype = dtype or jnp.result_type(float)
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=dtype), tree)

@@ -1,0 +1,141 @@
+r"""Quadrotor plant (paper Eqs 5-7, SPEC 1): mixing, rotor saturation, six channels, integrators.
+
+Inputs from rotor forces :math:`F_j = b\,\omega_j^2`:
+
+.. math::
+    u_1 = F_3 - F_1,\quad u_2 = F_4 - F_2,\quad u_3 = F_1 - F_2 + F_3 - F_4,\quad
+    u_4 = F_1 + F_2 + F_3 + F_4.
+
+Dynamics, with :math:`W = \omega_1 - \omega_2 + \omega_3 - \omega_4` and gust :math:`w`:
+
+.. math::
+    \ddot\phi = \dot\theta\dot\psi a_1 + \dot\theta a_2 W + b_1 u_1 + w_1 \\
+    \ddot\theta = \dot\phi\dot\psi a_3 + \dot\phi a_4 W + b_2 u_2 + w_2 \\
+    \ddot\psi = \dot\phi\dot\theta a_5 + b_3 u_3 + w_3 \\
+    \ddot z = -g + C_\phi C_\theta u_4/m + w_4 \\
+    \ddot x = (u_4/m)(C_\phi S_\theta C_\psi + S_\phi S_\psi) + w_5 \\
+    \ddot y = (u_4/m)(C_\phi S_\theta S_\psi - S_\phi C_\psi) + w_6
+
+Resolution (SPEC 1): the commanded forces are saturated to :math:`[0, F_{max}]` and the
+realised :math:`u_1..u_4` are recomputed from them; plant and observer both see them.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from quadjax.params import Integrator, PhysParams, Saturation
+
+_SPEED_EPS = 1e-9  # [N]: below this a rotor counts as stopped (safe sqrt)
+
+
+class PlantState(NamedTuple):
+    x1: jax.Array  # (6,) pose (phi, theta, psi, z, x, y) [rad, m]
+    x2: jax.Array  # (6,) its rate [rad/s, m/s]
+
+
+def mixing(forces: jax.Array) -> jax.Array:
+    """Rotor forces (..., 4) [N] to inputs (u1, u2, u3, u4) (..., 4) [N]."""
+    f1, f2, f3, f4 = jnp.moveaxis(forces, -1, 0)
+    return jnp.stack([f3 - f1, f4 - f2, f1 - f2 + f3 - f4, f1 + f2 + f3 + f4], axis=-1)
+
+
+def inverse_mixing(u: jax.Array) -> jax.Array:
+    """Inputs (u1, u2, u3, u4) (..., 4) to rotor forces (..., 4) [N]."""
+    u1, u2, u3, u4 = jnp.moveaxis(u, -1, 0)
+    return 0.25 * jnp.stack(
+        [u4 + u3 - 2 * u1, u4 - u3 - 2 * u2, u4 + u3 + 2 * u1, u4 - u3 + 2 * u2], axis=-1
+    )
+
+
+def saturate(forces, f_max, mode: Saturation = Saturation.HARD, sharpness: float = 20.0):
+    r"""Clip rotor forces to :math:`[0, F_{max}]`.
+
+    ``SMOOTH`` is :math:`\mathrm{sp}(kF)/k - \mathrm{sp}(k(F - F_{max}))/k` with the
+    softplus :math:`\mathrm{sp}`: infinitely differentiable, within :math:`\ln 2/k` of the
+    hard clip, and with a non-zero gradient everywhere (used for gain tuning).
+    """
+    if Saturation(mode) is Saturation.HARD:
+        return jnp.clip(forces, 0.0, f_max)
+    k = sharpness
+    return (jax.nn.softplus(k * forces) - jax.nn.softplus(k * (forces - f_max))) / k
+
+
+def rotor_speeds(forces, b):
+    """Rotor speeds |w_j| = sqrt(F_j / b) [rad/s], with a gradient that is finite at F_j = 0.
+
+    Double-where idiom: below ``_SPEED_EPS`` the speed is 0 and so is its derivative, instead
+    of the infinite derivative of sqrt at 0 (SPEC 1, gradient trap).
+    """
+    on = forces > _SPEED_EPS
+    safe = jnp.where(on, forces, 1.0)
+    return jnp.where(on, jnp.sqrt(safe / b), 0.0)
+
+
+def rotor_power(speeds, d):
+    """Rotor power P = sum_j tau_j w_j = d sum_j w_j^3 [W] (SPEC 5)."""
+    return d * jnp.sum(speeds**3, axis=-1)
+
+
+def gyro_speed(speeds):
+    """W = w1 - w2 + w3 - w4 [rad/s]."""
+    return speeds[..., 0] - speeds[..., 1] + speeds[..., 2] - speeds[..., 3]
+
+
+def acceleration(x1, x2, u, gyro, p: PhysParams, w=None):
+    """Second derivative of the pose, (6,), for pose ``x1``, rate ``x2``, inputs ``u`` (4,)."""
+    phi, theta, psi = x1[0], x1[1], x1[2]
+    dphi, dtheta, dpsi = x2[0], x2[1], x2[2]
+    a1 = (p.iy - p.iz) / p.ix
+    a2 = p.ir / p.ix
+    a3 = (p.iz - p.ix) / p.iy
+    a4 = -p.ir / p.iy
+    a5 = (p.ix - p.iy) / p.iz
+    b1, b2, b3 = p.l / p.ix, p.l / p.iy, p.d / (p.b * p.iz)
+    cphi, sphi = jnp.cos(phi), jnp.sin(phi)
+    cth, sth = jnp.cos(theta), jnp.sin(theta)
+    cpsi, spsi = jnp.cos(psi), jnp.sin(psi)
+    thrust = u[3] / p.m
+    acc = jnp.stack(
+        [
+            dtheta * dpsi * a1 + dtheta * a2 * gyro + b1 * u[0],
+            dphi * dpsi * a3 + dphi * a4 * gyro + b2 * u[1],
+            dphi * dtheta * a5 + b3 * u[2],
+            -p.g + cphi * cth * thrust,
+            thrust * (cphi * sth * cpsi + sphi * spsi),
+            thrust * (cphi * sth * spsi - sphi * cpsi),
+        ]
+    )
+    return acc if w is None else acc + w
+
+
+def step(state: PlantState, u, gyro, p: PhysParams, dt, integrator, w_acc, v_gust):
+    """Advance the plant one step with inputs held (zero-order hold).
+
+    ``w_acc`` (6,) is added to the accelerations, ``v_gust`` (6,) to the pose rate
+    (kinematic gust coupling); either may be zeros.
+    """
+
+    def deriv(x1, x2):
+        return x2 + v_gust, acceleration(x1, x2, u, gyro, p, w_acc)
+
+    x1, x2 = state
+    if Integrator(integrator) is Integrator.EULER:
+        d1, d2 = deriv(x1, x2)
+        return PlantState(x1 + dt * d1, x2 + dt * d2)
+    k1 = deriv(x1, x2)
+    k2 = deriv(x1 + 0.5 * dt * k1[0], x2 + 0.5 * dt * k1[1])
+    k3 = deriv(x1 + 0.5 * dt * k2[0], x2 + 0.5 * dt * k2[1])
+    k4 = deriv(x1 + dt * k3[0], x2 + dt * k3[1])
+    return PlantState(
+        x1 + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]),
+        x2 + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]),
+    )
+
+
+def hover_forces(p: PhysParams):
+    """Rotor forces that hold a level hover: m g / 4 each."""
+    return jnp.full((4,), p.m * p.g / 4)

@@ -1,0 +1,77 @@
+r"""Reference trajectories: the paper's circle (scenario 1) and spiral (scenario 3), hover,
+and any user function of time.
+
+A reference is a function ``fn(t, params) -> (x, y, z, psi)`` (4,), with ``params`` a
+pytree of arrays (traced: changing them never recompiles). Its rates come from the
+function itself through :func:`jax.jvp`, not by hand.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class CircleParams(NamedTuple):
+    """Scenario 1: x = x0 - ax sin(w t + pi/2), y = -ay sin(w t + pi), z = z0 - az sin(w t + pi/2),
+    psi = psi_amp sin(w t + pi)."""
+
+    x0: float = 1.0
+    ax: float = 1.0
+    ay: float = 2.0
+    z0: float = 5.0
+    az: float = 3.0
+    psi_amp: float = 0.43
+    omega: float = math.pi / 30
+
+
+def circle(t, p: CircleParams):
+    ph = p.omega * t
+    return jnp.stack(
+        [
+            p.x0 - p.ax * jnp.sin(ph + math.pi / 2),
+            -p.ay * jnp.sin(ph + math.pi),
+            p.z0 - p.az * jnp.sin(ph + math.pi / 2),
+            p.psi_amp * jnp.sin(ph + math.pi),
+        ]
+    )
+
+
+class SpiralParams(NamedTuple):
+    """Scenario 3: x = r cos(w t), y = r sin(w t), z = z0 + climb t, psi = psi0.
+
+    Resolution (SPEC 6): the extracted text shows sin for both x and y (a line); we use cos
+    for x, which is the spiral the paper's Fig. 18 shows.
+    """
+
+    radius: float = 0.5
+    omega: float = 0.5
+    z0: float = 1.0
+    climb: float = 0.1
+    psi0: float = math.pi / 3
+
+
+def spiral(t, p: SpiralParams):
+    ph = p.omega * t
+    return jnp.stack(
+        [p.radius * jnp.cos(ph), p.radius * jnp.sin(ph), p.z0 + p.climb * t, p.psi0 + 0.0 * t]
+    )
+
+
+class HoverParams(NamedTuple):
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 1.0
+    psi: float = 0.0
+
+
+def hover(t, p: HoverParams):
+    return jnp.stack([p.x, p.y, p.z, p.psi]) + 0.0 * t
+
+
+def evaluate(fn, t, params):
+    """Reference (x, y, z, psi) and its time derivative at ``t``, both (4,)."""
+    return jax.jvp(lambda s: fn(s, params), (t,), (jnp.ones_like(t),))

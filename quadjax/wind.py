@@ -1,0 +1,193 @@
+r"""Dryden wind gust (paper Eqs 8-12, SPEC 4): MIL-F-8785C forming filters, exact discretisation.
+
+Forming filters, airspeed :math:`V`, :math:`T = L/V`:
+
+.. math::
+    H_u(s) = \sigma_u\sqrt{\tfrac{2L_u}{\pi V}}\frac{1}{1 + T_u s},\qquad
+    H_{v,w}(s) = \sigma\sqrt{\tfrac{L}{\pi V}}\frac{1 + \sqrt3\,T s}{(1 + T s)^2}
+
+Variance trap (SPEC 4): driven by unit-intensity white noise these give variance
+:math:`\sigma^2/\pi`. We drive them with two-sided intensity :math:`q = \pi`, so that the
+one-sided spectrum is exactly :math:`\Phi(\omega) = |H(j\omega)|^2` of the standard and the
+variance is :math:`\sigma^2`.
+
+Each filter is realised as :math:`(A, B, C)`, stacked block-diagonally into a 5-state
+system (u: 1 state, v: 2, w: 2). Exact discretisation (Van Loan):
+:math:`A_d = e^{A\,dt}`, :math:`Q_d = \int_0^{dt} e^{At} B q B^\top e^{A^\top t} dt`, and
+:math:`x_{k+1} = A_d x_k + \mathrm{chol}(Q_d)\,n_k`, :math:`n_k \sim N(0, I)`. The initial
+state is drawn from the stationary covariance :math:`P = A_d P A_d^\top + Q_d`, so there is
+no start-up transient. Axes: (u, v, w) map to (x, y, z).
+
+Randomness: a trajectory's gust is a pure function of its key. The initial state uses
+``fold_in(key, 0)``; the noise of step k uses ``fold_in(fold_in(key, 1), k)``, so it does not
+depend on how many steps are recorded or how runs are batched.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import expm
+
+from quadjax.params import WindParams
+
+N_STATES = 5
+FEET = 0.3048  # [m]
+
+
+class WindModel(NamedTuple):
+    """Discretised gust filter for one dt (traced, derived from :class:`WindParams`)."""
+
+    a_d: jax.Array  # (5, 5) state transition
+    noise_chol: jax.Array  # (5, 5) Cholesky factor of Q_d
+    stationary_chol: jax.Array  # (5, 5) Cholesky factor of the stationary covariance
+    c: jax.Array  # (3, 5) output map to gust (x, y, z) [m/s], gust scale included
+
+
+def continuous_system(wp: WindParams, dtype=None):
+    """Continuous (A (5,5), B (5,3), C (3,5)) of the three forming filters (unit gust scale)."""
+    f = lambda x: jnp.asarray(x, dtype or jnp.result_type(float))  # noqa: E731
+    v = f(wp.airspeed)
+    a = jnp.zeros((N_STATES, N_STATES), v.dtype)
+    b = jnp.zeros((N_STATES, 3), v.dtype)
+    c = jnp.zeros((3, N_STATES), v.dtype)
+    tu = f(wp.l_u) / v
+    ku = f(wp.sigma_u) * jnp.sqrt(2 * f(wp.l_u) / (math.pi * v))
+    a = a.at[0, 0].set(-1 / tu)
+    b = b.at[0, 0].set(1.0)
+    c = c.at[0, 0].set(ku / tu)
+    for axis, (length, sigma) in enumerate(((wp.l_v, wp.sigma_v), (wp.l_w, wp.sigma_w)), 1):
+        i = 2 * axis - 1  # states 1-2 (v) and 3-4 (w)
+        t = f(length) / v
+        k = f(sigma) * jnp.sqrt(f(length) / (math.pi * v))
+        p = 1 / t
+        a = a.at[i, i + 1].set(1.0).at[i + 1, i].set(-(p**2)).at[i + 1, i + 1].set(-2 * p)
+        b = b.at[i + 1, axis].set(1.0)
+        c = c.at[axis, i].set(k / t**2).at[axis, i + 1].set(k * math.sqrt(3) / t)
+    return a, b, c
+
+
+def van_loan(a, bqb, dt):
+    """Exact discretisation: (A_d, Q_d) for dx = A x dt + noise of intensity ``bqb``."""
+    n = a.shape[0]
+    m = jnp.block([[-a, bqb], [jnp.zeros_like(a), a.T]]) * dt
+    e = expm(m)
+    a_d = e[n:, n:].T
+    q_d = a_d @ e[:n, n:]
+    return a_d, 0.5 * (q_d + q_d.T)
+
+
+def discrete_lyapunov(a_d, q_d):
+    """Solve P = A_d P A_d^T + Q_d by the Kronecker form (small systems only)."""
+    n = a_d.shape[0]
+    lhs = jnp.eye(n * n, dtype=a_d.dtype) - jnp.kron(a_d, a_d)
+    p = jnp.linalg.solve(lhs, q_d.reshape(-1)).reshape(n, n)
+    return 0.5 * (p + p.T)
+
+
+def continuous_lyapunov(a, bqb):
+    """Solve A P + P A^T + BqB^T = 0 (the stationary covariance, exact for the discretised
+    process too); better conditioned in float32 than the discrete form at small dt."""
+    n = a.shape[0]
+    eye = jnp.eye(n, dtype=a.dtype)
+    lhs = jnp.kron(eye, a) + jnp.kron(a, eye)
+    p = jnp.linalg.solve(lhs, -bqb.reshape(-1)).reshape(n, n)
+    return 0.5 * (p + p.T)
+
+
+def _chol(m):
+    # Q_d is ill-conditioned at small dt (eigenvalues ~dt and ~dt^3): a jitter of a few
+    # float eps of its trace keeps the factor finite in float32 and is invisible in float64.
+    eps = jnp.finfo(m.dtype).eps
+    return jnp.linalg.cholesky(m + 10 * eps * jnp.trace(m) * jnp.eye(m.shape[0], dtype=m.dtype))
+
+
+def discretise(wp: WindParams, dt, intensity=math.pi) -> WindModel:
+    """The gust filter discretised exactly at step ``dt``; ``intensity`` is the noise's q."""
+    a, b, c = continuous_system(wp)
+    bqb = intensity * b @ b.T
+    a_d, q_d = van_loan(a, bqb, dt)
+    p = continuous_lyapunov(a, bqb)
+    return WindModel(a_d, _chol(q_d), _chol(p), jnp.asarray(wp.scale, a.dtype) * c)
+
+
+def init(model: WindModel, key) -> jax.Array:
+    """Initial filter state (5,), drawn from the stationary distribution."""
+    n = jax.random.normal(jax.random.fold_in(key, 0), (N_STATES,), model.a_d.dtype)
+    return model.stationary_chol @ n
+
+
+def step(x, model: WindModel, key, k) -> jax.Array:
+    """Filter state after step ``k`` (an integer) of the trajectory with gust key ``key``."""
+    noise_key = jax.random.fold_in(jax.random.fold_in(key, 1), k)
+    n = jax.random.normal(noise_key, (N_STATES,), x.dtype)
+    return model.a_d @ x + model.noise_chol @ n
+
+
+def gust(x, model: WindModel) -> jax.Array:
+    """Gust velocity (x, y, z) [m/s] (3,) of filter state ``x``."""
+    return model.c @ x
+
+
+def dryden_gust(key, n_steps: int, dt: float, params: WindParams | None = None) -> jax.Array:
+    """Gust velocities (n_steps, 3) in (x, y, z) [m/s], the same sequence the simulator uses."""
+    from quadjax.validation import check_positive, check_wind
+
+    n_steps = int(n_steps)
+    if n_steps < 1:
+        raise ValueError(f"n_steps must be a positive integer, got {n_steps}")
+    check_positive("dt", dt)
+    params = WindParams() if params is None else params
+    check_wind(params)
+    return _dryden_gust(key, n_steps, float(dt), params)
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _dryden_gust(key, n_steps, dt, params):
+    model = discretise(params, dt)
+
+    def body(x, k):
+        return step(x, model, key, k), gust(x, model)
+
+    _, out = jax.lax.scan(body, init(model, key), jnp.arange(n_steps))
+    return out
+
+
+def wind_params_from_altitude(h_m: float, w20: float, **kw) -> WindParams:
+    """MIL-F-8785C low-altitude lengths and intensities from altitude ``h_m`` [m] and the wind
+    speed at 20 ft ``w20`` [m/s], with the feet formulas applied in feet (h < 1000 ft).
+
+    Airspeed defaults to ``w20`` (SPEC 4 resolution); extra keywords override fields.
+    """
+    h = h_m / FEET
+    if not 0 < h < 1000:
+        raise ValueError(f"h_m must be in (0, {1000 * FEET:.1f}) m, got {h_m}")
+    denom = 0.177 + 0.000823 * h
+    sigma_w = 0.1 * w20
+    sigma_uv = sigma_w / denom**0.4
+    l_uv = h / denom**1.2 * FEET
+    fields = dict(
+        l_u=l_uv, l_v=l_uv, l_w=h * FEET, sigma_u=sigma_uv, sigma_v=sigma_uv,
+        sigma_w=sigma_w, airspeed=w20,
+    )  # fmt: skip
+    fields.update(kw)
+    return WindParams(**fields)
+
+
+def one_sided_spectrum(omega, wp: WindParams):
+    """Analytic one-sided Dryden spectra (3, n) of (u, v, w) at angular frequencies ``omega``."""
+    v = wp.airspeed
+    out = []
+    for axis, (length, sigma) in enumerate(
+        ((wp.l_u, wp.sigma_u), (wp.l_v, wp.sigma_v), (wp.l_w, wp.sigma_w))
+    ):
+        x = (length * omega / v) ** 2
+        if axis == 0:
+            out.append(2 * sigma**2 * length / (math.pi * v) / (1 + x))
+        else:
+            out.append(sigma**2 * length / (math.pi * v) * (1 + 3 * x) / (1 + x) ** 2)
+    return jnp.stack(out) * wp.scale**2
