@@ -1,0 +1,42 @@
+"""quadjax: a JAX-vectorised, differentiable simulator of the observer-based adaptive fuzzy
+backstepping quadrotor controller of Yacef et al. (J Intell Robot Syst, 2016), under Dryden
+gusts, powered by a Li-ion battery.
+
+Curated API::
+
+    flight = quadjax.simulate(1)                 # scenario 1, paper's gains
+    quadjax.plot_flight(flight, "figs/")         # the paper's figures
+    gust = quadjax.dryden_gust(key, 1000, 1e-3)  # (1000, 3) gust velocities [m/s]
+"""
+
+from quadjax.api import Flight, build, simulate
+from quadjax.battery_flight import flight_time
+from quadjax.io import load_gains, save_gains
+from quadjax.params import (
+    BatteryParams,
+    Gains,
+    GustCoupling,
+    InitialConditions,
+    Integrator,
+    Params,
+    PhysParams,
+    RefDerivative,
+    Saturation,
+    SimConfig,
+    WindParams,
+)
+from quadjax.plotting import plot_flight
+from quadjax.scenarios import Scenario, get_scenario
+from quadjax.simulate import Metrics, Sample, rollout, rollout_jit
+from quadjax.validation import ValidationError
+from quadjax.wind import dryden_gust, wind_params_from_altitude
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BatteryParams", "Flight", "Gains", "GustCoupling", "InitialConditions", "Integrator",
+    "Metrics", "Params", "PhysParams", "RefDerivative", "Sample", "Saturation", "Scenario",
+    "SimConfig", "ValidationError", "WindParams", "build", "dryden_gust", "flight_time",
+    "get_scenario", "load_gains", "plot_flight", "rollout", "rollout_jit", "save_gains",
+    "simulate", "wind_params_from_altitude",
+]  # fmt: skip

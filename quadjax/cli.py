@@ -1,0 +1,116 @@
+"""Command line: ``quadjax simulate | sweep | tune``.
+
+Bad input is reported as one line on stderr with exit status 2, before anything is
+compiled; results are written atomically and never into a folder that already holds
+results unless ``--force``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2, no usage dump
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(2)
+
+
+def _expose_cpu_cores():
+    """On CPU, expose every core as a JAX device unless the user configured XLA already.
+
+    Must run before JAX creates its backend (the first computation)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags and not os.environ.get("JAX_PLATFORMS"):
+        n = os.cpu_count() or 1
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
+def _common(p, duration_default_help="the scenario's"):
+    p.add_argument("--scenario", type=int, required=True, help="paper scenario: 1, 2 or 3")
+    p.add_argument("--duration", type=float, default=None, help=f"flight length [s] ({duration_default_help})")
+    p.add_argument("--gains", default=None, help="JSON file with any subset of the gain arrays")
+    p.add_argument("--out", default=None, help="output folder")
+    p.add_argument("--force", action="store_true", help="overwrite results already in --out")
+
+
+def _parser():
+    top = _Parser(prog="quadjax", description=__doc__.splitlines()[0])
+    sub = top.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    s = sub.add_parser("simulate", help="one flight: trajectory.npz, figures, summary")
+    _common(s)
+    s.add_argument("--dt", type=float, default=None, help="step [s] (1e-3)")
+    s.add_argument("--seed", type=int, default=0, help="gust seed (scenario 2)")
+    s.add_argument("--integrator", choices=("euler", "rk4"), default=None)
+    s.add_argument(
+        "--until-empty", action="store_true",
+        help="also fly the reference repeatedly until the battery cut-off and report the flight time",
+    )  # fmt: skip
+    return top
+
+
+def cmd_simulate(a) -> int:
+    from quadjax import api, io, plotting
+    from quadjax.battery_flight import flight_time
+
+    gains = io.load_gains(a.gains) if a.gains else None
+    extra = {"integrator": a.integrator} if a.integrator else {}
+    sc = api.build(a.scenario, duration=a.duration, dt=a.dt, gains=gains, **extra)
+    out = io.prepare_out(a.out, f"runs/scenario{a.scenario}", a.force)
+    flight = api.simulate(sc, seed=a.seed)
+    arrays = flight.arrays()
+    summary = flight.summary()
+    if a.until_empty:
+        summary.update(flight_time(sc, seed=a.seed))
+    io.write_npz(out / "trajectory.npz", **arrays)
+    plotting.plot_flight(flight, out)
+    io.write_json(out / "summary.json", {"scenario": a.scenario, "seed": a.seed, **summary})
+    _print_summary(flight, summary, out)
+    return 0
+
+
+def _print_summary(flight, s, out):
+    cfg = flight.scenario.config
+    from quadjax.simulate import t_window
+
+    print(f"quadjax: scenario {flight.scenario.number} ({flight.scenario.title}), "
+          f"{cfg.duration:g} s at dt = {cfg.dt:g} s, seed {flight.seed}")  # fmt: skip
+    print(f"  errors for t >= {t_window(cfg):g} s: rms x/y/z = {100 * s['rms_x_m']:.2f} / "
+          f"{100 * s['rms_y_m']:.2f} / {100 * s['rms_z_m']:.2f} cm, max |e| = "
+          f"{100 * s['max_err_x_m']:.2f} / {100 * s['max_err_y_m']:.2f} / "
+          f"{100 * s['max_err_z_m']:.2f} cm, yaw rms {s['rms_yaw_rad']:.4f} rad")  # fmt: skip
+    print(f"  max |roll| {s['max_roll_deg']:.1f} deg, max |pitch| {s['max_pitch_deg']:.1f} deg, "
+          f"rotor forces in [{s['force_min_n']:.2f}, {s['force_max_n']:.2f}] N")  # fmt: skip
+    print(f"  rotor energy {s['energy_j']:.1f} J, mean power after transient "
+          f"{s['mean_power_window_w']:.2f} W, SOC {s['soc_final_pct']:.2f} %, "
+          f"V {s['voltage_final_v']:.2f} V{', DIVERGED' if s['diverged'] else ''}")  # fmt: skip
+    if "flight_time_s" in s:
+        print(f"  flight time to cut-off: {s['flight_time_s'] / 60:.1f} min simulated, "
+              f"{s['flight_time_estimate_s'] / 60:.1f} min estimated from the SOC slope")  # fmt: skip
+    print(f"  wrote {out}/trajectory.npz, summary.json and figures")
+
+
+COMMANDS = {"simulate": cmd_simulate}
+
+
+def main(argv=None) -> int:
+    a = _parser().parse_args(argv)
+    if a.command in ("sweep", "tune"):
+        _expose_cpu_cores()
+    from quadjax.validation import ValidationError
+
+    try:
+        return COMMANDS[a.command](a)
+    except ValidationError as e:
+        sys.stderr.write(f"quadjax {a.command}: error: {e}\n")
+        return 2
+    except KeyboardInterrupt:
+        sys.stderr.write(f"quadjax {a.command}: interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,117 @@
+"""Figures in the layout of the paper's (Figs 5-18): tracking, attitude, forces, 3-D path,
+battery (Fig 9) and gust (Fig 10)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+if matplotlib.get_backend().lower() not in ("module://matplotlib_inline.backend_inline",):
+    matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _tracking(t, actual, desired, labels, units, title):
+    fig, axes = plt.subplots(len(labels), 1, figsize=(7, 2.2 * len(labels)), sharex=True)
+    for i, ax in enumerate(axes):
+        ax.plot(t, desired[:, i], "r--", lw=1.2, label="desired")
+        ax.plot(t, actual[:, i], "b", lw=1.0, label="actual")
+        ax.set_ylabel(f"{labels[i]} [{units}]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    return fig
+
+
+def position_figure(s, title="Position tracking"):
+    return _tracking(s["t"], s["pos"], s["pos_ref"], ("x", "y", "z"), "m", title)
+
+
+def attitude_figure(s, title="Attitude tracking"):
+    deg = np.degrees
+    return _tracking(
+        s["t"], deg(s["att"]), deg(s["att_ref"]), ("phi", "theta", "psi"), "deg", title
+    )
+
+
+def forces_figure(s, title="Rotor forces"):
+    fig, axes = plt.subplots(4, 1, figsize=(7, 8), sharex=True)
+    for j, ax in enumerate(axes):
+        ax.plot(s["t"], s["forces"][:, j], "b", lw=1.0)
+        ax.set_ylabel(f"F{j + 1} [N]")
+        ax.grid(alpha=0.3)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    return fig
+
+
+def path_figure(s, title="3-D path"):
+    fig = plt.figure(figsize=(6, 5))
+    ax = fig.add_subplot(projection="3d")
+    ax.plot(*s["pos_ref"].T, "r--", lw=1.2, label="desired")
+    ax.plot(*s["pos"].T, "b", lw=1.0, label="actual")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_zlabel("z [m]")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def battery_figure(s, title="Battery (paper Fig. 9)"):
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6.6), sharex=True)
+    for ax, key, label in zip(
+        axes, ("current", "voltage", "soc"), ("I_bat [A]", "V_bat [V]", "SOC [%]"), strict=True
+    ):
+        ax.plot(s["t"], s[key], "b", lw=1.0)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    return fig
+
+
+def gust_figure(s, title="Dryden gust velocities (paper Fig. 10)"):
+    fig, axes = plt.subplots(3, 1, figsize=(7, 6.6), sharex=True)
+    for i, ax in enumerate(axes):
+        ax.plot(s["t"], s["gust"][:, i], "b", lw=0.8)
+        ax.set_ylabel(f"gust {'XYZ'[i]} [m/s]")
+        ax.grid(alpha=0.3)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    return fig
+
+
+def flight_figures(arrays: dict, scenario: int, wind: bool) -> dict:
+    """All figures of one flight, by file stem. ``arrays`` is :meth:`Flight.arrays`."""
+    tag = f"scenario {scenario}"
+    figs = {
+        "position": position_figure(arrays, f"Position tracking, {tag}"),
+        "attitude": attitude_figure(arrays, f"Attitude tracking, {tag}"),
+        "forces": forces_figure(arrays, f"Rotor forces, {tag}"),
+        "path3d": path_figure(arrays, f"3-D path, {tag}"),
+        "battery": battery_figure(arrays, f"Battery, {tag}"),
+    }
+    if wind:
+        figs["gust"] = gust_figure(arrays, f"Dryden gust, {tag}")
+    return figs
+
+
+def plot_flight(flight, out_dir=None) -> dict:
+    """Figures of a :class:`~quadjax.api.Flight`; saved as ``<out_dir>/<name>.png`` if given."""
+    from quadjax.io import save_figure
+
+    figs = flight_figures(flight.arrays(), flight.scenario.number, flight.scenario.config.wind)
+    if out_dir is not None:
+        for name, fig in figs.items():
+            save_figure(fig, Path(out_dir) / f"{name}.png")
+            plt.close(fig)
+    return figs
