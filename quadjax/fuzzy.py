@@ -20,6 +20,7 @@ ANGLE_CENTRES = (-0.26, 0.0, 0.26)
 ANGLE_WIDTH = 0.1
 POSITION_CENTRES = (-10.0, 0.0, 10.0)
 POSITION_WIDTH = 4.0
+_D_MAX = 1e4
 
 
 def centres_and_widths(dtype=None):
@@ -31,8 +32,11 @@ def centres_and_widths(dtype=None):
 
 def normalised_sets(v, centres, width):
     """Normalised memberships of ``v`` (...,) in three sets: (..., 3), summing to 1."""
-    log_mu = -0.5 * ((v[..., None] - centres) / width[..., None]) ** 2
-    return jax.nn.softmax(log_mu, axis=-1)
+    d = (v[..., None] - centres) / width[..., None]
+    # Beyond |d| = 1e4 the result is one-hot in any float precision; clipping there keeps
+    # d**2 finite for any finite input (1e30, 3e38 in float32) without changing the value.
+    d = jnp.clip(d, -_D_MAX, _D_MAX)
+    return jax.nn.softmax(-0.5 * d**2, axis=-1)
 
 
 def basis(v1, v2, centres, width):

@@ -1,0 +1,36 @@
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from quadjax import fuzzy
+
+
+def naive_basis(v1, v2, c, s):
+    mu1 = np.exp(-0.5 * ((v1 - c) / s) ** 2)
+    mu2 = np.exp(-0.5 * ((v2 - c) / s) ** 2)
+    rules = np.outer(mu1, mu2).reshape(-1)
+    return rules / rules.sum()
+
+
+@pytest.mark.parametrize("row", [0, 3])
+def test_basis_equals_naive_ratio_where_that_is_defined(row):
+    c, s = fuzzy.centres_and_widths()
+    rng = np.random.default_rng(1)
+    scale = 0.3 if row == 0 else 12.0
+    for v1, v2 in rng.normal(scale=scale, size=(50, 2)):
+        got = fuzzy.basis(jnp.asarray(v1), jnp.asarray(v2), c[row], s[row])
+        np.testing.assert_allclose(got, naive_basis(v1, v2, np.asarray(c[row]), float(s[row])), rtol=1e-4, atol=1e-7)
+
+
+def test_basis_sums_to_one_and_is_finite_for_extreme_inputs():
+    c, s = fuzzy.centres_and_widths()
+    v = jnp.asarray([0.0, np.pi / 3, -np.pi, 1e3, -1e6, 1e30, 3e38])
+    for row in (0, 5):
+        phi = fuzzy.basis(v, v[::-1], c[row], s[row])
+        assert bool(jnp.all(jnp.isfinite(phi)))
+        np.testing.assert_allclose(jnp.sum(phi, axis=-1), 1.0, atol=1e-6)
+    # far from the centres the naive ratio is 0/0; the softmax picks the nearest set
+    phi = fuzzy.basis(jnp.asarray(np.pi / 3), jnp.asarray(0.0), c[2], s[2])
+    assert float(phi.reshape(3, 3)[2].sum()) > 0.999  # input 1 sits in the set "+0.26"
+    with np.errstate(invalid="ignore"):
+        assert np.isnan(naive_basis(1e3, 0.0, np.asarray(c[2]), float(s[2]))).any()
