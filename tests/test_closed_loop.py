@@ -1,0 +1,123 @@
+"""Closed-loop accuracy against the paper's scenarios, convergence in dt, integrators,
+recompilation and gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import quadjax
+from quadjax import reference
+from quadjax.params import Integrator, RefDerivative, Saturation, as_arrays
+from quadjax.simulate import rollout, rollout_jit
+
+from .conftest import jit_cache_size
+
+
+def test_scenario1_accuracy(scenario1_flight):
+    m = scenario1_flight.metrics
+    assert not m.diverged
+    assert np.all(m.max_abs_err[:3] < 0.05), m.max_abs_err  # 5 cm on each axis, t >= 10 s
+    assert m.max_abs_err[3] < 0.02  # yaw [rad]
+    assert np.degrees(max(m.max_roll, m.max_pitch)) < 20
+    assert 0.0 <= m.force_min and m.force_max <= 8.0
+    assert abs(float(m.energy) - 621.0) < 0.05 * 621.0
+
+
+def test_scenario1_records_the_whole_run(scenario1_flight):
+    s = scenario1_flight.arrays()
+    assert s["t"][0] == 0.0 and abs(s["t"][-1] - 60.0) < 1e-3
+    n = len(s["t"])
+    for key, shape in [("pos", (n, 3)), ("att", (n, 3)), ("forces", (n, 4)), ("power", (n,))]:
+        assert s[key].shape == shape
+    # the recorded reference is the circle itself
+    t = s["t"]
+    np.testing.assert_allclose(s["pos_ref"][:, 0], 1 - np.sin(np.pi * t / 30 + np.pi / 2), atol=1e-5)
+    np.testing.assert_allclose(s["pos_ref"][:, 2], 5 - 3 * np.sin(np.pi * t / 30 + np.pi / 2), atol=1e-4)
+
+
+def test_scenario3_accuracy():
+    f = quadjax.simulate(3)
+    assert not f.metrics.diverged
+    assert np.all(f.metrics.max_abs_err[:3] < 0.10), f.metrics.max_abs_err
+    assert f.scenario.params.plant.ix == pytest.approx(1.4 * f.scenario.params.nominal.ix)
+
+
+def test_halving_dt_changes_errors_little(scenario1_flight):
+    half = quadjax.simulate(1, dt=5e-4)
+    a, b = scenario1_flight.metrics, half.metrics
+    np.testing.assert_allclose(b.rms, a.rms, rtol=0.05, atol=2e-4)
+    np.testing.assert_allclose(b.max_abs_err, a.max_abs_err, rtol=0.1, atol=5e-4)
+    assert abs(float(b.energy - a.energy)) < 0.005 * float(a.energy)
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{"integrator": Integrator.RK4}, {"ref_derivative": RefDerivative.BACKWARD}],
+    ids=["rk4", "backward-difference"],
+)
+def test_variants_agree_with_default(scenario1_flight, changes):
+    other = quadjax.simulate(1, **changes)
+    after = scenario1_flight.samples.t >= 10.0  # they differ in the start-up transient
+    diff = float(np.abs(other.samples.pos - scenario1_flight.samples.pos)[after].max())
+    assert diff < 0.01, diff
+    assert np.all(other.metrics.max_abs_err[:3] < 0.05)
+
+
+def test_closed_loop_settles_on_a_hover_reference():
+    sc = quadjax.get_scenario(1)
+    sc = sc.replace(ref_fn=reference.hover, params=sc.params._replace(reference=reference.HoverParams(z=2.0, psi=0.2)))
+    f = quadjax.simulate(sc, duration=30.0)
+    last = f.arrays()
+    tail = last["t"] > 25
+    # z keeps a ~1 cm offset: the sigma-modification leaks the adaptive weights (1/sigma1 = 100 s)
+    assert np.abs(last["pos"][tail] - [0.0, 0.0, 2.0]).max() < 0.02
+    assert np.abs(last["att"][tail] - [0.0, 0.0, 0.2]).max() < 0.005
+    assert np.abs(last["vel"][tail]).max() < 5e-3
+    assert np.abs(last["forces"][tail] / (0.486 * 9.81 / 4) - 1).max() < 0.01
+
+
+def test_changing_gains_seed_ic_or_reference_never_recompiles():
+    quadjax.simulate(1, duration=0.5)
+    n = jit_cache_size(rollout_jit)
+    sc = quadjax.get_scenario(1)
+    g = sc.params.gains._replace(c1=sc.params.gains.c1 * 1.1, gamma=sc.params.gains.gamma * 0.5)
+    quadjax.simulate(1, duration=0.5, gains=g, seed=3)
+    p = sc.params._replace(
+        init=sc.params.init._replace(x1=np.asarray([0, 0, 0, 1.5, 0.1, 0])),
+        reference=reference.CircleParams(az=2.0, omega=0.2),
+    )
+    quadjax.simulate(1, duration=0.5, params=p)
+    assert jit_cache_size(rollout_jit) == n
+
+
+def _short_cost(saturation):
+    sc = quadjax.build(1, duration=0.25, record_every=0, saturation=saturation)
+
+    def cost(log_gains):
+        gains = sc.params.gains._replace(
+            c1=jnp.exp(log_gains[0]), c2=jnp.exp(log_gains[1]), gamma=jnp.exp(log_gains[2])
+        )
+        p = as_arrays(sc.params._replace(gains=gains))
+        _, _, m = rollout(p, jax.random.key(0), sc.ref_fn, sc.config)
+        return m.tracking_cost + 1e-4 * m.effort + 1e-4 * m.energy
+
+    g = sc.params.gains
+    x0 = jnp.log(jnp.stack([jnp.asarray(g.c1), jnp.asarray(g.c2), jnp.asarray(g.gamma)]))
+    return jax.jit(cost), x0
+
+
+@pytest.mark.parametrize("saturation", list(Saturation))
+def test_gradient_matches_central_differences_float64(saturation):
+    with jax.enable_x64(True):
+        cost, x0 = _short_cost(saturation)
+        x0 = x0.astype(jnp.float64)
+        grad = jax.grad(cost)(x0)
+        assert bool(jnp.all(jnp.isfinite(grad)))  # the start saturates rotors at 0 N
+        rng = np.random.default_rng(0)
+        for _ in range(3):
+            v = jnp.asarray(rng.normal(size=x0.shape))
+            h = 1e-5
+            fd = (cost(x0 + h * v) - cost(x0 - h * v)) / (2 * h)
+            ad = jnp.vdot(grad, v)
+            assert abs(float(ad - fd)) <= 1e-5 * abs(float(fd)) + 1e-10, (float(ad), float(fd))
