@@ -86,7 +86,8 @@ def simulate(scenario: int | Scenario = 1, *, seed: int = 0, **overrides) -> Fli
 
     seed = check_seed(seed)
     sc = build(scenario, **overrides)
-    _, samples, metrics = rollout_jit(as_arrays(sc.params), jax.random.key(seed), sc.ref_fn, sc.config)
+    _, samples, metrics = rollout_jit(
+        as_arrays(sc.params), jax.random.key(seed), sc.ref_fn, sc.config
+    )
     to_np = lambda t: jax.tree_util.tree_map(np.asarray, t)  # noqa: E731
     return Flight(to_np(samples), to_np(metrics), sc, seed)
-

@@ -5,7 +5,6 @@ from __future__ import annotations
 import functools
 
 import jax
-import jax.numpy as jnp
 
 from quadjax.params import as_arrays
 from quadjax.scenarios import Scenario
@@ -31,7 +30,9 @@ def _fly_until_empty(params, key, ref_fn, config, max_steps):
     return final.k, final.battery.empty, final.diverged, final.acc.energy
 
 
-def flight_time(sc: Scenario, seed: int = 0, max_hours: float = 6.0, period: float | None = None) -> dict:
+def flight_time(
+    sc: Scenario, seed: int = 0, max_hours: float = 6.0, period: float | None = None
+) -> dict:
     """Simulated flight time to cut-off, and the paper's kind of estimate.
 
     The reference repeats with ``period`` (default: the scenario's duration; the circle of

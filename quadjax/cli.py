@@ -30,7 +30,9 @@ def _expose_cpu_cores():
 
 def _common(p, duration_default_help="the scenario's"):
     p.add_argument("--scenario", type=int, required=True, help="paper scenario: 1, 2 or 3")
-    p.add_argument("--duration", type=float, default=None, help=f"flight length [s] ({duration_default_help})")
+    p.add_argument(
+        "--duration", type=float, default=None, help=f"flight length [s] ({duration_default_help})"
+    )
     p.add_argument("--gains", default=None, help="JSON file with any subset of the gain arrays")
     p.add_argument("--out", default=None, help="output folder")
     p.add_argument("--force", action="store_true", help="overwrite results already in --out")

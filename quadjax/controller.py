@@ -137,5 +137,7 @@ def step(
         state.theta_fuzzy + dt * dtheta, state.epsilon_hat + dt * deps, r_next, r_dot_next, rd
     )
     u = jnp.stack([u_att[0], u_att[1], u_att[2], u4])
-    info = ControlInfo(phi_d, theta_d, jnp.concatenate([z1_att, z1_pos]), jnp.concatenate([z2_att, z2_pos]))
+    info = ControlInfo(
+        phi_d, theta_d, jnp.concatenate([z1_att, z1_pos]), jnp.concatenate([z2_att, z2_pos])
+    )
     return u, new_state, info

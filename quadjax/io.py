@@ -108,7 +108,9 @@ def gains_from_dict(d: dict, base: Gains | None = None, source: str = "gains") -
 
     base = Gains() if base is None else base
     if not isinstance(d, dict):
-        raise ValidationError(f"{source}: expected a JSON object of gain arrays, got {type(d).__name__}")
+        raise ValidationError(
+            f"{source}: expected a JSON object of gain arrays, got {type(d).__name__}"
+        )
     unknown = sorted(set(d) - set(GAIN_NAMES))
     if unknown:
         raise ValidationError(
@@ -119,7 +121,9 @@ def gains_from_dict(d: dict, base: Gains | None = None, source: str = "gains") -
         try:
             arr = np.asarray(value, dtype=float)
         except (TypeError, ValueError):
-            raise ValidationError(f"{source}: {key} = {value!r}: expected a list of 6 numbers") from None
+            raise ValidationError(
+                f"{source}: {key} = {value!r}: expected a list of 6 numbers"
+            ) from None
         if arr.shape != (6,):
             raise ValidationError(
                 f"{source}: {key} has shape {arr.shape}: expected a list of 6 numbers "
@@ -145,7 +149,9 @@ def load_gains(path, base: Gains | None = None) -> Gains:
     try:
         d = json.loads(text, parse_constant=reject_constant)
     except json.JSONDecodeError as e:
-        raise ValidationError(f"--gains {path}: not valid JSON ({e.msg}, line {e.lineno})") from None
+        raise ValidationError(
+            f"--gains {path}: not valid JSON ({e.msg}, line {e.lineno})"
+        ) from None
     return gains_from_dict(d, base, source=f"--gains {path}")
 
 

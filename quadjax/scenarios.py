@@ -9,7 +9,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 from quadjax import reference
 from quadjax.params import Params, PhysParams, SimConfig
@@ -37,9 +37,7 @@ def get_scenario(number: int) -> Scenario:
 
     check_scenario(number)
     if number == 3:
-        params = Params(
-            plant=PhysParams().scale_inertia(1.4), reference=reference.SpiralParams()
-        )
+        params = Params(plant=PhysParams().scale_inertia(1.4), reference=reference.SpiralParams())
         return Scenario(
             3, "Spiral, inertia +40 % (plant only)", params, SimConfig(duration=40.0),
             reference.spiral,

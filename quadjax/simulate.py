@@ -197,7 +197,12 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
         a.energy + power * dt,
         a.energy_window + w * power * dt,
         a.effort + jnp.sum((forces - hover) ** 2) * dt,
-        jnp.stack([jnp.minimum(a.force_range[0], forces.min()), jnp.maximum(a.force_range[1], forces.max())]),
+        jnp.stack(
+            [
+                jnp.minimum(a.force_range[0], forces.min()),
+                jnp.maximum(a.force_range[1], forces.max()),
+            ]
+        ),
     )
 
     nxt = SimState(

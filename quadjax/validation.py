@@ -70,6 +70,7 @@ def check_wind(wp):
     check_range("wind.scale", wp.scale, 0.0, math.inf)
     check_range("wind.k_w", wp.k_w, 0.0, math.inf)
 
+
 # gains that must be > 0 and those that may be 0
 _STRICT_GAINS = ("c1", "c2", "iota", "k1", "k2")
 _NONNEG_GAINS = ("gamma", "sigma1", "eta", "sigma2")
@@ -111,7 +112,11 @@ def check_config(cfg):
     check_range("duration", cfg.duration, 0.0, 1e6, lo_open=True, hi_open=False)
     if cfg.duration < cfg.dt:
         _fail("duration", cfg.duration, f"at least one step (>= dt = {cfg.dt})")
-    if isinstance(cfg.record_every, bool) or not isinstance(cfg.record_every, int) or cfg.record_every < 0:
+    if (
+        isinstance(cfg.record_every, bool)
+        or not isinstance(cfg.record_every, int)
+        or cfg.record_every < 0
+    ):
         _fail("record_every", cfg.record_every, "a non-negative integer")
     check_range("t_transient", cfg.t_transient, 0.0, math.inf)
     check_positive("smooth_sharpness", cfg.smooth_sharpness)

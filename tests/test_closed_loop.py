@@ -32,8 +32,12 @@ def test_scenario1_records_the_whole_run(scenario1_flight):
         assert s[key].shape == shape
     # the recorded reference is the circle itself
     t = s["t"]
-    np.testing.assert_allclose(s["pos_ref"][:, 0], 1 - np.sin(np.pi * t / 30 + np.pi / 2), atol=1e-5)
-    np.testing.assert_allclose(s["pos_ref"][:, 2], 5 - 3 * np.sin(np.pi * t / 30 + np.pi / 2), atol=1e-4)
+    np.testing.assert_allclose(
+        s["pos_ref"][:, 0], 1 - np.sin(np.pi * t / 30 + np.pi / 2), atol=1e-5
+    )
+    np.testing.assert_allclose(
+        s["pos_ref"][:, 2], 5 - 3 * np.sin(np.pi * t / 30 + np.pi / 2), atol=1e-4
+    )
 
 
 def test_scenario3_accuracy():
@@ -66,7 +70,10 @@ def test_variants_agree_with_default(scenario1_flight, changes):
 
 def test_closed_loop_settles_on_a_hover_reference():
     sc = quadjax.get_scenario(1)
-    sc = sc.replace(ref_fn=reference.hover, params=sc.params._replace(reference=reference.HoverParams(z=2.0, psi=0.2)))
+    sc = sc.replace(
+        ref_fn=reference.hover,
+        params=sc.params._replace(reference=reference.HoverParams(z=2.0, psi=0.2)),
+    )
     f = quadjax.simulate(sc, duration=30.0)
     last = f.arrays()
     tail = last["t"] > 25

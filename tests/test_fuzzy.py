@@ -19,7 +19,9 @@ def test_basis_equals_naive_ratio_where_that_is_defined(row):
     scale = 0.3 if row == 0 else 12.0
     for v1, v2 in rng.normal(scale=scale, size=(50, 2)):
         got = fuzzy.basis(jnp.asarray(v1), jnp.asarray(v2), c[row], s[row])
-        np.testing.assert_allclose(got, naive_basis(v1, v2, np.asarray(c[row]), float(s[row])), rtol=1e-4, atol=1e-7)
+        np.testing.assert_allclose(
+            got, naive_basis(v1, v2, np.asarray(c[row]), float(s[row])), rtol=1e-4, atol=1e-7
+        )
 
 
 def test_basis_sums_to_one_and_is_finite_for_extreme_inputs():

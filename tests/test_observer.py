@@ -40,7 +40,9 @@ def test_observer_converges_in_a_tumbling_flight():
         u = plant.mixing(f)
         gyro = plant.gyro_speed(plant.rotor_speeds(f, p.b))
         dt = 1e-3
-        x = plant.PlantState(jnp.asarray([0.05, -0.02, 0.1, 1.0, 0, 0]), jnp.asarray([0.1, 0, 0.2, 0, 0.1, 0]))
+        x = plant.PlantState(
+            jnp.asarray([0.05, -0.02, 0.1, 1.0, 0, 0]), jnp.asarray([0.1, 0, 0.2, 0, 0.1, 0])
+        )
         xh = observer.ObserverState(jnp.asarray([0, 0, 0.179, 2.0, 0.3, -0.2]), jnp.zeros(6))
         zero = jnp.zeros(6)
 

@@ -56,6 +56,7 @@ def test_saturation_modes():
 def test_rotor_speed_gradient_is_finite_at_zero_force():
     p = PhysParams()
     for mode in Saturation:
+
         def power(u):
             f = plant.saturate(plant.inverse_mixing(u), 8.0, mode)
             return plant.rotor_power(plant.rotor_speeds(f, p.b), p.d)
@@ -73,12 +74,16 @@ def test_integrator_convergence_order(integrator, order):
         f = jnp.asarray([1.3, 1.0, 1.2, 1.25])
         u = plant.mixing(f)
         gyro = plant.gyro_speed(plant.rotor_speeds(f, p.b))
-        s0 = plant.PlantState(jnp.asarray([0.1, -0.1, 0.2, 1.0, 0.0, 0.0]), jnp.asarray([0.5, 0.3, -0.4, 0, 0, 0.0]))
+        s0 = plant.PlantState(
+            jnp.asarray([0.1, -0.1, 0.2, 1.0, 0.0, 0.0]), jnp.asarray([0.5, 0.3, -0.4, 0, 0, 0.0])
+        )
         zero = jnp.zeros(6)
 
         def run(dt):
             n = int(round(0.5 / dt))
-            return jax.lax.fori_loop(0, n, lambda _, s: plant.step(s, u, gyro, p, dt, integrator, zero, zero), s0)
+            return jax.lax.fori_loop(
+                0, n, lambda _, s: plant.step(s, u, gyro, p, dt, integrator, zero, zero), s0
+            )
 
         ref = run(1e-4 if order == 4 else 1e-5)
         errs = [float(jnp.max(jnp.abs(run(dt).x1 - ref.x1))) for dt in (0.02, 0.01)]

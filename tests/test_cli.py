@@ -1,0 +1,66 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from quadjax.cli import main
+
+KEYS = ("t", "pos", "pos_ref", "att", "att_ref", "pos_hat", "att_hat", "forces", "power")
+
+
+def test_simulate_writes_trajectory_figures_and_summary(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["simulate", "--scenario", "1", "--duration", "2", "--out", str(out)]) == 0
+    data = np.load(out / "trajectory.npz")
+    n = len(data["t"])
+    assert abs(data["t"][-1] - 2.0) < 1e-4
+    for key in KEYS:
+        assert key in data and data[key].shape[0] == n
+    assert data["pos"].shape == (n, 3) and data["forces"].shape == (n, 4)
+    for fig in ("position", "attitude", "forces", "path3d"):
+        assert (out / f"{fig}.png").stat().st_size > 1000
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["scenario"] == 1 and summary["energy_j"] > 0
+    assert "rotor energy" in capsys.readouterr().out
+
+
+def test_gains_file_changes_the_flight(tmp_path):
+    (tmp_path / "g.json").write_text(json.dumps({"c1": [0.3, 0.4, 1, 3, 5, 6.0]}))
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["simulate", "--scenario", "1", "--duration", "1", "--out", str(a)]) == 0
+    args = ["simulate", "--scenario", "1", "--duration", "1", "--out", str(b)]
+    assert main(args + ["--gains", str(tmp_path / "g.json")]) == 0
+    assert not np.allclose(
+        np.load(a / "trajectory.npz")["pos"], np.load(b / "trajectory.npz")["pos"]
+    )
+
+
+@pytest.mark.parametrize(
+    "args,field",
+    [
+        (["--scenario", "7"], "scenario"),
+        (["--scenario", "1", "--dt", "-1"], "dt"),
+        (["--scenario", "1", "--duration", "0"], "duration"),
+        (["--scenario", "1", "--seed", "-3"], "seed"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line_naming_the_field(tmp_path, args, field):
+    r = subprocess.run(
+        [sys.executable, "-m", "quadjax.cli", "simulate", *args, "--out", str(tmp_path / "x")],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr
+    assert field in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_out_with_results_needs_force(tmp_path):
+    out = tmp_path / "run"
+    args = ["simulate", "--scenario", "1", "--duration", "0.5", "--out", str(out)]
+    assert main(args) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    assert main(args[:-2] + ["--duration", "0.7", "--out", str(out)]) == 2
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert main(args + ["--force"]) == 0
