@@ -1,0 +1,114 @@
+"""Dryden gust: exact stationary variance, sample statistics, spectrum, autocorrelation,
+determinism, and the same sequence inside the simulator."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+import scipy.signal
+
+import quadjax
+from quadjax import wind
+from quadjax.params import WindParams
+
+SIGMA = np.array([0.68, 0.68, 0.34])
+
+
+def test_discrete_stationary_variance_is_sigma_squared_float64():
+    with jax.enable_x64(True):
+        wp = WindParams()
+        a, b, c = wind.continuous_system(wp)
+        for dt in (1e-3, 0.05):
+            a_d, q_d = wind.van_loan(a, math.pi * b @ b.T, dt)
+            p = scipy.linalg.solve_discrete_lyapunov(np.asarray(a_d), np.asarray(q_d))
+            np.testing.assert_allclose(
+                np.diag(np.asarray(c) @ p @ np.asarray(c).T), SIGMA**2, rtol=1e-9
+            )
+            # the variance trap: unit intensity gives sigma^2 / pi
+            a_d1, q_d1 = wind.van_loan(a, b @ b.T, dt)
+            p1 = scipy.linalg.solve_discrete_lyapunov(np.asarray(a_d1), np.asarray(q_d1))
+            np.testing.assert_allclose(
+                np.diag(np.asarray(c) @ p1 @ np.asarray(c).T), SIGMA**2 / math.pi, rtol=1e-9
+            )
+        # the model's stationary factor is the same covariance
+        m = wind.discretise(wp, 1e-3)
+        p_model = m.stationary_chol @ m.stationary_chol.T
+        np.testing.assert_allclose(np.diag(m.c @ p_model @ m.c.T), SIGMA**2, rtol=1e-8)
+
+
+def test_u_axis_closed_form():
+    with jax.enable_x64(True):
+        wp = WindParams()
+        m = wind.discretise(wp, 0.01)
+        a = math.exp(-wp.airspeed * 0.01 / wp.l_u)
+        assert float(m.a_d[0, 0]) == pytest.approx(a, rel=1e-12)
+        q = float((m.noise_chol @ m.noise_chol.T)[0, 0] * m.c[0, 0] ** 2)
+        assert q == pytest.approx(wp.sigma_u**2 * (1 - a**2), rel=1e-9)
+
+
+@pytest.fixture(scope="module")
+def many_gusts():
+    dt, n, seeds = 0.05, 4000, 400
+    keys = jax.random.split(jax.random.key(123), seeds)
+    g = np.asarray(jax.vmap(lambda k: wind._dryden_gust(k, n, dt, WindParams()))(keys))
+    return dt, g
+
+
+def test_sample_std_within_5_percent(many_gusts):
+    _, g = many_gusts
+    std = g.reshape(-1, 3).std(axis=0)
+    np.testing.assert_allclose(std, SIGMA, rtol=0.05)
+    assert np.all(np.abs(g.reshape(-1, 3).mean(axis=0)) < 0.05 * SIGMA)
+
+
+def test_spectrum_matches_dryden(many_gusts):
+    dt, g = many_gusts
+    nper = 1024
+    f, s = scipy.signal.welch(g, fs=1 / dt, nperseg=nper, axis=1)  # one-sided, per Hz
+    s = s.mean(axis=0)  # (freqs, 3)
+    band = (f >= 4 / (nper * dt)) & (f <= 0.25 / dt)
+    omega = 2 * np.pi * f[band]
+    analytic = 2 * np.pi * np.asarray(wind.one_sided_spectrum(jnp.asarray(omega), WindParams())).T
+    ratio = s[band] / analytic
+    np.testing.assert_allclose(np.median(ratio, axis=0), 1.0, atol=0.10)
+
+
+def test_u_autocorrelation_is_exponential(many_gusts):
+    dt, g = many_gusts
+    wp = WindParams()
+    u = g[:, :, 0]
+    for lag_s in (1.0, 3.0, 7.0):
+        lag = int(lag_s / dt)
+        rho = np.mean(u[:, lag:] * u[:, :-lag]) / np.mean(u * u)
+        assert rho == pytest.approx(math.exp(-wp.airspeed * lag_s / wp.l_u), abs=0.04)
+
+
+def test_same_seed_same_bits_different_seeds_independent():
+    a = np.asarray(quadjax.dryden_gust(jax.random.key(5), 3000, 1e-3))
+    b = np.asarray(quadjax.dryden_gust(jax.random.key(5), 3000, 1e-3))
+    c = np.asarray(quadjax.dryden_gust(jax.random.key(6), 3000, 1e-3))
+    assert a.shape == (3000, 3) and np.array_equal(a, b) and not np.allclose(a, c)
+    # a shorter request is a prefix of a longer one
+    d = np.asarray(quadjax.dryden_gust(jax.random.key(5), 1000, 1e-3))
+    np.testing.assert_array_equal(d, a[:1000])
+
+
+def test_simulator_uses_the_same_gust_whatever_is_recorded():
+    g = np.asarray(quadjax.dryden_gust(jax.random.key(7), 500, 1e-3))
+    every = quadjax.simulate(2, seed=7, duration=0.5, record_every=1).arrays()["gust"]
+    sparse = quadjax.simulate(2, seed=7, duration=0.5, record_every=50).arrays()["gust"]
+    np.testing.assert_allclose(every[:500], g, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(sparse[:10], g[::50], rtol=1e-5, atol=1e-6)
+
+
+def test_altitude_formulas_reproduce_the_papers_numbers_in_feet():
+    # the paper put h = 3 straight into the feet formulas
+    wp = wind.wind_params_from_altitude(3 * wind.FEET, 3.4)
+    assert wp.l_u / wind.FEET == pytest.approx(23.568, rel=2e-3)
+    assert wp.sigma_u == pytest.approx(0.68, rel=1e-2) and wp.sigma_w == pytest.approx(0.34)
+    # 3 m is 9.84 ft: longer scales, same W20
+    wp3 = wind.wind_params_from_altitude(3.0, 3.4)
+    assert wp3.l_w == pytest.approx(3.0) and wp3.l_u > 20
