@@ -29,8 +29,8 @@ def test_datasheet_points(model):
     assert bp.v_nom < v_exp < v_full  # end of the exponential zone
 
 
-def _discharge(model, power, n, dt=1.0, bp=BatteryParams()):
-    bp = as_arrays(bp)
+def _discharge(model, power, n, dt=1.0):
+    bp = as_arrays(BatteryParams())
 
     def body(s, p):
         s2, i = battery.step(s, p, model, bp, dt)
