@@ -51,7 +51,75 @@ def _parser():
         "--until-empty", action="store_true",
         help="also fly the reference repeatedly until the battery cut-off and report the flight time",
     )  # fmt: skip
+    w = sub.add_parser(
+        "sweep", help="Monte-Carlo robustness sweep: metrics.csv, summary.json, figures"
+    )
+    _common(w)
+    w.add_argument("--seeds", type=int, required=True, help="number of trajectories")
+    w.add_argument(
+        "--inertia-spread", type=float, required=True, help="F: inertia factors in [1-F, 1+F]"
+    )
+    w.add_argument("--mass-spread", type=float, default=0.0, help="mass factors in [1-F, 1+F] (0)")
+    w.add_argument("--seed", type=int, default=0, help="base seed (0)")
+    w.add_argument(
+        "--chunk", type=int, default=None, help="trajectories per compiled batch (from memory)"
+    )
+    w.add_argument(
+        "--envelope",
+        type=int,
+        default=32,
+        help="record the first K trajectories for the envelope plot (32)",
+    )
+    w.add_argument("--resume", action="store_true", help="reuse the finished chunks in --out")
     return top
+
+
+def cmd_sweep(a) -> int:
+    from quadjax import api, io, sweep
+
+    gains = io.load_gains(a.gains) if a.gains else None
+    sc = api.build(a.scenario, duration=a.duration, gains=gains)
+    from quadjax.validation import check_count, check_range, check_seed
+
+    check_count("seeds", a.seeds)
+    check_range("inertia-spread", a.inertia_spread, 0.0, 1.0)
+    check_range("mass-spread", a.mass_spread, 0.0, 1.0)
+    check_seed(a.seed)
+    if a.chunk is not None:
+        check_count("chunk", a.chunk)
+    if a.resume and a.out is None:
+        raise io.ValidationError("--resume needs --out (the folder of the interrupted sweep)")
+    out = io.prepare_out(a.out, f"runs/sweep{a.scenario}", a.force or a.resume)
+    gains_dict = io.gains_to_dict(gains) if gains is not None else {}
+    print(f"quadjax sweep: scenario {a.scenario}, {a.seeds} trajectories, inertia spread "
+          f"{a.inertia_spread:g}, {sc.config.duration:g} s -> {out}")  # fmt: skip
+    try:
+        result = sweep.run_sweep(
+            sc, a.seeds, a.inertia_spread, a.mass_spread, a.seed, a.chunk, out, a.resume,
+            envelope=a.envelope, progress=True, gains_dict=gains_dict,
+        )  # fmt: skip
+    except KeyboardInterrupt:
+        sys.stderr.write(
+            f"\nquadjax sweep: interrupted; finished chunks are saved in {out}/chunks. "
+            f"Resume with the same command plus --resume --out {out}\n"
+        )
+        return 130
+    sweep.write_results(out, result)
+    s = result["summary"]
+    perf = s["performance"]
+    rate = perf["traj_steps_per_s"]
+    print(f"  {s['count']} trajectories, {s['diverged']} diverged")
+    for name in ("rms_x", "rms_y", "rms_z", "max_pos_err", "energy_j"):
+        st = s["metrics"].get(name)
+        if st:
+            print(
+                f"  {name:>12}: mean {st['mean']:.4g}  p50 {st['p50']:.4g}  p95 {st['p95']:.4g}  max {st['max']:.4g}"
+            )
+    if rate:
+        print(f"  {rate / 1e6:.2f} M trajectory-steps/s steady state, compile {perf['compile_s']:.1f} s, "
+              f"wall {perf['wall_s']:.1f} s on {len(perf['devices'])} device(s)")  # fmt: skip
+    print(f"  wrote {out}/metrics.csv, summary.json and figures")
+    return 0
 
 
 def cmd_simulate(a) -> int:
@@ -95,7 +163,7 @@ def _print_summary(flight, s, out):
     print(f"  wrote {out}/trajectory.npz, summary.json and figures")
 
 
-COMMANDS = {"simulate": cmd_simulate}
+COMMANDS = {"simulate": cmd_simulate, "sweep": cmd_sweep}
 
 
 def main(argv=None) -> int:

@@ -115,3 +115,36 @@ def plot_flight(flight, out_dir=None) -> dict:
             save_figure(fig, Path(out_dir) / f"{name}.png")
             plt.close(fig)
     return figs
+
+
+def sweep_figures(table, columns, envelope=None) -> dict:
+    """Distributions of the errors and energy; error envelope over time (percentile bands)."""
+    col = {c: i for i, c in enumerate(columns)}
+    ok = table[table[:, col["diverged"]] < 0.5]
+    figs = {}
+    fig, axes = plt.subplots(2, 3, figsize=(11, 6))
+    for ax, name in zip(
+        axes.flat, ("rms_x", "rms_y", "rms_z", "rms_yaw", "max_pos_err", "energy_j"), strict=True
+    ):
+        ax.hist(ok[:, col[name]], bins=30, color="tab:blue", alpha=0.8)
+        ax.set_title(name)
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{len(ok)} trajectories ({len(table) - len(ok)} diverged)")
+    fig.tight_layout()
+    figs["distributions"] = fig
+    if envelope is not None and len(envelope["pos_err"]):
+        t, e = envelope["t"], envelope["pos_err"]
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        p5, p25, p50, p75, p95 = np.nanpercentile(e, [5, 25, 50, 75, 95], axis=0)
+        ax.fill_between(t, p5, p95, alpha=0.25, color="tab:blue", label="5-95 %")
+        ax.fill_between(t, p25, p75, alpha=0.45, color="tab:blue", label="25-75 %")
+        ax.plot(t, p50, "b", lw=1.2, label="median")
+        ax.set_yscale("log")
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("|position error| [m]")
+        ax.set_title(f"Error envelope over the first {e.shape[0]} trajectories")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        figs["envelope"] = fig
+    return figs

@@ -1,0 +1,165 @@
+"""Sweeps: sampling invariances, device invariance, batch = single run, divergence
+isolation, resume, and the multi-host partition."""
+
+import json
+import os
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import quadjax
+from quadjax import sweep
+from quadjax.params import as_arrays
+from quadjax.simulate import rollout_jit
+
+DURATION = 0.6
+
+
+@pytest.fixture(scope="module")
+def sc2():
+    return quadjax.build(2, duration=DURATION)
+
+
+@pytest.fixture(scope="module")
+def base(sc2):
+    return sweep.run_sweep(sc2, 12, 0.4, base_seed=3, chunk=4)["table"]
+
+
+def test_prefix_and_chunk_invariance(sc2, base):
+    prefix = sweep.run_sweep(sc2, 5, 0.4, base_seed=3, chunk=4)["table"]
+    np.testing.assert_allclose(prefix, base[:5], rtol=1e-6)
+    other_chunk = sweep.run_sweep(sc2, 12, 0.4, base_seed=3, chunk=6)["table"]
+    np.testing.assert_allclose(other_chunk, base, rtol=1e-6)
+
+
+def test_factors_cover_the_spread():
+    f = sweep.sample_factors(0, np.arange(4000), 0.4)
+    assert f[:, :3].min() >= 0.6 and f[:, :3].max() <= 1.4
+    assert f[:, :3].min() < 0.61 and f[:, :3].max() > 1.39
+    np.testing.assert_allclose(f[:, 3], 1.0)
+    np.testing.assert_allclose(f[:, :3].mean(axis=0), 1.0, atol=0.02)
+
+
+def test_batched_trajectory_equals_single_simulate(sc2, base):
+    i = 7
+    gk, _ = sweep.trajectory_keys(3, [i])
+    f = sweep.sample_factors(3, [i], 0.4)[0]
+    np.testing.assert_allclose(base[i, 2:6], f, rtol=1e-7)
+    params = sweep.perturb(as_arrays(sc2.params), jnp.asarray(f, jnp.float32))
+    _, _, m = rollout_jit(params, gk[0], sc2.ref_fn, sc2.config.replace(record_every=0))
+    col = {c: k for k, c in enumerate(sweep.METRIC_COLUMNS)}
+    np.testing.assert_allclose(
+        base[i, col["rms_x"] : col["rms_yaw"] + 1], np.asarray(m.rms), rtol=1e-4
+    )
+    np.testing.assert_allclose(base[i, col["energy_j"]], float(m.energy), rtol=1e-5)
+
+
+def test_one_device_equals_two_forced_cpu_devices(base, tmp_path):
+    code = f"""
+import json, sys, numpy as np, jax, quadjax
+from quadjax import sweep
+assert len(jax.devices()) == 2, jax.devices()
+t = sweep.run_sweep(quadjax.build(2, duration={DURATION}), 12, 0.4, base_seed=3, chunk=4)["table"]
+np.save(sys.argv[1], t)
+"""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env.pop("JAX_PLATFORMS", None)
+    out = tmp_path / "two.npy"
+    subprocess.run([sys.executable, "-c", code, str(out)], check=True, env=env, timeout=600)
+    np.testing.assert_allclose(np.load(out), base, rtol=1e-4)
+
+
+def test_divergence_is_isolated_and_the_summary_stays_finite():
+    sc = quadjax.build(1, duration=1.5)
+    r = sweep.run_sweep(sc, 16, 0.99, base_seed=0, chunk=8)
+    t, s = r["table"], r["summary"]
+    div = t[:, -1] > 0.5
+    assert 0 < div.sum() < len(t), div.sum()
+    assert np.all(np.isfinite(t))
+    json.dumps(s, allow_nan=False)  # only finite numbers
+    # the healthy trajectories match the same trajectories run without the diverging ones
+    healthy = np.where(~div)[0][:3]
+    gk, _ = sweep.trajectory_keys(0, healthy)
+    fac = sweep.sample_factors(0, healthy, 0.99)
+    _, m = sweep.batch_rollout(
+        as_arrays(sc.params),
+        gk,
+        jnp.asarray(fac, jnp.float32),
+        sc.ref_fn,
+        sc.config.replace(record_every=0),
+    )
+    np.testing.assert_allclose(
+        np.asarray(m.energy), t[healthy, sweep.METRIC_COLUMNS.index("energy_j")], rtol=1e-5
+    )
+
+
+def test_resume_gives_the_uninterrupted_result(sc2, base, tmp_path):
+    full = sweep.run_sweep(sc2, 12, 0.4, base_seed=3, chunk=4, out=tmp_path)["table"]
+    chunks = sorted((tmp_path / "chunks").glob("*.npz"))
+    assert len(chunks) == 3
+    chunks[1].unlink()  # as if interrupted after chunks 0 and 2
+    resumed = sweep.run_sweep(sc2, 12, 0.4, base_seed=3, chunk=4, out=tmp_path, resume=True)[
+        "table"
+    ]
+    np.testing.assert_array_equal(resumed, full)
+    np.testing.assert_allclose(full, base, rtol=1e-6)
+
+
+@pytest.mark.parametrize("count,procs", [(10, 3), (7, 7), (3, 5), (1000, 4)])
+def test_partition_covers_every_trajectory_once(count, procs):
+    parts = [sweep.partition(count, p, procs) for p in range(procs)]
+    flat = [i for r in parts for i in r]
+    assert flat == list(range(count))
+    assert max(map(len, parts)) - min(map(len, parts)) <= 1
+
+
+def test_cli_sweep_writes_the_contract(tmp_path):
+    from quadjax.cli import main
+
+    out = tmp_path / "sw"
+    args = [
+        "sweep",
+        "--scenario",
+        "1",
+        "--seeds",
+        "6",
+        "--inertia-spread",
+        "0.4",
+        "--duration",
+        "0.5",
+        "--chunk",
+        "4",
+        "--envelope",
+        "2",
+        "--out",
+        str(out),
+    ]
+    assert main(args) == 0
+    header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
+    for c in (
+        "index",
+        "seed",
+        "inertia_x",
+        "inertia_y",
+        "inertia_z",
+        "rms_x",
+        "rms_y",
+        "rms_z",
+        "rms_yaw",
+        "max_pos_err",
+        "max_roll_deg",
+        "max_pitch_deg",
+        "energy_j",
+        "soc_final",
+        "diverged",
+    ):
+        assert c in header
+    s = json.loads((out / "summary.json").read_text())
+    assert s["count"] == 6 and s["performance"]["traj_steps_per_s"] > 0
+    assert (out / "distributions.png").exists() and (out / "envelope.png").exists()
+    before = (out / "metrics.csv").read_bytes()
+    assert main(args) == 2  # refuses a full --out
+    assert (out / "metrics.csv").read_bytes() == before
