@@ -8,7 +8,7 @@ import jax
 
 from quadjax.params import as_arrays
 from quadjax.scenarios import Scenario
-from quadjax.simulate import derive_models, init_state, step
+from quadjax.simulate import derive_models, guard, init_state, step
 
 _BLOCK = 1000  # steps between checks of the battery flag
 
@@ -19,9 +19,11 @@ def _fly_until_empty(params, key, ref_fn, config, max_steps):
     state = init_state(params, models, key, config)
 
     def block(s):
-        s, _ = jax.lax.scan(lambda c, _: (step(c, params, models, key, ref_fn, config)[0], None),
-                            s, None, length=_BLOCK)  # fmt: skip
-        return s
+        s_end, _ = jax.lax.scan(
+            lambda c, _: (step(c, params, models, key, ref_fn, config)[0], None),
+            s, None, length=_BLOCK,
+        )  # fmt: skip
+        return guard(s, s_end, config.divergence_bound)
 
     def cond(s):
         return ~s.battery.empty & ~s.diverged & (s.k < max_steps)

@@ -69,7 +69,7 @@ def _loops(x1d, x1d_dot, x1hat, x2hat, theta, eps, g: Gains, centres, widths, po
     else:
         phi = fuzzy.basis(x1hat, x2hat, centres, widths)
     robust = jnp.tanh(z2 / g.iota)
-    u = jnp.sum(theta * phi, axis=-1) + eps * robust + g.c2 * z2
+    u = fuzzy.weighted_sum(theta, phi) + eps * robust + g.c2 * z2
     dtheta = g.gamma[:, None] * z2[:, None] * phi - g.sigma1[:, None] * theta
     deps = g.eta * z2 * robust - g.sigma2 * eps
     return u, dtheta, deps, z1, z2

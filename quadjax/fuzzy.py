@@ -13,7 +13,6 @@ from every centre (for example :math:`\psi_d = \pi/3` with centres at +-0.26).
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 
 ANGLE_CENTRES = (-0.26, 0.0, 0.26)
@@ -36,7 +35,14 @@ def normalised_sets(v, centres, width):
     # Beyond |d| = 1e4 the result is one-hot in any float precision; clipping there keeps
     # d**2 finite for any finite input (1e30, 3e38 in float32) without changing the value.
     d = jnp.clip(d, -_D_MAX, _D_MAX)
-    return jax.nn.softmax(-0.5 * d**2, axis=-1)
+    # The 3-way softmax written out element by element: the same numbers as
+    # jax.nn.softmax, but no reduction, so XLA fuses it into the surrounding loop
+    # (reductions over an axis of 3 become separate, slow kernels on CPU).
+    l0, l1, l2 = (-0.5 * d[..., k] ** 2 for k in range(3))
+    top = jnp.maximum(jnp.maximum(l0, l1), l2)
+    e0, e1, e2 = jnp.exp(l0 - top), jnp.exp(l1 - top), jnp.exp(l2 - top)
+    total = e0 + e1 + e2
+    return jnp.stack([e0 / total, e1 / total, e2 / total], axis=-1)
 
 
 def basis(v1, v2, centres, width):
@@ -44,3 +50,11 @@ def basis(v1, v2, centres, width):
     p = normalised_sets(v1, centres, width)
     q = normalised_sets(v2, centres, width)
     return (p[..., :, None] * q[..., None, :]).reshape(*p.shape[:-1], 9)
+
+
+def weighted_sum(theta, phi):
+    """Theta^T phi over the nine rules, (...,), written as explicit adds (no reduction)."""
+    out = theta[..., 0] * phi[..., 0]
+    for k in range(1, 9):
+        out = out + theta[..., k] * phi[..., k]
+    return out

@@ -14,8 +14,9 @@ A rollout scans blocks of ``record_every`` steps, records one :class:`Sample` pe
 O(records), and O(1) when nothing is recorded. Each block is wrapped in
 ``jax.checkpoint`` when asked, so reverse-mode memory is O(blocks + block length).
 
-A trajectory whose state turns non-finite or leaves ``divergence_bound`` is frozen at its
-last good state and flagged; its metrics stay finite.
+A trajectory whose state turns non-finite or leaves ``divergence_bound`` is frozen at the
+start of the block in which that happened and flagged (:func:`guard`, checked once per block
+of ``record_every`` steps, or 100 when nothing is recorded); its metrics stay finite.
 """
 
 from __future__ import annotations
@@ -208,10 +209,6 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
     nxt = SimState(
         state.k + 1, plant_next, obs_next, ctrl_next, wind_next, bat_next, acc_next, state.diverged
     )
-    bad = ~_healthy(nxt, config.divergence_bound)
-    diverged = state.diverged | bad
-    nxt = jax.tree_util.tree_map(lambda new, old: jnp.where(diverged, old, new), nxt, state)
-    nxt = nxt._replace(k=state.k + 1, diverged=diverged)
 
     sample = Sample(
         t, pos, ref[:3], y[:3], jnp.stack([info.phi_d, info.theta_d, ref[3]]),
@@ -221,6 +218,18 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
         g_xyz,
     )  # fmt: skip
     return nxt, sample
+
+
+def guard(start: SimState, end: SimState, bound) -> SimState:
+    """Divergence guard, applied once per block of steps (cheaper than per step).
+
+    If ``end`` is non-finite or out of ``bound`` (or the flight had already diverged), the
+    trajectory is frozen at the block's start state and flagged; only the step counter
+    moves on. So a diverged flight's metrics stay finite and it never touches the others.
+    """
+    diverged = start.diverged | ~_healthy(end, bound)
+    frozen = jax.tree_util.tree_map(lambda new, old: jnp.where(diverged, old, new), end, start)
+    return frozen._replace(k=end.k, diverged=diverged)
 
 
 def _healthy(s: SimState, bound) -> jax.Array:
@@ -271,14 +280,16 @@ def rollout(params: Params, key, ref_fn, config: SimConfig, remat: bool = False)
         return s, sample
 
     def run_block(s):
-        s, samples = jax.lax.scan(one, s, None, length=block)
-        return s, (jax.tree_util.tree_map(lambda x: x[0], samples) if rec > 0 else None)
+        s_end, samples = jax.lax.scan(one, s, None, length=block)
+        s_end = guard(s, s_end, config.divergence_bound)
+        return s_end, (jax.tree_util.tree_map(lambda x: x[0], samples) if rec > 0 else None)
 
     if remat:
         run_block = jax.checkpoint(run_block)
     state, samples = jax.lax.scan(lambda s, _: run_block(s), state, None, length=n_blocks)
     if rest:
-        state, _ = jax.lax.scan(one, state, None, length=rest)
+        s_end, _ = jax.lax.scan(one, state, None, length=rest)
+        state = guard(state, s_end, config.divergence_bound)
     if rec > 0:
         _, last = step(state, params, models, key, ref_fn, config)
         samples = jax.tree_util.tree_map(

@@ -125,12 +125,19 @@ def step(x, model: WindModel, key, k) -> jax.Array:
     """Filter state after step ``k`` (an integer) of the trajectory with gust key ``key``."""
     noise_key = jax.random.fold_in(jax.random.fold_in(key, 1), k)
     n = jax.random.normal(noise_key, (N_STATES,), x.dtype)
-    return model.a_d @ x + model.noise_chol @ n
+    return _matvec(model.a_d, x) + _matvec(model.noise_chol, n)
 
 
 def gust(x, model: WindModel) -> jax.Array:
     """Gust velocity (x, y, z) [m/s] (3,) of filter state ``x``."""
-    return model.c @ x
+    return _matvec(model.c, x)
+
+
+def _matvec(m, x):
+    # m @ x for these tiny matrices, written as elementwise multiply-adds: under vmap a
+    # dot_general of (5, 5) by (batch, 5) becomes a separate library call per step on CPU,
+    # the unrolled form fuses with the rest of the step.
+    return jnp.stack([sum(m[i, j] * x[j] for j in range(m.shape[1])) for i in range(m.shape[0])])
 
 
 def dryden_gust(key, n_steps: int, dt: float, params: WindParams | None = None) -> jax.Array:
