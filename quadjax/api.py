@@ -63,6 +63,7 @@ def build(
     if dt is not None:
         changes["dt"] = float(dt)
     cfg = sc.config.replace(**changes) if changes else sc.config
+    check_config(cfg)
     if record_every is None and "record_every" not in changes:
         record_every = max(1, int(round(RECORD_DT / cfg.dt)))
     if record_every is not None:

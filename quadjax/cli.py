@@ -11,6 +11,8 @@ import argparse
 import os
 import sys
 
+import numpy as np
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2, no usage dump
@@ -71,7 +73,53 @@ def _parser():
         help="record the first K trajectories for the envelope plot (32)",
     )
     w.add_argument("--resume", action="store_true", help="reuse the finished chunks in --out")
+    t = sub.add_parser(
+        "tune", help="tune gains by gradient descent: gains.json, history.csv, loss.png"
+    )
+    _common(t)
+    t.add_argument("--steps", type=int, required=True, help="optimisation steps")
+    t.add_argument("--batch", type=int, required=True, help="gust seeds and inertia draws per step")
+    t.add_argument("--seed", type=int, default=0, help="base seed (0)")
+    t.add_argument("--tune", default="c1,c2,gamma", help="comma-separated gain names (c1,c2,gamma)")
+    t.add_argument(
+        "--lr", type=float, default=0.05, help="adam learning rate on the log-gains (0.05)"
+    )
+    t.add_argument(
+        "--inertia-spread", type=float, default=0.4, help="inertia factors in [1-F, 1+F] (0.4)"
+    )
+    t.add_argument(
+        "--cvar",
+        type=float,
+        default=None,
+        help="minimise the mean of the worst fraction instead of the mean",
+    )
+    t.add_argument("--val-every", type=int, default=5, help="validate every K steps (5)")
+    t.add_argument("--val-count", type=int, default=32, help="validation trajectories (32)")
     return top
+
+
+def cmd_tune(a) -> int:
+    from quadjax import api, io
+    from quadjax import tune as tuning
+
+    gains = io.load_gains(a.gains) if a.gains else None
+    sc = api.build(a.scenario, duration=a.duration, gains=gains)
+    names = tuple(n.strip() for n in a.tune.split(",") if n.strip())
+    out = io.prepare_out(a.out, f"runs/tune{a.scenario}", a.force)
+    print(f"quadjax tune: scenario {a.scenario}, {a.steps} steps of {a.batch} flights of "
+          f"{sc.config.duration:g} s, tuning {', '.join(names)} -> {out}")  # fmt: skip
+    result = tuning.tune(sc, a.steps, a.batch, a.seed, names, a.lr, a.inertia_spread, a.cvar,
+                         a.val_every, a.val_count, progress=True)  # fmt: skip
+    tuning.write_results(out, result, names)
+    first = result.history[0]["val_loss"]
+    best = min(r["val_loss"] for r in result.history if r["val_loss"] is not None)
+    print(f"  validation score (mean position rms [m]): paper gains {first:.4f}, best {best:.4f} "
+          f"at step {result.best_step}")  # fmt: skip
+    print(f"  first step (compile) {result.compile_s:.1f} s, then {result.step_s:.2f} s per step")
+    for n in names:
+        print(f"  {n}: {np.round(getattr(result.gains, n), 4).tolist()}")
+    print(f"  wrote {out}/gains.json, history.csv and loss.png")
+    return 0
 
 
 def cmd_sweep(a) -> int:
@@ -163,7 +211,7 @@ def _print_summary(flight, s, out):
     print(f"  wrote {out}/trajectory.npz, summary.json and figures")
 
 
-COMMANDS = {"simulate": cmd_simulate, "sweep": cmd_sweep}
+COMMANDS = {"simulate": cmd_simulate, "sweep": cmd_sweep, "tune": cmd_tune}
 
 
 def main(argv=None) -> int:

@@ -143,11 +143,8 @@ def load_gains(path, base: Gains | None = None) -> Gains:
     except OSError as e:
         raise ValidationError(f"--gains {path}: cannot read ({e.strerror})") from None
 
-    def reject_constant(c):
-        raise ValidationError(f"--gains {path}: {c} is not a finite number")
-
     try:
-        d = json.loads(text, parse_constant=reject_constant)
+        d = json.loads(text)  # NaN / Infinity parse, then check_gains names their key
     except json.JSONDecodeError as e:
         raise ValidationError(
             f"--gains {path}: not valid JSON ({e.msg}, line {e.lineno})"

@@ -1,0 +1,248 @@
+r"""Gain tuning by gradient descent through whole flights (optax).
+
+The tuned gains (default ``c1, c2, gamma``, each an array of 6) are kept positive by a log
+parametrisation, :math:`g = e^{\lambda}`. Each optimisation step draws a fresh batch of
+``batch`` gust seeds and inertia factors (uniform in :math:`[1 - F, 1 + F]`) and
+minimises
+
+.. math::
+    L = \mathrm{mean}_i\, J_i \quad\text{or}\quad \mathrm{CVaR}_\alpha(J) = \text{mean of the
+    worst } \alpha \text{ fraction},\qquad
+    J_i = \int_{t_w}^{T} \lVert e_{pos}\rVert^2 + e_\psi^2\,dt
+          + w_u \int_0^T \textstyle\sum_j (F_j - mg/4)^2\,dt + w_E\,E,
+
+with :math:`t_w` the metrics window start (``SimConfig.t_transient``, at most half the
+flight), :math:`E` the rotor energy [J]. Defaults: ``w_effort = 1e-3`` [1/(N^2 s)] and
+``w_energy = 1e-3`` [1/J] (an energy rise of 10 J costs as much as 0.01 m^2 s of tracking),
+``lr = 0.05`` on the log-gains (about 5 % per step), adam with global-norm clipping at 1
+and NaN gradients zeroed (a flight that diverges is frozen by the divergence guard, but the
+backward pass through its last block can be NaN).
+
+The rollout is differentiated with the smooth rotor saturation and ``jax.checkpoint``
+around every block of 100 steps, so reverse-mode memory is O(blocks + 100 steps), not
+O(steps). A fixed validation set (seeds from a stream training never draws from) is
+evaluated every ``val_every`` steps with the sweep machinery (hard saturation, as a sweep
+runs); the gains with the best validation score are returned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import sys
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from quadjax.params import GAIN_NAMES, Gains, Saturation, as_arrays
+from quadjax.scenarios import Scenario
+from quadjax.simulate import rollout
+from quadjax.sweep import perturb, run_sweep, sample_factors, trajectory_keys
+
+_TRAIN_STREAM = 0x5EED  # training and validation draw from streams a sweep never uses
+_VAL_STREAM = 0x7A11
+
+
+class LossWeights(NamedTuple):
+    effort: float = 1e-3
+    energy: float = 1e-3
+
+
+def _stream_seed(base_seed: int, stream: int) -> int:
+    return (base_seed * 1_000_003 + stream) % (2**31 - 1)
+
+
+@dataclasses.dataclass
+class TuneResult:
+    gains: Gains  # best gains by validation
+    history: list  # one dict per optimisation step
+    best_step: int
+    compile_s: float
+    step_s: float  # mean seconds per optimisation step after the first
+
+
+def flight_costs(log_gains: dict, base: Gains, params, gust_keys, factors, ref_fn, config, weights):
+    """Per-trajectory costs J_i (batch,), differentiable in ``log_gains``."""
+    gains = base._replace(**{k: jnp.exp(v) for k, v in log_gains.items()})
+    p = params._replace(gains=gains)
+
+    def one(k, f):
+        _, _, m = rollout(perturb(p, f), k, ref_fn, config, remat=True)
+        return m.tracking_cost + weights.effort * m.effort + weights.energy * m.energy
+
+    return jax.vmap(one)(gust_keys, factors)
+
+
+def aggregate(costs, cvar: float | None):
+    """Mean, or CVaR: the mean of the worst ``cvar`` fraction of the batch."""
+    if cvar is None:
+        return jnp.mean(costs)
+    k = max(1, int(np.ceil(cvar * costs.shape[0])))
+    return jnp.mean(jax.lax.top_k(costs, k)[0])
+
+
+@functools.partial(jax.jit, static_argnames=("ref_fn", "config", "weights", "cvar", "opt"))
+def _train_step(log_gains, opt_state, base, params, gust_keys, factors, ref_fn, config,
+                weights, cvar, opt):  # fmt: skip
+    def loss_fn(lg):
+        return aggregate(
+            flight_costs(lg, base, params, gust_keys, factors, ref_fn, config, weights), cvar
+        )
+
+    loss, grads = jax.value_and_grad(loss_fn)(log_gains)
+    updates, opt_state = opt.update(grads, opt_state, log_gains)
+    return optax.apply_updates(log_gains, updates), opt_state, loss, optax.global_norm(grads)
+
+
+def validation_score(table_summary: dict, energy_ref: float | None) -> float:
+    """Mean position rms (sqrt(rms_x^2 + rms_y^2 + rms_z^2) averaged over the set), plus a
+    penalty of 1 per diverged fraction and of 10 per unit of energy rise beyond 10 %."""
+    rows, s = table_summary
+    col = {"rms_x": 6, "rms_y": 7, "rms_z": 8, "energy_j": 13, "diverged": 17}
+    ok = rows[:, col["diverged"]] < 0.5
+    pos = np.sqrt(
+        rows[ok][:, col["rms_x"]] ** 2
+        + rows[ok][:, col["rms_y"]] ** 2
+        + rows[ok][:, col["rms_z"]] ** 2
+    )
+    score = float(pos.mean()) if ok.any() else 1e3
+    score += 1.0 * float((~ok).mean())
+    if energy_ref and ok.any():
+        score += 10.0 * max(0.0, float(rows[ok][:, col["energy_j"]].mean()) / energy_ref - 1.10)
+    return score
+
+
+def _row(step, loss, val, gnorm, gains, names) -> dict:
+    row = {"step": step, "train_loss": loss, "val_loss": val, "grad_norm": gnorm}
+    for n in names:
+        for sub, v in zip(("phi", "theta", "psi", "z", "x", "y"), getattr(gains, n), strict=True):
+            row[f"{n}_{sub}"] = float(v)
+    return row
+
+
+def loss_figure(history):
+    """Training and validation loss against the optimisation step."""
+    from quadjax.plotting import plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    tr = [(r["step"], r["train_loss"]) for r in history if r["train_loss"] is not None]
+    va = [(r["step"], r["val_loss"]) for r in history if r["val_loss"] is not None]
+    if tr:
+        ax.plot(*zip(*tr, strict=True), "b.-", label="training loss (batch mean)")
+    ax2 = ax.twinx()
+    if va:
+        ax2.plot(*zip(*va, strict=True), "ro-", label="validation score (mean position rms [m])")
+    ax.set_xlabel("optimisation step")
+    ax.set_ylabel("training loss", color="b")
+    ax2.set_ylabel("validation score", color="r")
+    fig.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def write_results(out, result: TuneResult, names):
+    from quadjax import io
+
+    io.save_gains(out / "gains.json", result.gains)
+    header = list(result.history[0].keys())
+    fmt = lambda v: "" if v is None else (f"{v:.9g}" if isinstance(v, float) else v)  # noqa: E731
+    io.write_csv(out / "history.csv", header, [[fmt(r[h]) for h in header] for r in result.history])
+    io.save_figure(loss_figure(result.history), out / "loss.png")
+
+
+def tune(
+    sc: Scenario,
+    steps: int = 40,
+    batch: int = 16,
+    base_seed: int = 0,
+    names=("c1", "c2", "gamma"),
+    lr: float = 0.05,
+    inertia_spread: float = 0.4,
+    cvar: float | None = None,
+    val_every: int = 5,
+    val_count: int = 32,
+    weights: LossWeights | None = None,
+    progress: bool = False,
+) -> TuneResult:
+    """Tune ``names`` of ``sc``'s gains; see the module docstring for the loss."""
+    from quadjax.validation import ValidationError, check_count, check_range, check_seed
+
+    weights = LossWeights() if weights is None else weights
+    steps, batch = check_count("steps", steps), check_count("batch", batch)
+    val_every, val_count = check_count("val_every", val_every), check_count("val_count", val_count)
+    base_seed = check_seed(base_seed)
+    check_range("lr", lr, 0.0, 10.0, lo_open=True)
+    check_range("inertia_spread", inertia_spread, 0.0, 1.0)
+    if cvar is not None:
+        check_range("cvar", cvar, 0.0, 1.0, lo_open=True, hi_open=False)
+    names = tuple(names)
+    for n in names:
+        if n not in GAIN_NAMES:
+            raise ValidationError(
+                f"tune = {n!r} is invalid: expected names among {', '.join(GAIN_NAMES)}"
+            )
+
+    params = as_arrays(sc.params)
+    base = params.gains
+    train_cfg = sc.config.replace(record_every=0, saturation=Saturation.SMOOTH)
+    opt = optax.chain(optax.zero_nans(), optax.clip_by_global_norm(1.0), optax.adam(lr))
+    log_gains = {n: jnp.log(getattr(base, n)) for n in names}
+    opt_state = opt.init(log_gains)
+    train_seed = _stream_seed(base_seed, _TRAIN_STREAM)
+    val_seed = _stream_seed(base_seed, _VAL_STREAM)
+    dtype = jnp.result_type(float)
+
+    def current_gains(lg):
+        return Gains(**{k: np.asarray(getattr(base, k), np.float64) for k in GAIN_NAMES})._replace(
+            **{k: np.exp(np.asarray(v, np.float64)) for k, v in lg.items()}
+        )
+
+    def validate(gains):
+        r = run_sweep(sc.replace(params=sc.params._replace(gains=gains)), val_count,
+                      inertia_spread, base_seed=val_seed, chunk=val_count)  # fmt: skip
+        return r["table"], r["summary"]
+
+    paper_val = validate(current_gains(log_gains))
+    energy_ref = (
+        float(paper_val[1]["metrics"]["energy_j"]["mean"])
+        if paper_val[1]["metrics"]["energy_j"]
+        else None
+    )
+    best = (validation_score(paper_val, energy_ref), 0, current_gains(log_gains))
+    history, t_steps, compile_s = [_row(0, None, best[0], None, best[2], names)], [], 0.0
+    for step in range(1, steps + 1):
+        idx = np.arange((step - 1) * batch, step * batch)
+        gk, _ = trajectory_keys(train_seed, idx)
+        fac = jnp.asarray(sample_factors(train_seed, idx, inertia_spread), dtype)
+        t0 = time.perf_counter()
+        log_gains, opt_state, loss, gnorm = _train_step(
+            log_gains, opt_state, base, params, gk, fac, sc.ref_fn, train_cfg, weights, cvar, opt
+        )
+        loss, gnorm = float(loss), float(gnorm)
+        (t_steps if step > 1 else [None]).append(time.perf_counter() - t0)
+        if step == 1:
+            compile_s = time.perf_counter() - t0
+        gains = current_gains(log_gains)
+        score = None
+        if step % val_every == 0 or step == steps:
+            score = validation_score(validate(gains), energy_ref)
+            if score < best[0]:
+                best = (score, step, gains)
+        row = _row(step, loss, score, gnorm, gains, names)
+        history.append(row)
+        if progress:
+            val = f", val {row['val_loss']:.4f}" if row["val_loss"] is not None else ""
+            sys.stderr.write(
+                f"\r  step {step}/{steps}: train loss {loss:.4f}{val}, |grad| {gnorm:.3g}   "
+            )
+            sys.stderr.flush()
+    if progress:
+        sys.stderr.write("\n")
+    return TuneResult(
+        best[2], history, best[1], compile_s, float(np.mean(t_steps)) if t_steps else float("nan")
+    )

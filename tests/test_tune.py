@@ -1,0 +1,84 @@
+"""Gain tuning: float64 gradient of the tuning loss, the loss falls, gains.json round-trips,
+tuned gains are finite and positive, and no step recompiles."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+import quadjax
+from quadjax import tune
+from quadjax.params import Saturation, as_arrays
+from quadjax.sweep import sample_factors, trajectory_keys
+
+from .conftest import jit_cache_size
+
+
+def _problem(duration, batch, dtype):
+    sc = quadjax.build(2, duration=duration)
+    cfg = sc.config.replace(record_every=0, saturation=Saturation.SMOOTH)
+    params = as_arrays(sc.params)
+    gk, _ = trajectory_keys(11, np.arange(batch))
+    fac = jnp.asarray(sample_factors(11, np.arange(batch), 0.4), dtype)
+    lg = {n: jnp.log(getattr(params.gains, n)) for n in ("c1", "c2", "gamma")}
+
+    def loss(lg):
+        costs = tune.flight_costs(
+            lg, params.gains, params, gk, fac, sc.ref_fn, cfg, tune.LossWeights()
+        )
+        return jnp.mean(costs)
+
+    return sc, loss, lg
+
+
+def test_tuning_gradient_matches_central_differences_float64():
+    with jax.enable_x64(True):
+        _, loss, lg = _problem(0.3, 2, jnp.float64)
+        loss = jax.jit(loss)
+        g = jax.grad(loss)(lg)
+        rng = np.random.default_rng(2)
+        for _ in range(2):
+            v = {k: jnp.asarray(rng.normal(size=6)) for k in lg}
+            h = 1e-5
+            plus = loss({k: lg[k] + h * v[k] for k in lg})
+            minus = loss({k: lg[k] - h * v[k] for k in lg})
+            fd = float(plus - minus) / (2 * h)
+            ad = float(sum(jnp.vdot(g[k], v[k]) for k in lg))
+            assert abs(ad - fd) <= 1e-5 * abs(fd) + 1e-10, (ad, fd)
+
+
+def test_loss_falls_on_a_small_problem():
+    _, loss, lg = _problem(1.0, 4, jnp.float32)
+    opt = optax.adam(0.05)
+    state = opt.init(lg)
+    step = jax.jit(
+        lambda lg, s: (lambda l, g: (l, *opt.update(g, s, lg)))(*jax.value_and_grad(loss)(lg))
+    )
+    first = None
+    for _ in range(8):
+        l, updates, state = step(lg, state)
+        lg = optax.apply_updates(lg, updates)
+        first = float(l) if first is None else first
+    assert float(loss(lg)) < 0.9 * first
+
+
+def test_tune_end_to_end_small(tmp_path):
+    sc = quadjax.build(2, duration=1.0)
+    res = tune.tune(sc, steps=3, batch=2, val_every=2, val_count=4)
+    for n in ("c1", "c2", "gamma"):
+        v = np.asarray(getattr(res.gains, n))
+        assert v.shape == (6,) and np.all(np.isfinite(v)) and np.all(v > 0)
+    assert [r["step"] for r in res.history] == [0, 1, 2, 3]
+    assert jit_cache_size(tune._train_step) == 1  # no recompilation across steps
+    tune.write_results(tmp_path, res, ("c1", "c2", "gamma"))
+    back = quadjax.load_gains(tmp_path / "gains.json")
+    for n in quadjax.params.GAIN_NAMES:
+        np.testing.assert_array_equal(
+            np.asarray(getattr(back, n)), np.asarray(getattr(res.gains, n))
+        )
+    assert set(json.loads((tmp_path / "gains.json").read_text())) == set(quadjax.params.GAIN_NAMES)
+    header = (tmp_path / "history.csv").read_text().splitlines()[0].split(",")
+    assert header[:4] == ["step", "train_loss", "val_loss", "grad_norm"] and "c1_z" in header
+    assert (tmp_path / "loss.png").exists()
