@@ -23,7 +23,7 @@ def _fly_until_empty(params, key, ref_fn, config, max_steps):
             lambda c, _: (step(c, params, models, key, ref_fn, config)[0], None),
             s, None, length=_BLOCK,
         )  # fmt: skip
-        return guard(s, s_end, config.divergence_bound)
+        return guard(s, s_end, config.divergence_bound, config.max_tilt)
 
     def cond(s):
         return ~s.battery.empty & ~s.diverged & (s.k < max_steps)

@@ -94,7 +94,7 @@ def _parser():
         help="minimise the mean of the worst fraction instead of the mean",
     )
     t.add_argument("--val-every", type=int, default=5, help="validate every K steps (5)")
-    t.add_argument("--val-count", type=int, default=32, help="validation trajectories (32)")
+    t.add_argument("--val-count", type=int, default=64, help="validation trajectories (64)")
     return top
 
 

@@ -161,6 +161,7 @@ class SimConfig:
     record_every: int = 10  # record one sample every this many steps (0: record nothing)
     t_transient: float = 10.0  # metrics (rms, max) are taken over t >= t_transient
     divergence_bound: float = 1e3  # |state| above this (or non-finite) flags divergence
+    max_tilt: float = 1.5707963267948966  # |roll| or |pitch| beyond this [rad]: flipped, diverged
     reference_period: float | None = None  # repeat the reference with this period [s]
 
     @property

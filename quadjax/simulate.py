@@ -14,7 +14,8 @@ A rollout scans blocks of ``record_every`` steps, records one :class:`Sample` pe
 O(records), and O(1) when nothing is recorded. Each block is wrapped in
 ``jax.checkpoint`` when asked, so reverse-mode memory is O(blocks + block length).
 
-A trajectory whose state turns non-finite or leaves ``divergence_bound`` is frozen at the
+A trajectory whose state turns non-finite, leaves ``divergence_bound`` or flips (roll or
+pitch beyond ``max_tilt``) is frozen at the
 start of the block in which that happened and flagged (:func:`guard`, checked once per block
 of ``record_every`` steps, or 100 when nothing is recorded); its metrics stay finite.
 """
@@ -46,6 +47,8 @@ class MetricsAcc(NamedTuple):
     """Running sums for :class:`Metrics` (all () or small vectors)."""
 
     sq_err: jax.Array  # (4,) sum of squared errors (x, y, z, yaw) in the window
+    sq_err_all: jax.Array  # (4,) the same over the whole flight
+    n_all: jax.Array  # () steps accumulated (stops when a flight is frozen)
     max_abs_err: jax.Array  # (4,) max |error| (x, y, z, yaw) in the window
     max_pos_err: jax.Array  # () max Euclidean position error in the window [m]
     n_window: jax.Array  # () steps in the window
@@ -59,7 +62,7 @@ class MetricsAcc(NamedTuple):
 class Metrics(NamedTuple):
     """Summary of one flight, computed in the graph. The window is t >= t_window."""
 
-    rms: jax.Array  # (4,) rms error (x, y, z, yaw) in the window [m, m, m, rad]
+    rms: jax.Array  # (4,) rms error (x, y, z, yaw) in the window [m, m, m, rad] (see finalise)
     max_abs_err: jax.Array  # (4,) max |error| in the window
     max_pos_err: jax.Array  # () max Euclidean position error in the window [m]
     max_roll: jax.Array  # () max |phi| over the flight [rad]
@@ -117,7 +120,7 @@ def init_state(params: Params, models: Models, key, config: SimConfig) -> SimSta
     f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     zero = jnp.zeros((), dtype)
     acc = MetricsAcc(
-        jnp.zeros(4, dtype), jnp.zeros(4, dtype), zero, zero, jnp.zeros(2, dtype), zero, zero,
+        jnp.zeros(4, dtype), jnp.zeros(4, dtype), zero, jnp.zeros(4, dtype), zero, zero, jnp.zeros(2, dtype), zero, zero,
         zero, jnp.asarray([jnp.inf, -jnp.inf], dtype),
     )  # fmt: skip
     w0 = wind.init(models.wind, key) if config.wind else jnp.zeros(wind.N_STATES, dtype)
@@ -191,6 +194,8 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
     pos_err = jnp.sqrt(jnp.sum(err[:3] ** 2))
     acc_next = MetricsAcc(
         a.sq_err + w * err**2,
+        a.sq_err_all + err**2,
+        a.n_all + 1.0,
         jnp.where(in_window, jnp.maximum(a.max_abs_err, jnp.abs(err)), a.max_abs_err),
         jnp.where(in_window, jnp.maximum(a.max_pos_err, pos_err), a.max_pos_err),
         a.n_window + w,
@@ -220,31 +225,38 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
     return nxt, sample
 
 
-def guard(start: SimState, end: SimState, bound) -> SimState:
+def guard(start: SimState, end: SimState, bound, max_tilt) -> SimState:
     """Divergence guard, applied once per block of steps (cheaper than per step).
 
-    If ``end`` is non-finite or out of ``bound`` (or the flight had already diverged), the
+    If ``end`` is non-finite, out of ``bound``, tilted past ``max_tilt`` in roll or pitch
+    (the vehicle has flipped: Eq 18 never asks for more than 90 deg, and the loop does not
+    recover), or the flight had already diverged, the
     trajectory is frozen at the block's start state and flagged; only the step counter
     moves on. So a diverged flight's metrics stay finite and it never touches the others.
     """
-    diverged = start.diverged | ~_healthy(end, bound)
+    diverged = start.diverged | ~_healthy(end, bound, max_tilt)
     frozen = jax.tree_util.tree_map(lambda new, old: jnp.where(diverged, old, new), end, start)
     return frozen._replace(k=end.k, diverged=diverged)
 
 
-def _healthy(s: SimState, bound) -> jax.Array:
+def _healthy(s: SimState, bound, max_tilt) -> jax.Array:
     vals = jnp.concatenate(
         [s.plant.x1, s.plant.x2, s.observer.x1hat, s.observer.x2hat, s.controller.epsilon_hat,
          s.controller.r, s.controller.r_dot, s.controller.theta_fuzzy.reshape(-1)]
     )  # fmt: skip
-    return jnp.all(jnp.isfinite(vals)) & jnp.all(jnp.abs(vals) < bound)
+    upright = jnp.all(jnp.abs(s.plant.x1[:2]) < max_tilt)
+    return jnp.all(jnp.isfinite(vals)) & jnp.all(jnp.abs(vals) < bound) & upright
 
 
 def finalise(state: SimState, models: Models, config: SimConfig) -> Metrics:
     a = state.acc
     n = jnp.maximum(a.n_window, 1.0)
+    # a flight frozen (diverged) before the window opened reports its rms over the steps it
+    # flew instead of a meaningless 0
+    n_all = jnp.maximum(a.n_all, 1.0)
+    rms = jnp.where(a.n_window > 0, jnp.sqrt(a.sq_err / n), jnp.sqrt(a.sq_err_all / n_all))
     return Metrics(
-        rms=jnp.sqrt(a.sq_err / n),
+        rms=rms,
         max_abs_err=a.max_abs_err,
         max_pos_err=a.max_pos_err,
         max_roll=a.max_att[0],
@@ -281,7 +293,7 @@ def rollout(params: Params, key, ref_fn, config: SimConfig, remat: bool = False)
 
     def run_block(s):
         s_end, samples = jax.lax.scan(one, s, None, length=block)
-        s_end = guard(s, s_end, config.divergence_bound)
+        s_end = guard(s, s_end, config.divergence_bound, config.max_tilt)
         return s_end, (jax.tree_util.tree_map(lambda x: x[0], samples) if rec > 0 else None)
 
     if remat:
@@ -289,7 +301,7 @@ def rollout(params: Params, key, ref_fn, config: SimConfig, remat: bool = False)
     state, samples = jax.lax.scan(lambda s, _: run_block(s), state, None, length=n_blocks)
     if rest:
         s_end, _ = jax.lax.scan(one, state, None, length=rest)
-        state = guard(state, s_end, config.divergence_bound)
+        state = guard(state, s_end, config.divergence_bound, config.max_tilt)
     if rec > 0:
         _, last = step(state, params, models, key, ref_fn, config)
         samples = jax.tree_util.tree_map(

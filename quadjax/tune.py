@@ -65,42 +65,70 @@ class TuneResult:
     step_s: float  # mean seconds per optimisation step after the first
 
 
-def flight_costs(log_gains: dict, base: Gains, params, gust_keys, factors, ref_fn, config, weights):
-    """Per-trajectory costs J_i (batch,), differentiable in ``log_gains``."""
+def flight_cost(log_gains: dict, base: Gains, params, gust_key, factors, ref_fn, config, weights):
+    """One trajectory's cost J_i and its divergence flag, differentiable in ``log_gains``."""
     gains = base._replace(**{k: jnp.exp(v) for k, v in log_gains.items()})
-    p = params._replace(gains=gains)
+    p = perturb(params._replace(gains=gains), factors)
+    _, _, m = rollout(p, gust_key, ref_fn, config, remat=True)
+    cost = m.tracking_cost + weights.effort * m.effort + weights.energy * m.energy
+    return cost, m.diverged
 
-    def one(k, f):
-        _, _, m = rollout(perturb(p, f), k, ref_fn, config, remat=True)
-        return m.tracking_cost + weights.effort * m.effort + weights.energy * m.energy
 
+def flight_costs(log_gains, base, params, gust_keys, factors, ref_fn, config, weights):
+    """Per-trajectory costs (batch,) (the divergence flags dropped)."""
+    one = lambda k, f: flight_cost(log_gains, base, params, k, f, ref_fn, config, weights)[0]  # noqa: E731
     return jax.vmap(one)(gust_keys, factors)
 
 
-def aggregate(costs, cvar: float | None):
-    """Mean, or CVaR: the mean of the worst ``cvar`` fraction of the batch."""
-    if cvar is None:
-        return jnp.mean(costs)
-    k = max(1, int(np.ceil(cvar * costs.shape[0])))
-    return jnp.mean(jax.lax.top_k(costs, k)[0])
+def aggregate_weights(costs, usable, cvar: float | None):
+    """Weights (batch,) that turn per-trajectory costs into the loss: the mean over the
+    usable trajectories, or CVaR: the mean of the worst ``cvar`` fraction of them."""
+    n = costs.shape[0]
+    w = usable.astype(costs.dtype)
+    if cvar is not None:
+        k = max(1, int(np.ceil(cvar * n)))
+        ranked = jnp.where(usable, costs, -jnp.inf)
+        threshold = jax.lax.top_k(ranked, k)[0][-1]
+        w = w * (ranked >= threshold)
+    return w / jnp.maximum(w.sum(), 1.0)
 
 
 @functools.partial(jax.jit, static_argnames=("ref_fn", "config", "weights", "cvar", "opt"))
 def _train_step(log_gains, opt_state, base, params, gust_keys, factors, ref_fn, config,
                 weights, cvar, opt):  # fmt: skip
-    def loss_fn(lg):
-        return aggregate(
-            flight_costs(lg, base, params, gust_keys, factors, ref_fn, config, weights), cvar
+    """One adam step. Gradients are taken per trajectory and a trajectory that diverged (or
+    whose gradient is not finite) is left out by selection, not by multiplication, so its
+    NaN cannot leak into the others."""
+
+    def one(k, f):
+        return jax.value_and_grad(flight_cost, has_aux=True)(
+            log_gains, base, params, k, f, ref_fn, config, weights
         )
 
-    loss, grads = jax.value_and_grad(loss_fn)(log_gains)
-    updates, opt_state = opt.update(grads, opt_state, log_gains)
-    return optax.apply_updates(log_gains, updates), opt_state, loss, optax.global_norm(grads)
+    (costs, diverged), grads = jax.vmap(one)(gust_keys, factors)
+    finite = jax.vmap(
+        lambda g: jnp.all(
+            jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(g)])
+        )
+    )(grads)
+    usable = ~diverged & finite & jnp.isfinite(costs)
+    w = aggregate_weights(costs, usable, cvar)
+    grad = jax.tree_util.tree_map(
+        lambda g: jnp.tensordot(
+            w, jnp.where(usable.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0), axes=1
+        ),
+        grads,
+    )
+    loss = jnp.sum(w * jnp.where(usable, costs, 0.0))
+    updates, opt_state = opt.update(grad, opt_state, log_gains)
+    return (optax.apply_updates(log_gains, updates), opt_state, loss, optax.global_norm(grad),
+            jnp.sum(diverged))  # fmt: skip
 
 
 def validation_score(table_summary: dict, energy_ref: float | None) -> float:
-    """Mean position rms (sqrt(rms_x^2 + rms_y^2 + rms_z^2) averaged over the set), plus a
-    penalty of 1 per diverged fraction and of 10 per unit of energy rise beyond 10 %."""
+    """Mean position rms (sqrt(rms_x^2 + rms_y^2 + rms_z^2) averaged over the healthy flights
+    of the set) plus 10 times the diverged fraction (one lost flight in 32 costs 0.31 m) and
+    10 per unit of mean-energy rise beyond 10 % of the paper gains'."""
     rows, s = table_summary
     col = {"rms_x": 6, "rms_y": 7, "rms_z": 8, "energy_j": 13, "diverged": 17}
     ok = rows[:, col["diverged"]] < 0.5
@@ -110,7 +138,7 @@ def validation_score(table_summary: dict, energy_ref: float | None) -> float:
         + rows[ok][:, col["rms_z"]] ** 2
     )
     score = float(pos.mean()) if ok.any() else 1e3
-    score += 1.0 * float((~ok).mean())
+    score += 10.0 * float((~ok).mean())
     if energy_ref and ok.any():
         score += 10.0 * max(0.0, float(rows[ok][:, col["energy_j"]].mean()) / energy_ref - 1.10)
     return score
@@ -165,7 +193,7 @@ def tune(
     inertia_spread: float = 0.4,
     cvar: float | None = None,
     val_every: int = 5,
-    val_count: int = 32,
+    val_count: int = 64,
     weights: LossWeights | None = None,
     progress: bool = False,
 ) -> TuneResult:
@@ -215,12 +243,13 @@ def tune(
     )
     best = (validation_score(paper_val, energy_ref), 0, current_gains(log_gains))
     history, t_steps, compile_s = [_row(0, None, best[0], None, best[2], names)], [], 0.0
+    history[0]["train_diverged"] = None
     for step in range(1, steps + 1):
         idx = np.arange((step - 1) * batch, step * batch)
         gk, _ = trajectory_keys(train_seed, idx)
         fac = jnp.asarray(sample_factors(train_seed, idx, inertia_spread), dtype)
         t0 = time.perf_counter()
-        log_gains, opt_state, loss, gnorm = _train_step(
+        log_gains, opt_state, loss, gnorm, n_div = _train_step(
             log_gains, opt_state, base, params, gk, fac, sc.ref_fn, train_cfg, weights, cvar, opt
         )
         loss, gnorm = float(loss), float(gnorm)
@@ -234,6 +263,7 @@ def tune(
             if score < best[0]:
                 best = (score, step, gains)
         row = _row(step, loss, score, gnorm, gains, names)
+        row["train_diverged"] = int(n_div)
         history.append(row)
         if progress:
             val = f", val {row['val_loss']:.4f}" if row["val_loss"] is not None else ""

@@ -121,6 +121,8 @@ def check_config(cfg):
     check_range("t_transient", cfg.t_transient, 0.0, math.inf)
     check_positive("smooth_sharpness", cfg.smooth_sharpness)
     check_positive("filter_wn", cfg.filter_wn)
+    check_positive("divergence_bound", cfg.divergence_bound)
+    check_range("max_tilt", cfg.max_tilt, 0.0, math.pi, lo_open=True, hi_open=False)
     check_positive("filter_zeta", cfg.filter_zeta)
     if cfg.reference_period is not None:
         check_positive("reference_period", cfg.reference_period)
