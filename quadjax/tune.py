@@ -80,6 +80,10 @@ def flight_costs(log_gains, base, params, gust_keys, factors, ref_fn, config, we
     return jax.vmap(one)(gust_keys, factors)
 
 
+def _norm(tree):
+    return jnp.sqrt(sum(jnp.sum(x**2) for x in jax.tree_util.tree_leaves(tree)))
+
+
 def aggregate_weights(costs, usable, cvar: float | None):
     """Weights (batch,) that turn per-trajectory costs into the loss: the mean over the
     usable trajectories, or CVaR: the mean of the worst ``cvar`` fraction of them."""
@@ -121,7 +125,7 @@ def _train_step(log_gains, opt_state, base, params, gust_keys, factors, ref_fn, 
     )
     loss = jnp.sum(w * jnp.where(usable, costs, 0.0))
     updates, opt_state = opt.update(grad, opt_state, log_gains)
-    return (optax.apply_updates(log_gains, updates), opt_state, loss, optax.global_norm(grad),
+    return (optax.apply_updates(log_gains, updates), opt_state, loss, _norm(grad),
             jnp.sum(diverged))  # fmt: skip
 
 

@@ -108,7 +108,7 @@ def check_battery(bp):
 
 
 def check_config(cfg):
-    check_range("dt", cfg.dt, 0.0, 0.02, lo_open=True, hi_open=False)
+    check_range("dt", cfg.dt, 1e-6, 0.02, hi_open=False)
     check_range("duration", cfg.duration, 0.0, 1e6, lo_open=True, hi_open=False)
     if cfg.duration < cfg.dt:
         _fail("duration", cfg.duration, f"at least one step (>= dt = {cfg.dt})")

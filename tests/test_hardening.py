@@ -87,7 +87,12 @@ def test_cli_rejects_bad_values_without_traceback(tmp_path, args, field):
     duration=st.floats(allow_nan=True, allow_infinity=True),
 )
 def test_build_accepts_exactly_the_documented_ranges(dt, duration):
-    ok = math.isfinite(dt) and 0 < dt <= 0.02 and math.isfinite(duration) and dt <= duration <= 1e6
+    ok = (
+        math.isfinite(dt)
+        and 1e-6 <= dt <= 0.02
+        and math.isfinite(duration)
+        and dt <= duration <= 1e6
+    )
     try:
         quadjax.build(1, dt=dt, duration=duration)
         accepted = True
