@@ -131,7 +131,8 @@ def test_mixing_round_trip_property(forces):
 
 def test_float64_agrees_with_float32():
     """Stated tolerance: over scenario 1 (20 s), positions within 2 mm and metrics within 1 %."""
-    f32 = quadjax.simulate(1, duration=20.0)
+    with jax.enable_x64(False):  # also under JAX_ENABLE_X64=1 (CI's float64 pass)
+        f32 = quadjax.simulate(1, duration=20.0)
     with jax.enable_x64(True):
         f64 = quadjax.simulate(1, duration=20.0)
     assert f64.samples.pos.dtype == np.float64 and f32.samples.pos.dtype == np.float32
