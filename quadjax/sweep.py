@@ -213,10 +213,8 @@ def run_sweep(
             tables.append(np.load(path)["table"])
             bar.update(len(idx))
             continue
-        pad = (-len(idx)) % n_dev if len(idx) < chunk else 0
-        idx_run = np.concatenate([idx, np.full(pad, idx[-1])]) if pad else idx
-        if len(idx_run) < chunk:  # keep one compiled shape: pad the last chunk
-            idx_run = np.concatenate([idx_run, np.full(chunk - len(idx_run), idx[-1])])
+        # keep one compiled shape: pad a short last chunk by repeating its last trajectory
+        idx_run = np.concatenate([idx, np.full(chunk - len(idx), idx[-1])])
         gkeys, _ = trajectory_keys(base_seed, idx_run)
         factors = sample_factors(base_seed, idx_run, inertia_spread, mass_spread)
         gkeys = jax.device_put(gkeys, sharding)

@@ -41,7 +41,7 @@ import optax
 from quadjax.params import GAIN_NAMES, Gains, Saturation, as_arrays
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
-from quadjax.sweep import perturb, run_sweep, sample_factors, trajectory_keys
+from quadjax.sweep import METRIC_COLUMNS, perturb, run_sweep, sample_factors, trajectory_keys
 
 _TRAIN_STREAM = 0x5EED  # training and validation draw from streams a sweep never uses
 _VAL_STREAM = 0x7A11
@@ -133,8 +133,8 @@ def validation_score(table_summary: dict, energy_ref: float | None) -> float:
     """Mean position rms (sqrt(rms_x^2 + rms_y^2 + rms_z^2) averaged over the healthy flights
     of the set) plus 10 times the diverged fraction (one lost flight in 32 costs 0.31 m) and
     10 per unit of mean-energy rise beyond 10 % of the paper gains'."""
-    rows, s = table_summary
-    col = {"rms_x": 6, "rms_y": 7, "rms_z": 8, "energy_j": 13, "diverged": 17}
+    rows, _ = table_summary
+    col = {c: i for i, c in enumerate(METRIC_COLUMNS)}
     ok = rows[:, col["diverged"]] < 0.5
     pos = np.sqrt(
         rows[ok][:, col["rms_x"]] ** 2
