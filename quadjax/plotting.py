@@ -38,16 +38,21 @@ def attitude_figure(s, title="Attitude tracking"):
     )
 
 
-def forces_figure(s, title="Rotor forces"):
-    fig, axes = plt.subplots(4, 1, figsize=(7, 8), sharex=True)
-    for j, ax in enumerate(axes):
-        ax.plot(s["t"], s["forces"][:, j], "b", lw=1.0)
-        ax.set_ylabel(f"F{j + 1} [N]")
+def _stacked(t, series, labels, title):
+    """One panel per time series, sharing the time axis."""
+    fig, axes = plt.subplots(len(series), 1, figsize=(7, 2.2 * len(series)), sharex=True)
+    for ax, y, label in zip(axes, series, labels, strict=True):
+        ax.plot(t, y, "b", lw=1.0)
+        ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].set_title(title)
     axes[-1].set_xlabel("t [s]")
     fig.tight_layout()
     return fig
+
+
+def forces_figure(s, title="Rotor forces"):
+    return _stacked(s["t"], s["forces"].T, [f"F{j + 1} [N]" for j in range(4)], title)
 
 
 def path_figure(s, title="3-D path"):
@@ -65,29 +70,12 @@ def path_figure(s, title="3-D path"):
 
 
 def battery_figure(s, title="Battery (paper Fig. 9)"):
-    fig, axes = plt.subplots(3, 1, figsize=(7, 6.6), sharex=True)
-    for ax, key, label in zip(
-        axes, ("current", "voltage", "soc"), ("I_bat [A]", "V_bat [V]", "SOC [%]"), strict=True
-    ):
-        ax.plot(s["t"], s[key], "b", lw=1.0)
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-    axes[0].set_title(title)
-    axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    return fig
+    series = (s["current"], s["voltage"], s["soc"])
+    return _stacked(s["t"], series, ("I_bat [A]", "V_bat [V]", "SOC [%]"), title)
 
 
 def gust_figure(s, title="Dryden gust velocities (paper Fig. 10)"):
-    fig, axes = plt.subplots(3, 1, figsize=(7, 6.6), sharex=True)
-    for i, ax in enumerate(axes):
-        ax.plot(s["t"], s["gust"][:, i], "b", lw=0.8)
-        ax.set_ylabel(f"gust {'XYZ'[i]} [m/s]")
-        ax.grid(alpha=0.3)
-    axes[0].set_title(title)
-    axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
-    return fig
+    return _stacked(s["t"], s["gust"].T, [f"gust {a} [m/s]" for a in "XYZ"], title)
 
 
 def flight_figures(arrays: dict, scenario: int, wind: bool) -> dict:
