@@ -56,6 +56,7 @@ class MetricsAcc(NamedTuple):
     energy: jax.Array  # () integral of P over the flight [J]
     energy_window: jax.Array  # () integral of P over the window [J]
     effort: jax.Array  # () integral of sum_j (F_j - m g/4)^2 [N^2 s]
+    tilt: jax.Array  # () integral of phi^2 + theta^2 [rad^2 s]
     force_range: jax.Array  # (2,) min and max rotor force over the flight [N]
 
 
@@ -71,6 +72,7 @@ class Metrics(NamedTuple):
     mean_power_window: jax.Array  # () mean rotor power in the window [W]
     tracking_cost: jax.Array  # () integral of |e_pos|^2 + e_yaw^2 over the window [m^2 s]
     effort: jax.Array  # () integral of sum_j (F_j - m g/4)^2 over the flight [N^2 s]
+    tilt_cost: jax.Array  # () integral of phi^2 + theta^2 over the flight [rad^2 s]
     force_min: jax.Array  # () [N]
     force_max: jax.Array  # () [N]
     soc_final: jax.Array  # () [%]
@@ -121,7 +123,7 @@ def init_state(params: Params, models: Models, key, config: SimConfig) -> SimSta
     zero = jnp.zeros((), dtype)
     acc = MetricsAcc(
         jnp.zeros(4, dtype), jnp.zeros(4, dtype), zero, jnp.zeros(4, dtype), zero, zero, jnp.zeros(2, dtype), zero, zero,
-        zero, jnp.asarray([jnp.inf, -jnp.inf], dtype),
+        zero, zero, jnp.asarray([jnp.inf, -jnp.inf], dtype),
     )  # fmt: skip
     w0 = wind.init(models.wind, key) if config.wind else jnp.zeros(wind.N_STATES, dtype)
     return SimState(
@@ -203,6 +205,7 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
         a.energy + power * dt,
         a.energy_window + w * power * dt,
         a.effort + jnp.sum((forces - hover) ** 2) * dt,
+        a.tilt + (y[0] ** 2 + y[1] ** 2) * dt,
         jnp.stack(
             [
                 jnp.minimum(a.force_range[0], forces.min()),
@@ -265,6 +268,7 @@ def finalise(state: SimState, models: Models, config: SimConfig) -> Metrics:
         mean_power_window=a.energy_window / (n * config.dt),
         tracking_cost=jnp.sum(a.sq_err) * config.dt,
         effort=a.effort,
+        tilt_cost=a.tilt,
         force_min=a.force_range[0],
         force_max=a.force_range[1],
         soc_final=battery.soc(models.battery, state.battery.it),

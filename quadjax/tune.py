@@ -9,11 +9,15 @@ minimises
     L = \mathrm{mean}_i\, J_i \quad\text{or}\quad \mathrm{CVaR}_\alpha(J) = \text{mean of the
     worst } \alpha \text{ fraction},\qquad
     J_i = \int_{t_w}^{T} \lVert e_{pos}\rVert^2 + e_\psi^2\,dt
-          + w_u \int_0^T \textstyle\sum_j (F_j - mg/4)^2\,dt + w_E\,E,
+          + w_u \int_0^T \textstyle\sum_j (F_j - mg/4)^2\,dt + w_E\,E
+          + w_\theta \int_0^T \phi^2 + \theta^2\,dt,
 
 with :math:`t_w` the metrics window start (``SimConfig.t_transient``, at most half the
 flight), :math:`E` the rotor energy [J]. Defaults: ``w_effort = 1e-3`` [1/(N^2 s)] and
 ``w_energy = 1e-3`` [1/J] (an energy rise of 10 J costs as much as 0.01 m^2 s of tracking),
+``w_tilt = 0.3`` [1/(rad^2 s)] (a robustness margin: flights that start to rock in roll and
+pitch cost more before they flip, which with the paper's gains one in three draws of a
++-40 % inertia does; without it the tuned gains still lost about one flight in 600),
 ``lr = 0.05`` on the log-gains (about 5 % per step), adam with global-norm clipping at 1
 and NaN gradients zeroed (a flight that diverges is frozen by the divergence guard, but the
 backward pass through its last block can be NaN).
@@ -48,8 +52,9 @@ _VAL_STREAM = 0x7A11
 
 
 class LossWeights(NamedTuple):
-    effort: float = 1e-3
-    energy: float = 1e-3
+    effort: float = 1e-3  # [1/(N^2 s)]
+    energy: float = 1e-3  # [1/J]
+    tilt: float = 0.3  # [1/(rad^2 s)]
 
 
 def _stream_seed(base_seed: int, stream: int) -> int:
@@ -70,7 +75,12 @@ def flight_cost(log_gains: dict, base: Gains, params, gust_key, factors, ref_fn,
     gains = base._replace(**{k: jnp.exp(v) for k, v in log_gains.items()})
     p = perturb(params._replace(gains=gains), factors)
     _, _, m = rollout(p, gust_key, ref_fn, config, remat=True)
-    cost = m.tracking_cost + weights.effort * m.effort + weights.energy * m.energy
+    cost = (
+        m.tracking_cost
+        + weights.effort * m.effort
+        + weights.energy * m.energy
+        + weights.tilt * m.tilt_cost
+    )
     return cost, m.diverged
 
 
@@ -230,9 +240,10 @@ def tune(
     dtype = jnp.result_type(float)
 
     def current_gains(lg):
-        return Gains(**{k: np.asarray(getattr(base, k), np.float64) for k in GAIN_NAMES})._replace(
-            **{k: np.exp(np.asarray(v, np.float64)) for k, v in lg.items()}
-        )
+        # untuned gains keep the user's values exactly (not their float32 round trip)
+        return Gains(
+            **{k: np.asarray(getattr(sc.params.gains, k), np.float64) for k in GAIN_NAMES}
+        )._replace(**{k: np.exp(np.asarray(v, np.float64)) for k, v in lg.items()})
 
     def validate(gains):
         r = run_sweep(sc.replace(params=sc.params._replace(gains=gains)), val_count,

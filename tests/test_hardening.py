@@ -126,7 +126,7 @@ def test_mixing_round_trip_property(forces):
     np.testing.assert_allclose(plant.inverse_mixing(u), f, atol=1e-5)
     assert float(u[3]) == pytest.approx(sum(forces), rel=1e-5, abs=1e-5)
     # saturation is a no-op inside the box
-    np.testing.assert_allclose(plant.saturate(f, 8.0), f)
+    np.testing.assert_allclose(plant.saturate(f, 8.0), f, atol=1e-30)  # XLA flushes denormals
 
 
 def test_float64_agrees_with_float32():
@@ -144,8 +144,9 @@ def test_float64_agrees_with_float32():
 
 
 def test_sigint_then_resume_gives_the_uninterrupted_metrics(tmp_path):
-    args = ["sweep", "--scenario", "1", "--seeds", "24", "--inertia-spread", "0.4",
-            "--duration", "2", "--chunk", "4", "--envelope", "0"]  # fmt: skip
+    # chunks long enough (8 flights of 20 s, about 0.3 s each) that the signal lands mid-sweep
+    args = ["sweep", "--scenario", "1", "--seeds", "48", "--inertia-spread", "0.4",
+            "--duration", "20", "--chunk", "8", "--envelope", "0"]  # fmt: skip
     full = tmp_path / "full"
     assert _cli(*args, "--out", str(full)).returncode == 0
     part = tmp_path / "part"
