@@ -131,7 +131,7 @@ class SweepSpec:
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def default_chunk(config, n_devices: int) -> int:
+def default_chunk(n_devices: int) -> int:
     """Chunk size from memory: metrics-only chunks need O(chunk) memory."""
     try:
         stats = jax.local_devices()[0].memory_stats() or {}
@@ -192,7 +192,10 @@ def run_sweep(
     n_dev = len(jax.local_devices())
     if chunk is not None:
         chunk = check_count("chunk", chunk)
-    chunk = chunk or default_chunk(sc.config, n_dev)
+    mine = partition(count, jax.process_index(), jax.process_count())
+    # never larger than this process's share (padding costs compute), always a multiple of
+    # the device count (the batch is sharded evenly)
+    chunk = min(chunk or default_chunk(n_dev), max(len(mine), 1))
     chunk = max(n_dev, math.ceil(chunk / n_dev) * n_dev)
     cfg = sc.config.replace(record_every=0)
     params = as_arrays(sc.params)
@@ -200,7 +203,6 @@ def run_sweep(
     spec = SweepSpec(sc.number, count, float(inertia_spread), float(mass_spread),
                      float(cfg.duration), base_seed, gains_dict or {}, dtype)  # fmt: skip
 
-    mine = partition(count, jax.process_index(), jax.process_count())
     sharding = NamedSharding(_mesh(), PartitionSpec("batch"))
     chunk_dir = None if out is None else Path(out) / "chunks"
     bar = _Progress(len(mine), progress)
