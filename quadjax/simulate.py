@@ -138,6 +138,16 @@ def init_state(params: Params, models: Models, key, config: SimConfig) -> SimSta
     )
 
 
+def _zxy(v):
+    """(x, y, z, ...) -> (z, x, y): world axes to the subsystem order of the position loops."""
+    return jnp.stack([v[2], v[0], v[1]])
+
+
+def _xyz(v6):
+    """The (x, y, z) entries of a 6-vector in subsystem order (phi, theta, psi, z, x, y)."""
+    return jnp.stack([v6[4], v6[5], v6[3]])
+
+
 def step(state: SimState, params: Params, models: Models, key, ref_fn, config: SimConfig):
     """One closed-loop step: returns ``(next_state, sample at t_k)``."""
     dt = config.dt
@@ -145,8 +155,7 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
     t = state.k.astype(dtype) * dt
     t_ref = t if config.reference_period is None else jnp.mod(t, config.reference_period)
     ref, ref_dot = reference.evaluate(ref_fn, t_ref, params.reference)  # (x, y, z, psi)
-    pos_d = jnp.stack([ref[2], ref[0], ref[1]])  # subsystem order z, x, y
-    pos_d_dot = jnp.stack([ref_dot[2], ref_dot[0], ref_dot[1]])
+    pos_d, pos_d_dot = _zxy(ref), _zxy(ref_dot)  # subsystem order z, x, y
 
     obs = state.observer
     u_cmd, ctrl_next, info = controller.step(
@@ -166,7 +175,7 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
     zeros3 = jnp.zeros(3, dtype)
     if config.wind:
         g_xyz = wind.gust(state.wind, models.wind)
-        g_zxy = jnp.stack([g_xyz[2], g_xyz[0], g_xyz[1]])
+        g_zxy = _zxy(g_xyz)
         wind_next = wind.step(state.wind, models.wind, key, state.k)
     else:
         g_xyz = g_zxy = zeros3
@@ -187,7 +196,7 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
     bat_next, current = battery.step(state.battery, power, models.battery, params.battery, dt)
 
     # metrics (position errors in x, y, z order)
-    pos = jnp.stack([y[4], y[5], y[3]])
+    pos = _xyz(y)
     err = jnp.concatenate([pos - ref[:3], (y[2] - ref[3])[None]])
     in_window = t >= t_window(config) - 0.5 * dt
     a = state.acc
@@ -220,8 +229,7 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
 
     sample = Sample(
         t, pos, ref[:3], y[:3], jnp.stack([info.phi_d, info.theta_d, ref[3]]),
-        jnp.stack([obs.x1hat[4], obs.x1hat[5], obs.x1hat[3]]), obs.x1hat[:3],
-        jnp.stack([state.plant.x2[4], state.plant.x2[5], state.plant.x2[3]]),
+        _xyz(obs.x1hat), obs.x1hat[:3], _xyz(state.plant.x2),
         forces, power, current, state.battery.voltage, battery.soc(models.battery, state.battery.it),
         g_xyz,
     )  # fmt: skip
