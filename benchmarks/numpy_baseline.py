@@ -53,9 +53,20 @@ def basis(v1, v2, c, s):
     return rules / rules.sum(axis=-1, keepdims=True)
 
 
-def rollout_numpy(n_steps, dt=1e-3, factors=None, batch=1, gust=None, t_window=10.0, wn=20.0):
+def rollout_numpy(
+    n_steps,
+    dt=1e-3,
+    factors=None,
+    batch=1,
+    gust=None,
+    t_window=10.0,
+    wn=20.0,
+    observer_xy="virtual",
+):
     """Run ``batch`` flights of scenario 1 (or 2 with ``gust``); returns a dict of metrics
-    and the final true pose ``x1`` (B, 6). ``factors`` (B, 4) scale (Ix, Iy, Iz, m)."""
+    and the final true pose ``x1`` (B, 6). ``factors`` (B, 4) scale (Ix, Iy, Iz, m).
+    ``observer_xy``: "virtual" (the paper's Eq 37: x2hat_x' = u5 + k2 e) or "thrust" (the
+    plant's thrust expression at the estimated attitude)."""
     p, g, ic, bp = PhysParams(), Gains(), InitialConditions(), BatteryParams()
     f = np.ones((batch, 4)) if factors is None else np.asarray(factors, float)
     ix, iy, iz, m = p.ix * f[:, 0], p.iy * f[:, 1], p.iz * f[:, 2], p.m * f[:, 3]
@@ -132,6 +143,8 @@ def rollout_numpy(n_steps, dt=1e-3, factors=None, batch=1, gust=None, t_window=1
         acc = accel(x1, x2, u, gyro, ix, iy, iz, m, p) + wacc
         e = x1 - h1
         acc_hat = accel(h1, h2, u, gyro, p.ix * one, p.iy * one, p.iz * one, p.m * one, p)
+        if observer_xy == "virtual":  # SPEC 3: f5 = f6 = 0, g5 = g6 = 1
+            acc_hat[:, 4], acc_hat[:, 5] = u5, u6
         x1, x2 = x1 + dt * x2, x2 + dt * acc
         h1, h2 = h1 + dt * (h2 + g.k1 * e), h2 + dt * (acc_hat + g.k2 * e)
         cur = power / (bp.kappa * np.maximum(volt, bp.v_cutoff))

@@ -62,8 +62,7 @@ def build(
         changes["duration"] = float(duration)
     if dt is not None:
         changes["dt"] = float(dt)
-    cfg = sc.config.replace(**changes) if changes else sc.config
-    check_config(cfg)
+    cfg = check_config(sc.config.replace(**changes) if changes else sc.config)
     if record_every is None and "record_every" not in changes:
         record_every = max(1, int(round(RECORD_DT / cfg.dt)))
     if record_every is not None:
@@ -71,7 +70,6 @@ def build(
     p = sc.params if params is None else params
     if gains is not None:
         p = p._replace(gains=gains)
-    check_config(cfg)
     check_params(p)
     return sc.replace(params=p, config=cfg)
 

@@ -13,6 +13,8 @@ import sys
 
 import numpy as np
 
+from quadjax.params import ObserverXY
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2, no usage dump
@@ -36,6 +38,11 @@ def _common(p, duration_default_help="the scenario's"):
         "--duration", type=float, default=None, help=f"flight length [s] ({duration_default_help})"
     )
     p.add_argument("--gains", default=None, help="JSON file with any subset of the gain arrays")
+    p.add_argument(
+        "--observer-xy", choices=("virtual", "thrust"), default="virtual",
+        help="observer x/y channels: virtual (the paper's Eq 37, u5/u6; default) or thrust "
+        "(the thrust expression at the estimated attitude)",
+    )  # fmt: skip
     p.add_argument("--out", default=None, help="output folder")
     p.add_argument("--force", action="store_true", help="overwrite results already in --out")
 
@@ -103,14 +110,14 @@ def cmd_tune(a) -> int:
     from quadjax import tune as tuning
 
     gains = io.load_gains(a.gains) if a.gains else None
-    sc = api.build(a.scenario, duration=a.duration, gains=gains)
+    sc = api.build(a.scenario, duration=a.duration, gains=gains, observer_xy=a.observer_xy)
     names = tuple(n.strip() for n in a.tune.split(",") if n.strip())
     out = io.prepare_out(a.out, f"runs/tune{a.scenario}", a.force)
     print(f"quadjax tune: scenario {a.scenario}, {a.steps} steps of {a.batch} flights of "
           f"{sc.config.duration:g} s, tuning {', '.join(names)} -> {out}")  # fmt: skip
     result = tuning.tune(sc, a.steps, a.batch, a.seed, names, a.lr, a.inertia_spread, a.cvar,
                          a.val_every, a.val_count, progress=True)  # fmt: skip
-    tuning.write_results(out, result, names)
+    tuning.write_results(out, result, names, sc)
     first = result.history[0]["val_loss"]
     best = min(r["val_loss"] for r in result.history if r["val_loss"] is not None)
     print(f"  validation score (mean position rms [m]): paper gains {first:.4f}, best {best:.4f} "
@@ -126,7 +133,7 @@ def cmd_sweep(a) -> int:
     from quadjax import api, io, sweep
 
     gains = io.load_gains(a.gains) if a.gains else None
-    sc = api.build(a.scenario, duration=a.duration, gains=gains)
+    sc = api.build(a.scenario, duration=a.duration, gains=gains, observer_xy=a.observer_xy)
     from quadjax.validation import check_count, check_range, check_seed
 
     check_count("seeds", a.seeds)
@@ -176,7 +183,9 @@ def cmd_simulate(a) -> int:
 
     gains = io.load_gains(a.gains) if a.gains else None
     extra = {"integrator": a.integrator} if a.integrator else {}
-    sc = api.build(a.scenario, duration=a.duration, dt=a.dt, gains=gains, **extra)
+    sc = api.build(
+        a.scenario, duration=a.duration, dt=a.dt, gains=gains, observer_xy=a.observer_xy, **extra
+    )
     out = io.prepare_out(a.out, f"runs/scenario{a.scenario}", a.force)
     flight = api.simulate(sc, seed=a.seed)
     arrays = flight.arrays()
@@ -185,7 +194,15 @@ def cmd_simulate(a) -> int:
         summary.update(flight_time(sc, seed=a.seed))
     io.write_npz(out / "trajectory.npz", **arrays)
     plotting.plot_flight(flight, out)
-    io.write_json(out / "summary.json", {"scenario": a.scenario, "seed": a.seed, **summary})
+    io.write_json(
+        out / "summary.json",
+        {
+            "scenario": a.scenario,
+            "seed": a.seed,
+            "observer_xy": ObserverXY(sc.config.observer_xy).value,
+            **summary,
+        },
+    )
     _print_summary(flight, summary, out)
     return 0
 

@@ -52,6 +52,7 @@ class ControlInfo(NamedTuple):
     theta_d: jax.Array  # () raw desired pitch [rad]
     z1: jax.Array  # (6,) tracking errors
     z2: jax.Array  # (6,) velocity errors
+    u_xy: jax.Array  # (2,) virtual controls (u5, u6) of the x and y loops [m/s^2]
 
 
 def init(dtype=None) -> ControllerState:
@@ -138,6 +139,10 @@ def step(
     )
     u = jnp.stack([u_att[0], u_att[1], u_att[2], u4])
     info = ControlInfo(
-        phi_d, theta_d, jnp.concatenate([z1_att, z1_pos]), jnp.concatenate([z2_att, z2_pos])
+        phi_d,
+        theta_d,
+        jnp.concatenate([z1_att, z1_pos]),
+        jnp.concatenate([z2_att, z2_pos]),
+        jnp.stack([u5, u6]),
     )
     return u, new_state, info

@@ -4,12 +4,28 @@ r"""High-gain observer (paper Eq 37, SPEC 3).
     \dot{\hat x}_{1i} = \hat x_{2i} + k_{1i}(y_i - \hat x_{1i}),\qquad
     \dot{\hat x}_{2i} = f_i(\hat X) + g_i(\hat X) u_i + k_{2i}(y_i - \hat x_{1i})
 
-Resolution (SPEC 3): :math:`f_i + g_i u_i` is the plant's acceleration evaluated with the
-*nominal* parameters (the observer does not know a perturbed inertia), at the estimated
-state, with the realised (saturated) inputs and the gyroscopic speed of the realised rotor
-speeds, and with no gust (it is unknown). For x and y this is the full nonlinear
-expression of the plant, not the virtual inputs u5, u6. Integrated by explicit Euler at dt.
-With an exact model the estimation error obeys :math:`\ddot e + k_1\dot e + k_2 e = 0`.
+Resolution (SPEC 3): :math:`f_i, g_i` are evaluated with the *nominal* parameters (the
+observer does not know a perturbed inertia), at the estimated state and with no gust (it
+is unknown). Channel by channel:
+
+- :math:`\phi, \theta, \psi, z` (i = 1..4): the plant's acceleration with the realised
+  (saturated) inputs :math:`u_1..u_4` and the gyroscopic speed of the realised rotor speeds,
+  :math:`g_4 = \cos\hat\phi\cos\hat\theta/m`.
+- :math:`x, y` (i = 5, 6), :attr:`~quadjax.params.ObserverXY.VIRTUAL`, **the default and
+  the paper's form**: the paper's subsystem form lists :math:`f_5 = f_6 = 0`,
+  :math:`g_5 = g_6 = 1` right under Eq 19, so the input is the virtual control exactly as
+  the position loops computed it, :math:`\dot{\hat x}_{2,5} = u_5 + k_{2,5}(y_5 - \hat
+  x_{1,5})`.
+- :attr:`~quadjax.params.ObserverXY.THRUST` (an option, round 1's reading): the plant's
+  full expression :math:`(u_4/m)(C_\phi S_\theta C_\psi + S_\phi S_\psi)` (and its y twin)
+  at the *estimated* attitude. It exists to reproduce and study that reading: it couples
+  the position estimate to the attitude estimate, and with a nominal-model observer a
+  lighter roll or pitch axis then grows an x-pitch oscillation that flips about one flight
+  in four of a +-40 % inertia sweep, and scenario 3 pitches to about 50 deg. The paper's
+  form flips none of those flights.
+
+Integrated by explicit Euler at dt. With an exact model the estimation error obeys
+:math:`\ddot e + k_1\dot e + k_2 e = 0`.
 """
 
 from __future__ import annotations
@@ -17,8 +33,10 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 
 from quadjax import plant
+from quadjax.params import ObserverXY
 
 
 class ObserverState(NamedTuple):
@@ -26,10 +44,28 @@ class ObserverState(NamedTuple):
     x2hat: jax.Array  # (6,) estimated pose rate
 
 
-def step(state: ObserverState, y, u, gyro, nominal, k1, k2, dt) -> ObserverState:
-    """One Euler step of the observer from measurement ``y`` (6,) and realised inputs ``u`` (4,)."""
+def step(
+    state: ObserverState,
+    y,
+    u,
+    gyro,
+    nominal,
+    k1,
+    k2,
+    dt,
+    u_xy,
+    xy_form: ObserverXY = ObserverXY.VIRTUAL,
+) -> ObserverState:
+    """One Euler step of the observer.
+
+    ``y`` (6,) is the measured pose, ``u`` (4,) the realised inputs, ``u_xy`` (2,) the
+    virtual controls (u5, u6) of the position loops; ``xy_form`` picks what drives the
+    x and y channels (see the module docstring).
+    """
     e = y - state.x1hat
     acc = plant.acceleration(state.x1hat, state.x2hat, u, gyro, nominal)
+    if ObserverXY(xy_form) is ObserverXY.VIRTUAL:
+        acc = jnp.concatenate([acc[:4], u_xy])  # f5 = f6 = 0, g5 = g6 = 1 (paper Eq 19)
     return ObserverState(
         state.x1hat + dt * (state.x2hat + k1 * e),
         state.x2hat + dt * (acc + k2 * e),

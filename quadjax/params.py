@@ -44,7 +44,11 @@ class PhysParams(NamedTuple):
 
 
 def _arr6(*values) -> np.ndarray:
-    return np.asarray(values, dtype=np.float64)
+    """A read-only float64 array: class defaults are shared by every instance, so an
+    in-place write (``g.c1 *= 2``, ``g.c1[4] = 8``) must fail instead of changing them."""
+    a = np.asarray(values, dtype=np.float64)
+    a.setflags(write=False)
+    return a
 
 
 class Gains(NamedTuple):
@@ -137,6 +141,13 @@ class RefDerivative(str, enum.Enum):
     BACKWARD = "backward"  # backward difference (r_d(k) - r_d(k-1)) / dt
 
 
+class ObserverXY(str, enum.Enum):
+    """What drives the observer's x and y velocity estimates (static, SPEC 3)."""
+
+    VIRTUAL = "virtual"  # the paper's Eq 37 (f5 = f6 = 0, g5 = g6 = 1): x2hat' = u5 + k2 e
+    THRUST = "thrust"  # the plant's thrust expression at the estimated attitude (round 1)
+
+
 class GustCoupling(str, enum.Enum):
     """How the gust enters the translational dynamics (static)."""
 
@@ -158,6 +169,7 @@ class SimConfig:
     filter_zeta: float = 1.0
     wind: bool = False  # run the Dryden gust
     coupling: GustCoupling = GustCoupling.ACCELERATION
+    observer_xy: ObserverXY = ObserverXY.VIRTUAL  # the paper's form; "thrust": round 1's
     record_every: int = 10  # record one sample every this many steps (0: record nothing)
     t_transient: float = 10.0  # metrics (rms, max) are taken over t >= t_transient
     divergence_bound: float = 1e3  # |state| above this (or non-finite) flags divergence

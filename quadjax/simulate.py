@@ -192,7 +192,9 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
     )
     y = state.plant.x1
     g = params.gains
-    obs_next = observer.step(obs, y, u, gyro, params.nominal, g.k1, g.k2, dt)
+    obs_next = observer.step(
+        obs, y, u, gyro, params.nominal, g.k1, g.k2, dt, info.u_xy, config.observer_xy
+    )
     bat_next, current = battery.step(state.battery, power, models.battery, params.battery, dt)
 
     # metrics (position errors in x, y, z order)

@@ -38,7 +38,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from quadjax import io
-from quadjax.params import Params, as_arrays
+from quadjax.params import ObserverXY, Params, as_arrays
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
 
@@ -124,6 +124,7 @@ class SweepSpec:
     base_seed: int
     gains: dict
     dtype: str
+    observer_xy: str = "virtual"
 
     def key(self) -> str:
         d = dataclasses.asdict(self)
@@ -201,7 +202,8 @@ def run_sweep(
     params = as_arrays(sc.params)
     dtype = str(jnp.result_type(float))
     spec = SweepSpec(sc.number, count, float(inertia_spread), float(mass_spread),
-                     float(cfg.duration), base_seed, gains_dict or {}, dtype)  # fmt: skip
+                     float(cfg.duration), base_seed, gains_dict or {}, dtype,
+                     ObserverXY(cfg.observer_xy).value)  # fmt: skip
 
     sharding = NamedSharding(_mesh(), PartitionSpec("batch"))
     chunk_dir = None if out is None else Path(out) / "chunks"

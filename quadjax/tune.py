@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from quadjax.params import GAIN_NAMES, Gains, Saturation, as_arrays
+from quadjax.params import GAIN_NAMES, Gains, ObserverXY, Saturation, as_arrays
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
 from quadjax.sweep import METRIC_COLUMNS, perturb, run_sweep, sample_factors, trajectory_keys
@@ -187,10 +187,28 @@ def loss_figure(history):
     return fig
 
 
-def write_results(out, result: TuneResult, names):
+def write_results(out, result: TuneResult, names, sc: Scenario):
+    """gains.json, history.csv, summary.json (what ran and the validation scores), loss.png."""
     from quadjax import io
 
     io.save_gains(out / "gains.json", result.gains)
+    scores = [r["val_loss"] for r in result.history if r["val_loss"] is not None]
+    io.write_json(
+        out / "summary.json",
+        {
+            "scenario": sc.number,
+            "duration": sc.config.duration,
+            "observer_xy": ObserverXY(sc.config.observer_xy).value,
+            "tuned": list(names),
+            "steps": len(result.history) - 1,
+            "validation_paper_gains": result.history[0]["val_loss"],
+            "validation_best": min(scores) if scores else None,
+            "best_step": result.best_step,
+            "compile_s": result.compile_s,
+            "step_s": result.step_s,
+            "jax_version": jax.__version__,
+        },
+    )
     header = list(result.history[0].keys())
     fmt = lambda v: "" if v is None else (f"{v:.9g}" if isinstance(v, float) else v)  # noqa: E731
     io.write_csv(out / "history.csv", header, [[fmt(r[h]) for h in header] for r in result.history])

@@ -6,9 +6,12 @@ field, the value and the accepted range.
 
 from __future__ import annotations
 
+import enum
 import math
 
 import numpy as np
+
+from quadjax import params as _p
 
 
 class ValidationError(ValueError):
@@ -107,7 +110,28 @@ def check_battery(bp):
         _fail("battery.v_cutoff", bp.v_cutoff, f"a voltage below v_nom = {bp.v_nom}")
 
 
+def check_choice(field, value, choices: type[enum.Enum]):
+    """``value`` as a member of the string enum ``choices`` (it may be given as its value)."""
+    try:
+        return choices(value)
+    except ValueError:
+        _fail(field, value, f"one of {', '.join(repr(c.value) for c in choices)}")
+
+
+_CONFIG_CHOICES = {
+    "integrator": "Integrator",
+    "saturation": "Saturation",
+    "ref_derivative": "RefDerivative",
+    "coupling": "GustCoupling",
+    "observer_xy": "ObserverXY",
+}
+
+
 def check_config(cfg):
+    """Validate a :class:`~quadjax.params.SimConfig`; returns it with its choices as enums."""
+    cfg = cfg.replace(
+        **{f: check_choice(f, getattr(cfg, f), getattr(_p, e)) for f, e in _CONFIG_CHOICES.items()}
+    )
     check_range("dt", cfg.dt, 1e-6, 0.02, hi_open=False)
     check_range("duration", cfg.duration, 0.0, 1e6, lo_open=True, hi_open=False)
     if cfg.duration < cfg.dt:
@@ -126,6 +150,7 @@ def check_config(cfg):
     check_positive("filter_zeta", cfg.filter_zeta)
     if cfg.reference_period is not None:
         check_positive("reference_period", cfg.reference_period)
+    return cfg
 
 
 def check_params(params):

@@ -40,11 +40,31 @@ def test_scenario1_records_the_whole_run(scenario1_flight):
     )
 
 
-def test_scenario3_accuracy():
+def test_scenario3_attitude_and_accuracy_over_the_whole_flight():
+    """The paper's Fig. 16 keeps pitch within about +-10 deg and roll within -20..+10 deg
+    over the spiral; with the paper's observer form (SPEC 3) the transient stays there, and
+    after 10 s each axis tracks within 5 cm despite the +40 % inertia."""
     f = quadjax.simulate(3)
+    s = f.arrays()
     assert not f.metrics.diverged
-    assert np.all(f.metrics.max_abs_err[:3] < 0.10), f.metrics.max_abs_err
+    assert abs(s["t"][-1] - 40.0) < 1e-3
+    att = np.degrees(s["att"])
+    assert np.abs(att[:, 1]).max() <= 15.0, np.abs(att[:, 1]).max()
+    assert np.abs(att[:, 0]).max() <= 22.0, np.abs(att[:, 0]).max()
+    late = s["t"] >= 10.0
+    err = np.abs(s["pos"][late] - s["pos_ref"][late]).max(axis=0)
+    assert np.all(err <= 0.05), err
+    assert np.all(f.metrics.max_abs_err[:3] <= 0.05)
     assert f.scenario.params.plant.ix == pytest.approx(1.4 * f.scenario.params.nominal.ix)
+
+
+def test_scenario3_thrust_reading_of_the_observer_pitches_far_more():
+    """The round-1 reading (thrust expression at the estimated attitude) is still there as an
+    option and shows the large transient the paper's figure does not have."""
+    paper = quadjax.simulate(3, duration=4.0)
+    thrust = quadjax.simulate(3, duration=4.0, observer_xy="thrust")
+    assert thrust.scenario.config.observer_xy is quadjax.params.ObserverXY.THRUST
+    assert float(thrust.metrics.max_pitch) > 2.0 * float(paper.metrics.max_pitch)
 
 
 def test_halving_dt_changes_errors_little(scenario1_flight):

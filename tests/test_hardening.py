@@ -166,3 +166,17 @@ def test_sigint_then_resume_gives_the_uninterrupted_metrics(tmp_path):
     r = _cli(*args, "--out", str(part), "--resume")
     assert r.returncode == 0, r.stderr
     assert (part / "metrics.csv").read_text() == (full / "metrics.csv").read_text()
+
+
+def test_default_gains_and_initial_conditions_cannot_be_written_in_place():
+    g = quadjax.Gains()
+    with pytest.raises(ValueError):
+        g.c1[4] = 8.0
+    with pytest.raises(ValueError):
+        c1 = g.c1
+        c1 *= 2
+    ic = quadjax.params.InitialConditions()
+    with pytest.raises(ValueError):
+        ic.x1hat[3] = 0.0
+    np.testing.assert_array_equal(quadjax.Gains().c1, [0.3, 0.4, 1.0, 3.0, 5.0, 3.0])
+    np.testing.assert_array_equal(quadjax.params.InitialConditions().x1hat, [0, 0, 0.179, 2, 0, 0])

@@ -1,9 +1,10 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from quadjax import observer, plant
-from quadjax.params import Gains, Integrator, PhysParams, as_arrays
+from quadjax.params import Gains, Integrator, ObserverXY, PhysParams, as_arrays
 
 
 def test_observer_error_follows_analytic_second_order_response():
@@ -21,7 +22,7 @@ def test_observer_error_follows_analytic_second_order_response():
 
         def body(c, _):
             x, xh = c
-            xh = observer.step(xh, x.x1, u, gyro, p, g.k1, g.k2, dt)
+            xh = observer.step(xh, x.x1, u, gyro, p, g.k1, g.k2, dt, jnp.zeros(2))
             x = plant.step(x, u, gyro, p, dt, Integrator.EULER, zero, zero)
             return (x, xh), xh.x1hat[3] - x.x1[3]
 
@@ -31,8 +32,11 @@ def test_observer_error_follows_analytic_second_order_response():
         assert abs(float(e[-1])) < 1e-5
 
 
-def test_observer_converges_in_a_tumbling_flight():
-    """Exact model, all six channels moving and coupled: estimates converge to the truth."""
+@pytest.mark.parametrize("form", list(ObserverXY))
+def test_observer_converges_in_a_tumbling_flight(form):
+    """Exact model, all six channels moving and coupled: estimates converge to the truth.
+    In the paper's form the x, y channels are exact when u5, u6 are the true x, y
+    accelerations (what the position loops ask for when the attitude follows)."""
     with jax.enable_x64(True):
         p = as_arrays(PhysParams())
         g = as_arrays(Gains())
@@ -48,10 +52,40 @@ def test_observer_converges_in_a_tumbling_flight():
 
         def body(c, _):
             x, xh = c
-            xh = observer.step(xh, x.x1, u, gyro, p, g.k1, g.k2, dt)
+            u_xy = plant.acceleration(x.x1, x.x2, u, gyro, p)[4:]
+            xh = observer.step(xh, x.x1, u, gyro, p, g.k1, g.k2, dt, u_xy, form)
             x = plant.step(x, u, gyro, p, dt, Integrator.EULER, zero, zero)
             return (x, xh), None
 
         (x, xh), _ = jax.lax.scan(body, (x, xh), None, length=8000)
         np.testing.assert_allclose(xh.x1hat, x.x1, atol=1e-6)
         np.testing.assert_allclose(xh.x2hat, x.x2, atol=1e-5)
+
+
+def test_observer_xy_channels_integrate_the_virtual_controls():
+    """SPEC 3, paper Eq 37 with f5 = f6 = 0, g5 = g6 = 1: one step moves x2hat_x, x2hat_y by
+    dt (u5 + k2 e) and u6 likewise, whatever the estimated attitude and thrust; the
+    "thrust" option uses (u4/m)(C S C + S S) at the estimated attitude instead."""
+    with jax.enable_x64(True):
+        p = as_arrays(PhysParams())
+        g = as_arrays(Gains())
+        dt = 1e-3
+        u = jnp.asarray([0.1, -0.05, 0.02, 6.0])  # strong thrust
+        xh = observer.ObserverState(
+            jnp.asarray([0.3, -0.4, 0.7, 1.0, 0.2, -0.1]), jnp.asarray([0, 0, 0, 0, 0.5, -0.3])
+        )
+        y = jnp.asarray([0.3, -0.4, 0.7, 1.0, 0.25, -0.12])
+        u_xy = jnp.asarray([1.7, -2.3])
+        e = y - xh.x1hat
+        nxt = observer.step(xh, y, u, 0.0, p, g.k1, g.k2, dt, u_xy)
+        np.testing.assert_allclose(
+            nxt.x2hat[4:], xh.x2hat[4:] + dt * (u_xy + g.k2[4:] * e[4:]), rtol=1e-14
+        )
+        # the attitude and z channels keep the nominal model with the realised inputs
+        acc = plant.acceleration(xh.x1hat, xh.x2hat, u, 0.0, p)
+        np.testing.assert_allclose(nxt.x2hat[:4], xh.x2hat[:4] + dt * (acc[:4] + g.k2[:4] * e[:4]))
+        # the thrust reading differs, and by the thrust expression
+        thr = observer.step(xh, y, u, 0.0, p, g.k1, g.k2, dt, u_xy, ObserverXY.THRUST)
+        np.testing.assert_allclose(thr.x2hat[4:], xh.x2hat[4:] + dt * (acc[4:] + g.k2[4:] * e[4:]))
+        assert np.all(np.abs(np.asarray(thr.x2hat[4:] - nxt.x2hat[4:])) > 1e-3)
+        np.testing.assert_array_equal(thr.x1hat, nxt.x1hat)

@@ -163,3 +163,18 @@ def test_cli_sweep_writes_the_contract(tmp_path):
     before = (out / "metrics.csv").read_bytes()
     assert main(args) == 2  # refuses a full --out
     assert (out / "metrics.csv").read_bytes() == before
+
+
+def test_inertia_sweep_of_scenario2_keeps_every_flight_with_the_paper_observer():
+    """+-40 % inertia, 32 flights of 10 s under gusts: the paper's observer form (SPEC 3)
+    loses none; round 1's thrust reading of the x, y channels flips some of the same draws
+    (that option really is the old form)."""
+    sc = quadjax.build(2, duration=10.0)
+    col = sweep.METRIC_COLUMNS.index("diverged")
+    paper = sweep.run_sweep(sc, 32, 0.4, base_seed=11)["table"]
+    assert paper[:, col].sum() == 0, paper[paper[:, col] > 0.5, 2:5]
+    assert paper[:, sweep.METRIC_COLUMNS.index("max_pitch_deg")].max() < 30  # upright, not rocking
+    thrust = sweep.run_sweep(sc.replace(config=sc.config.replace(observer_xy="thrust")), 32, 0.4,
+                             base_seed=11)["table"]  # fmt: skip
+    assert thrust[:, col].sum() >= 1
+    np.testing.assert_array_equal(paper[:, 2:6], thrust[:, 2:6])  # the same draws

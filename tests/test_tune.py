@@ -72,7 +72,7 @@ def test_tune_end_to_end_small(tmp_path):
         assert v.shape == (6,) and np.all(np.isfinite(v)) and np.all(v > 0)
     assert [r["step"] for r in res.history] == [0, 1, 2, 3]
     assert jit_cache_size(tune._train_step) == 1  # no recompilation across steps
-    tune.write_results(tmp_path, res, ("c1", "c2", "gamma"))
+    tune.write_results(tmp_path, res, ("c1", "c2", "gamma"), sc)
     back = quadjax.load_gains(tmp_path / "gains.json")
     for n in quadjax.params.GAIN_NAMES:
         np.testing.assert_array_equal(
