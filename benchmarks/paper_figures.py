@@ -60,6 +60,11 @@ def main(out="benchmarks/results/paper_figures.json"):
             f = quadjax.simulate(number, seed=0, observer_xy=form)
             res[f"scenario{number}_{form}"] = describe(f)
             print(f"scenario {number}, observer_xy={form}: {res[f'scenario{number}_{form}']}")
+    # Fig. 10's gusts look about 0.15 of the model's sigma: the gust-scale parameter
+    p2 = quadjax.get_scenario(2).params
+    scaled = p2._replace(wind=p2.wind._replace(scale=0.15))
+    res["scenario2_gust_scale_0.15"] = describe(quadjax.simulate(2, seed=0, params=scaled))
+    print(f"scenario 2, gust scale 0.15: {res['scenario2_gust_scale_0.15']}")
     Path(out).write_text(json.dumps(res, indent=1))
     print(f"wrote {out}")
 
