@@ -23,7 +23,19 @@ def test_simulate_writes_trajectory_figures_and_summary(tmp_path, capsys):
         assert (out / f"{fig}.png").stat().st_size > 1000
     summary = json.loads((out / "summary.json").read_text())
     assert summary["scenario"] == 1 and summary["energy_j"] > 0
+    assert summary["observer_xy"] == "virtual"
     assert "rotor energy" in capsys.readouterr().out
+
+
+def test_observer_form_flag_reaches_the_flight_and_its_summary(tmp_path):
+    out = tmp_path / "thrust"
+    args = ["simulate", "--scenario", "3", "--duration", "1.5", "--observer-xy", "thrust"]
+    assert main([*args, "--out", str(out)]) == 0
+    assert json.loads((out / "summary.json").read_text())["observer_xy"] == "thrust"
+    paper = tmp_path / "paper"
+    assert main([*args[:-2], "--out", str(paper)]) == 0
+    pitch = lambda d: np.abs(np.load(d / "trajectory.npz")["att"][:, 1]).max()  # noqa: E731
+    assert pitch(out) > 2 * pitch(paper)  # round 1's reading pitches far more in scenario 3
 
 
 def test_gains_file_changes_the_flight(tmp_path):

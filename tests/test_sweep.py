@@ -159,6 +159,7 @@ def test_cli_sweep_writes_the_contract(tmp_path):
         assert c in header
     s = json.loads((out / "summary.json").read_text())
     assert s["count"] == 6 and s["performance"]["traj_steps_per_s"] > 0
+    assert s["config"]["observer_xy"] == "virtual"  # which observer form ran
     assert (out / "distributions.png").exists() and (out / "envelope.png").exists()
     before = (out / "metrics.csv").read_bytes()
     assert main(args) == 2  # refuses a full --out

@@ -82,3 +82,5 @@ def test_tune_end_to_end_small(tmp_path):
     header = (tmp_path / "history.csv").read_text().splitlines()[0].split(",")
     assert header[:4] == ["step", "train_loss", "val_loss", "grad_norm"] and "c1_z" in header
     assert (tmp_path / "loss.png").exists()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["observer_xy"] == "virtual" and summary["steps"] == 3
