@@ -75,15 +75,16 @@ def rollout_numpy(
     h1, h2 = np.tile(ic.x1hat, (batch, 1)), np.tile(ic.x2hat, (batch, 1))
     theta, eps = np.zeros((batch, 6, 9)), np.zeros((batch, 6))
     r, rdot = np.zeros((batch, 2)), np.zeros((batch, 2))
-    # battery (same extraction as quadjax.battery, written again)
-    q, vn = bp.q, bp.v_nom
-    v_full, v_exp = bp.v_full_ratio * vn, bp.v_exp_ratio * vn
-    A, B = v_full - v_exp, 3 / (bp.q_exp_ratio * q)
-    e0 = v_full - A
-    qn = bp.q_nom_ratio * q
-    K = (e0 - vn + A * math.exp(-B * qn)) * (q - qn) / (q * qn)
-    R = bp.r_ratio * vn / q
-    it, ifilt, volt = np.zeros(batch), np.zeros(batch), np.full(batch, v_full)
+    # battery: MATLAB's extraction (Tremblay & Dessaint 2009) from the pack's datasheet
+    # points, written again from the formulas
+    ns, npar = bp.series, bp.parallel
+    q, vn, qn = bp.q * npar, bp.v_nom * ns, bp.q_nom * npar
+    v_full, v_exp, q_exp = bp.v_full * ns, bp.v_exp * ns, bp.q_exp * npar
+    R, i_typ, v_cut = bp.r * ns / npar, bp.i_typ * npar, bp.v_cutoff * ns
+    A, B = v_full - v_exp, 3 / q_exp
+    e0 = v_full + R * i_typ - A
+    K = (e0 - vn - R * i_typ + A * math.exp(-B * qn)) * (q - qn) / (q * (qn + i_typ))
+    it, ifilt, volt = np.zeros(batch), np.zeros(batch), np.full(batch, e0 + A)  # rest voltage
     sq, n_win, energy = np.zeros((batch, 4)), 0, np.zeros(batch)
     for k in range(n_steps):
         t = k * dt
@@ -147,7 +148,7 @@ def rollout_numpy(
             acc_hat[:, 4], acc_hat[:, 5] = u5, u6
         x1, x2 = x1 + dt * x2, x2 + dt * acc
         h1, h2 = h1 + dt * (h2 + g.k1 * e), h2 + dt * (acc_hat + g.k2 * e)
-        cur = power / (bp.kappa * np.maximum(volt, bp.v_cutoff))
+        cur = power / (bp.kappa * np.maximum(volt, v_cut))
         it = it + cur * dt / 3600
         ifilt = ifilt + dt / bp.tau * (cur - ifilt)
         itc = np.clip(it, 0, 0.999 * q)

@@ -10,14 +10,18 @@ Curated API::
 """
 
 from quadjax.api import Flight, build, simulate
+from quadjax.battery import PRESETS as BATTERY_PRESETS
+from quadjax.battery import discharge_to_cutoff
 from quadjax.battery_flight import flight_time
-from quadjax.io import load_gains, save_gains
+from quadjax.io import load_battery, load_gains, save_gains
 from quadjax.params import (
+    BatteryExtraction,
     BatteryParams,
     Gains,
     GustCoupling,
     InitialConditions,
     Integrator,
+    ObserverXY,
     Params,
     PhysParams,
     RefDerivative,
@@ -34,9 +38,9 @@ from quadjax.wind import dryden_gust, wind_params_from_altitude
 __version__ = "0.1.0"
 
 __all__ = [
-    "BatteryParams", "Flight", "Gains", "GustCoupling", "InitialConditions", "Integrator",
-    "Metrics", "Params", "PhysParams", "RefDerivative", "Sample", "Saturation", "Scenario",
-    "SimConfig", "ValidationError", "WindParams", "build", "dryden_gust", "flight_time",
-    "get_scenario", "load_gains", "plot_flight", "rollout", "rollout_jit", "save_gains",
+    "BATTERY_PRESETS", "BatteryExtraction", "BatteryParams", "Flight", "Gains", "GustCoupling", "InitialConditions", "Integrator",
+    "Metrics", "ObserverXY", "Params", "PhysParams", "RefDerivative", "Sample", "Saturation", "Scenario",
+    "SimConfig", "ValidationError", "WindParams", "build", "discharge_to_cutoff", "dryden_gust", "flight_time",
+    "get_scenario", "load_battery", "load_gains", "plot_flight", "rollout", "rollout_jit", "save_gains",
     "simulate", "wind_params_from_altitude",
 ]  # fmt: skip

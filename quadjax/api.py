@@ -15,6 +15,11 @@ from quadjax.validation import check_config, check_params
 RECORD_DT = 0.01  # default recording interval [s]
 
 
+def _finite_or_none(x):
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
 class Flight(NamedTuple):
     """One simulated flight: the recorded trajectory, its metrics and what produced it."""
 
@@ -41,7 +46,8 @@ class Flight(NamedTuple):
             "energy_j": float(m.energy), "mean_power_window_w": float(m.mean_power_window),
             "force_min_n": float(m.force_min), "force_max_n": float(m.force_max),
             "soc_final_pct": float(m.soc_final), "voltage_final_v": float(m.voltage_final),
-            "battery_empty": bool(m.battery_empty), "diverged": bool(m.diverged),
+            "battery_empty": bool(m.battery_empty), "endurance_min": _finite_or_none(m.endurance_min),
+            "diverged": bool(m.diverged),
         }  # fmt: skip
 
 
@@ -70,7 +76,7 @@ def build(
     p = sc.params if params is None else params
     if gains is not None:
         p = p._replace(gains=gains)
-    check_params(p)
+    check_params(p, cfg)
     return sc.replace(params=p, config=cfg)
 
 

@@ -8,22 +8,42 @@ constant :math:`\tau`, and :math:`\mathrm{SOC} = 100\,(1 - it/Q)`:
     \quad (i^* \ge 0),
 
 and for charge (:math:`i^* < 0`) the first polarisation term uses :math:`K Q/(it + 0.1 Q)`.
-The current comes from the rotor power, :math:`I = P/(\kappa V)`, with the previous step's
-voltage (no algebraic loop).
+In a flight the current comes from the rotor power, :math:`I = P/(\kappa V)`, with the
+previous step's voltage (no algebraic loop).
 
-Parameter extraction (resolution): :math:`A = V_{full} - V_{exp}`, :math:`B = 3/Q_{exp}`,
-:math:`R = 0.01\,V_{nom}/Q`, and :math:`E_0, K` chosen so that the zero-current curve passes
-through the datasheet points, :math:`V(0) = V_{full}` and :math:`V(Q_{nom}) = V_{nom}`:
+**Datasheet to pack.** :class:`~quadjax.params.BatteryParams` holds one cell's datasheet
+points in absolute units (V_full; V_exp, Q_exp; V_nom, Q_nom; Q; R; the typical discharge
+current I_typ; the cut-off) and the cells in series ``s`` and parallel ``p``. The pack has
+voltages x s, charges and currents x p, and resistance R s / p; the model constants are then
+extracted from the pack's points (the same as extracting per cell and scaling: E0, A x s,
+K x s/p, B / p).
 
-.. math::
-    E_0 = V_{full} - A,\qquad
-    K = (E_0 - V_{nom} + A e^{-B Q_{nom}})\frac{Q - Q_{nom}}{Q\,Q_{nom}}.
+**Extraction** (:class:`~quadjax.params.BatteryExtraction`, a static choice in
+:class:`~quadjax.params.SimConfig`), both with :math:`A = V_{full} - V_{exp}`,
+:math:`B = 3/Q_{exp}`:
 
-SPEC 5's :math:`E_0 = V_{full} + K + R I_{nom} - A` comes from the 2007 form of the model
-(polarisation :math:`KQ/(Q - it)` without the current factor); with the 2009 form written
-above it would put the full-charge rest voltage at 25.4 V, not :math:`V_{full}`. Either way
-a 21.6 V pack sits near 25 V when full: the paper's plotted 22.6 -> 21.8 V cannot come from
-standard parameters, and we match the physics, not the plot.
+- ``matlab`` (default): Tremblay and Dessaint (2009), as MATLAB's Simscape battery block
+  documents it,
+
+  .. math::
+      E_0 = V_{full} + R I_{typ} - A,\qquad
+      K = (E_0 - V_{nom} - R I_{typ} + A e^{-B Q_{nom}})
+          \frac{Q - Q_{nom}}{Q\,(Q_{nom} + I_{typ})}.
+
+  A fresh pack discharged at I_typ starts at V_full (the filtered current is still 0) and
+  passes the nominal point (Q_nom, V_nom) exactly once i* has settled to I_typ. The
+  exponential point is matched to the model's documented accuracy only (the exponential
+  term has decayed by e^-3 there, and the polarisation adds K Q/(Q - Q_exp) (Q_exp + I_typ)).
+- ``zero_current`` (round 1's): the *rest* curve (I = i* = 0) passes through the points,
+  :math:`E_0 = V_{full} - A`, :math:`K = (E_0 - V_{nom} + A e^{-B Q_{nom}})(Q - Q_{nom})/(Q
+  Q_{nom})`. It ignores the typical current the datasheet curve was taken at, so a pack
+  discharged at I_typ crosses V_nom early by about R I_typ plus the polarisation K I_typ.
+
+SPEC 5 writes :math:`E_0 = V_{full} + K + R I_{nom} - A`, the 2007 form of the model
+(polarisation :math:`K Q/(Q - it)` without the current factor); MATLAB documents the form
+above for the 2009 model that this module implements. Either way a 21.6 V pack sits near
+25 V when full: the paper's plotted 22.6 -> 21.8 V cannot come from standard parameters,
+and we match the physics, not the plot.
 
 Guards: :math:`it` is clipped below :math:`0.999\,Q` inside the formulas, the current uses
 :math:`\max(V, V_{cut})`, and once the voltage reaches the cut-off (or the charge is spent)
@@ -36,19 +56,78 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from quadjax.params import BatteryParams
+from quadjax.params import BatteryExtraction, BatteryParams
 
 _IT_MAX = 0.999  # fraction of Q the formulas see at most
 
+#: The datasheet fields of a cell, exactly the keys of a ``--params`` JSON file.
+DATASHEET_FIELDS = (
+    "v_full", "v_exp", "q_exp", "v_nom", "q_nom", "q", "r", "i_typ", "v_cutoff", "series",
+    "parallel",
+)  # fmt: skip
+
+#: Named packs. Each cites where its numbers come from.
+PRESETS = {
+    # The paper's pack (Sec. 2.2, SPEC 5): 6 cells of 3.6 V, 1.55 Ah in series. The paper
+    # gives only V_nom and Q; the other points are MATLAB's Li-ion defaults (the battery
+    # block's "Li-ion" preset: V_full = 1.164 V_nom, V_exp = 1.080 V_nom, Q_nom = 0.904 Q,
+    # Q_exp = 0.049 Q, R = 0.01 V_nom / Q, nominal discharge current Q / 2.3 = 0.674 A);
+    # cut-off 3.0 V per cell.
+    "paper": BatteryParams(),
+    # A common 4S 5000 mAh LiPo flight pack: 3.7 V nominal and 4.2 V full charge per cell,
+    # the LiPo convention of every hobby pack's label, 3.3 V per cell as the cut-off a
+    # flight controller's low-voltage alarm uses; the curve points are MATLAB's Li-ion
+    # default ratios applied to 3.7 V / 5.0 Ah (V_exp = 1.080 V_nom, Q_nom = 0.904 Q,
+    # Q_exp = 0.049 Q, I_typ = Q / 2.3), and R = 3 mOhm per cell, the order of the
+    # internal resistance that pack checkers report for new 5000 mAh cells. Illustrative,
+    # not one manufacturer's datasheet.
+    "lipo_4s_5000": BatteryParams(
+        v_full=4.2,
+        v_exp=1.080 * 3.7,
+        q_exp=0.049 * 5.0,
+        v_nom=3.7,
+        q_nom=0.904 * 5.0,
+        q=5.0,
+        r=0.003,
+        i_typ=5.0 / 2.3,
+        v_cutoff=3.3,
+        series=4.0,
+        parallel=1.0,
+    ),  # fmt: skip
+    # One Panasonic CGR18650DA cell (3.6 V, 2.45 Ah nominal, 2.33 Ah rated), the points
+    # read off Panasonic's datasheet discharge curve at 0.2C as ns-3's generic battery
+    # model ships them (src/energy/model/generic-battery-model.h, preset
+    # PANASONIC_CGR18650DA_LION; ns-3's own test reaches the 3.0 V cut-off at 1C in a
+    # little under 3459 s).
+    "panasonic_cgr18650da": BatteryParams(
+        v_full=4.17,
+        v_exp=3.714,
+        q_exp=1.74,
+        v_nom=3.57,
+        q_nom=2.14,
+        q=2.33,
+        r=0.083,
+        i_typ=0.466,
+        v_cutoff=3.0,
+        series=1.0,
+        parallel=1.0,
+    ),  # fmt: skip
+}
+
 
 class BatteryModel(NamedTuple):
+    """Pack constants derived once per flight from the datasheet (:func:`derive`)."""
+
     e0: jax.Array  # () battery constant voltage [V]
     k: jax.Array  # () polarisation constant [V/Ah]
     a: jax.Array  # () exponential-zone amplitude [V]
     b: jax.Array  # () exponential-zone time constant inverse [1/Ah]
     r: jax.Array  # () internal resistance [Ohm]
     q: jax.Array  # () capacity [Ah]
+    v_full: jax.Array  # () fully charged voltage [V]
+    v_cutoff: jax.Array  # () cut-off voltage [V]
 
 
 class BatteryState(NamedTuple):
@@ -58,18 +137,55 @@ class BatteryState(NamedTuple):
     empty: jax.Array  # () bool, the pack reached its cut-off
 
 
-def derive(bp: BatteryParams) -> BatteryModel:
-    """Model constants from datasheet values (see the module docstring)."""
-    q = jnp.asarray(bp.q, jnp.result_type(float))
-    v_nom = bp.v_nom
-    v_full, v_exp = bp.v_full_ratio * v_nom, bp.v_exp_ratio * v_nom
-    q_nom, q_exp = bp.q_nom_ratio * q, bp.q_exp_ratio * q
-    a = v_full - v_exp
-    b = 3.0 / q_exp
-    e0 = v_full - a
-    k = (e0 - v_nom + a * jnp.exp(-b * q_nom)) * (q - q_nom) / (q * q_nom)
-    r = bp.r_ratio * v_nom / q
-    return BatteryModel(*(jnp.asarray(x, q.dtype) for x in (e0, k, a, b, r, q)))
+class Pack(NamedTuple):
+    """The pack's datasheet points: cell voltages x series, charges and currents x
+    parallel, resistance x series / parallel."""
+
+    v_full: jax.Array
+    v_exp: jax.Array
+    q_exp: jax.Array
+    v_nom: jax.Array
+    q_nom: jax.Array
+    q: jax.Array
+    r: jax.Array
+    i_typ: jax.Array
+    v_cutoff: jax.Array
+
+
+def pack(bp: BatteryParams) -> Pack:
+    s, p = bp.series, bp.parallel
+    return Pack(
+        bp.v_full * s, bp.v_exp * s, bp.q_exp * p, bp.v_nom * s, bp.q_nom * p, bp.q * p,
+        bp.r * s / p, bp.i_typ * p, bp.v_cutoff * s,
+    )  # fmt: skip
+
+
+def extract(pk: Pack, extraction: BatteryExtraction = BatteryExtraction.MATLAB):
+    """(E0, K, A, B) from a pack's datasheet points (see the module docstring)."""
+    a = pk.v_full - pk.v_exp
+    b = 3.0 / pk.q_exp
+    tail = a * jnp.exp(-b * pk.q_nom)
+    if BatteryExtraction(extraction) is BatteryExtraction.MATLAB:
+        e0 = pk.v_full + pk.r * pk.i_typ - a
+        k = (
+            (e0 - pk.v_nom - pk.r * pk.i_typ + tail)
+            * (pk.q - pk.q_nom)
+            / (pk.q * (pk.q_nom + pk.i_typ))
+        )
+    else:
+        e0 = pk.v_full - a
+        k = (e0 - pk.v_nom + tail) * (pk.q - pk.q_nom) / (pk.q * pk.q_nom)
+    return e0, k, a, b
+
+
+def derive(bp: BatteryParams, extraction=BatteryExtraction.MATLAB) -> BatteryModel:
+    """Pack model constants from a cell's datasheet values and the pack layout."""
+    dtype = jnp.result_type(jnp.asarray(bp.q).dtype, float)
+    pk = Pack(*(jnp.asarray(x, dtype) for x in pack(bp)))
+    e0, k, a, b = extract(pk, extraction)
+    return BatteryModel(
+        *(jnp.asarray(x, dtype) for x in (e0, k, a, b, pk.r, pk.q, pk.v_full, pk.v_cutoff))
+    )
 
 
 def voltage(m: BatteryModel, it, i_filt, current):
@@ -93,11 +209,122 @@ def init(m: BatteryModel, bp: BatteryParams) -> BatteryState:
     return BatteryState(it, zero, voltage(m, it, zero, zero), jnp.zeros((), bool))
 
 
-def step(s: BatteryState, power, m: BatteryModel, bp: BatteryParams, dt):
-    """One Euler step from rotor power ``power`` [W]; returns (new state, current [A])."""
-    current = power / (bp.kappa * jnp.maximum(s.voltage, bp.v_cutoff))
+def step_current(s: BatteryState, current, m: BatteryModel, bp: BatteryParams, dt):
+    """One Euler step drawing ``current`` [A]; returns the new state."""
     it = s.it + current * dt / 3600.0
     i_filt = s.i_filt + dt / bp.tau * (current - s.i_filt)
     v = voltage(m, it, i_filt, current)
-    empty = s.empty | (v <= bp.v_cutoff) | (it >= _IT_MAX * m.q)
-    return BatteryState(it, i_filt, v, empty), current
+    empty = s.empty | (v <= m.v_cutoff) | (it >= _IT_MAX * m.q)
+    return BatteryState(it, i_filt, v, empty)
+
+
+def power_current(s: BatteryState, power, m: BatteryModel, bp: BatteryParams):
+    """The current [A] that delivers ``power`` [W] at the previous step's voltage."""
+    return power / (bp.kappa * jnp.maximum(s.voltage, m.v_cutoff))
+
+
+def step(s: BatteryState, power, m: BatteryModel, bp: BatteryParams, dt):
+    """One Euler step from rotor power ``power`` [W]; returns (new state, current [A])."""
+    current = power_current(s, power, m, bp)
+    return step_current(s, current, m, bp, dt), current
+
+
+def discharge(m: BatteryModel, bp: BatteryParams, n_steps: int, dt, *, current=None, power=None):
+    """Constant-current or constant-power discharge from :func:`init` for ``n_steps``.
+
+    Returns arrays ``(t, voltage, soc, current, empty)`` of ``n_steps + 1`` instants, the
+    first at t = 0 (terminal voltage under the load, before any charge is drawn; at
+    I_typ this is V_full for the ``matlab`` extraction); the first instant at which
+    ``empty`` is set is the cut-off. Exactly one of ``current`` [A] or ``power`` [W] (at
+    the rotors, so the pack delivers ``power / kappa``) is given.
+    """
+    if (current is None) == (power is None):
+        raise TypeError("give exactly one of current= or power=")
+
+    def body(s, k):
+        i = current if power is None else power_current(s, power, m, bp)
+        i = jnp.where(s.empty, 0.0, i)  # an empty pack delivers nothing more
+        s2 = step_current(s, jnp.asarray(i, m.q.dtype), m, bp, dt)
+        s2 = jax.tree_util.tree_map(lambda new, old: jnp.where(s.empty, old, new), s2, s)
+        t = (k + 1).astype(m.q.dtype) * dt
+        return s2, (t, s2.voltage, soc(m, s2.it), jnp.asarray(i, m.q.dtype), s2.empty)
+
+    s0 = init(m, bp)
+    i0 = jnp.asarray(current if power is None else power_current(s0, power, m, bp), m.q.dtype)
+    v0 = voltage(m, s0.it, jnp.zeros_like(i0), i0)
+    first = (jnp.zeros((), m.q.dtype), v0, soc(m, s0.it), i0, s0.empty)
+    _, out = jax.lax.scan(body, s0, jnp.arange(n_steps))
+    return tuple(jnp.concatenate([x0[None], xs]) for x0, xs in zip(first, out, strict=True))
+
+
+def endurance(m: BatteryModel, bp: BatteryParams, power, valid=True, dt=2.0, max_hours=48.0):
+    """Seconds from :func:`init` to the cut-off at constant rotor ``power`` [W].
+
+    A ``while_loop`` of Euler steps of ``dt`` (2 s: the current lag is 30 s and a discharge
+    takes hours, so the step costs under 0.1 % of the time); ``max_hours`` when the cut-off
+    is never reached. NaN where ``valid`` is False or the power is not positive (a diverged
+    flight has no meaningful mean power); such entries stop the loop at once, which
+    matters under ``vmap``, where the loop runs until its longest member ends. Not
+    differentiable: the power goes through ``stop_gradient``.
+    """
+    power = jax.lax.stop_gradient(power)
+    ok = valid & (power > 0) & jnp.isfinite(power)
+    max_steps = int(max_hours * 3600.0 / dt)
+
+    def cond(c):
+        s, k = c
+        return ~s.empty & (k < max_steps)
+
+    def body(c):
+        s, k = c
+        return step(s, power, m, bp, dt)[0], k + 1
+
+    s0 = init(m, bp)
+    s0 = s0._replace(empty=s0.empty | ~ok)
+    _, k = jax.lax.while_loop(cond, body, (s0, jnp.zeros((), jnp.int32)))
+    return jnp.where(ok, k.astype(m.q.dtype) * dt, jnp.nan)
+
+
+_discharge_jit = jax.jit(discharge, static_argnames=("n_steps",))
+
+
+def discharge_to_cutoff(
+    bp: BatteryParams,
+    *,
+    current=None,
+    power=None,
+    extraction=BatteryExtraction.MATLAB,
+    dt: float = 1.0,
+    max_hours: float = 48.0,
+) -> dict:
+    """Discharge a fresh pack at constant ``current`` [A] or rotor ``power`` [W] to its
+    cut-off (the battery alone, no flight). Returns numpy arrays ``t, voltage, soc,
+    current`` up to the cut-off, ``time_to_cutoff_s`` (interpolated between the two steps
+    around the crossing; None if ``max_hours`` ran out first) and the electric energy the
+    pack delivered, ``energy_wh`` = integral of V I dt."""
+    dtype = jnp.result_type(float)
+    bpa = BatteryParams(*(jnp.asarray(x, dtype) for x in bp))
+    m = derive(bpa, extraction)
+    n = int(np.ceil(max_hours * 3600.0 / dt))
+    kw = {"current": None if current is None else jnp.asarray(current, dtype),
+          "power": None if power is None else jnp.asarray(power, dtype)}  # fmt: skip
+    t, v, s, i, empty = (np.asarray(x, np.float64) for x in _discharge_jit(m, bpa, n, dt, **kw))
+    empty = empty > 0.5
+    reached = bool(empty.any())
+    k = int(np.argmax(empty)) if reached else len(t) - 1
+    t_cut = None
+    if reached and k > 0:
+        vc = float(m.v_cutoff)
+        if v[k] <= vc < v[k - 1]:  # the voltage crossed the cut-off within step k
+            t_cut = float(t[k - 1] + (v[k - 1] - vc) / (v[k - 1] - v[k]) * (t[k] - t[k - 1]))
+        else:  # the charge ran out first
+            t_cut = float(t[k])
+    elif reached:
+        t_cut = 0.0
+    sl = slice(0, k + 1)
+    energy_wh = float(np.sum(v[sl][1:] * i[sl][1:]) * dt / 3600.0)
+    return {
+        "t": t[sl], "voltage": v[sl], "soc": s[sl], "current": i[sl],
+        "time_to_cutoff_s": t_cut, "reached_cutoff": reached, "energy_wh": energy_wh,
+        "v_cutoff": float(m.v_cutoff), "model": {f: float(x) for f, x in m._asdict().items()},
+    }  # fmt: skip

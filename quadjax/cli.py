@@ -1,4 +1,4 @@
-"""Command line: ``quadjax simulate | sweep | tune``.
+"""Command line: ``quadjax simulate | sweep | tune | battery``.
 
 Bad input is reported as one line on stderr with exit status 2, before anything is
 compiled; results are written atomically and never into a folder that already holds
@@ -13,7 +13,9 @@ import sys
 
 import numpy as np
 
+from quadjax.battery import PRESETS
 from quadjax.params import ObserverXY
+from quadjax.scenarios import get_scenario
 
 
 class _Parser(argparse.ArgumentParser):
@@ -43,8 +45,40 @@ def _common(p, duration_default_help="the scenario's"):
         help="observer x/y channels: virtual (the paper's Eq 37, u5/u6; default) or thrust "
         "(the thrust expression at the estimated attitude)",
     )  # fmt: skip
+    p.add_argument(
+        "--battery", default=None, metavar="PRESET|FILE",
+        help=f"pack: a preset ({', '.join(PRESETS)}; default paper) or a datasheet JSON file",
+    )  # fmt: skip
+    _extraction(p)
+    p.add_argument(
+        "--voltage-sag", action="store_true",
+        help="rotor-force limit scales with (V / V_full)^2 (off by default)",
+    )  # fmt: skip
     p.add_argument("--out", default=None, help="output folder")
     p.add_argument("--force", action="store_true", help="overwrite results already in --out")
+
+
+def _extraction(p):
+    p.add_argument(
+        "--battery-extraction", choices=("matlab", "zero_current"), default="matlab",
+        help="E0, K from the datasheet: matlab (Tremblay-Dessaint 2009, default) or zero_current",
+    )  # fmt: skip
+
+
+def _build(a, **extra):
+    """The scenario of the common flags (gains, observer form, battery, sag)."""
+    from quadjax import api, io
+
+    gains = io.load_gains(a.gains) if a.gains else None
+    params = None
+    if a.battery is not None:
+        base = get_scenario(a.scenario).params  # validates the scenario number
+        params = base._replace(battery=io.battery_preset_or_file(a.battery))
+    return api.build(
+        a.scenario, duration=a.duration, gains=gains, params=params,
+        observer_xy=a.observer_xy, battery_extraction=a.battery_extraction,
+        voltage_sag=a.voltage_sag, **extra,
+    )  # fmt: skip
 
 
 def _parser():
@@ -102,15 +136,70 @@ def _parser():
     )
     t.add_argument("--val-every", type=int, default=5, help="validate every K steps (5)")
     t.add_argument("--val-count", type=int, default=64, help="validation trajectories (64)")
+    b = sub.add_parser(
+        "battery", help="discharge the pack alone at constant current or power to its cut-off"
+    )
+    src = b.add_mutually_exclusive_group()
+    src.add_argument("--preset", choices=tuple(PRESETS), default=None, help="a named pack (paper)")
+    src.add_argument("--params", default=None, metavar="FILE", help="a datasheet JSON file")
+    load = b.add_mutually_exclusive_group(required=True)
+    load.add_argument("--current", type=float, default=None, help="constant current [A]")
+    load.add_argument("--power", type=float, default=None, help="constant rotor power [W]")
+    _extraction(b)
+    b.add_argument("--dt", type=float, default=1.0, help="step [s] (1)")
+    b.add_argument("--max-hours", type=float, default=48.0, help="give up after this (48)")
+    b.add_argument("--out", default=None, help="write discharge.csv, summary.json, discharge.png")
+    b.add_argument("--force", action="store_true", help="overwrite results already in --out")
     return top
 
 
+def cmd_battery(a) -> int:
+    from quadjax import battery, io, plotting
+    from quadjax.validation import check_range
+
+    bp = io.load_battery(a.params) if a.params else PRESETS[a.preset or "paper"]
+    name = a.params or a.preset or "paper"
+    check_range("dt", a.dt, 1e-3, 60.0, hi_open=False)
+    check_range("max-hours", a.max_hours, 0.0, 1000.0, lo_open=True, hi_open=False)
+    if a.current is not None:
+        check_range("current", a.current, 0.0, 1e4, lo_open=True)
+    else:
+        check_range("power", a.power, 0.0, 1e6, lo_open=True)
+    out = io.prepare_out(a.out, "", a.force) if a.out else None
+    r = battery.discharge_to_cutoff(
+        bp, current=a.current, power=a.power, extraction=a.battery_extraction, dt=a.dt,
+        max_hours=a.max_hours,
+    )  # fmt: skip
+    load = f"{a.current:g} A" if a.current is not None else f"{a.power:g} W"
+    t_cut = r["time_to_cutoff_s"]
+    print(f"quadjax battery: {name}, {int(bp.series)}S{int(bp.parallel)}P, constant {load}, "
+          f"{a.battery_extraction} extraction")  # fmt: skip
+    if t_cut is None:
+        print(f"  no cut-off within {a.max_hours:g} h; {r['energy_wh']:.3f} Wh delivered")
+    else:
+        print(f"  time to cut-off ({r['v_cutoff']:g} V): {t_cut:.1f} s ({t_cut / 60:.2f} min), "
+              f"energy delivered {r['energy_wh']:.3f} Wh")  # fmt: skip
+    if out is not None:
+        rows = [[f"{x:.6f}" for x in row] for row in
+                zip(r["t"], r["voltage"], r["soc"], r["current"], strict=True)]  # fmt: skip
+        io.write_csv(out / "discharge.csv", ["t", "voltage", "soc", "current"], rows)
+        io.save_figure(plotting.discharge_figure(r, f"{name}, {load}:"), out / "discharge.png")
+        io.write_json(out / "summary.json", {
+            "battery": name, "datasheet": dict(zip(battery.DATASHEET_FIELDS,
+                                                   (float(getattr(bp, f)) for f in battery.DATASHEET_FIELDS), strict=True)),
+            "extraction": a.battery_extraction, "current_a": a.current, "power_w": a.power,
+            "dt_s": a.dt, "time_to_cutoff_s": t_cut, "reached_cutoff": r["reached_cutoff"],
+            "energy_wh": r["energy_wh"], "model": r["model"],
+        })  # fmt: skip
+        print(f"  wrote {out}/discharge.csv, summary.json and discharge.png")
+    return 0
+
+
 def cmd_tune(a) -> int:
-    from quadjax import api, io
+    from quadjax import io
     from quadjax import tune as tuning
 
-    gains = io.load_gains(a.gains) if a.gains else None
-    sc = api.build(a.scenario, duration=a.duration, gains=gains, observer_xy=a.observer_xy)
+    sc = _build(a)
     names = tuple(n.strip() for n in a.tune.split(",") if n.strip())
     out = io.prepare_out(a.out, f"runs/tune{a.scenario}", a.force)
     print(f"quadjax tune: scenario {a.scenario}, {a.steps} steps of {a.batch} flights of "
@@ -130,10 +219,10 @@ def cmd_tune(a) -> int:
 
 
 def cmd_sweep(a) -> int:
-    from quadjax import api, io, sweep
+    from quadjax import io, sweep
 
-    gains = io.load_gains(a.gains) if a.gains else None
-    sc = api.build(a.scenario, duration=a.duration, gains=gains, observer_xy=a.observer_xy)
+    sc = _build(a)
+    gains = sc.params.gains if a.gains else None
     from quadjax.validation import check_count, check_range, check_seed
 
     check_count("seeds", a.seeds)
@@ -181,11 +270,8 @@ def cmd_simulate(a) -> int:
     from quadjax import api, io, plotting
     from quadjax.battery_flight import flight_time
 
-    gains = io.load_gains(a.gains) if a.gains else None
     extra = {"integrator": a.integrator} if a.integrator else {}
-    sc = api.build(
-        a.scenario, duration=a.duration, dt=a.dt, gains=gains, observer_xy=a.observer_xy, **extra
-    )
+    sc = _build(a, dt=a.dt, **extra)
     out = io.prepare_out(a.out, f"runs/scenario{a.scenario}", a.force)
     flight = api.simulate(sc, seed=a.seed)
     arrays = flight.arrays()
@@ -228,7 +314,7 @@ def _print_summary(flight, s, out):
     print(f"  wrote {out}/trajectory.npz, summary.json and figures")
 
 
-COMMANDS = {"simulate": cmd_simulate, "sweep": cmd_sweep, "tune": cmd_tune}
+COMMANDS = {"simulate": cmd_simulate, "sweep": cmd_sweep, "tune": cmd_tune, "battery": cmd_battery}
 
 
 def main(argv=None) -> int:

@@ -1,4 +1,4 @@
-"""Files: atomic writes, output folders that never silently overwrite, gains JSON.
+"""Files: atomic writes, output folders that never silently overwrite, gains and battery JSON.
 
 Every result file is written to a temporary file in the same folder and renamed into
 place (``os.replace`` is atomic on POSIX), so an interrupted run never leaves a
@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from quadjax.params import GAIN_NAMES, Gains
-from quadjax.validation import ValidationError
+from quadjax import battery
+from quadjax.params import GAIN_NAMES, BatteryParams, Gains
+from quadjax.validation import ValidationError, check_battery
 
 RESULT_SUFFIXES = (".npz", ".csv", ".json", ".png")
 
@@ -98,7 +99,10 @@ def prepare_out(out, default: str, force: bool) -> Path:
         )
     if out.exists() and not out.is_dir():
         raise ValidationError(f"--out {out} is a file: expected a folder")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValidationError(f"--out {out}: cannot create the folder ({e.strerror})") from None
     return out
 
 
@@ -135,21 +139,67 @@ def gains_from_dict(d: dict, base: Gains | None = None, source: str = "gains") -
     return gains
 
 
-def load_gains(path, base: Gains | None = None) -> Gains:
-    """Read a gains JSON file (the format :func:`save_gains` writes)."""
+def read_json(path, what: str):
+    """A JSON file's content; errors name ``what`` and the file, never a CLI flag."""
     path = Path(path)
     try:
         text = path.read_text()
     except OSError as e:
-        raise ValidationError(f"--gains {path}: cannot read ({e.strerror})") from None
-
+        raise ValidationError(f"{what} file {path}: cannot read ({e.strerror})") from None
     try:
-        d = json.loads(text)  # NaN / Infinity parse, then check_gains names their key
+        return json.loads(text)  # NaN / Infinity parse, then the checks name their key
     except json.JSONDecodeError as e:
         raise ValidationError(
-            f"--gains {path}: not valid JSON ({e.msg}, line {e.lineno})"
+            f"{what} file {path}: not valid JSON ({e.msg}, line {e.lineno})"
         ) from None
-    return gains_from_dict(d, base, source=f"--gains {path}")
+
+
+def load_gains(path, base: Gains | None = None) -> Gains:
+    """Read a gains JSON file (the format :func:`save_gains` writes)."""
+    return gains_from_dict(read_json(path, "gains"), base, source=f"gains file {path}")
+
+
+def battery_from_dict(d: dict, source: str = "battery") -> BatteryParams:
+    """A cell's datasheet and pack layout from a mapping with exactly the keys of
+    :data:`quadjax.battery.DATASHEET_FIELDS` (volts, amp-hours, ohms, amps per cell)."""
+    if not isinstance(d, dict):
+        raise ValidationError(f"{source}: expected a JSON object, got {type(d).__name__}")
+    fields = battery.DATASHEET_FIELDS
+    unknown = sorted(set(d) - set(fields))
+    if unknown:
+        raise ValidationError(
+            f"{source}: unknown key {unknown[0]!r}: expected exactly {', '.join(fields)}"
+        )
+    missing = [f for f in fields if f not in d]
+    if missing:
+        raise ValidationError(f"{source}: missing {', '.join(missing)}: expected all of "
+                              f"{', '.join(fields)}")  # fmt: skip
+    values = {}
+    for key in fields:
+        v = d[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValidationError(f"{source}: {key} = {v!r}: expected a number")
+        values[key] = float(v)
+    bp = BatteryParams(**values)
+    check_battery(bp, source=source)
+    return bp
+
+
+def load_battery(path) -> BatteryParams:
+    """Read a battery datasheet JSON file (see :func:`battery_from_dict`)."""
+    return battery_from_dict(read_json(path, "battery"), source=f"battery file {path}")
+
+
+def battery_preset_or_file(name_or_path) -> BatteryParams:
+    """A preset of :data:`quadjax.battery.PRESETS` by name, or a datasheet JSON file."""
+    if name_or_path in battery.PRESETS:
+        return battery.PRESETS[name_or_path]
+    if not str(name_or_path).endswith(".json") and not Path(name_or_path).exists():
+        raise ValidationError(
+            f"battery = {name_or_path!r} is invalid: expected a preset "
+            f"({', '.join(battery.PRESETS)}) or a JSON file"
+        )
+    return load_battery(name_or_path)
 
 
 def gains_to_dict(gains: Gains, names=GAIN_NAMES) -> dict:

@@ -83,19 +83,33 @@ class WindParams(NamedTuple):
     k_w: float = 1.0  # acceleration coupling [1/s] (resolution: a linear-drag reading)
 
 
-class BatteryParams(NamedTuple):
-    """Li-ion pack, datasheet values (SPEC 5). Defaults: 6S1P, 3.6 V cells, 1.55 Ah."""
+# the paper's pack, from MATLAB's Li-ion default ratios on a 3.6 V, 1.55 Ah cell (see
+# quadjax.battery.PRESETS, which cites every preset)
+_CELL_V, _CELL_Q = 3.6, 1.55
 
-    v_nom: float = 21.6  # nominal voltage [V]
-    q: float = 1.55  # capacity [Ah]
-    v_full_ratio: float = 1.164  # V_full / V_nom
-    v_exp_ratio: float = 1.080  # V_exp / V_nom
-    q_nom_ratio: float = 0.904  # Q_nom / Q
-    q_exp_ratio: float = 0.049  # Q_exp / Q
-    r_ratio: float = 0.01  # R = r_ratio * V_nom / Q [Ohm]
+
+class BatteryParams(NamedTuple):
+    """Li-ion pack from datasheet values **per cell**, in volts, amp-hours, ohms and amps,
+    plus the cells in series and in parallel (SPEC 5; :mod:`quadjax.battery`).
+
+    Defaults: the paper's 6S1P 21.6 V 1.55 Ah pack, with the datasheet points of MATLAB's
+    Li-ion defaults (V_full = 1.164 V_nom, V_exp = 1.080 V_nom, Q_nom = 0.904 Q,
+    Q_exp = 0.049 Q, R = 0.01 V_nom / Q, typical current Q / 2.3).
+    """
+
+    v_full: float = 1.164 * _CELL_V  # fully charged voltage [V]
+    v_exp: float = 1.080 * _CELL_V  # end of the exponential zone [V]
+    q_exp: float = 0.049 * _CELL_Q  # charge at the end of the exponential zone [Ah]
+    v_nom: float = _CELL_V  # end of the nominal zone [V]
+    q_nom: float = 0.904 * _CELL_Q  # charge at the end of the nominal zone [Ah]
+    q: float = _CELL_Q  # rated capacity [Ah]
+    r: float = 0.01 * _CELL_V / _CELL_Q  # internal resistance [Ohm]
+    i_typ: float = _CELL_Q / 2.3  # the datasheet's typical discharge current [A]
+    v_cutoff: float = 3.0  # cut-off voltage [V]
+    series: float = 6.0  # cells in series
+    parallel: float = 1.0  # cells in parallel
     tau: float = 30.0  # current-filter response time [s]
     kappa: float = 0.8  # energy efficiency, I = P / (kappa V)
-    v_cutoff: float = 18.0  # cut-off voltage [V] (3.0 V per cell)
     soc0: float = 100.0  # initial state of charge [%]
 
 
@@ -148,6 +162,13 @@ class ObserverXY(str, enum.Enum):
     THRUST = "thrust"  # the plant's thrust expression at the estimated attitude (round 1)
 
 
+class BatteryExtraction(str, enum.Enum):
+    """How the battery model's E0 and K come from the datasheet points (static)."""
+
+    MATLAB = "matlab"  # Tremblay & Dessaint 2009, as MATLAB's battery block documents it
+    ZERO_CURRENT = "zero_current"  # round 1's: the rest curve passes through the points
+
+
 class GustCoupling(str, enum.Enum):
     """How the gust enters the translational dynamics (static)."""
 
@@ -170,6 +191,8 @@ class SimConfig:
     wind: bool = False  # run the Dryden gust
     coupling: GustCoupling = GustCoupling.ACCELERATION
     observer_xy: ObserverXY = ObserverXY.VIRTUAL  # the paper's form; "thrust": round 1's
+    battery_extraction: BatteryExtraction = BatteryExtraction.MATLAB
+    voltage_sag: bool = False  # rotor-force limit scales with (V / V_full)^2
     record_every: int = 10  # record one sample every this many steps (0: record nothing)
     t_transient: float = 10.0  # metrics (rms, max) are taken over t >= t_transient
     divergence_bound: float = 1e3  # |state| above this (or non-finite) flags divergence

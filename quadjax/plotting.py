@@ -135,4 +135,42 @@ def sweep_figures(table, columns, envelope=None) -> dict:
         ax.grid(alpha=0.3)
         fig.tight_layout()
         figs["envelope"] = fig
+    if "endurance_min" in col:
+        v = ok[:, col["endurance_min"]]
+        v = v[np.isfinite(v)]
+        if len(v):
+            fig, ax = plt.subplots(figsize=(7, 3.5))
+            ax.hist(v, bins=30, color="tab:green", alpha=0.8)
+            for q, ls in ((5, ":"), (50, "-"), (95, "--")):
+                x = np.percentile(v, q)
+                ax.axvline(x, color="k", ls=ls, lw=1, label=f"p{q} {x:.1f} min")
+            ax.set_xlabel("endurance at the flight's mean power [min]")
+            ax.set_ylabel("flights")
+            ax.set_title("Endurance to the battery cut-off")
+            ax.legend(fontsize=8)
+            ax.grid(alpha=0.3)
+            fig.tight_layout()
+            figs["endurance"] = fig
     return figs
+
+
+def discharge_figure(result: dict, title: str = ""):
+    """Voltage, SOC and current of a stand-alone discharge (:func:`quadjax.battery.discharge_to_cutoff`)."""
+    t = result["t"] / 60.0
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    axes[0].plot(t, result["voltage"], "b")
+    axes[0].axhline(result["v_cutoff"], color="r", ls="--", lw=1, label="cut-off")
+    axes[0].set_ylabel("voltage [V]")
+    axes[0].legend(fontsize=8)
+    axes[1].plot(t, result["soc"], "g")
+    axes[1].set_ylabel("SOC [%]")
+    axes[2].plot(t, result["current"], "k")
+    axes[2].set_ylabel("current [A]")
+    axes[2].set_xlabel("t [min]")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    if result["time_to_cutoff_s"] is not None:
+        title = f"{title} cut-off after {result['time_to_cutoff_s'] / 60:.1f} min".strip()
+    fig.suptitle(title + f", {result['energy_wh']:.2f} Wh delivered")
+    fig.tight_layout()
+    return fig

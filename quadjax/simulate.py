@@ -78,6 +78,7 @@ class Metrics(NamedTuple):
     soc_final: jax.Array  # () [%]
     voltage_final: jax.Array  # () [V]
     battery_empty: jax.Array  # () bool
+    endurance_min: jax.Array  # () minutes to cut-off at mean_power_window from a full pack
     diverged: jax.Array  # () bool
 
 
@@ -113,7 +114,10 @@ def t_window(config: SimConfig) -> float:
 
 
 def derive_models(params: Params, config: SimConfig) -> Models:
-    return Models(wind.discretise(params.wind, config.dt), battery.derive(params.battery))
+    return Models(
+        wind.discretise(params.wind, config.dt),
+        battery.derive(params.battery, config.battery_extraction),
+    )
 
 
 def init_state(params: Params, models: Models, key, config: SimConfig) -> SimState:
@@ -164,8 +168,11 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
         config.ref_derivative, config.filter_wn, config.filter_zeta,
     )  # fmt: skip
 
+    f_max = params.plant.f_max
+    if config.voltage_sag:  # a tired pack loses thrust margin: F_max (V / V_full)^2, V <= V_full
+        f_max = f_max * jnp.minimum(state.battery.voltage / models.battery.v_full, 1.0) ** 2
     forces = plant.saturate(
-        plant.inverse_mixing(u_cmd), params.plant.f_max, config.saturation, config.smooth_sharpness
+        plant.inverse_mixing(u_cmd), f_max, config.saturation, config.smooth_sharpness
     )
     u = plant.mixing(forces)
     speeds = plant.rotor_speeds(forces, params.plant.b)
@@ -261,13 +268,17 @@ def _healthy(s: SimState, bound, max_tilt) -> jax.Array:
     return jnp.all(jnp.isfinite(vals)) & jnp.all(jnp.abs(vals) < bound) & upright
 
 
-def finalise(state: SimState, models: Models, config: SimConfig) -> Metrics:
+def finalise(state: SimState, params: Params, models: Models, config: SimConfig) -> Metrics:
+    """Metrics from the accumulated sums. ``endurance_min`` runs the battery model alone
+    (:func:`quadjax.battery.endurance`) at the flight's mean power in the window: how long
+    this vehicle would fly on a full pack at that power (NaN for a diverged flight)."""
     a = state.acc
     n = jnp.maximum(a.n_window, 1.0)
     # a flight frozen (diverged) before the window opened reports its rms over the steps it
     # flew instead of a meaningless 0
     n_all = jnp.maximum(a.n_all, 1.0)
     rms = jnp.where(a.n_window > 0, jnp.sqrt(a.sq_err / n), jnp.sqrt(a.sq_err_all / n_all))
+    mean_power = a.energy_window / (n * config.dt)
     return Metrics(
         rms=rms,
         max_abs_err=a.max_abs_err,
@@ -275,7 +286,7 @@ def finalise(state: SimState, models: Models, config: SimConfig) -> Metrics:
         max_roll=a.max_att[0],
         max_pitch=a.max_att[1],
         energy=a.energy,
-        mean_power_window=a.energy_window / (n * config.dt),
+        mean_power_window=mean_power,
         tracking_cost=jnp.sum(a.sq_err) * config.dt,
         effort=a.effort,
         tilt_cost=a.tilt,
@@ -284,6 +295,10 @@ def finalise(state: SimState, models: Models, config: SimConfig) -> Metrics:
         soc_final=battery.soc(models.battery, state.battery.it),
         voltage_final=state.battery.voltage,
         battery_empty=state.battery.empty,
+        endurance_min=battery.endurance(
+            models.battery, params.battery, mean_power, valid=~state.diverged
+        )
+        / 60.0,
         diverged=state.diverged,
     )
 
@@ -321,7 +336,7 @@ def rollout(params: Params, key, ref_fn, config: SimConfig, remat: bool = False)
         samples = jax.tree_util.tree_map(
             lambda xs, x: jnp.concatenate([xs, x[None]]), samples, last
         )
-    return state, samples, finalise(state, models, config)
+    return state, samples, finalise(state, params, models, config)
 
 
 @functools.partial(jax.jit, static_argnames=("ref_fn", "config"))

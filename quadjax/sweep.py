@@ -38,14 +38,15 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from quadjax import io
-from quadjax.params import ObserverXY, Params, as_arrays
+from quadjax.battery import DATASHEET_FIELDS
+from quadjax.params import BatteryExtraction, ObserverXY, Params, as_arrays
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
 
 METRIC_COLUMNS = (
     "index", "seed", "inertia_x", "inertia_y", "inertia_z", "mass", "rms_x", "rms_y", "rms_z",
     "rms_yaw", "max_pos_err", "max_roll_deg", "max_pitch_deg", "energy_j", "soc_final",
-    "mean_power_w", "tracking_cost", "diverged",
+    "mean_power_w", "tracking_cost", "endurance_min", "diverged",
 )  # fmt: skip
 STAT_COLUMNS = METRIC_COLUMNS[2:-1]
 _BYTES_PER_TRAJ = 64 * 1024  # conservative device memory per trajectory in a chunk
@@ -107,7 +108,7 @@ def _metrics_table(indices, base_seed, factors, m) -> np.ndarray:
         np.asarray(indices), np.full(len(indices), base_seed), factors[:, 0], factors[:, 1],
         factors[:, 2], factors[:, 3], m.rms[:, 0], m.rms[:, 1], m.rms[:, 2], m.rms[:, 3],
         m.max_pos_err, np.degrees(m.max_roll), np.degrees(m.max_pitch), m.energy, m.soc_final,
-        m.mean_power_window, m.tracking_cost, m.diverged.astype(float),
+        m.mean_power_window, m.tracking_cost, m.endurance_min, m.diverged.astype(float),
     ]  # fmt: skip
     return np.stack([np.asarray(c, dtype=np.float64) for c in cols], axis=1)
 
@@ -125,6 +126,9 @@ class SweepSpec:
     gains: dict
     dtype: str
     observer_xy: str = "virtual"
+    battery: dict = dataclasses.field(default_factory=dict)  # the cell datasheet and pack
+    battery_extraction: str = "matlab"
+    voltage_sag: bool = False
 
     def key(self) -> str:
         d = dataclasses.asdict(self)
@@ -203,7 +207,9 @@ def run_sweep(
     dtype = str(jnp.result_type(float))
     spec = SweepSpec(sc.number, count, float(inertia_spread), float(mass_spread),
                      float(cfg.duration), base_seed, gains_dict or {}, dtype,
-                     ObserverXY(cfg.observer_xy).value)  # fmt: skip
+                     ObserverXY(cfg.observer_xy).value,
+                     {f: float(getattr(sc.params.battery, f)) for f in DATASHEET_FIELDS},
+                     BatteryExtraction(cfg.battery_extraction).value, bool(cfg.voltage_sag))  # fmt: skip
 
     sharding = NamedSharding(_mesh(), PartitionSpec("batch"))
     chunk_dir = None if out is None else Path(out) / "chunks"

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from quadjax import battery
 from quadjax import params as _p
 
 
@@ -98,16 +99,42 @@ def check_phys(p, source="plant"):
         check_positive(f"{source}.{name}", getattr(p, name))
 
 
-def check_battery(bp):
-    for name in ("v_nom", "q", "tau", "kappa", "v_cutoff", "q_nom_ratio", "q_exp_ratio"):
-        check_positive(f"battery.{name}", getattr(bp, name))
-    check_range("battery.kappa", bp.kappa, 0.0, 1.0, lo_open=True, hi_open=False)
-    check_range("battery.soc0", bp.soc0, 0.0, 100.0, lo_open=True, hi_open=False)
-    check_range("battery.q_nom_ratio", bp.q_nom_ratio, 0.0, 1.0, lo_open=True)
-    if not bp.v_full_ratio > bp.v_exp_ratio > 1.0:
-        _fail("battery.v_full_ratio", bp.v_full_ratio, "v_full_ratio > v_exp_ratio > 1")
-    if not bp.v_cutoff < bp.v_nom:
-        _fail("battery.v_cutoff", bp.v_cutoff, f"a voltage below v_nom = {bp.v_nom}")
+def check_battery(bp, extraction="matlab", source="battery"):
+    """A cell's datasheet points in the order a discharge curve has them, a pack layout of
+    whole cells, and points from which the extraction gives a positive polarisation K."""
+    for name in ("v_full", "v_exp", "v_nom", "v_cutoff", "q", "q_nom", "q_exp", "i_typ", "tau"):
+        check_positive(f"{source}.{name}", getattr(bp, name))
+    check_range(f"{source}.r", bp.r, 0.0, math.inf)
+    check_range(f"{source}.kappa", bp.kappa, 0.0, 1.0, lo_open=True, hi_open=False)
+    check_range(f"{source}.soc0", bp.soc0, 0.0, 100.0, lo_open=True, hi_open=False)
+    for name in ("series", "parallel"):
+        v = check_positive(f"{source}.{name}", getattr(bp, name))
+        if v.shape != () or float(v) != int(v) or not 1 <= v <= 1000:
+            _fail(f"{source}.{name}", getattr(bp, name), "a whole number of cells in [1, 1000]")
+    if not bp.v_full > bp.v_exp > bp.v_nom > bp.v_cutoff:
+        _fail(
+            f"{source}.v_exp",
+            bp.v_exp,
+            f"voltages ordered v_full > v_exp > v_nom > v_cutoff (got {bp.v_full}, {bp.v_exp}, "
+            f"{bp.v_nom}, {bp.v_cutoff})",
+        )
+    if not bp.q > bp.q_nom > bp.q_exp:
+        _fail(
+            f"{source}.q_nom",
+            bp.q_nom,
+            f"charges ordered q > q_nom > q_exp (got {bp.q}, {bp.q_nom}, {bp.q_exp})",
+        )
+    choice = check_choice("battery_extraction", extraction, _p.BatteryExtraction)
+    pk = battery.pack(bp._replace(**{f: float(getattr(bp, f)) for f in bp._fields}))
+    k = float(battery.extract(pk, choice)[1])
+    if not (math.isfinite(k) and k > 0):
+        _fail(
+            f"{source}.v_nom",
+            bp.v_nom,
+            f"datasheet points from which the {extraction!s} extraction gives a positive "
+            f"polarisation constant K (got K = {k:.4g} V/Ah: v_nom is too close to v_full - "
+            "(v_full - v_exp), or r * i_typ is too large)",
+        )
 
 
 def check_choice(field, value, choices: type[enum.Enum]):
@@ -124,6 +151,7 @@ _CONFIG_CHOICES = {
     "ref_derivative": "RefDerivative",
     "coupling": "GustCoupling",
     "observer_xy": "ObserverXY",
+    "battery_extraction": "BatteryExtraction",
 }
 
 
@@ -153,13 +181,14 @@ def check_config(cfg):
     return cfg
 
 
-def check_params(params):
+def check_params(params, config=None):
     """Validate a whole :class:`~quadjax.params.Params` (concrete values)."""
     check_phys(params.plant, "plant")
     check_phys(params.nominal, "nominal")
     check_gains(params.gains)
     check_wind(params.wind)
-    check_battery(params.battery)
+    extraction = "matlab" if config is None else config.battery_extraction
+    check_battery(params.battery, extraction)
     for name in ("x1", "x2", "x1hat", "x2hat"):
         arr = np.asarray(getattr(params.init, name), dtype=float)
         if arr.shape != (6,) or not np.all(np.isfinite(arr)):

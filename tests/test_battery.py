@@ -16,17 +16,17 @@ def model():
     return battery.derive(as_arrays(BatteryParams()))
 
 
-def test_datasheet_points(model):
+def test_zero_current_extraction_puts_the_rest_curve_through_the_datasheet_points():
     bp = BatteryParams()
+    pk = battery.pack(bp)
+    model = battery.derive(as_arrays(bp), "zero_current")
     zero = jnp.zeros(())
     v_full = float(battery.voltage(model, zero, zero, zero))
-    assert v_full == pytest.approx(bp.v_full_ratio * bp.v_nom, rel=1e-5)
-    q_nom = bp.q_nom_ratio * bp.q
-    v_at_qnom = float(battery.voltage(model, jnp.asarray(q_nom), zero, zero))
-    assert v_at_qnom == pytest.approx(bp.v_nom, rel=2e-3)
-    q_exp = bp.q_exp_ratio * bp.q
-    v_exp = float(battery.voltage(model, jnp.asarray(q_exp), zero, zero))
-    assert bp.v_nom < v_exp < v_full  # end of the exponential zone
+    assert v_full == pytest.approx(pk.v_full, rel=1e-5)
+    v_at_qnom = float(battery.voltage(model, jnp.asarray(pk.q_nom), zero, zero))
+    assert v_at_qnom == pytest.approx(pk.v_nom, rel=2e-3)
+    v_exp = float(battery.voltage(model, jnp.asarray(pk.q_exp), zero, zero))
+    assert pk.v_nom < v_exp < v_full  # end of the exponential zone
 
 
 def _discharge(model, power, n, dt=1.0):
@@ -85,7 +85,9 @@ def test_scenario1_battery_matches_fig9(scenario1_flight):
 def test_flight_time_to_cutoff_with_a_small_pack():
     sc = quadjax.get_scenario(1)
     # 50 mAh (about 6 min of hover) with the full pack's resistance
-    small = sc.params._replace(battery=BatteryParams(q=0.05, r_ratio=0.01 * 0.05 / 1.55))
+    small = sc.params._replace(
+        battery=BatteryParams(q=0.05, q_nom=0.904 * 0.05, q_exp=0.049 * 0.05, i_typ=0.05 / 2.3)
+    )
     sc = sc.replace(params=small)
     out = quadjax.flight_time(sc.replace(config=sc.config.replace(duration=10.0)), max_hours=0.2)
     assert out["battery_reached_cutoff"] and not out["flight_diverged"]

@@ -78,7 +78,10 @@ def test_divergence_is_isolated_and_the_summary_stays_finite():
     t, s = r["table"], r["summary"]
     div = t[:, -1] > 0.5
     assert 0 < div.sum() < len(t), div.sum()
-    assert np.all(np.isfinite(t))
+    # every entry finite, except the endurance of a diverged flight, which is undefined
+    end = sweep.METRIC_COLUMNS.index("endurance_min")
+    assert np.all(np.isfinite(np.delete(t, end, axis=1)))
+    assert np.all(np.isfinite(t[~div, end])) and np.all(np.isnan(t[div, end]))
     json.dumps(s, allow_nan=False)  # only finite numbers
     # the healthy trajectories match the same trajectories run without the diverging ones
     healthy = np.where(~div)[0][:3]
