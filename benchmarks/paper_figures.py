@@ -44,7 +44,7 @@ def describe(flight) -> dict:
         "soc_end_pct": round(float(s["soc"][-1]), 3),
         "gust_std_mps": [round(float(v), 3) for v in s["gust"].std(axis=0)],
         "gust_max_abs_mps": [round(float(v), 3) for v in np.abs(s["gust"]).max(axis=0)],
-        "energy_j": round(float(flight.metrics.energy), 1),
+        "energy_j": round(float(flight.metrics.energy_j), 1),
         "diverged": bool(flight.metrics.diverged),
     }
 

@@ -28,13 +28,13 @@ def _measure(dtype_name, batches, scenarios, duration, end_to_end):
     import jax
 
     import quadjax
-    from quadjax.sweep import run_sweep
+    from quadjax.sweep import SweepSpec, run_sweep
 
     rows = []
     for scenario in scenarios:
         sc = quadjax.build(scenario, duration=duration)
         for b in batches:
-            r = run_sweep(sc, 2 * b, 0.4, base_seed=0, chunk=b)
+            r = run_sweep(sc, SweepSpec(2 * b, 0.4), chunk=b)
             p = r["summary"]["performance"]
             rows.append({"scenario": scenario, "dtype": dtype_name, "batch": b,
                          "traj_steps_per_s": p["traj_steps_per_s"], "compile_s": p["compile_s"],
@@ -46,7 +46,7 @@ def _measure(dtype_name, batches, scenarios, duration, end_to_end):
     if end_to_end:
         sc = quadjax.build(2, duration=60.0)
         t0 = time.perf_counter()
-        r = run_sweep(sc, 1000, 0.4, base_seed=0, chunk=1000)
+        r = run_sweep(sc, SweepSpec(1000, 0.4), chunk=1000)
         wall = time.perf_counter() - t0
         p = r["summary"]["performance"]
         e2e = {"wall_s": wall, "compile_s": p["compile_s"], "traj_steps_per_s": p["traj_steps_per_s"],

@@ -25,7 +25,7 @@ import optax
 import quadjax
 from quadjax import tune
 from quadjax.params import Saturation, as_arrays
-from quadjax.sweep import sample_factors, trajectory_keys
+from quadjax.sampling import perturb, sample_factors, trajectory_keys
 
 
 def measure(duration, batch, remat):
@@ -41,13 +41,12 @@ def measure(duration, batch, remat):
     def loss(lg):
         def one(k, f):
             from quadjax.simulate import rollout
-            from quadjax.sweep import perturb
 
             gains = params.gains._replace(**{n: jnp.exp(v) for n, v in lg.items()})
             _, _, m = rollout(
                 perturb(params._replace(gains=gains), f), k, sc.ref_fn, cfg, remat=remat
             )
-            return m.tracking_cost + w.effort * m.effort + w.energy * m.energy
+            return m.tracking_cost + w.effort * m.effort + w.energy * m.energy_j
 
         return jnp.mean(jax.vmap(one)(gk, fac))
 

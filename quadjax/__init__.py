@@ -7,13 +7,21 @@ Curated API::
     flight = quadjax.simulate(1)                 # scenario 1, paper's gains
     quadjax.plot_flight(flight, "figs/")         # the paper's figures
     gust = quadjax.dryden_gust(key, 1000, 1e-3)  # (1000, 3) gust velocities [m/s]
+
+``import quadjax`` does not import matplotlib: :mod:`quadjax.plotting` loads when a figure
+is asked for (``quadjax.plotting`` as an attribute imports it too). The module map is in
+``docs/architecture.md``.
 """
 
-from quadjax.api import Flight, build, simulate
+import importlib
+
+from quadjax.api import Flight, build, plot_flight, simulate
 from quadjax.battery import PRESETS as BATTERY_PRESETS
 from quadjax.battery import discharge_to_cutoff
 from quadjax.battery_flight import flight_time
+from quadjax.controllers import CONTROLLERS, get_controller
 from quadjax.io import load_battery, load_gains, save_gains
+from quadjax.metrics import Metrics
 from quadjax.params import (
     BatteryExtraction,
     BatteryParams,
@@ -29,18 +37,27 @@ from quadjax.params import (
     SimConfig,
     WindParams,
 )
-from quadjax.plotting import plot_flight
 from quadjax.scenarios import Scenario, get_scenario
-from quadjax.simulate import Metrics, Sample, rollout, rollout_jit
+from quadjax.simulate import Sample, rollout, rollout_jit
+from quadjax.sweep import SweepSpec, run_sweep
+from quadjax.tune import TuneSpec
 from quadjax.validation import ValidationError
 from quadjax.wind import dryden_gust, wind_params_from_altitude
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "BATTERY_PRESETS", "BatteryExtraction", "BatteryParams", "Flight", "Gains", "GustCoupling", "InitialConditions", "Integrator",
-    "Metrics", "ObserverXY", "Params", "PhysParams", "RefDerivative", "Sample", "Saturation", "Scenario",
-    "SimConfig", "ValidationError", "WindParams", "build", "discharge_to_cutoff", "dryden_gust", "flight_time",
-    "get_scenario", "load_battery", "load_gains", "plot_flight", "rollout", "rollout_jit", "save_gains",
+    "BATTERY_PRESETS", "BatteryExtraction", "BatteryParams", "CONTROLLERS", "Flight", "Gains",
+    "GustCoupling", "InitialConditions", "Integrator", "Metrics", "ObserverXY", "Params",
+    "PhysParams", "RefDerivative", "Sample", "Saturation", "Scenario", "SimConfig",
+    "SweepSpec", "TuneSpec", "ValidationError", "WindParams", "build", "discharge_to_cutoff",
+    "dryden_gust", "flight_time", "get_controller", "get_scenario", "load_battery",
+    "load_gains", "plot_flight", "rollout", "rollout_jit", "run_sweep", "save_gains",
     "simulate", "wind_params_from_altitude",
 ]  # fmt: skip
+
+
+def __getattr__(name):  # quadjax.plotting without importing matplotlib up front
+    if name == "plotting":
+        return importlib.import_module("quadjax.plotting")
+    raise AttributeError(f"module 'quadjax' has no attribute {name!r}")

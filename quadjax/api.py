@@ -2,29 +2,29 @@
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
 from typing import NamedTuple
 
 import jax
 import numpy as np
 
-from quadjax.params import Gains, Params, as_arrays
+from quadjax import io, metrics
+from quadjax.checks import check_params, gains_from_mapping
+from quadjax.controllers import get_controller
+from quadjax.params import Gains, Params, SimConfig, as_arrays
 from quadjax.scenarios import Scenario, get_scenario
 from quadjax.simulate import Metrics, Sample, rollout_jit
-from quadjax.validation import check_config, check_params
+from quadjax.validation import check_seed, fail
 
 RECORD_DT = 0.01  # default recording interval [s]
-
-
-def _finite_or_none(x):
-    x = float(x)
-    return x if np.isfinite(x) else None
 
 
 class Flight(NamedTuple):
     """One simulated flight: the recorded trajectory, its metrics and what produced it."""
 
     samples: Sample  # numpy arrays with a leading time axis
-    metrics: Metrics  # numpy scalars / small arrays
+    metrics: Metrics  # numpy scalars
     scenario: Scenario
     seed: int
 
@@ -33,22 +33,9 @@ class Flight(NamedTuple):
         return {k: np.asarray(v) for k, v in self.samples._asdict().items()}
 
     def summary(self) -> dict:
-        """Plain-float summary of the metrics (errors after the transient, energy, battery)."""
-        m = self.metrics
-        rms, mx = np.asarray(m.rms), np.asarray(m.max_abs_err)
-        return {
-            "rms_x_m": float(rms[0]), "rms_y_m": float(rms[1]), "rms_z_m": float(rms[2]),
-            "rms_yaw_rad": float(rms[3]),
-            "max_err_x_m": float(mx[0]), "max_err_y_m": float(mx[1]), "max_err_z_m": float(mx[2]),
-            "max_err_yaw_rad": float(mx[3]), "max_pos_err_m": float(m.max_pos_err),
-            "max_roll_deg": float(np.degrees(m.max_roll)),
-            "max_pitch_deg": float(np.degrees(m.max_pitch)),
-            "energy_j": float(m.energy), "mean_power_window_w": float(m.mean_power_window),
-            "force_min_n": float(m.force_min), "force_max_n": float(m.force_max),
-            "soc_final_pct": float(m.soc_final), "voltage_final_v": float(m.voltage_final),
-            "battery_empty": bool(m.battery_empty), "endurance_min": _finite_or_none(m.endurance_min),
-            "diverged": bool(m.diverged),
-        }  # fmt: skip
+        """The metrics as plain Python values, named and ordered as :data:`quadjax.metrics.TABLE`
+        (the columns of a sweep's metrics.csv); a non-finite value is None."""
+        return metrics.to_python(self.metrics)
 
 
 def build(
@@ -56,26 +43,43 @@ def build(
     *,
     duration: float | None = None,
     dt: float | None = None,
-    gains: Gains | None = None,
+    gains: Gains | Mapping | None = None,
     params: Params | None = None,
     record_every: int | None = None,
     **config_changes,
 ) -> Scenario:
-    """A validated scenario with the given overrides (nothing is compiled here)."""
+    """A validated scenario with the given overrides (nothing is compiled here).
+
+    ``gains`` is the controller's gains pytree or a mapping of gain names to arrays (any
+    subset, as in a gains file); other keywords are :class:`~quadjax.params.SimConfig`
+    fields. Switching ``controller`` without ``gains`` takes that controller's defaults.
+    Bad input raises :class:`~quadjax.validation.ValidationError` naming the field.
+    """
     sc = scenario if isinstance(scenario, Scenario) else get_scenario(scenario)
+    if not isinstance(sc, Scenario):
+        fail("scenario", scenario, "1, 2, 3 or a Scenario")
     changes = dict(config_changes)
+    unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(SimConfig)})
+    if unknown:
+        fail(unknown[0], changes[unknown[0]], "a SimConfig field (or duration, dt, gains, "
+             "params, record_every)")  # fmt: skip
     if duration is not None:
-        changes["duration"] = float(duration)
+        changes["duration"] = duration
     if dt is not None:
-        changes["dt"] = float(dt)
-    cfg = check_config(sc.config.replace(**changes) if changes else sc.config)
+        changes["dt"] = dt
+    cfg = sc.config.replace(**changes) if changes else sc.config
     if record_every is None and "record_every" not in changes:
         record_every = max(1, int(round(RECORD_DT / cfg.dt)))
     if record_every is not None:
-        cfg = cfg.replace(record_every=int(record_every))
+        cfg = cfg.replace(record_every=record_every)
+    controller = get_controller(cfg.controller)
     p = sc.params if params is None else params
+    if not isinstance(p, Params):
+        fail("params", type(p).__name__, "a quadjax.Params")
+    if not isinstance(p.gains, controller.gains):
+        p = p._replace(gains=controller.gains())
     if gains is not None:
-        p = p._replace(gains=gains)
+        p = p._replace(gains=gains_from_mapping(gains, controller, base=p.gains))
     check_params(p, cfg)
     return sc.replace(params=p, config=cfg)
 
@@ -87,8 +91,6 @@ def simulate(scenario: int | Scenario = 1, *, seed: int = 0, **overrides) -> Fli
     :class:`~quadjax.params.SimConfig` field. ``seed`` picks the gust (scenario 2). Changing
     gains, initial conditions, reference parameters or the seed never recompiles.
     """
-    from quadjax.validation import check_seed
-
     seed = check_seed(seed)
     sc = build(scenario, **overrides)
     _, samples, metrics = rollout_jit(
@@ -96,3 +98,15 @@ def simulate(scenario: int | Scenario = 1, *, seed: int = 0, **overrides) -> Fli
     )
     to_np = lambda t: jax.tree_util.tree_map(np.asarray, t)  # noqa: E731
     return Flight(to_np(samples), to_np(metrics), sc, seed)
+
+
+def plot_flight(flight: Flight, out_dir=None) -> dict:
+    """The paper's figures of a flight (:func:`quadjax.plotting.flight_figures`); saved as
+    ``<out_dir>/<name>.png`` if given (and then closed)."""
+    from quadjax import plotting  # deferred: matplotlib loads only when a figure is asked for
+
+    sc = flight.scenario
+    figs = plotting.flight_figures(flight.arrays(), sc.number, sc.config.wind)
+    if out_dir is not None:
+        io.save_figures(figs, out_dir)
+    return figs

@@ -52,13 +52,15 @@ the pack is flagged empty for good. Nothing here produces NaN.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax.params import BatteryExtraction, BatteryParams
+from quadjax.params import BatteryExtraction, BatteryParams, SimConfig
+from quadjax.validation import check_choice, check_positive, check_range, fail
 
 _IT_MAX = 0.999  # fraction of Q the formulas see at most
 
@@ -128,10 +130,14 @@ class BatteryModel(NamedTuple):
     q: jax.Array  # () capacity [Ah]
     v_full: jax.Array  # () fully charged voltage [V]
     v_cutoff: jax.Array  # () cut-off voltage [V]
+    tau: jax.Array  # () current-filter response time [s]
+    kappa: jax.Array  # () energy efficiency, I = P / (kappa V)
+    soc0: jax.Array  # () initial state of charge [%]
 
 
 class BatteryState(NamedTuple):
     it: jax.Array  # () extracted charge [Ah]
+    it_c: jax.Array  # () its compensation term (Kahan summation, see advance)
     i_filt: jax.Array  # () filtered current i* [A]
     voltage: jax.Array  # () terminal voltage [V]
     empty: jax.Array  # () bool, the pack reached its cut-off
@@ -184,7 +190,10 @@ def derive(bp: BatteryParams, extraction=BatteryExtraction.MATLAB) -> BatteryMod
     pk = Pack(*(jnp.asarray(x, dtype) for x in pack(bp)))
     e0, k, a, b = extract(pk, extraction)
     return BatteryModel(
-        *(jnp.asarray(x, dtype) for x in (e0, k, a, b, pk.r, pk.q, pk.v_full, pk.v_cutoff))
+        *(
+            jnp.asarray(x, dtype)
+            for x in (e0, k, a, b, pk.r, pk.q, pk.v_full, pk.v_cutoff, bp.tau, bp.kappa, bp.soc0)
+        )
     )
 
 
@@ -203,33 +212,44 @@ def soc(m: BatteryModel, it):
     return jnp.clip(100.0 * (1.0 - it / m.q), 0.0, 100.0)
 
 
-def init(m: BatteryModel, bp: BatteryParams) -> BatteryState:
-    it = (1.0 - jnp.asarray(bp.soc0, m.q.dtype) / 100.0) * m.q
+def init(m: BatteryModel) -> BatteryState:
+    it = (1.0 - m.soc0 / 100.0) * m.q
     zero = jnp.zeros_like(it)
-    return BatteryState(it, zero, voltage(m, it, zero, zero), jnp.zeros((), bool))
+    return BatteryState(it, zero, zero, voltage(m, it, zero, zero), jnp.zeros((), bool))
 
 
-def step_current(s: BatteryState, current, m: BatteryModel, bp: BatteryParams, dt):
-    """One Euler step drawing ``current`` [A]; returns the new state."""
-    it = s.it + current * dt / 3600.0
-    i_filt = s.i_filt + dt / bp.tau * (current - s.i_filt)
+def kahan_add(total, comp, x):
+    """``total + x`` with the rounding error carried in ``comp`` (Kahan summation).
+
+    A step's charge (I dt / 3600, about 1e-7 Ah at 1 ms) is about one float32 ulp of a
+    drained charge near 1 Ah: plain float32 sums lose a sixth of it, and a 2.7 h flight to
+    the cut-off came out 6 % long. Compensated, the float32 sum matches float64 to 1e-6."""
+    y = x - comp
+    t = total + y
+    return t, (t - total) - y
+
+
+def advance(s: BatteryState, current, m: BatteryModel, dt) -> BatteryState:
+    """One Euler step of ``dt`` [s] drawing ``current`` [A]."""
+    it, it_c = kahan_add(s.it, s.it_c, current * dt / 3600.0)
+    i_filt = s.i_filt + dt / m.tau * (current - s.i_filt)
     v = voltage(m, it, i_filt, current)
     empty = s.empty | (v <= m.v_cutoff) | (it >= _IT_MAX * m.q)
-    return BatteryState(it, i_filt, v, empty)
+    return BatteryState(it, it_c, i_filt, v, empty)
 
 
-def power_current(s: BatteryState, power, m: BatteryModel, bp: BatteryParams):
-    """The current [A] that delivers ``power`` [W] at the previous step's voltage."""
-    return power / (bp.kappa * jnp.maximum(s.voltage, m.v_cutoff))
+def power_current(s: BatteryState, power, m: BatteryModel):
+    """The current [A] that delivers rotor ``power`` [W] at the previous step's voltage."""
+    return power / (m.kappa * jnp.maximum(s.voltage, m.v_cutoff))
 
 
-def step(s: BatteryState, power, m: BatteryModel, bp: BatteryParams, dt):
-    """One Euler step from rotor power ``power`` [W]; returns (new state, current [A])."""
-    current = power_current(s, power, m, bp)
-    return step_current(s, current, m, bp, dt), current
+def step(s: BatteryState, power, m: BatteryModel, config: SimConfig):
+    """One closed-loop step from rotor ``power`` [W]: ``(next_state, current [A])``."""
+    current = power_current(s, power, m)
+    return advance(s, current, m, config.dt), current
 
 
-def discharge(m: BatteryModel, bp: BatteryParams, n_steps: int, dt, *, current=None, power=None):
+def discharge(m: BatteryModel, n_steps: int, dt, *, current=None, power=None):
     """Constant-current or constant-power discharge from :func:`init` for ``n_steps``.
 
     Returns arrays ``(t, voltage, soc, current, empty)`` of ``n_steps + 1`` instants, the
@@ -242,22 +262,22 @@ def discharge(m: BatteryModel, bp: BatteryParams, n_steps: int, dt, *, current=N
         raise TypeError("give exactly one of current= or power=")
 
     def body(s, k):
-        i = current if power is None else power_current(s, power, m, bp)
+        i = current if power is None else power_current(s, power, m)
         i = jnp.where(s.empty, 0.0, i)  # an empty pack delivers nothing more
-        s2 = step_current(s, jnp.asarray(i, m.q.dtype), m, bp, dt)
+        s2 = advance(s, jnp.asarray(i, m.q.dtype), m, dt)
         s2 = jax.tree_util.tree_map(lambda new, old: jnp.where(s.empty, old, new), s2, s)
         t = (k + 1).astype(m.q.dtype) * dt
         return s2, (t, s2.voltage, soc(m, s2.it), jnp.asarray(i, m.q.dtype), s2.empty)
 
-    s0 = init(m, bp)
-    i0 = jnp.asarray(current if power is None else power_current(s0, power, m, bp), m.q.dtype)
+    s0 = init(m)
+    i0 = jnp.asarray(current if power is None else power_current(s0, power, m), m.q.dtype)
     v0 = voltage(m, s0.it, jnp.zeros_like(i0), i0)
     first = (jnp.zeros((), m.q.dtype), v0, soc(m, s0.it), i0, s0.empty)
     _, out = jax.lax.scan(body, s0, jnp.arange(n_steps))
     return tuple(jnp.concatenate([x0[None], xs]) for x0, xs in zip(first, out, strict=True))
 
 
-def endurance(m: BatteryModel, bp: BatteryParams, power, valid=True, dt=2.0, max_hours=48.0):
+def endurance(m: BatteryModel, power, valid=True, dt=2.0, max_hours=48.0):
     """Seconds from :func:`init` to the cut-off at constant rotor ``power`` [W].
 
     A ``while_loop`` of Euler steps of ``dt`` (2 s: the current lag is 30 s and a discharge
@@ -277,9 +297,9 @@ def endurance(m: BatteryModel, bp: BatteryParams, power, valid=True, dt=2.0, max
 
     def body(c):
         s, k = c
-        return step(s, power, m, bp, dt)[0], k + 1
+        return advance(s, power_current(s, power, m), m, dt), k + 1
 
-    s0 = init(m, bp)
+    s0 = init(m)
     s0 = s0._replace(empty=s0.empty | ~ok)
     _, k = jax.lax.while_loop(cond, body, (s0, jnp.zeros((), jnp.int32)))
     return jnp.where(ok, k.astype(m.q.dtype) * dt, jnp.nan)
@@ -308,7 +328,7 @@ def discharge_to_cutoff(
     n = int(np.ceil(max_hours * 3600.0 / dt))
     kw = {"current": None if current is None else jnp.asarray(current, dtype),
           "power": None if power is None else jnp.asarray(power, dtype)}  # fmt: skip
-    t, v, s, i, empty = (np.asarray(x, np.float64) for x in _discharge_jit(m, bpa, n, dt, **kw))
+    t, v, s, i, empty = (np.asarray(x, np.float64) for x in _discharge_jit(m, n, dt, **kw))
     empty = empty > 0.5
     reached = bool(empty.any())
     k = int(np.argmax(empty)) if reached else len(t) - 1
@@ -328,3 +348,30 @@ def discharge_to_cutoff(
         "time_to_cutoff_s": t_cut, "reached_cutoff": reached, "energy_wh": energy_wh,
         "v_cutoff": float(m.v_cutoff), "model": {f: float(x) for f, x in m._asdict().items()},
     }  # fmt: skip
+
+
+def check_battery(bp: BatteryParams, extraction="matlab", source="battery"):
+    """A cell's datasheet points in the order a discharge curve has them, a pack of whole
+    cells, and points from which the extraction gives a positive polarisation K. Raises
+    :class:`~quadjax.validation.ValidationError` naming ``source.field``."""
+    for name in ("v_full", "v_exp", "v_nom", "v_cutoff", "q", "q_nom", "q_exp", "i_typ", "tau"):
+        check_positive(f"{source}.{name}", getattr(bp, name))
+    check_range(f"{source}.r", bp.r, 0.0, math.inf)
+    check_range(f"{source}.kappa", bp.kappa, 0.0, 1.0, lo_open=True, hi_open=False)
+    check_range(f"{source}.soc0", bp.soc0, 0.0, 100.0, lo_open=True, hi_open=False)
+    for name in ("series", "parallel"):
+        n = check_positive(f"{source}.{name}", getattr(bp, name))
+        if n.shape != () or float(n) != int(n) or not 1 <= n <= 1000:
+            fail(f"{source}.{name}", getattr(bp, name), "a whole number of cells in [1, 1000]")
+    f = {name: float(getattr(bp, name)) for name in bp._fields}
+    if not f["v_full"] > f["v_exp"] > f["v_nom"] > f["v_cutoff"]:
+        fail(f"{source}.v_exp", bp.v_exp, "voltages ordered v_full > v_exp > v_nom > v_cutoff "
+             f"(got {f['v_full']}, {f['v_exp']}, {f['v_nom']}, {f['v_cutoff']})")  # fmt: skip
+    if not f["q"] > f["q_nom"] > f["q_exp"]:
+        fail(f"{source}.q_nom", bp.q_nom, "charges ordered q > q_nom > q_exp "
+             f"(got {f['q']}, {f['q_nom']}, {f['q_exp']})")  # fmt: skip
+    choice = check_choice("battery_extraction", extraction, BatteryExtraction)
+    k = float(extract(pack(BatteryParams(**f)), choice)[1])
+    if not (math.isfinite(k) and k > 0):
+        fail(f"{source}.v_nom", bp.v_nom, f"datasheet points from which the {choice.value} "
+             f"extraction gives a positive polarisation constant K (got K = {k:.4g} V/Ah)")  # fmt: skip

@@ -1,4 +1,8 @@
-"""Flight time: fly a scenario's reference, repeated, until the pack reaches its cut-off."""
+"""Flight time: fly a scenario's reference, repeated, until the pack reaches its cut-off.
+
+It is the one rollout (:func:`quadjax.simulate.rollout`) with a stop condition (the pack
+empty or the flight diverged), checked after every block of 100 steps.
+"""
 
 from __future__ import annotations
 
@@ -8,28 +12,18 @@ import jax
 
 from quadjax.params import as_arrays
 from quadjax.scenarios import Scenario
-from quadjax.simulate import derive_models, guard, init_state, step
+from quadjax.simulate import rollout, rollout_jit
+from quadjax.validation import check_range, check_seed
 
-_BLOCK = 1000  # steps between checks of the battery flag
+
+def _stop(s):
+    return s.battery.empty | s.diverged
 
 
-@functools.partial(jax.jit, static_argnames=("ref_fn", "config", "max_steps"))
-def _fly_until_empty(params, key, ref_fn, config, max_steps):
-    models = derive_models(params, config)
-    state = init_state(params, models, key, config)
-
-    def block(s):
-        s_end, _ = jax.lax.scan(
-            lambda c, _: (step(c, params, models, key, ref_fn, config)[0], None),
-            s, None, length=_BLOCK,
-        )  # fmt: skip
-        return guard(s, s_end, config.divergence_bound, config.max_tilt)
-
-    def cond(s):
-        return ~s.battery.empty & ~s.diverged & (s.k < max_steps)
-
-    final = jax.lax.while_loop(cond, block, state)
-    return final.k, final.battery.empty, final.diverged, final.acc.energy
+@functools.partial(jax.jit, static_argnames=("ref_fn", "config"))
+def _fly_until_empty(params, key, ref_fn, config):
+    final, _, m = rollout(params, key, ref_fn, config, stop=_stop)
+    return final.k, final.battery.empty, final.diverged, m.energy_j
 
 
 def flight_time(
@@ -43,15 +37,16 @@ def flight_time(
     discharge curve. Returns seconds; ``battery_reached_cutoff`` is False when ``max_hours``
     ran out first.
     """
-    from quadjax.api import simulate
-
-    cfg = sc.config.replace(reference_period=period or sc.config.duration, record_every=0)
-    max_steps = int(max_hours * 3600 / cfg.dt)
-    k, empty, diverged, energy = _fly_until_empty(
-        as_arrays(sc.params), jax.random.key(seed), sc.ref_fn, cfg, max_steps
+    seed = check_seed(seed)
+    check_range("max_hours", max_hours, 0.0, 1000.0, lo_open=True, hi_open=False)
+    params, key = as_arrays(sc.params), jax.random.key(seed)
+    one_pass = sc.config.replace(record_every=0)
+    cfg = one_pass.replace(
+        reference_period=period or sc.config.duration, duration=max_hours * 3600.0
     )
-    one = simulate(sc, seed=seed, record_every=0)
-    drop = 100.0 - float(one.metrics.soc_final)
+    k, empty, diverged, energy = _fly_until_empty(params, key, sc.ref_fn, cfg)
+    _, _, m = rollout_jit(params, key, sc.ref_fn, one_pass)
+    drop = 100.0 - float(m.soc_final)
     return {
         "flight_time_s": float(k) * cfg.dt,
         "battery_reached_cutoff": bool(empty),

@@ -9,18 +9,22 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import dataclasses
 import io
 import json
-import math
 import os
 import tempfile
 from pathlib import Path
 
+import jax
 import numpy as np
 
-from quadjax import battery
-from quadjax.params import GAIN_NAMES, BatteryParams, Gains
-from quadjax.validation import ValidationError, check_battery
+from quadjax import battery, metrics
+from quadjax.battery import check_battery
+from quadjax.checks import gains_from_mapping
+from quadjax.controllers import Controller, get_controller
+from quadjax.params import BatteryParams
+from quadjax.validation import ValidationError, fail
 
 RESULT_SUFFIXES = (".npz", ".csv", ".json", ".png")
 
@@ -73,11 +77,29 @@ def save_figure(fig, path, dpi=110):
         fig.savefig(tmp, dpi=dpi, format=Path(path).suffix.lstrip(".") or "png")
 
 
+def save_figures(figs: dict, out_dir):
+    """Save ``{stem: figure}`` as ``out_dir/<stem>.png`` (atomically) and close them."""
+    import matplotlib.pyplot as plt  # deferred: matplotlib loads only when figures are written
+
+    for name, fig in figs.items():
+        save_figure(fig, Path(out_dir) / f"{name}.png")
+        plt.close(fig)
+
+
 def holds_results(folder) -> bool:
     folder = Path(folder)
     return folder.is_dir() and any(
         p.suffix in RESULT_SUFFIXES for p in folder.iterdir() if p.is_file()
     )
+
+
+def _mkdir(path: Path):
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValidationError(
+            f"out = {str(path)!r}: cannot create the folder ({e.strerror})", "out"
+        ) from None
 
 
 def prepare_out(out, default: str, force: bool) -> Path:
@@ -89,54 +111,19 @@ def prepare_out(out, default: str, force: bool) -> Path:
         while holds_results(cand):
             i += 1
             cand = base.with_name(f"{base.name}-{i}")
-        cand.mkdir(parents=True, exist_ok=True)
+        _mkdir(cand)
         return cand
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        fail("out", str(out), "a folder, not a file")
     if holds_results(out) and not force:
         raise ValidationError(
-            f"--out {out} already holds results: expected an empty or new folder "
-            "(pass --force to overwrite)"
+            f"out = {str(out)!r} already holds results: expected an empty or new folder "
+            "(or force to overwrite)",
+            "out",
         )
-    if out.exists() and not out.is_dir():
-        raise ValidationError(f"--out {out} is a file: expected a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ValidationError(f"--out {out}: cannot create the folder ({e.strerror})") from None
+    _mkdir(out)
     return out
-
-
-def gains_from_dict(d: dict, base: Gains | None = None, source: str = "gains") -> Gains:
-    """Gains with the entries of ``d`` (any subset of the gain names, arrays of 6) replaced."""
-    from quadjax.validation import check_gains
-
-    base = Gains() if base is None else base
-    if not isinstance(d, dict):
-        raise ValidationError(
-            f"{source}: expected a JSON object of gain arrays, got {type(d).__name__}"
-        )
-    unknown = sorted(set(d) - set(GAIN_NAMES))
-    if unknown:
-        raise ValidationError(
-            f"{source}: unknown key {unknown[0]!r}: expected any of {', '.join(GAIN_NAMES)}"
-        )
-    changes = {}
-    for key, value in d.items():
-        try:
-            arr = np.asarray(value, dtype=float)
-        except (TypeError, ValueError):
-            raise ValidationError(
-                f"{source}: {key} = {value!r}: expected a list of 6 numbers"
-            ) from None
-        if arr.shape != (6,):
-            raise ValidationError(
-                f"{source}: {key} has shape {arr.shape}: expected a list of 6 numbers "
-                "(phi, theta, psi, z, x, y)"
-            )
-        changes[key] = arr
-    gains = base._replace(**changes)
-    check_gains(gains, source)
-    return gains
 
 
 def read_json(path, what: str):
@@ -154,9 +141,14 @@ def read_json(path, what: str):
         ) from None
 
 
-def load_gains(path, base: Gains | None = None) -> Gains:
-    """Read a gains JSON file (the format :func:`save_gains` writes)."""
-    return gains_from_dict(read_json(path, "gains"), base, source=f"gains file {path}")
+def load_gains(path, controller: str | Controller = "afbc", base=None):
+    """Read a gains JSON file (the format :func:`save_gains` writes): any subset of
+    ``controller``'s gain names, each an array; the rest from ``base`` (its defaults)."""
+    ctrl = get_controller(controller) if isinstance(controller, str) else controller
+    d = read_json(path, "gains")
+    if not isinstance(d, dict):
+        fail(f"gains file {path}", type(d).__name__, "a JSON object of gain arrays")
+    return gains_from_mapping(d, ctrl, base, source=f"gains file {path}")
 
 
 def battery_from_dict(d: dict, source: str = "battery") -> BatteryParams:
@@ -202,15 +194,54 @@ def battery_preset_or_file(name_or_path) -> BatteryParams:
     return load_battery(name_or_path)
 
 
-def gains_to_dict(gains: Gains, names=GAIN_NAMES) -> dict:
+def gains_to_dict(gains) -> dict:
+    """Every gain of a gains pytree as a list of floats (finite)."""
     out = {}
-    for n in names:
-        vals = [float(v) for v in np.asarray(getattr(gains, n), dtype=float)]
-        if not all(math.isfinite(v) for v in vals):
-            raise ValidationError(f"gains.{n} = {vals}: expected finite numbers")
+    for n in gains._fields:
+        vals = np.asarray(getattr(gains, n), dtype=float).tolist()
+        if not np.all(np.isfinite(vals)):
+            fail(f"gains.{n}", vals, "finite numbers")
         out[n] = vals
     return out
 
 
-def save_gains(path, gains: Gains, names=GAIN_NAMES):
-    write_json(path, gains_to_dict(gains, names))
+def save_gains(path, gains):
+    write_json(path, gains_to_dict(gains))
+
+
+def write_sweep(out: Path, result: dict):
+    """A sweep's metrics.csv, summary.json, envelope.npz and figures, each written
+    atomically."""
+    from quadjax import plotting  # deferred: matplotlib loads only when figures are written
+
+    table, columns = result["table"], result["columns"]
+    ints = {"index", "seed", *(m.name for m in metrics.TABLE if m.kind is bool)}
+    rows = [[int(x) if c in ints else f"{x:.9g}" for c, x in zip(columns, r, strict=True)]
+            for r in table]  # fmt: skip
+    write_csv(out / "metrics.csv", columns, rows)
+    write_json(out / "summary.json", result["summary"])
+    if "envelope" in result:
+        write_npz(out / "envelope.npz", **result["envelope"])
+    save_figures(plotting.sweep_figures(table, columns, result.get("envelope")), out)
+
+
+def write_tune(out: Path, result, spec, sc):
+    """A tuning run's gains.json, history.csv, summary.json and loss.png."""
+    from quadjax import plotting  # deferred: matplotlib loads only when figures are written
+
+    save_gains(out / "gains.json", result.gains)
+    header = list(result.history[0].keys())
+    fmt = lambda v: "" if v is None else (f"{v:.9g}" if isinstance(v, float) else v)  # noqa: E731
+    write_csv(out / "history.csv", header, [[fmt(r[h]) for h in header] for r in result.history])
+    scores = [r["val_loss"] for r in result.history if r["val_loss"] is not None]
+    write_json(out / "summary.json", {
+        "scenario": sc.number, "controller": sc.config.controller,
+        "observer_xy": sc.config.observer_xy.value, "duration": sc.config.duration,
+        "spec": {k: (v._asdict() if hasattr(v, "_asdict") else v)
+                 for k, v in dataclasses.asdict(spec).items()},
+        "steps": len(result.history) - 1,
+        "validation_paper_gains": result.history[0]["val_loss"],
+        "validation_best": min(scores) if scores else None, "best_step": result.best_step,
+        "compile_s": result.compile_s, "step_s": result.step_s, "jax_version": jax.__version__,
+    })  # fmt: skip
+    save_figures({"loss": plotting.loss_figure(result.history)}, out)

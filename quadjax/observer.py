@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from quadjax import plant
-from quadjax.params import ObserverXY
+from quadjax.params import ObserverXY, Params, SimConfig
 
 
 class ObserverState(NamedTuple):
@@ -44,29 +44,23 @@ class ObserverState(NamedTuple):
     x2hat: jax.Array  # (6,) estimated pose rate
 
 
-def step(
-    state: ObserverState,
-    y,
-    u,
-    gyro,
-    nominal,
-    k1,
-    k2,
-    dt,
-    u_xy,
-    xy_form: ObserverXY = ObserverXY.VIRTUAL,
-) -> ObserverState:
-    """One Euler step of the observer.
+class ObserverInputs(NamedTuple):
+    y: jax.Array  # (6,) measured pose at t_k
+    u: jax.Array  # (4,) realised inputs (u1..u4) [N]
+    gyro: jax.Array  # () gyroscopic speed of the realised rotor speeds [rad/s]
+    u_xy: jax.Array  # (2,) the controller's (u5, u6), the x and y channels' input
 
-    ``y`` (6,) is the measured pose, ``u`` (4,) the realised inputs, ``u_xy`` (2,) the
-    virtual controls (u5, u6) of the position loops; ``xy_form`` picks what drives the
-    x and y channels (see the module docstring).
-    """
-    e = y - state.x1hat
-    acc = plant.acceleration(state.x1hat, state.x2hat, u, gyro, nominal)
-    if ObserverXY(xy_form) is ObserverXY.VIRTUAL:
-        acc = jnp.concatenate([acc[:4], u_xy])  # f5 = f6 = 0, g5 = g6 = 1 (paper Eq 19)
-    return ObserverState(
-        state.x1hat + dt * (state.x2hat + k1 * e),
-        state.x2hat + dt * (acc + k2 * e),
+
+def step(state: ObserverState, inputs: ObserverInputs, params: Params, config: SimConfig):
+    """One Euler step of the observer with the nominal model ``params.nominal`` and the
+    gains ``params.gains.k1, k2``; ``config.observer_xy`` picks what drives the x and y
+    channels (see the module docstring). Returns ``(next_state, innovation y - x1hat)``."""
+    k1, k2, dt = params.gains.k1, params.gains.k2, config.dt
+    e = inputs.y - state.x1hat
+    acc = plant.acceleration(state.x1hat, state.x2hat, inputs.u, inputs.gyro, params.nominal)
+    if ObserverXY(config.observer_xy) is ObserverXY.VIRTUAL:
+        acc = jnp.concatenate([acc[:4], inputs.u_xy])  # f5 = f6 = 0, g5 = g6 = 1 (paper Eq 19)
+    nxt = ObserverState(
+        state.x1hat + dt * (state.x2hat + k1 * e), state.x2hat + dt * (acc + k2 * e)
     )
+    return nxt, e

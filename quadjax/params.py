@@ -13,13 +13,16 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from quadjax import validation as v
+
 SUBSYSTEMS = ("phi", "theta", "psi", "z", "x", "y")
-GAIN_NAMES = ("c1", "c2", "gamma", "sigma1", "iota", "eta", "sigma2", "k1", "k2")
 
 
 class PhysParams(NamedTuple):
@@ -52,7 +55,8 @@ def _arr6(*values) -> np.ndarray:
 
 
 class Gains(NamedTuple):
-    """Controller (SPEC 2) and observer (SPEC 3) gains, each an array of 6, one per subsystem."""
+    """The AFBC's gains (SPEC 2, :mod:`quadjax.controllers.afbc`) and the shared observer's
+    (SPEC 3, k1 and k2), each an array of 6, one per subsystem."""
 
     c1: np.ndarray = _arr6(0.3, 0.4, 1.0, 3.0, 5.0, 3.0)  # (6,) backstepping, position error
     c2: np.ndarray = _arr6(0.6, 0.8, 2.0, 6.0, 10.0, 6.0)  # (6,) backstepping, velocity error
@@ -63,6 +67,9 @@ class Gains(NamedTuple):
     sigma2: np.ndarray = _arr6(*[0.01] * 6)  # (6,) sigma-modification of epsilon_hat
     k1: np.ndarray = _arr6(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)  # (6,) observer gain
     k2: np.ndarray = _arr6(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)  # (6,) observer gain
+
+
+GAIN_NAMES = Gains._fields
 
 
 class WindParams(NamedTuple):
@@ -176,10 +183,22 @@ class GustCoupling(str, enum.Enum):
     KINEMATIC = "kinematic"  # position rate = velocity + gust
 
 
+_CHOICES = {  # SimConfig's string choices: field -> enum
+    "integrator": Integrator, "saturation": Saturation, "ref_derivative": RefDerivative,
+    "coupling": GustCoupling, "observer_xy": ObserverXY, "battery_extraction": BatteryExtraction,
+}  # fmt: skip
+
+
 @dataclasses.dataclass(frozen=True)
 class SimConfig:
-    """Static simulation settings. Hashable: ``jax.jit`` compiles once per distinct config."""
+    """Static simulation settings. Hashable: ``jax.jit`` compiles once per distinct config.
 
+    Validated on construction (and so on every ``replace``): a bad value raises
+    :class:`~quadjax.validation.ValidationError` naming the field; string choices become
+    their enums.
+    """
+
+    controller: str = "afbc"  # a name of quadjax.controllers.CONTROLLERS
     dt: float = 1e-3  # step [s]
     duration: float = 60.0  # flight length [s]
     integrator: Integrator = Integrator.EULER
@@ -206,10 +225,34 @@ class SimConfig:
     def replace(self, **changes) -> SimConfig:
         return dataclasses.replace(self, **changes)
 
+    def __post_init__(self):
+        for name, choices in _CHOICES.items():
+            object.__setattr__(self, name, v.check_choice(name, getattr(self, name), choices))
+        if not isinstance(self.controller, str) or not self.controller:
+            v.fail("controller", self.controller, "a controller name")
+        object.__setattr__(self, "dt", v.check_range("dt", self.dt, 1e-6, 0.02, hi_open=False))
+        duration = v.check_range("duration", self.duration, 0.0, 1e6, lo_open=True, hi_open=False)
+        object.__setattr__(self, "duration", duration)
+        if self.duration < self.dt:
+            v.fail("duration", self.duration, f"at least one step (>= dt = {self.dt})")
+        if (
+            isinstance(self.record_every, bool)
+            or not isinstance(self.record_every, (int, np.integer))
+            or self.record_every < 0
+        ):
+            v.fail("record_every", self.record_every, "a non-negative integer")
+        object.__setattr__(self, "record_every", int(self.record_every))
+        for name in ("wind", "voltage_sag"):
+            v.check_bool(name, getattr(self, name))
+        v.check_range("t_transient", self.t_transient, 0.0, math.inf)
+        for name in ("smooth_sharpness", "filter_wn", "filter_zeta", "divergence_bound"):
+            v.check_positive(name, getattr(self, name))
+        v.check_range("max_tilt", self.max_tilt, 0.0, math.pi, lo_open=True, hi_open=False)
+        if self.reference_period is not None:
+            v.check_positive("reference_period", self.reference_period)
+
 
 def as_arrays(tree, dtype=None):
     """Every leaf of a params pytree as a JAX array of ``dtype`` (default: JAX's float)."""
-    import jax
-
     dtype = dtype or jnp.result_type(float)
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=dtype), tree)

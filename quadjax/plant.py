@@ -27,7 +27,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from quadjax.params import Integrator, PhysParams, Saturation
+from quadjax.params import Integrator, PhysParams, Saturation, SimConfig
 
 _SPEED_EPS = 1e-9  # [N]: below this a rotor counts as stopped (safe sqrt)
 
@@ -112,28 +112,34 @@ def acceleration(x1, x2, u, gyro, p: PhysParams, w=None):
     return acc if w is None else acc + w
 
 
-def step(state: PlantState, u, gyro, p: PhysParams, dt, integrator, w_acc, v_gust):
-    """Advance the plant one step with inputs held (zero-order hold).
+class PlantInputs(NamedTuple):
+    u: jax.Array  # (4,) realised inputs (u1..u4) after saturation [N]
+    gyro: jax.Array  # () gyroscopic rotor speed W [rad/s]
+    w_acc: jax.Array  # (6,) disturbance added to the accelerations (acceleration coupling)
+    v_gust: jax.Array  # (6,) gust added to the pose rate (kinematic coupling); zeros if unused
 
-    ``w_acc`` (6,) is added to the accelerations, ``v_gust`` (6,) to the pose rate
-    (kinematic gust coupling); either may be zeros.
-    """
+
+def step(state: PlantState, inputs: PlantInputs, p: PhysParams, config: SimConfig):
+    """Advance the plant one step of ``config.dt`` with inputs held (zero-order hold), by
+    ``config.integrator``. Returns ``(next_state, y)`` with ``y`` the measured pose at t_k."""
+    dt = config.dt
 
     def deriv(x1, x2):
-        return x2 + v_gust, acceleration(x1, x2, u, gyro, p, w_acc)
+        return x2 + inputs.v_gust, acceleration(x1, x2, inputs.u, inputs.gyro, p, inputs.w_acc)
 
     x1, x2 = state
-    if Integrator(integrator) is Integrator.EULER:
+    if Integrator(config.integrator) is Integrator.EULER:
         d1, d2 = deriv(x1, x2)
-        return PlantState(x1 + dt * d1, x2 + dt * d2)
+        return PlantState(x1 + dt * d1, x2 + dt * d2), x1
     k1 = deriv(x1, x2)
     k2 = deriv(x1 + 0.5 * dt * k1[0], x2 + 0.5 * dt * k1[1])
     k3 = deriv(x1 + 0.5 * dt * k2[0], x2 + 0.5 * dt * k2[1])
     k4 = deriv(x1 + dt * k3[0], x2 + dt * k3[1])
-    return PlantState(
+    nxt = PlantState(
         x1 + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]),
         x2 + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]),
     )
+    return nxt, x1
 
 
 def hover_forces(p: PhysParams):

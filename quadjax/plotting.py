@@ -1,16 +1,16 @@
 """Figures in the layout of the paper's (Figs 5-18): tracking, attitude, forces, 3-D path,
-battery (Fig 9) and gust (Fig 10)."""
+battery (Fig 9) and gust (Fig 10); sweep distributions, tuning loss, battery discharge.
+
+Builders only: each returns matplotlib figures and writes nothing (:mod:`quadjax.io`
+saves them). ``import quadjax`` does not import this module, so matplotlib loads only
+when a figure is asked for, and it never switches the backend (the CLI, which is headless,
+chooses Agg itself).
+"""
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import matplotlib
-
-if matplotlib.get_backend().lower() not in ("module://matplotlib_inline.backend_inline",):
-    matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
 
 def _tracking(t, actual, desired, labels, units, title):
@@ -93,18 +93,6 @@ def flight_figures(arrays: dict, scenario: int, wind: bool) -> dict:
     return figs
 
 
-def plot_flight(flight, out_dir=None) -> dict:
-    """Figures of a :class:`~quadjax.api.Flight`; saved as ``<out_dir>/<name>.png`` if given."""
-    from quadjax.io import save_figure
-
-    figs = flight_figures(flight.arrays(), flight.scenario.number, flight.scenario.config.wind)
-    if out_dir is not None:
-        for name, fig in figs.items():
-            save_figure(fig, Path(out_dir) / f"{name}.png")
-            plt.close(fig)
-    return figs
-
-
 def sweep_figures(table, columns, envelope=None) -> dict:
     """Distributions of the errors and energy; error envelope over time (percentile bands)."""
     col = {c: i for i, c in enumerate(columns)}
@@ -172,5 +160,24 @@ def discharge_figure(result: dict, title: str = ""):
     if result["time_to_cutoff_s"] is not None:
         title = f"{title} cut-off after {result['time_to_cutoff_s'] / 60:.1f} min".strip()
     fig.suptitle(title + f", {result['energy_wh']:.2f} Wh delivered")
+    fig.tight_layout()
+    return fig
+
+
+def loss_figure(history):
+    """Training and validation loss against the optimisation step."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    tr = [(r["step"], r["train_loss"]) for r in history if r["train_loss"] is not None]
+    va = [(r["step"], r["val_loss"]) for r in history if r["val_loss"] is not None]
+    if tr:
+        ax.plot(*zip(*tr, strict=True), "b.-", label="training loss (batch mean)")
+    ax2 = ax.twinx()
+    if va:
+        ax2.plot(*zip(*va, strict=True), "ro-", label="validation score (mean position rms [m])")
+    ax.set_xlabel("optimisation step")
+    ax.set_ylabel("training loss", color="b")
+    ax2.set_ylabel("validation score", color="r")
+    fig.legend(loc="upper right", fontsize=8)
+    ax.grid(alpha=0.3)
     fig.tight_layout()
     return fig

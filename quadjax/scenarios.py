@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 from quadjax import reference
 from quadjax.params import Params, PhysParams, SimConfig
+from quadjax.validation import fail
 
 SCENARIOS = (1, 2, 3)
 
@@ -33,9 +34,8 @@ class Scenario:
 
 def get_scenario(number: int) -> Scenario:
     """The paper's scenario ``number`` (1, 2 or 3) with its default parameters."""
-    from quadjax.validation import check_scenario
-
-    check_scenario(number)
+    if isinstance(number, bool) or number not in SCENARIOS:
+        fail("scenario", number, f"one of {', '.join(map(str, SCENARIOS))}")
     if number == 3:
         params = Params(plant=PhysParams().scale_inertia(1.4), reference=reference.SpiralParams())
         return Scenario(

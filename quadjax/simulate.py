@@ -1,84 +1,59 @@
-r"""The closed loop as one pure step function and one ``lax.scan`` rollout.
+r"""The closed loop: one step that wires the parts, one block-scan rollout.
 
-One step at time :math:`t_k = k\,dt`:
+Every part of the loop has the same step shape, ``step(state, inputs, params, config) ->
+(state, outputs)`` with small named input tuples: the controller
+(:mod:`quadjax.controllers`, picked by ``SimConfig.controller``), the plant, the observer,
+the battery and the gust filter. One closed-loop step at time :math:`t_k = k\,dt`
+(:func:`step`):
 
 1. reference :math:`(x_d, y_d, z_d, \psi_d)` and its rate (``jax.jvp``);
-2. controller (position loops, Eq 18, command filter, attitude loops) on the observer's
-   estimates -> commanded :math:`u`;
-3. inverse mixing, rotor saturation, realised :math:`u`, rotor speeds, power;
+2. controller on the observer's estimates -> commanded :math:`u` and the virtual
+   :math:`(u_5, u_6)`;
+3. inverse mixing, rotor saturation (optionally with the battery's voltage sag), realised
+   :math:`u`, rotor speeds, power;
 4. gust (Dryden filter state) -> disturbance;
 5. plant, observer (measurement :math:`y = x_1(t_k)`), battery and gust filter advance.
 
-A rollout scans blocks of ``record_every`` steps, records one :class:`Sample` per block
-(plus the final state), and accumulates :class:`Metrics` in the carry, so memory is
-O(records), and O(1) when nothing is recorded. Each block is wrapped in
-``jax.checkpoint`` when asked, so reverse-mode memory is O(blocks + block length).
+It returns the next state and the :class:`Sample` of the instant :math:`t_k`; the metrics
+(:mod:`quadjax.metrics`) accumulate from that sample in :func:`advance`, and the rollout
+records every ``record_every``-th sample.
+
+A rollout scans blocks of ``record_every`` steps (100 when nothing is recorded), records
+one :class:`Sample` per block (plus the final state) and accumulates the metrics in the
+carry, so memory is O(records), and O(1) when nothing is recorded. Each block is wrapped in
+``jax.checkpoint`` when asked, so reverse-mode memory is O(blocks + block length). With a
+``stop`` condition the blocks run in a ``while_loop`` until it holds (the flight-time run).
 
 A trajectory whose state turns non-finite, leaves ``divergence_bound`` or flips (roll or
-pitch beyond ``max_tilt``) is frozen at the
-start of the block in which that happened and flagged (:func:`guard`, checked once per block
-of ``record_every`` steps, or 100 when nothing is recorded); its metrics stay finite.
+pitch beyond ``max_tilt``) is frozen at the start of the block in which that happened and
+flagged (:func:`guard`); its metrics stay finite.
 """
 
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from quadjax import battery, controller, observer, plant, reference, wind
+from quadjax import battery, metrics, observer, plant, reference, wind
+from quadjax.controllers import ControlInputs, get_controller
+from quadjax.metrics import Metrics, t_window
 from quadjax.params import GustCoupling, Params, SimConfig
+
+__all__ = ["Metrics", "Models", "Sample", "SimState", "rollout", "rollout_jit", "step", "t_window"]
 
 
 class SimState(NamedTuple):
     k: jax.Array  # () int32 step index
     plant: plant.PlantState
     observer: observer.ObserverState
-    controller: controller.ControllerState
+    controller: Any  # the controller's own state pytree
     wind: jax.Array  # (5,) Dryden filter state
     battery: battery.BatteryState
-    acc: MetricsAcc
-    diverged: jax.Array  # () bool
-
-
-class MetricsAcc(NamedTuple):
-    """Running sums for :class:`Metrics` (all () or small vectors)."""
-
-    sq_err: jax.Array  # (4,) sum of squared errors (x, y, z, yaw) in the window
-    sq_err_all: jax.Array  # (4,) the same over the whole flight
-    n_all: jax.Array  # () steps accumulated (stops when a flight is frozen)
-    max_abs_err: jax.Array  # (4,) max |error| (x, y, z, yaw) in the window
-    max_pos_err: jax.Array  # () max Euclidean position error in the window [m]
-    n_window: jax.Array  # () steps in the window
-    max_att: jax.Array  # (2,) max |phi|, |theta| over the flight [rad]
-    energy: jax.Array  # () integral of P over the flight [J]
-    energy_window: jax.Array  # () integral of P over the window [J]
-    effort: jax.Array  # () integral of sum_j (F_j - m g/4)^2 [N^2 s]
-    tilt: jax.Array  # () integral of phi^2 + theta^2 [rad^2 s]
-    force_range: jax.Array  # (2,) min and max rotor force over the flight [N]
-
-
-class Metrics(NamedTuple):
-    """Summary of one flight, computed in the graph. The window is t >= t_window."""
-
-    rms: jax.Array  # (4,) rms error (x, y, z, yaw) in the window [m, m, m, rad] (see finalise)
-    max_abs_err: jax.Array  # (4,) max |error| in the window
-    max_pos_err: jax.Array  # () max Euclidean position error in the window [m]
-    max_roll: jax.Array  # () max |phi| over the flight [rad]
-    max_pitch: jax.Array  # () max |theta| over the flight [rad]
-    energy: jax.Array  # () rotor energy over the flight [J]
-    mean_power_window: jax.Array  # () mean rotor power in the window [W]
-    tracking_cost: jax.Array  # () integral of |e_pos|^2 + e_yaw^2 over the window [m^2 s]
-    effort: jax.Array  # () integral of sum_j (F_j - m g/4)^2 over the flight [N^2 s]
-    tilt_cost: jax.Array  # () integral of phi^2 + theta^2 over the flight [rad^2 s]
-    force_min: jax.Array  # () [N]
-    force_max: jax.Array  # () [N]
-    soc_final: jax.Array  # () [%]
-    voltage_final: jax.Array  # () [V]
-    battery_empty: jax.Array  # () bool
-    endurance_min: jax.Array  # () minutes to cut-off at mean_power_window from a full pack
+    acc: dict  # running values of quadjax.metrics
     diverged: jax.Array  # () bool
 
 
@@ -89,7 +64,7 @@ class Sample(NamedTuple):
     pos: jax.Array  # (3,) true x, y, z [m]
     pos_ref: jax.Array  # (3,) desired x, y, z [m]
     att: jax.Array  # (3,) true phi, theta, psi [rad]
-    att_ref: jax.Array  # (3,) phi_d, theta_d (Eq 18, unfiltered), psi_d [rad]
+    att_ref: jax.Array  # (3,) phi_d, theta_d (unfiltered), psi_d [rad]
     pos_hat: jax.Array  # (3,) observer's x, y, z [m]
     att_hat: jax.Array  # (3,) observer's phi, theta, psi [rad]
     vel: jax.Array  # (3,) true x, y, z rates [m/s]
@@ -108,11 +83,6 @@ class Models(NamedTuple):
     battery: battery.BatteryModel
 
 
-def t_window(config: SimConfig) -> float:
-    """Start of the metrics window: ``t_transient``, but at most half the flight."""
-    return min(config.t_transient, 0.5 * config.duration)
-
-
 def derive_models(params: Params, config: SimConfig) -> Models:
     return Models(
         wind.discretise(params.wind, config.dt),
@@ -124,20 +94,15 @@ def init_state(params: Params, models: Models, key, config: SimConfig) -> SimSta
     ic = params.init
     dtype = jnp.asarray(ic.x1).dtype
     f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-    zero = jnp.zeros((), dtype)
-    acc = MetricsAcc(
-        jnp.zeros(4, dtype), jnp.zeros(4, dtype), zero, jnp.zeros(4, dtype), zero, zero, jnp.zeros(2, dtype), zero, zero,
-        zero, zero, jnp.asarray([jnp.inf, -jnp.inf], dtype),
-    )  # fmt: skip
     w0 = wind.init(models.wind, key) if config.wind else jnp.zeros(wind.N_STATES, dtype)
     return SimState(
         jnp.zeros((), jnp.int32),
         plant.PlantState(f(ic.x1), f(ic.x2)),
         observer.ObserverState(f(ic.x1hat), f(ic.x2hat)),
-        controller.init(dtype),
+        get_controller(config.controller).init(dtype),
         w0,
-        battery.init(models.battery, params.battery),
-        acc,
+        battery.init(models.battery),
+        metrics.init(dtype),
         jnp.zeros((), bool),
     )
 
@@ -153,26 +118,26 @@ def _xyz(v6):
 
 
 def step(state: SimState, params: Params, models: Models, key, ref_fn, config: SimConfig):
-    """One closed-loop step: returns ``(next_state, sample at t_k)``."""
-    dt = config.dt
+    """One closed-loop step (wiring only): returns ``(next_state, sample at t_k)``; the
+    metrics' running values are left to :func:`advance`."""
     dtype = state.plant.x1.dtype
-    t = state.k.astype(dtype) * dt
+    t = state.k.astype(dtype) * config.dt
     t_ref = t if config.reference_period is None else jnp.mod(t, config.reference_period)
     ref, ref_dot = reference.evaluate(ref_fn, t_ref, params.reference)  # (x, y, z, psi)
-    pos_d, pos_d_dot = _zxy(ref), _zxy(ref_dot)  # subsystem order z, x, y
 
     obs = state.observer
-    u_cmd, ctrl_next, info = controller.step(
-        state.controller, obs.x1hat, obs.x2hat, ref[3], ref_dot[3], pos_d, pos_d_dot,
-        params.gains, params.nominal.g, dt, state.k == 0,
-        config.ref_derivative, config.filter_wn, config.filter_zeta,
-    )  # fmt: skip
+    ctrl_in = ControlInputs(
+        obs.x1hat, obs.x2hat, _zxy(ref), _zxy(ref_dot), ref[3], ref_dot[3], state.k == 0
+    )
+    ctrl_next, ctrl = get_controller(config.controller).step(
+        state.controller, ctrl_in, params, config
+    )
 
     f_max = params.plant.f_max
     if config.voltage_sag:  # a tired pack loses thrust margin: F_max (V / V_full)^2, V <= V_full
         f_max = f_max * jnp.minimum(state.battery.voltage / models.battery.v_full, 1.0) ** 2
     forces = plant.saturate(
-        plant.inverse_mixing(u_cmd), f_max, config.saturation, config.smooth_sharpness
+        plant.inverse_mixing(ctrl.u), f_max, config.saturation, config.smooth_sharpness
     )
     u = plant.mixing(forces)
     speeds = plant.rotor_speeds(forces, params.plant.b)
@@ -181,12 +146,10 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
 
     zeros3 = jnp.zeros(3, dtype)
     if config.wind:
-        g_xyz = wind.gust(state.wind, models.wind)
-        g_zxy = _zxy(g_xyz)
-        wind_next = wind.step(state.wind, models.wind, key, state.k)
+        wind_next, g_xyz = wind.step(state.wind, wind.WindInputs(key, state.k), models.wind)
     else:
-        g_xyz = g_zxy = zeros3
-        wind_next = state.wind
+        wind_next, g_xyz = state.wind, zeros3
+    g_zxy = _zxy(g_xyz)
     if GustCoupling(config.coupling) is GustCoupling.ACCELERATION:
         w_acc = jnp.concatenate([zeros3, params.wind.k_w * g_zxy])
         v_gust = jnp.zeros(6, dtype)
@@ -194,55 +157,28 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
         w_acc = jnp.zeros(6, dtype)
         v_gust = jnp.concatenate([zeros3, g_zxy])
 
-    plant_next = plant.step(
-        state.plant, u, gyro, params.plant, dt, config.integrator, w_acc, v_gust
+    plant_next, y = plant.step(
+        state.plant, plant.PlantInputs(u, gyro, w_acc, v_gust), params.plant, config
     )
-    y = state.plant.x1
-    g = params.gains
-    obs_next = observer.step(
-        obs, y, u, gyro, params.nominal, g.k1, g.k2, dt, info.u_xy, config.observer_xy
-    )
-    bat_next, current = battery.step(state.battery, power, models.battery, params.battery, dt)
-
-    # metrics (position errors in x, y, z order)
-    pos = _xyz(y)
-    err = jnp.concatenate([pos - ref[:3], (y[2] - ref[3])[None]])
-    in_window = t >= t_window(config) - 0.5 * dt
-    a = state.acc
-    w = in_window.astype(dtype)
-    hover = params.plant.m * params.plant.g / 4
-    pos_err = jnp.sqrt(jnp.sum(err[:3] ** 2))
-    acc_next = MetricsAcc(
-        a.sq_err + w * err**2,
-        a.sq_err_all + err**2,
-        a.n_all + 1.0,
-        jnp.where(in_window, jnp.maximum(a.max_abs_err, jnp.abs(err)), a.max_abs_err),
-        jnp.where(in_window, jnp.maximum(a.max_pos_err, pos_err), a.max_pos_err),
-        a.n_window + w,
-        jnp.maximum(a.max_att, jnp.abs(y[:2])),
-        a.energy + power * dt,
-        a.energy_window + w * power * dt,
-        a.effort + jnp.sum((forces - hover) ** 2) * dt,
-        a.tilt + (y[0] ** 2 + y[1] ** 2) * dt,
-        jnp.stack(
-            [
-                jnp.minimum(a.force_range[0], forces.min()),
-                jnp.maximum(a.force_range[1], forces.max()),
-            ]
-        ),
-    )
+    obs_next, _ = observer.step(obs, observer.ObserverInputs(y, u, gyro, ctrl.u_xy), params, config)
+    bat_next, current = battery.step(state.battery, power, models.battery, config)
 
     nxt = SimState(
-        state.k + 1, plant_next, obs_next, ctrl_next, wind_next, bat_next, acc_next, state.diverged
-    )
-
+        state.k + 1, plant_next, obs_next, ctrl_next, wind_next, bat_next, state.acc,
+        state.diverged,
+    )  # fmt: skip
     sample = Sample(
-        t, pos, ref[:3], y[:3], jnp.stack([info.phi_d, info.theta_d, ref[3]]),
-        _xyz(obs.x1hat), obs.x1hat[:3], _xyz(state.plant.x2),
-        forces, power, current, state.battery.voltage, battery.soc(models.battery, state.battery.it),
-        g_xyz,
+        t, _xyz(y), ref[:3], y[:3], ctrl.att_d, _xyz(obs.x1hat), obs.x1hat[:3],
+        _xyz(state.plant.x2), forces, power, current, state.battery.voltage,
+        battery.soc(models.battery, state.battery.it), g_xyz,
     )  # fmt: skip
     return nxt, sample
+
+
+def advance(state: SimState, params: Params, models: Models, key, ref_fn, config: SimConfig):
+    """:func:`step` plus the metrics' accumulation: ``(next_state, sample at t_k)``."""
+    nxt, sample = step(state, params, models, key, ref_fn, config)
+    return nxt._replace(acc=metrics.accumulate(state.acc, sample, params, config)), sample
 
 
 def guard(start: SimState, end: SimState, bound, max_tilt) -> SimState:
@@ -250,9 +186,9 @@ def guard(start: SimState, end: SimState, bound, max_tilt) -> SimState:
 
     If ``end`` is non-finite, out of ``bound``, tilted past ``max_tilt`` in roll or pitch
     (the vehicle has flipped: Eq 18 never asks for more than 90 deg, and the loop does not
-    recover), or the flight had already diverged, the
-    trajectory is frozen at the block's start state and flagged; only the step counter
-    moves on. So a diverged flight's metrics stay finite and it never touches the others.
+    recover), or the flight had already diverged, the trajectory is frozen at the block's
+    start state and flagged; only the step counter moves on. So a diverged flight's metrics
+    stay finite and it never touches the others.
     """
     diverged = start.diverged | ~_healthy(end, bound, max_tilt)
     frozen = jax.tree_util.tree_map(lambda new, old: jnp.where(diverged, old, new), end, start)
@@ -260,65 +196,50 @@ def guard(start: SimState, end: SimState, bound, max_tilt) -> SimState:
 
 
 def _healthy(s: SimState, bound, max_tilt) -> jax.Array:
-    vals = jnp.concatenate(
-        [s.plant.x1, s.plant.x2, s.observer.x1hat, s.observer.x2hat, s.controller.epsilon_hat,
-         s.controller.r, s.controller.r_dot, s.controller.theta_fuzzy.reshape(-1)]
-    )  # fmt: skip
+    """Plant, observer and every floating leaf of the controller's state finite and in
+    bound, and the vehicle upright."""
+    leaves = [s.plant.x1, s.plant.x2, s.observer.x1hat, s.observer.x2hat] + [
+        x.reshape(-1)
+        for x in jax.tree_util.tree_leaves(s.controller)
+        if jnp.issubdtype(x.dtype, jnp.floating)
+    ]
+    vals = jnp.concatenate(leaves)
     upright = jnp.all(jnp.abs(s.plant.x1[:2]) < max_tilt)
     return jnp.all(jnp.isfinite(vals)) & jnp.all(jnp.abs(vals) < bound) & upright
 
 
-def finalise(state: SimState, params: Params, models: Models, config: SimConfig) -> Metrics:
-    """Metrics from the accumulated sums. ``endurance_min`` runs the battery model alone
-    (:func:`quadjax.battery.endurance`) at the flight's mean power in the window: how long
-    this vehicle would fly on a full pack at that power (NaN for a diverged flight)."""
-    a = state.acc
-    n = jnp.maximum(a.n_window, 1.0)
-    # a flight frozen (diverged) before the window opened reports its rms over the steps it
-    # flew instead of a meaningless 0
-    n_all = jnp.maximum(a.n_all, 1.0)
-    rms = jnp.where(a.n_window > 0, jnp.sqrt(a.sq_err / n), jnp.sqrt(a.sq_err_all / n_all))
-    mean_power = a.energy_window / (n * config.dt)
-    return Metrics(
-        rms=rms,
-        max_abs_err=a.max_abs_err,
-        max_pos_err=a.max_pos_err,
-        max_roll=a.max_att[0],
-        max_pitch=a.max_att[1],
-        energy=a.energy,
-        mean_power_window=mean_power,
-        tracking_cost=jnp.sum(a.sq_err) * config.dt,
-        effort=a.effort,
-        tilt_cost=a.tilt,
-        force_min=a.force_range[0],
-        force_max=a.force_range[1],
-        soc_final=battery.soc(models.battery, state.battery.it),
-        voltage_final=state.battery.voltage,
-        battery_empty=state.battery.empty,
-        endurance_min=battery.endurance(
-            models.battery, params.battery, mean_power, valid=~state.diverged
-        )
-        / 60.0,
-        diverged=state.diverged,
-    )
+def finalise(state: SimState, models: Models, config: SimConfig) -> Metrics:
+    """The flight's :class:`~quadjax.metrics.Metrics` from its running values."""
+    return metrics.finalise(state.acc, state.battery, models.battery, state.diverged, config)
 
 
-def rollout(params: Params, key, ref_fn, config: SimConfig, remat: bool = False):
+def rollout(
+    params: Params,
+    key,
+    ref_fn,
+    config: SimConfig,
+    remat: bool = False,
+    stop: Callable[[SimState], jax.Array] | None = None,
+):
     """Run one flight. Returns ``(final_state, samples or None, metrics)``.
 
     ``samples`` has a leading axis of ``n_steps // record_every + 1`` (the last one is the
-    final state) when ``config.record_every > 0``. Pure and traceable: jit, vmap and grad it.
+    final state) when ``config.record_every > 0``. With ``stop`` (a function of the state,
+    checked after every block; needs ``record_every = 0``) the flight ends early where it
+    holds; ``final_state.k`` is the steps flown. Pure and traceable: jit, vmap and grad it
+    (grad without ``stop``).
     """
     models = derive_models(params, config)
     state = init_state(params, models, key, config)
     n = config.n_steps
     rec = config.record_every
+    if stop is not None and rec > 0:
+        raise ValueError("a rollout with a stop condition records nothing: record_every = 0")
     block = rec if rec > 0 else min(n, 100)
     n_blocks, rest = divmod(n, block)
 
     def one(s, _):
-        s, sample = step(s, params, models, key, ref_fn, config)
-        return s, sample
+        return advance(s, params, models, key, ref_fn, config)
 
     def run_block(s):
         s_end, samples = jax.lax.scan(one, s, None, length=block)
@@ -327,16 +248,24 @@ def rollout(params: Params, key, ref_fn, config: SimConfig, remat: bool = False)
 
     if remat:
         run_block = jax.checkpoint(run_block)
-    state, samples = jax.lax.scan(lambda s, _: run_block(s), state, None, length=n_blocks)
+    if stop is None:
+        state, samples = jax.lax.scan(lambda s, _: run_block(s), state, None, length=n_blocks)
+        stopped = jnp.zeros((), bool)
+    else:
+        state = jax.lax.while_loop(
+            lambda s: (s.k < n_blocks * block) & ~stop(s), lambda s: run_block(s)[0], state
+        )
+        samples, stopped = None, stop(state)
     if rest:
         s_end, _ = jax.lax.scan(one, state, None, length=rest)
-        state = guard(state, s_end, config.divergence_bound, config.max_tilt)
+        s_end = guard(state, s_end, config.divergence_bound, config.max_tilt)
+        state = jax.tree_util.tree_map(lambda old, new: jnp.where(stopped, old, new), state, s_end)
     if rec > 0:
         _, last = step(state, params, models, key, ref_fn, config)
         samples = jax.tree_util.tree_map(
             lambda xs, x: jnp.concatenate([xs, x[None]]), samples, last
         )
-    return state, samples, finalise(state, params, models, config)
+    return state, samples, finalise(state, models, config)
 
 
 @functools.partial(jax.jit, static_argnames=("ref_fn", "config"))

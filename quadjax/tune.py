@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import sys
 import time
 from typing import NamedTuple
 
@@ -42,13 +41,21 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from quadjax.params import GAIN_NAMES, Gains, ObserverXY, Saturation, as_arrays
+from quadjax.controllers import get_controller
+from quadjax.params import Saturation, as_arrays
+from quadjax.progress import Progress
+from quadjax.sampling import (
+    TRAIN_STREAM,
+    VALIDATION_STREAM,
+    perturb,
+    sample_factors,
+    stream_seed,
+    trajectory_keys,
+)
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
-from quadjax.sweep import METRIC_COLUMNS, perturb, run_sweep, sample_factors, trajectory_keys
-
-_TRAIN_STREAM = 0x5EED  # training and validation draw from streams a sweep never uses
-_VAL_STREAM = 0x7A11
+from quadjax.sweep import COLUMNS, SweepSpec, run_sweep
+from quadjax.validation import check_count, check_range, check_seed, fail
 
 
 class LossWeights(NamedTuple):
@@ -57,37 +64,34 @@ class LossWeights(NamedTuple):
     tilt: float = 0.3  # [1/(rad^2 s)]
 
 
-def _stream_seed(base_seed: int, stream: int) -> int:
-    return (base_seed * 1_000_003 + stream) % (2**31 - 1)
-
-
 @dataclasses.dataclass
 class TuneResult:
-    gains: Gains  # best gains by validation
+    gains: NamedTuple  # best gains by validation (the controller's gains pytree)
     history: list  # one dict per optimisation step
     best_step: int
     compile_s: float
     step_s: float  # mean seconds per optimisation step after the first
 
 
-def flight_cost(log_gains: dict, base: Gains, params, gust_key, factors, ref_fn, config, weights):
-    """One trajectory's cost J_i and its divergence flag, differentiable in ``log_gains``."""
-    gains = base._replace(**{k: jnp.exp(v) for k, v in log_gains.items()})
+def flight_cost(log_gains: dict, params, gust_key, factors, *, ref_fn, config, weights):
+    """One trajectory's cost J_i and its divergence flag, differentiable in ``log_gains``
+    (the tuned gains' logarithms; the others stay ``params.gains``)."""
+    gains = params.gains._replace(**{k: jnp.exp(v) for k, v in log_gains.items()})
     p = perturb(params._replace(gains=gains), factors)
     _, _, m = rollout(p, gust_key, ref_fn, config, remat=True)
     cost = (
         m.tracking_cost
         + weights.effort * m.effort
-        + weights.energy * m.energy
+        + weights.energy * m.energy_j
         + weights.tilt * m.tilt_cost
     )
     return cost, m.diverged
 
 
-def flight_costs(log_gains, base, params, gust_keys, factors, ref_fn, config, weights):
+def flight_costs(log_gains, params, gust_keys, factors, *, ref_fn, config, weights):
     """Per-trajectory costs (batch,) (the divergence flags dropped)."""
-    one = lambda k, f: flight_cost(log_gains, base, params, k, f, ref_fn, config, weights)[0]  # noqa: E731
-    return jax.vmap(one)(gust_keys, factors)
+    kw = {"ref_fn": ref_fn, "config": config, "weights": weights}
+    return jax.vmap(lambda k, f: flight_cost(log_gains, params, k, f, **kw)[0])(gust_keys, factors)
 
 
 def _norm(tree):
@@ -108,15 +112,15 @@ def aggregate_weights(costs, usable, cvar: float | None):
 
 
 @functools.partial(jax.jit, static_argnames=("ref_fn", "config", "weights", "cvar", "opt"))
-def _train_step(log_gains, opt_state, base, params, gust_keys, factors, ref_fn, config,
-                weights, cvar, opt):  # fmt: skip
+def _train_step(log_gains, opt_state, params, gust_keys, factors, *, ref_fn, config, weights,
+                cvar, opt):  # fmt: skip
     """One adam step. Gradients are taken per trajectory and a trajectory that diverged (or
     whose gradient is not finite) is left out by selection, not by multiplication, so its
     NaN cannot leak into the others."""
 
     def one(k, f):
         return jax.value_and_grad(flight_cost, has_aux=True)(
-            log_gains, base, params, k, f, ref_fn, config, weights
+            log_gains, params, k, f, ref_fn=ref_fn, config=config, weights=weights
         )
 
     (costs, diverged), grads = jax.vmap(one)(gust_keys, factors)
@@ -144,7 +148,7 @@ def validation_score(table_summary: dict, energy_ref: float | None) -> float:
     of the set) plus 10 times the diverged fraction (one lost flight in 32 costs 0.31 m) and
     10 per unit of mean-energy rise beyond 10 % of the paper gains'."""
     rows, _ = table_summary
-    col = {c: i for i, c in enumerate(METRIC_COLUMNS)}
+    col = {c: i for i, c in enumerate(COLUMNS)}
     ok = rows[:, col["diverged"]] < 0.5
     pos = np.sqrt(
         rows[ok][:, col["rms_x"]] ** 2
@@ -166,146 +170,102 @@ def _row(step, loss, val, gnorm, gains, names) -> dict:
     return row
 
 
-def loss_figure(history):
-    """Training and validation loss against the optimisation step."""
-    from quadjax.plotting import plt
+@dataclasses.dataclass(frozen=True)
+class TuneSpec:
+    """What a tuning run does (validated on construction)."""
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    tr = [(r["step"], r["train_loss"]) for r in history if r["train_loss"] is not None]
-    va = [(r["step"], r["val_loss"]) for r in history if r["val_loss"] is not None]
-    if tr:
-        ax.plot(*zip(*tr, strict=True), "b.-", label="training loss (batch mean)")
-    ax2 = ax.twinx()
-    if va:
-        ax2.plot(*zip(*va, strict=True), "ro-", label="validation score (mean position rms [m])")
-    ax.set_xlabel("optimisation step")
-    ax.set_ylabel("training loss", color="b")
-    ax2.set_ylabel("validation score", color="r")
-    fig.legend(loc="upper right", fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return fig
+    steps: int = 30  # optimisation steps
+    batch: int = 16  # gust seeds and inertia draws per step
+    base_seed: int = 0
+    names: tuple = ("c1", "c2", "gamma")  # the gains tuned
+    lr: float = 0.05  # adam learning rate on the log-gains
+    inertia_spread: float = 0.4
+    cvar: float | None = None  # minimise the mean of the worst fraction instead of the mean
+    val_every: int = 5
+    val_count: int = 64
+    weights: LossWeights = LossWeights()
 
-
-def write_results(out, result: TuneResult, names, sc: Scenario):
-    """gains.json, history.csv, summary.json (what ran and the validation scores), loss.png."""
-    from quadjax import io
-
-    io.save_gains(out / "gains.json", result.gains)
-    scores = [r["val_loss"] for r in result.history if r["val_loss"] is not None]
-    io.write_json(
-        out / "summary.json",
-        {
-            "scenario": sc.number,
-            "duration": sc.config.duration,
-            "observer_xy": ObserverXY(sc.config.observer_xy).value,
-            "tuned": list(names),
-            "steps": len(result.history) - 1,
-            "validation_paper_gains": result.history[0]["val_loss"],
-            "validation_best": min(scores) if scores else None,
-            "best_step": result.best_step,
-            "compile_s": result.compile_s,
-            "step_s": result.step_s,
-            "jax_version": jax.__version__,
-        },
-    )
-    header = list(result.history[0].keys())
-    fmt = lambda v: "" if v is None else (f"{v:.9g}" if isinstance(v, float) else v)  # noqa: E731
-    io.write_csv(out / "history.csv", header, [[fmt(r[h]) for h in header] for r in result.history])
-    io.save_figure(loss_figure(result.history), out / "loss.png")
+    def __post_init__(self):
+        for name in ("steps", "batch", "val_every", "val_count"):
+            object.__setattr__(self, name, check_count(name, getattr(self, name)))
+        object.__setattr__(self, "base_seed", check_seed(self.base_seed))
+        object.__setattr__(self, "lr", check_range("lr", self.lr, 0.0, 10.0, lo_open=True))
+        object.__setattr__(self, "inertia_spread",
+                           check_range("inertia_spread", self.inertia_spread, 0.0, 1.0))  # fmt: skip
+        if self.cvar is not None:
+            object.__setattr__(self, "cvar", check_range("cvar", self.cvar, 0.0, 1.0,
+                                                         lo_open=True, hi_open=False))  # fmt: skip
+        names = (self.names,) if isinstance(self.names, str) else tuple(self.names)
+        if not names:
+            fail("names", self.names, "at least one gain name")
+        object.__setattr__(self, "names", names)
 
 
-def tune(
-    sc: Scenario,
-    steps: int = 40,
-    batch: int = 16,
-    base_seed: int = 0,
-    names=("c1", "c2", "gamma"),
-    lr: float = 0.05,
-    inertia_spread: float = 0.4,
-    cvar: float | None = None,
-    val_every: int = 5,
-    val_count: int = 64,
-    weights: LossWeights | None = None,
-    progress: bool = False,
-) -> TuneResult:
-    """Tune ``names`` of ``sc``'s gains; see the module docstring for the loss."""
-    from quadjax.validation import ValidationError, check_count, check_range, check_seed
-
-    weights = LossWeights() if weights is None else weights
-    steps, batch = check_count("steps", steps), check_count("batch", batch)
-    val_every, val_count = check_count("val_every", val_every), check_count("val_count", val_count)
-    base_seed = check_seed(base_seed)
-    check_range("lr", lr, 0.0, 10.0, lo_open=True)
-    check_range("inertia_spread", inertia_spread, 0.0, 1.0)
-    if cvar is not None:
-        check_range("cvar", cvar, 0.0, 1.0, lo_open=True, hi_open=False)
-    names = tuple(names)
-    for n in names:
-        if n not in GAIN_NAMES:
-            raise ValidationError(
-                f"tune = {n!r} is invalid: expected names among {', '.join(GAIN_NAMES)}"
-            )
+def tune(sc: Scenario, spec: TuneSpec = TuneSpec(), *, progress: bool = False) -> TuneResult:
+    """Tune ``spec.names`` of ``sc``'s controller gains; see the module docstring for the loss."""
+    if not isinstance(spec, TuneSpec):
+        fail("spec", spec, "a quadjax.tune.TuneSpec")
+    controller = get_controller(sc.config.controller)
+    for n in spec.names:
+        if n not in controller.gains._fields:
+            fail("names", n, f"gain names of the {controller.name} controller among "
+                 f"{', '.join(controller.gains._fields)}")  # fmt: skip
 
     params = as_arrays(sc.params)
-    base = params.gains
     train_cfg = sc.config.replace(record_every=0, saturation=Saturation.SMOOTH)
-    opt = optax.chain(optax.zero_nans(), optax.clip_by_global_norm(1.0), optax.adam(lr))
-    log_gains = {n: jnp.log(getattr(base, n)) for n in names}
+    opt = optax.chain(optax.zero_nans(), optax.clip_by_global_norm(1.0), optax.adam(spec.lr))
+    log_gains = {n: jnp.log(getattr(params.gains, n)) for n in spec.names}
     opt_state = opt.init(log_gains)
-    train_seed = _stream_seed(base_seed, _TRAIN_STREAM)
-    val_seed = _stream_seed(base_seed, _VAL_STREAM)
+    train_seed = stream_seed(spec.base_seed, TRAIN_STREAM)
+    val_seed = stream_seed(spec.base_seed, VALIDATION_STREAM)
     dtype = jnp.result_type(float)
+    user_gains = sc.params.gains
 
     def current_gains(lg):
         # untuned gains keep the user's values exactly (not their float32 round trip)
-        return Gains(
-            **{k: np.asarray(getattr(sc.params.gains, k), np.float64) for k in GAIN_NAMES}
-        )._replace(**{k: np.exp(np.asarray(v, np.float64)) for k, v in lg.items()})
+        exact = {
+            k: np.asarray(getattr(user_gains, k), np.float64) for k in controller.gains._fields
+        }
+        tuned = {k: np.exp(np.asarray(v, np.float64)) for k, v in lg.items()}
+        return controller.gains(**{**exact, **tuned})
 
     def validate(gains):
-        r = run_sweep(sc.replace(params=sc.params._replace(gains=gains)), val_count,
-                      inertia_spread, base_seed=val_seed, chunk=val_count)  # fmt: skip
+        val = SweepSpec(spec.val_count, spec.inertia_spread, base_seed=val_seed)
+        r = run_sweep(sc.replace(params=sc.params._replace(gains=gains)), val, chunk=spec.val_count)
         return r["table"], r["summary"]
 
     paper_val = validate(current_gains(log_gains))
-    energy_ref = (
-        float(paper_val[1]["metrics"]["energy_j"]["mean"])
-        if paper_val[1]["metrics"]["energy_j"]
-        else None
-    )
+    e_stats = paper_val[1]["metrics"]["energy_j"]
+    energy_ref = float(e_stats["mean"]) if e_stats else None
     best = (validation_score(paper_val, energy_ref), 0, current_gains(log_gains))
-    history, t_steps, compile_s = [_row(0, None, best[0], None, best[2], names)], [], 0.0
+    history, t_steps, compile_s = [_row(0, None, best[0], None, best[2], spec.names)], [], 0.0
     history[0]["train_diverged"] = None
-    for step in range(1, steps + 1):
-        idx = np.arange((step - 1) * batch, step * batch)
+    bar = Progress(spec.steps, progress, unit="step")
+    for step in range(1, spec.steps + 1):
+        idx = np.arange((step - 1) * spec.batch, step * spec.batch)
         gk, _ = trajectory_keys(train_seed, idx)
-        fac = jnp.asarray(sample_factors(train_seed, idx, inertia_spread), dtype)
+        fac = jnp.asarray(sample_factors(train_seed, idx, spec.inertia_spread), dtype)
         t0 = time.perf_counter()
         log_gains, opt_state, loss, gnorm, n_div = _train_step(
-            log_gains, opt_state, base, params, gk, fac, sc.ref_fn, train_cfg, weights, cvar, opt
-        )
+            log_gains, opt_state, params, gk, fac, ref_fn=sc.ref_fn, config=train_cfg,
+            weights=spec.weights, cvar=spec.cvar, opt=opt,
+        )  # fmt: skip
         loss, gnorm = float(loss), float(gnorm)
         (t_steps if step > 1 else [None]).append(time.perf_counter() - t0)
         if step == 1:
             compile_s = time.perf_counter() - t0
         gains = current_gains(log_gains)
         score = None
-        if step % val_every == 0 or step == steps:
+        if step % spec.val_every == 0 or step == spec.steps:
             score = validation_score(validate(gains), energy_ref)
             if score < best[0]:
                 best = (score, step, gains)
-        row = _row(step, loss, score, gnorm, gains, names)
+        row = _row(step, loss, score, gnorm, gains, spec.names)
         row["train_diverged"] = int(n_div)
         history.append(row)
-        if progress:
-            val = f", val {row['val_loss']:.4f}" if row["val_loss"] is not None else ""
-            sys.stderr.write(
-                f"\r  step {step}/{steps}: train loss {loss:.4f}{val}, |grad| {gnorm:.3g}   "
-            )
-            sys.stderr.flush()
-    if progress:
-        sys.stderr.write("\n")
+        val = f", val {score:.4f}" if score is not None else ""
+        bar.update(1, text=f": train loss {loss:.4f}{val}, |grad| {gnorm:.3g}")
+    bar.close()
     return TuneResult(
         best[2], history, best[1], compile_s, float(np.mean(t_steps)) if t_steps else float("nan")
     )

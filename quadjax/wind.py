@@ -34,6 +34,16 @@ import jax.numpy as jnp
 from jax.scipy.linalg import expm
 
 from quadjax.params import WindParams
+from quadjax.validation import check_count, check_positive, check_range
+
+
+def check_wind(wp: WindParams):
+    """Lengths, intensities and airspeed positive; scale and coupling non-negative."""
+    for name in ("l_u", "l_v", "l_w", "sigma_u", "sigma_v", "sigma_w", "airspeed"):
+        check_positive(f"wind.{name}", getattr(wp, name))
+    check_range("wind.scale", wp.scale, 0.0, math.inf)
+    check_range("wind.k_w", wp.k_w, 0.0, math.inf)
+
 
 N_STATES = 5
 FEET = 0.3048  # [m]
@@ -121,11 +131,17 @@ def init(model: WindModel, key) -> jax.Array:
     return model.stationary_chol @ n
 
 
-def step(x, model: WindModel, key, k) -> jax.Array:
-    """Filter state after step ``k`` (an integer) of the trajectory with gust key ``key``."""
-    noise_key = jax.random.fold_in(jax.random.fold_in(key, 1), k)
+class WindInputs(NamedTuple):
+    key: jax.Array  # the trajectory's gust key
+    k: jax.Array  # () int, the step index
+
+
+def step(x, inputs: WindInputs, model: WindModel, config=None):
+    """``(filter state after step k, gust velocity at t_k (x, y, z) [m/s])`` of the
+    trajectory with gust key ``inputs.key``. (The discretisation step is in ``model``.)"""
+    noise_key = jax.random.fold_in(jax.random.fold_in(inputs.key, 1), inputs.k)
     n = jax.random.normal(noise_key, (N_STATES,), x.dtype)
-    return _matvec(model.a_d, x) + _matvec(model.noise_chol, n)
+    return _matvec(model.a_d, x) + _matvec(model.noise_chol, n), gust(x, model)
 
 
 def gust(x, model: WindModel) -> jax.Array:
@@ -142,11 +158,7 @@ def _matvec(m, x):
 
 def dryden_gust(key, n_steps: int, dt: float, params: WindParams | None = None) -> jax.Array:
     """Gust velocities (n_steps, 3) in (x, y, z) [m/s], the same sequence the simulator uses."""
-    from quadjax.validation import check_positive, check_wind
-
-    n_steps = int(n_steps)
-    if n_steps < 1:
-        raise ValueError(f"n_steps must be a positive integer, got {n_steps}")
+    n_steps = check_count("n_steps", n_steps)
     check_positive("dt", dt)
     params = WindParams() if params is None else params
     check_wind(params)
@@ -158,7 +170,7 @@ def _dryden_gust(key, n_steps, dt, params):
     model = discretise(params, dt)
 
     def body(x, k):
-        return step(x, model, key, k), gust(x, model)
+        return step(x, WindInputs(key, k), model)
 
     _, out = jax.lax.scan(body, init(model, key), jnp.arange(n_steps))
     return out
@@ -170,9 +182,8 @@ def wind_params_from_altitude(h_m: float, w20: float, **kw) -> WindParams:
 
     Airspeed defaults to ``w20`` (SPEC 4 resolution); extra keywords override fields.
     """
+    check_range("h_m", h_m, 0.0, 1000 * FEET, lo_open=True)
     h = h_m / FEET
-    if not 0 < h < 1000:
-        raise ValueError(f"h_m must be in (0, {1000 * FEET:.1f}) m, got {h_m}")
     denom = 0.177 + 0.000823 * h
     sigma_w = 0.1 * w20
     sigma_uv = sigma_w / denom**0.4

@@ -30,25 +30,25 @@ def test_zero_current_extraction_puts_the_rest_curve_through_the_datasheet_point
 
 
 def _discharge(model, power, n, dt=1.0):
-    bp = as_arrays(BatteryParams())
 
     def body(s, p):
-        s2, i = battery.step(s, p, model, bp, dt)
+        i = battery.power_current(s, p, model)
+        s2 = battery.advance(s, i, model, dt)
         return s2, (i, s2.voltage, battery.soc(model, s2.it), s2.empty)
 
-    return jax.lax.scan(body, battery.init(model, bp), power * jnp.ones(n))
+    return jax.lax.scan(body, battery.init(model), power * jnp.ones(n))
 
 
 def test_soc_equals_integral_of_current(model):
     rng = np.random.default_rng(0)
     power = jnp.asarray(rng.uniform(5, 40, size=3000), jnp.float32)
-    bp = as_arrays(BatteryParams())
 
     def body(s, p):
-        s2, i = battery.step(s, p, model, bp, 0.5)
+        i = battery.power_current(s, p, model)
+        s2 = battery.advance(s, i, model, 0.5)
         return s2, i
 
-    s, current = jax.lax.scan(body, battery.init(model, bp), power)
+    s, current = jax.lax.scan(body, battery.init(model), power)
     expected = 100 * (1 - float(jnp.sum(current)) * 0.5 / 3600 / BatteryParams().q)
     assert float(battery.soc(model, s.it)) == pytest.approx(expected, abs=1e-3)
 
@@ -64,12 +64,10 @@ def test_constant_discharge_voltage_falls_monotonically_and_never_nan(model):
 
 
 def test_charge_branch_raises_the_voltage(model):
-    bp = as_arrays(BatteryParams())
     it = jnp.asarray(0.5)
     v_rest = battery.voltage(model, it, jnp.zeros(()), jnp.zeros(()))
     v_charge = battery.voltage(model, it, jnp.asarray(-1.0), jnp.asarray(-1.0))
     assert float(v_charge) > float(v_rest) and bool(jnp.isfinite(v_charge))
-    del bp
 
 
 def test_scenario1_battery_matches_fig9(scenario1_flight):

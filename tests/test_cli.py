@@ -22,9 +22,9 @@ def test_simulate_writes_trajectory_figures_and_summary(tmp_path, capsys):
     for fig in ("position", "attitude", "forces", "path3d"):
         assert (out / f"{fig}.png").stat().st_size > 1000
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["scenario"] == 1 and summary["energy_j"] > 0
+    assert summary["scenario"] == 1 and summary["metrics"]["energy_j"] > 0
     assert summary["observer_xy"] == "virtual"
-    assert "rotor energy" in capsys.readouterr().out
+    assert "energy_j" in capsys.readouterr().out  # the printout comes from the metrics table
 
 
 def test_observer_form_flag_reaches_the_flight_and_its_summary(tmp_path):

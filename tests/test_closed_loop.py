@@ -19,9 +19,9 @@ def test_scenario1_accuracy(scenario1_flight):
     assert not m.diverged
     assert np.all(m.max_abs_err[:3] < 0.05), m.max_abs_err  # 5 cm on each axis, t >= 10 s
     assert m.max_abs_err[3] < 0.02  # yaw [rad]
-    assert np.degrees(max(m.max_roll, m.max_pitch)) < 20
-    assert 0.0 <= m.force_min and m.force_max <= 8.0
-    assert abs(float(m.energy) - 621.0) < 0.05 * 621.0
+    assert max(m.max_roll_deg, m.max_pitch_deg) < 20
+    assert 0.0 <= m.force_min_n and m.force_max_n <= 8.0
+    assert abs(float(m.energy_j) - 621.0) < 0.05 * 621.0
 
 
 def test_scenario1_records_the_whole_run(scenario1_flight):
@@ -64,7 +64,7 @@ def test_scenario3_thrust_reading_of_the_observer_pitches_far_more():
     paper = quadjax.simulate(3, duration=4.0)
     thrust = quadjax.simulate(3, duration=4.0, observer_xy="thrust")
     assert thrust.scenario.config.observer_xy is quadjax.params.ObserverXY.THRUST
-    assert float(thrust.metrics.max_pitch) > 2.0 * float(paper.metrics.max_pitch)
+    assert float(thrust.metrics.max_pitch_deg) > 2.0 * float(paper.metrics.max_pitch_deg)
 
 
 def test_halving_dt_changes_errors_little(scenario1_flight):
@@ -72,7 +72,7 @@ def test_halving_dt_changes_errors_little(scenario1_flight):
     a, b = scenario1_flight.metrics, half.metrics
     np.testing.assert_allclose(b.rms, a.rms, rtol=0.05, atol=2e-4)
     np.testing.assert_allclose(b.max_abs_err, a.max_abs_err, rtol=0.1, atol=5e-4)
-    assert abs(float(b.energy - a.energy)) < 0.005 * float(a.energy)
+    assert abs(float(b.energy_j - a.energy_j)) < 0.005 * float(a.energy_j)
 
 
 @pytest.mark.parametrize(
@@ -127,7 +127,7 @@ def _short_cost(saturation):
         )
         p = as_arrays(sc.params._replace(gains=gains))
         _, _, m = rollout(p, jax.random.key(0), sc.ref_fn, sc.config)
-        return m.tracking_cost + 1e-4 * m.effort + 1e-4 * m.energy
+        return m.tracking_cost + 1e-4 * m.effort + 1e-4 * m.energy_j
 
     g = sc.params.gains
     x0 = jnp.log(jnp.stack([jnp.asarray(g.c1), jnp.asarray(g.c2), jnp.asarray(g.gamma)]))

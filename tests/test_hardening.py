@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 import quadjax
 from quadjax import io, plant
+from quadjax.checks import gains_from_mapping
 from quadjax.validation import ValidationError
 
 
@@ -112,7 +113,7 @@ def test_gain_validation_matches_sign_rules(values, name):
     arr = np.asarray(values)
     ok = bool(np.all(arr > 0)) if strict else bool(np.all(arr >= 0))
     try:
-        io.gains_from_dict({name: values})
+        gains_from_mapping({name: values}, quadjax.get_controller("afbc"))
         assert ok
     except ValidationError as e:
         assert not ok and name in str(e)
@@ -137,7 +138,7 @@ def test_float64_agrees_with_float32():
         f64 = quadjax.simulate(1, duration=20.0)
     assert f64.samples.pos.dtype == np.float64 and f32.samples.pos.dtype == np.float32
     assert np.abs(f64.samples.pos - f32.samples.pos).max() < 2e-3
-    np.testing.assert_allclose(f64.metrics.energy, f32.metrics.energy, rtol=1e-3)
+    np.testing.assert_allclose(f64.metrics.energy_j, f32.metrics.energy_j, rtol=1e-3)
     np.testing.assert_allclose(
         f64.metrics.max_abs_err[:3], f32.metrics.max_abs_err[:3], rtol=0.01, atol=2e-4
     )

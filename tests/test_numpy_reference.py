@@ -10,8 +10,8 @@ import numpy as np
 
 import quadjax
 from quadjax.params import as_arrays
+from quadjax.sampling import perturb, trajectory_keys
 from quadjax.simulate import rollout
-from quadjax.sweep import perturb, trajectory_keys
 
 sys.path.insert(0, str(Path(__file__).parent.parent / "benchmarks"))
 from numpy_baseline import rollout_numpy  # noqa: E402
@@ -31,6 +31,6 @@ def test_numpy_reference_agrees_on_a_short_batched_run():
 
         x1, m = jax.jit(jax.vmap(one))(gk, jnp.asarray(factors))
         np.testing.assert_allclose(np.asarray(x1), ref["x1"], rtol=1e-7, atol=1e-9)
-        np.testing.assert_allclose(np.asarray(m.energy), ref["energy"], rtol=1e-9)
+        np.testing.assert_allclose(np.asarray(m.energy_j), ref["energy"], rtol=1e-9)
         np.testing.assert_allclose(np.asarray(m.rms), ref["rms"], rtol=1e-6, atol=1e-12)
         np.testing.assert_allclose(np.asarray(m.soc_final), ref["soc"], rtol=1e-9)

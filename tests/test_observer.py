@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from quadjax import observer, plant
-from quadjax.params import Gains, Integrator, ObserverXY, PhysParams, as_arrays
+from quadjax.observer import ObserverInputs
+from quadjax.params import Gains, ObserverXY, Params, PhysParams, SimConfig, as_arrays
 
 
 def test_observer_error_follows_analytic_second_order_response():
@@ -16,14 +17,15 @@ def test_observer_error_follows_analytic_second_order_response():
         f = plant.hover_forces(p)
         u, gyro = plant.mixing(f), 0.0
         dt = 1e-4
+        pp, cfg = Params(nominal=p, gains=g), SimConfig(dt=dt)
         x = plant.PlantState(jnp.asarray([0, 0, 0, 1.0, 0, 0]), jnp.zeros(6))
         xh = observer.ObserverState(jnp.asarray([0, 0, 0, 2.0, 0, 0]), jnp.zeros(6))
         zero = jnp.zeros(6)
 
         def body(c, _):
             x, xh = c
-            xh = observer.step(xh, x.x1, u, gyro, p, g.k1, g.k2, dt, jnp.zeros(2))
-            x = plant.step(x, u, gyro, p, dt, Integrator.EULER, zero, zero)
+            xh = observer.step(xh, ObserverInputs(x.x1, u, gyro, jnp.zeros(2)), pp, cfg)[0]
+            x = plant.step(x, plant.PlantInputs(u, gyro, zero, zero), p, cfg)[0]
             return (x, xh), xh.x1hat[3] - x.x1[3]
 
         _, e = jax.lax.scan(body, (x, xh), None, length=40000)
@@ -44,6 +46,7 @@ def test_observer_converges_in_a_tumbling_flight(form):
         u = plant.mixing(f)
         gyro = plant.gyro_speed(plant.rotor_speeds(f, p.b))
         dt = 1e-3
+        pp, cfg = Params(nominal=p, gains=g), SimConfig(dt=dt)
         x = plant.PlantState(
             jnp.asarray([0.05, -0.02, 0.1, 1.0, 0, 0]), jnp.asarray([0.1, 0, 0.2, 0, 0.1, 0])
         )
@@ -53,8 +56,10 @@ def test_observer_converges_in_a_tumbling_flight(form):
         def body(c, _):
             x, xh = c
             u_xy = plant.acceleration(x.x1, x.x2, u, gyro, p)[4:]
-            xh = observer.step(xh, x.x1, u, gyro, p, g.k1, g.k2, dt, u_xy, form)
-            x = plant.step(x, u, gyro, p, dt, Integrator.EULER, zero, zero)
+            xh = observer.step(
+                xh, ObserverInputs(x.x1, u, gyro, u_xy), pp, cfg.replace(observer_xy=form)
+            )[0]
+            x = plant.step(x, plant.PlantInputs(u, gyro, zero, zero), p, cfg)[0]
             return (x, xh), None
 
         (x, xh), _ = jax.lax.scan(body, (x, xh), None, length=8000)
@@ -77,7 +82,8 @@ def test_observer_xy_channels_integrate_the_virtual_controls():
         y = jnp.asarray([0.3, -0.4, 0.7, 1.0, 0.25, -0.12])
         u_xy = jnp.asarray([1.7, -2.3])
         e = y - xh.x1hat
-        nxt = observer.step(xh, y, u, 0.0, p, g.k1, g.k2, dt, u_xy)
+        pp, cfg = Params(nominal=p, gains=g), SimConfig(dt=dt)
+        nxt, _ = observer.step(xh, ObserverInputs(y, u, 0.0, u_xy), pp, cfg)
         np.testing.assert_allclose(
             nxt.x2hat[4:], xh.x2hat[4:] + dt * (u_xy + g.k2[4:] * e[4:]), rtol=1e-14
         )
@@ -85,7 +91,9 @@ def test_observer_xy_channels_integrate_the_virtual_controls():
         acc = plant.acceleration(xh.x1hat, xh.x2hat, u, 0.0, p)
         np.testing.assert_allclose(nxt.x2hat[:4], xh.x2hat[:4] + dt * (acc[:4] + g.k2[:4] * e[:4]))
         # the thrust reading differs, and by the thrust expression
-        thr = observer.step(xh, y, u, 0.0, p, g.k1, g.k2, dt, u_xy, ObserverXY.THRUST)
+        thr, _ = observer.step(
+            xh, ObserverInputs(y, u, 0.0, u_xy), pp, cfg.replace(observer_xy=ObserverXY.THRUST)
+        )
         np.testing.assert_allclose(thr.x2hat[4:], xh.x2hat[4:] + dt * (acc[4:] + g.k2[4:] * e[4:]))
         assert np.all(np.abs(np.asarray(thr.x2hat[4:] - nxt.x2hat[4:])) > 1e-3)
         np.testing.assert_array_equal(thr.x1hat, nxt.x1hat)

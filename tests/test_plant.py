@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from quadjax import plant
-from quadjax.params import Integrator, PhysParams, Saturation, as_arrays
+from quadjax.params import Integrator, PhysParams, Saturation, SimConfig, as_arrays
 
 
 def test_mixing_round_trip():
@@ -28,7 +28,15 @@ def test_hover_is_an_equilibrium():
     zero = jnp.zeros(6)
     for integrator in Integrator:
         s2 = jax.lax.fori_loop(
-            0, 2000, lambda _, s: plant.step(s, u, gyro, p, 1e-3, integrator, zero, zero), s
+            0,
+            2000,
+            lambda _, s: plant.step(
+                s,
+                plant.PlantInputs(u, gyro, zero, zero),
+                p,
+                SimConfig(dt=1e-3, integrator=integrator),
+            )[0],
+            s,
         )
         np.testing.assert_allclose(s2.x1, x1, atol=1e-4)
         np.testing.assert_allclose(s2.x2, 0.0, atol=1e-4)
@@ -82,7 +90,15 @@ def test_integrator_convergence_order(integrator, order):
         def run(dt):
             n = int(round(0.5 / dt))
             return jax.lax.fori_loop(
-                0, n, lambda _, s: plant.step(s, u, gyro, p, dt, integrator, zero, zero), s0
+                0,
+                n,
+                lambda _, s: plant.step(
+                    s,
+                    plant.PlantInputs(u, gyro, zero, zero),
+                    p,
+                    SimConfig(dt=dt, integrator=integrator),
+                )[0],
+                s0,
             )
 
         ref = run(1e-4 if order == 4 else 1e-5)

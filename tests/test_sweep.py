@@ -11,9 +11,11 @@ import numpy as np
 import pytest
 
 import quadjax
-from quadjax import sweep
+import quadjax.metrics
+from quadjax import sampling, sweep
 from quadjax.params import as_arrays
 from quadjax.simulate import rollout_jit
+from quadjax.sweep import SweepSpec
 
 DURATION = 0.6
 
@@ -25,18 +27,18 @@ def sc2():
 
 @pytest.fixture(scope="module")
 def base(sc2):
-    return sweep.run_sweep(sc2, 12, 0.4, base_seed=3, chunk=4)["table"]
+    return sweep.run_sweep(sc2, SweepSpec(12, 0.4, base_seed=3), chunk=4)["table"]
 
 
 def test_prefix_and_chunk_invariance(sc2, base):
-    prefix = sweep.run_sweep(sc2, 5, 0.4, base_seed=3, chunk=4)["table"]
+    prefix = sweep.run_sweep(sc2, SweepSpec(5, 0.4, base_seed=3), chunk=4)["table"]
     np.testing.assert_allclose(prefix, base[:5], rtol=1e-6)
-    other_chunk = sweep.run_sweep(sc2, 12, 0.4, base_seed=3, chunk=6)["table"]
+    other_chunk = sweep.run_sweep(sc2, SweepSpec(12, 0.4, base_seed=3), chunk=6)["table"]
     np.testing.assert_allclose(other_chunk, base, rtol=1e-6)
 
 
 def test_factors_cover_the_spread():
-    f = sweep.sample_factors(0, np.arange(4000), 0.4)
+    f = sampling.sample_factors(0, np.arange(4000), 0.4)
     assert f[:, :3].min() >= 0.6 and f[:, :3].max() <= 1.4
     assert f[:, :3].min() < 0.61 and f[:, :3].max() > 1.39
     np.testing.assert_allclose(f[:, 3], 1.0)
@@ -45,24 +47,25 @@ def test_factors_cover_the_spread():
 
 def test_batched_trajectory_equals_single_simulate(sc2, base):
     i = 7
-    gk, _ = sweep.trajectory_keys(3, [i])
-    f = sweep.sample_factors(3, [i], 0.4)[0]
+    gk, _ = sampling.trajectory_keys(3, [i])
+    f = sampling.sample_factors(3, [i], 0.4)[0]
     np.testing.assert_allclose(base[i, 2:6], f, rtol=1e-7)
-    params = sweep.perturb(as_arrays(sc2.params), jnp.asarray(f, jnp.float32))
+    params = sampling.perturb(as_arrays(sc2.params), jnp.asarray(f, jnp.float32))
     _, _, m = rollout_jit(params, gk[0], sc2.ref_fn, sc2.config.replace(record_every=0))
-    col = {c: k for k, c in enumerate(sweep.METRIC_COLUMNS)}
+    col = {c: k for k, c in enumerate(sweep.COLUMNS)}
     np.testing.assert_allclose(
         base[i, col["rms_x"] : col["rms_yaw"] + 1], np.asarray(m.rms), rtol=1e-4
     )
-    np.testing.assert_allclose(base[i, col["energy_j"]], float(m.energy), rtol=1e-5)
+    np.testing.assert_allclose(base[i, col["energy_j"]], float(m.energy_j), rtol=1e-5)
 
 
 def test_one_device_equals_two_forced_cpu_devices(base, tmp_path):
     code = f"""
 import json, sys, numpy as np, jax, quadjax
-from quadjax import sweep
+from quadjax import sampling, sweep
+from quadjax.sweep import SweepSpec
 assert len(jax.devices()) == 2, jax.devices()
-t = sweep.run_sweep(quadjax.build(2, duration={DURATION}), 12, 0.4, base_seed=3, chunk=4)["table"]
+t = sweep.run_sweep(quadjax.build(2, duration={DURATION}), SweepSpec(12, 0.4, base_seed=3), chunk=4)["table"]
 np.save(sys.argv[1], t)
 """
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
@@ -74,19 +77,19 @@ np.save(sys.argv[1], t)
 
 def test_divergence_is_isolated_and_the_summary_stays_finite():
     sc = quadjax.build(1, duration=1.5)
-    r = sweep.run_sweep(sc, 16, 0.99, base_seed=0, chunk=8)
+    r = sweep.run_sweep(sc, SweepSpec(16, 0.99, base_seed=0), chunk=8)
     t, s = r["table"], r["summary"]
     div = t[:, -1] > 0.5
     assert 0 < div.sum() < len(t), div.sum()
     # every entry finite, except the endurance of a diverged flight, which is undefined
-    end = sweep.METRIC_COLUMNS.index("endurance_min")
+    end = sweep.COLUMNS.index("endurance_min")
     assert np.all(np.isfinite(np.delete(t, end, axis=1)))
     assert np.all(np.isfinite(t[~div, end])) and np.all(np.isnan(t[div, end]))
     json.dumps(s, allow_nan=False)  # only finite numbers
     # the healthy trajectories match the same trajectories run without the diverging ones
     healthy = np.where(~div)[0][:3]
-    gk, _ = sweep.trajectory_keys(0, healthy)
-    fac = sweep.sample_factors(0, healthy, 0.99)
+    gk, _ = sampling.trajectory_keys(0, healthy)
+    fac = sampling.sample_factors(0, healthy, 0.99)
     _, m = sweep.batch_rollout(
         as_arrays(sc.params),
         gk,
@@ -95,18 +98,18 @@ def test_divergence_is_isolated_and_the_summary_stays_finite():
         sc.config.replace(record_every=0),
     )
     np.testing.assert_allclose(
-        np.asarray(m.energy), t[healthy, sweep.METRIC_COLUMNS.index("energy_j")], rtol=1e-5
+        np.asarray(m.energy_j), t[healthy, sweep.COLUMNS.index("energy_j")], rtol=1e-5
     )
 
 
 def test_resume_gives_the_uninterrupted_result(sc2, base, tmp_path):
-    full = sweep.run_sweep(sc2, 12, 0.4, base_seed=3, chunk=4, out=tmp_path)["table"]
+    full = sweep.run_sweep(sc2, SweepSpec(12, 0.4, base_seed=3), chunk=4, out=tmp_path)["table"]
     chunks = sorted((tmp_path / "chunks").glob("*.npz"))
     assert len(chunks) == 3
     chunks[1].unlink()  # as if interrupted after chunks 0 and 2
-    resumed = sweep.run_sweep(sc2, 12, 0.4, base_seed=3, chunk=4, out=tmp_path, resume=True)[
-        "table"
-    ]
+    resumed = sweep.run_sweep(
+        sc2, SweepSpec(12, 0.4, base_seed=3), chunk=4, out=tmp_path, resume=True
+    )["table"]
     np.testing.assert_array_equal(resumed, full)
     np.testing.assert_allclose(full, base, rtol=1e-6)
 
@@ -163,6 +166,10 @@ def test_cli_sweep_writes_the_contract(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["count"] == 6 and s["performance"]["traj_steps_per_s"] > 0
     assert s["config"]["observer_xy"] == "virtual"  # which observer form ran
+    # one table of metrics: the same names in metrics.csv, summary.json and Flight.summary()
+    names = set(header) - {"index", "seed", "inertia_x", "inertia_y", "inertia_z", "mass"}
+    flight = quadjax.simulate(1, duration=0.5)
+    assert names == set(s["metrics"]) == set(flight.summary()) == set(quadjax.metrics.NAMES)
     assert (out / "distributions.png").exists() and (out / "envelope.png").exists()
     before = (out / "metrics.csv").read_bytes()
     assert main(args) == 2  # refuses a full --out
@@ -174,11 +181,11 @@ def test_inertia_sweep_of_scenario2_keeps_every_flight_with_the_paper_observer()
     loses none; round 1's thrust reading of the x, y channels flips some of the same draws
     (that option really is the old form)."""
     sc = quadjax.build(2, duration=10.0)
-    col = sweep.METRIC_COLUMNS.index("diverged")
-    paper = sweep.run_sweep(sc, 32, 0.4, base_seed=11)["table"]
+    col = sweep.COLUMNS.index("diverged")
+    paper = sweep.run_sweep(sc, SweepSpec(32, 0.4, base_seed=11))["table"]
     assert paper[:, col].sum() == 0, paper[paper[:, col] > 0.5, 2:5]
-    assert paper[:, sweep.METRIC_COLUMNS.index("max_pitch_deg")].max() < 30  # upright, not rocking
-    thrust = sweep.run_sweep(sc.replace(config=sc.config.replace(observer_xy="thrust")), 32, 0.4,
-                             base_seed=11)["table"]  # fmt: skip
+    assert paper[:, sweep.COLUMNS.index("max_pitch_deg")].max() < 30  # upright, not rocking
+    thrust_sc = sc.replace(config=sc.config.replace(observer_xy="thrust"))
+    thrust = sweep.run_sweep(thrust_sc, SweepSpec(32, 0.4, base_seed=11))["table"]
     assert thrust[:, col].sum() >= 1
     np.testing.assert_array_equal(paper[:, 2:6], thrust[:, 2:6])  # the same draws

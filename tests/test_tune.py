@@ -9,9 +9,9 @@ import numpy as np
 import optax
 
 import quadjax
-from quadjax import tune
+from quadjax import io, tune
 from quadjax.params import Saturation, as_arrays
-from quadjax.sweep import sample_factors, trajectory_keys
+from quadjax.sampling import sample_factors, trajectory_keys
 
 from .conftest import jit_cache_size
 
@@ -26,7 +26,7 @@ def _problem(duration, batch, dtype):
 
     def loss(lg):
         costs = tune.flight_costs(
-            lg, params.gains, params, gk, fac, sc.ref_fn, cfg, tune.LossWeights()
+            lg, params, gk, fac, ref_fn=sc.ref_fn, config=cfg, weights=tune.LossWeights()
         )
         return jnp.mean(costs)
 
@@ -66,13 +66,14 @@ def test_loss_falls_on_a_small_problem():
 
 def test_tune_end_to_end_small(tmp_path):
     sc = quadjax.build(2, duration=1.0)
-    res = tune.tune(sc, steps=3, batch=2, val_every=2, val_count=4)
+    spec = tune.TuneSpec(steps=3, batch=2, val_every=2, val_count=4)
+    res = tune.tune(sc, spec)
     for n in ("c1", "c2", "gamma"):
         v = np.asarray(getattr(res.gains, n))
         assert v.shape == (6,) and np.all(np.isfinite(v)) and np.all(v > 0)
     assert [r["step"] for r in res.history] == [0, 1, 2, 3]
     assert jit_cache_size(tune._train_step) == 1  # no recompilation across steps
-    tune.write_results(tmp_path, res, ("c1", "c2", "gamma"), sc)
+    io.write_tune(tmp_path, res, spec, sc)
     back = quadjax.load_gains(tmp_path / "gains.json")
     for n in quadjax.params.GAIN_NAMES:
         np.testing.assert_array_equal(

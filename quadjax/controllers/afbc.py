@@ -1,4 +1,4 @@
-r"""Observer-based adaptive fuzzy backstepping controller (paper Eqs 18, 21, 41-46, SPEC 2).
+r"""Observer-based adaptive fuzzy backstepping controller, AFBC (paper Eqs 18, 21, 41-46, SPEC 2).
 
 Per subsystem :math:`i`, with desired :math:`x_{1d,i}` and its rate, and the observer's
 estimates :math:`\hat x_{1i}, \hat x_{2i}` (velocities are not measured):
@@ -26,6 +26,9 @@ the paper never defines. Default: a second-order command filter per angle,
 :math:`\ddot r = \omega_n^2(r_d - r) - 2\zeta\omega_n\dot r`, whose :math:`(r, \dot r)` are the
 attitude loops' reference and rate; option: a backward difference of :math:`r_d` (zero at
 the first step). All laws are integrated by explicit Euler at dt.
+
+Its gains pytree is :class:`quadjax.params.Gains` (the paper's values, Sec. 5), which also
+holds the shared observer's k1, k2.
 """
 
 from __future__ import annotations
@@ -36,7 +39,8 @@ import jax
 import jax.numpy as jnp
 
 from quadjax import fuzzy
-from quadjax.params import Gains, RefDerivative
+from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
+from quadjax.params import Gains, Params, RefDerivative, SimConfig
 
 
 class ControllerState(NamedTuple):
@@ -45,14 +49,6 @@ class ControllerState(NamedTuple):
     r: jax.Array  # (2,) command-filter output for (phi_d, theta_d) [rad]
     r_dot: jax.Array  # (2,) its rate [rad/s]
     rd_prev: jax.Array  # (2,) previous (phi_d, theta_d), for the backward difference
-
-
-class ControlInfo(NamedTuple):
-    phi_d: jax.Array  # () raw desired roll from Eq 18 [rad]
-    theta_d: jax.Array  # () raw desired pitch [rad]
-    z1: jax.Array  # (6,) tracking errors
-    z2: jax.Array  # (6,) velocity errors
-    u_xy: jax.Array  # (2,) virtual controls (u5, u6) of the x and y loops [m/s^2]
 
 
 def init(dtype=None) -> ControllerState:
@@ -73,7 +69,7 @@ def _loops(x1d, x1d_dot, x1hat, x2hat, theta, eps, g: Gains, centres, widths, po
     u = fuzzy.weighted_sum(theta, phi) + eps * robust + g.c2 * z2
     dtheta = g.gamma[:, None] * z2[:, None] * phi - g.sigma1[:, None] * theta
     deps = g.eta * z2 * robust - g.sigma2 * eps
-    return u, dtheta, deps, z1, z2
+    return u, dtheta, deps
 
 
 def virtual_control(u5, u6, psi, gravity):
@@ -83,51 +79,36 @@ def virtual_control(u5, u6, psi, gravity):
     return phi_d, theta_d
 
 
-def step(
-    state: ControllerState,
-    x1hat,
-    x2hat,
-    psi_d,
-    psi_d_dot,
-    pos_d,
-    pos_d_dot,
-    gains: Gains,
-    gravity,
-    dt,
-    first_step,
-    ref_derivative: RefDerivative = RefDerivative.FILTER,
-    filter_wn: float = 20.0,
-    filter_zeta: float = 1.0,
-):
-    """One controller step.
-
-    ``pos_d``, ``pos_d_dot`` are (3,) in subsystem order (z, x, y). Returns
-    ``(u, new_state, info)`` with ``u = (u1, u2, u3, u4)`` the commanded inputs [N].
-    """
+def step(state: ControllerState, inputs: ControlInputs, params: Params, config: SimConfig):
+    """One controller step: ``(new_state, ControlOutputs)``; ``u`` is the commanded
+    ``(u1, u2, u3, u4)`` [N], ``u_xy`` the position loops' ``(u5, u6)``."""
+    gains, dt = params.gains, config.dt
+    x1hat, x2hat = inputs.x1hat, inputs.x2hat
     centres, widths = fuzzy.centres_and_widths(x1hat.dtype)
     g_att = jax.tree_util.tree_map(lambda a: a[:3], gains)
     g_pos = jax.tree_util.tree_map(lambda a: a[3:], gains)
 
-    u_pos, dth_pos, deps_pos, z1_pos, z2_pos = _loops(
-        pos_d, pos_d_dot, x1hat[3:], x2hat[3:], state.theta_fuzzy[3:], state.epsilon_hat[3:],
-        g_pos, centres[3:], widths[3:], position=True,
+    u_pos, dth_pos, deps_pos = _loops(
+        inputs.pos_d, inputs.pos_d_dot, x1hat[3:], x2hat[3:], state.theta_fuzzy[3:],
+        state.epsilon_hat[3:], g_pos, centres[3:], widths[3:], position=True,
     )  # fmt: skip
     u4, u5, u6 = u_pos[0], u_pos[1], u_pos[2]
-    phi_d, theta_d = virtual_control(u5, u6, x1hat[2], gravity)
+    phi_d, theta_d = virtual_control(u5, u6, x1hat[2], params.nominal.g)
     rd = jnp.stack([phi_d, theta_d])
 
-    if RefDerivative(ref_derivative) is RefDerivative.FILTER:
+    if RefDerivative(config.ref_derivative) is RefDerivative.FILTER:
+        wn, zeta = config.filter_wn, config.filter_zeta
         r, r_dot = state.r, state.r_dot
         r_next = r + dt * r_dot
-        r_dot_next = r_dot + dt * (filter_wn**2 * (rd - r) - 2 * filter_zeta * filter_wn * r_dot)
+        r_dot_next = r_dot + dt * (wn**2 * (rd - r) - 2 * zeta * wn * r_dot)
     else:
         r = rd
-        r_dot = jnp.where(first_step, 0.0, (rd - state.rd_prev) / dt)
+        r_dot = jnp.where(inputs.first_step, 0.0, (rd - state.rd_prev) / dt)
         r_next, r_dot_next = rd, r_dot
 
-    att_d = jnp.concatenate([r, psi_d[None]])
-    att_d_dot = jnp.concatenate([r_dot, psi_d_dot[None]])
-    u_att, dth_att, deps_att, z1_att, z2_att = _loops(
+    att_d = jnp.concatenate([r, inputs.psi_d[None]])
+    att_d_dot = jnp.concatenate([r_dot, inputs.psi_d_dot[None]])
+    u_att, dth_att, deps_att = _loops(
         att_d, att_d_dot, x1hat[:3], x2hat[:3], state.theta_fuzzy[:3], state.epsilon_hat[:3],
         g_att, centres[:3], widths[:3], position=False,
     )  # fmt: skip
@@ -138,11 +119,16 @@ def step(
         state.theta_fuzzy + dt * dtheta, state.epsilon_hat + dt * deps, r_next, r_dot_next, rd
     )
     u = jnp.stack([u_att[0], u_att[1], u_att[2], u4])
-    info = ControlInfo(
-        phi_d,
-        theta_d,
-        jnp.concatenate([z1_att, z1_pos]),
-        jnp.concatenate([z2_att, z2_pos]),
-        jnp.stack([u5, u6]),
-    )
-    return u, new_state, info
+    out = ControlOutputs(u, jnp.stack([u5, u6]), jnp.stack([phi_d, theta_d, inputs.psi_d]))
+    return new_state, out
+
+
+CONTROLLER = Controller(
+    name="afbc",
+    gains=Gains,
+    init=init,
+    step=step,
+    positive=("c1", "c2", "iota", "k1", "k2"),
+    nonnegative=("gamma", "sigma1", "eta", "sigma2"),
+    doc="the paper's observer-based adaptive fuzzy backstepping controller",
+)

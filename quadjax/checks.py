@@ -1,0 +1,88 @@
+"""Checks of whole parameter sets at the public entry points (the API functions and the
+CLI), and gains given as a mapping. Each model module checks its own parameters
+(:func:`quadjax.battery.check_battery`, :func:`quadjax.wind.check_wind`); this module
+combines them with the checks of the plant, the initial conditions and a controller's
+gains. Every error is a :class:`~quadjax.validation.ValidationError` naming the field.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+
+from quadjax.battery import check_battery
+from quadjax.controllers import Controller, get_controller
+from quadjax.params import Params, SimConfig
+from quadjax.validation import ValidationError, check_positive, fail
+from quadjax.wind import check_wind
+
+_PHYS_FIELDS = ("m", "l", "ix", "iy", "iz", "ir", "b", "d", "g", "f_max")
+
+
+def check_gains(gains, controller: Controller, source="gains"):
+    """Every gain of ``controller``'s gains pytree: the shape of its default, finite, and
+    positive or non-negative as the controller declares."""
+    defaults = controller.gains()
+    for name in controller.gains._fields:
+        shape = np.shape(getattr(defaults, name))
+        try:
+            arr = np.asarray(getattr(gains, name), dtype=float)
+        except (TypeError, ValueError):
+            fail(f"{source}.{name}", getattr(gains, name), f"numbers of shape {shape}")
+        if arr.shape != shape:
+            fail(f"{source}.{name}", arr.tolist(),
+                 f"an array of shape {shape} (phi, theta, psi, z, x, y)")  # fmt: skip
+        if not np.all(np.isfinite(arr)):
+            fail(f"{source}.{name}", arr.tolist(), "finite numbers")
+        if name in controller.positive and not np.all(arr > 0):
+            fail(f"{source}.{name}", arr.tolist(), "positive numbers (> 0)")
+        if name in controller.nonnegative and not np.all(arr >= 0):
+            fail(f"{source}.{name}", arr.tolist(), "non-negative numbers (>= 0)")
+
+
+def gains_from_mapping(d, controller: Controller, base=None, source="gains"):
+    """``controller``'s gains with the entries of ``d`` (any subset of its gain names)
+    replaced; an unknown key names the controller and its valid keys."""
+    base = controller.gains() if base is None else base
+    if isinstance(d, controller.gains):
+        gains = d
+    elif isinstance(d, Mapping):
+        names = controller.gains._fields
+        unknown = sorted(set(d) - set(names))
+        if unknown:
+            raise ValidationError(
+                f"{source}: unknown key {unknown[0]!r} for the {controller.name} controller: "
+                f"expected any of {', '.join(names)}",
+                f"{source}.{unknown[0]}",
+            )
+        changes = {}
+        for key, value in d.items():
+            try:
+                changes[key] = np.asarray(value, dtype=float)
+            except (TypeError, ValueError):
+                fail(f"{source}.{key}", value, "a list of numbers")
+        gains = base._replace(**changes)
+    else:
+        fail(source, type(d).__name__,
+             f"a {controller.gains.__name__} or a mapping of gain names to arrays")  # fmt: skip
+    check_gains(gains, controller, source)
+    return gains
+
+
+def check_phys(p, source="plant"):
+    for name in _PHYS_FIELDS:
+        check_positive(f"{source}.{name}", getattr(p, name))
+
+
+def check_params(params: Params, config: SimConfig):
+    """Validate a whole :class:`~quadjax.params.Params` (concrete values) for ``config``."""
+    check_phys(params.plant, "plant")
+    check_phys(params.nominal, "nominal")
+    check_gains(params.gains, get_controller(config.controller))
+    check_wind(params.wind)
+    check_battery(params.battery, config.battery_extraction)
+    for name in ("x1", "x2", "x1hat", "x2hat"):
+        arr = np.asarray(getattr(params.init, name), dtype=float)
+        if arr.shape != (6,) or not np.all(np.isfinite(arr)):
+            fail(f"init.{name}", arr.tolist(), "6 finite numbers (phi, theta, psi, z, x, y)")

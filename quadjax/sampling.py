@@ -1,0 +1,51 @@
+r"""Random draws of sweeps and tuning: keys and perturbation factors from (seed, index).
+
+Trajectory ``i`` of a set with base seed ``BASE`` uses the key ``fold_in(key(BASE), i)``
+alone: ``fold_in(., 0)`` is its gust key, ``fold_in(., 1)`` draws four uniforms ``r`` whose
+first three give the inertia factors ``1 + F (2 r - 1)`` and whose last gives the mass
+factor (with its own spread). A trajectory's draws therefore do not depend on the size of
+the set, the chunk size, the number of devices or of hosts. Tuning and its validation draw
+from streams (:func:`stream_seed`) that a sweep with the same base seed never uses.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from quadjax.params import Params
+
+TRAIN_STREAM = 0x5EED
+VALIDATION_STREAM = 0x7A11
+
+
+def stream_seed(base_seed: int, stream: int) -> int:
+    """The base seed of a named stream derived from ``base_seed``."""
+    return (base_seed * 1_000_003 + stream) % (2**31 - 1)
+
+
+def trajectory_keys(base_seed: int, indices):
+    """(gust key, factor key) of each trajectory index: a pure function of (BASE, i)."""
+    root = jax.random.key(base_seed)
+    keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.asarray(indices, jnp.uint32))
+    return jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys), jax.vmap(
+        lambda k: jax.random.fold_in(k, 1)
+    )(keys)
+
+
+def sample_factors(base_seed: int, indices, inertia_spread: float, mass_spread: float = 0.0):
+    """Perturbation factors (n, 4): inertia x, y, z and mass, from (BASE, i) alone."""
+    _, fkeys = trajectory_keys(base_seed, indices)
+    r = jax.vmap(lambda k: jax.random.uniform(k, (4,), jnp.float32))(fkeys)
+    spread = jnp.asarray([inertia_spread] * 3 + [mass_spread], jnp.float32)
+    return np.asarray(1.0 + spread * (2.0 * r - 1.0), dtype=np.float64)
+
+
+def perturb(params: Params, factors) -> Params:
+    """Plant parameters scaled by one row of factors (the controller keeps the nominal)."""
+    p = params.plant
+    plant = p._replace(
+        ix=p.ix * factors[0], iy=p.iy * factors[1], iz=p.iz * factors[2], m=p.m * factors[3]
+    )
+    return params._replace(plant=plant)
