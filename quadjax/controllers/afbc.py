@@ -40,20 +40,18 @@ import jax.numpy as jnp
 
 from quadjax import fuzzy
 from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
-from quadjax.params import Gains, Params, RefDerivative, SimConfig
+from quadjax.controllers.common import FilterState, command_filter, filter_init, virtual_control
+from quadjax.params import Gains, Params, SimConfig
 
 
 class ControllerState(NamedTuple):
     theta_fuzzy: jax.Array  # (6, 9) fuzzy weights Theta_i
     epsilon_hat: jax.Array  # (6,) robust-term gains
-    r: jax.Array  # (2,) command-filter output for (phi_d, theta_d) [rad]
-    r_dot: jax.Array  # (2,) its rate [rad/s]
-    rd_prev: jax.Array  # (2,) previous (phi_d, theta_d), for the backward difference
+    filt: FilterState  # the command filter of (phi_d, theta_d)
 
 
 def init(dtype=None) -> ControllerState:
-    z2 = jnp.zeros((2,), dtype)
-    return ControllerState(jnp.zeros((6, 9), dtype), jnp.zeros((6,), dtype), z2, z2, z2)
+    return ControllerState(jnp.zeros((6, 9), dtype), jnp.zeros((6,), dtype), filter_init(dtype))
 
 
 def _loops(x1d, x1d_dot, x1hat, x2hat, theta, eps, g: Gains, centres, widths, position: bool):
@@ -72,13 +70,6 @@ def _loops(x1d, x1d_dot, x1hat, x2hat, theta, eps, g: Gains, centres, widths, po
     return u, dtheta, deps
 
 
-def virtual_control(u5, u6, psi, gravity):
-    """Eq 18: desired (phi_d, theta_d) from the virtual x, y inputs and the yaw estimate."""
-    theta_d = jnp.arctan((u5 * jnp.cos(psi) + u6 * jnp.sin(psi)) / gravity)
-    phi_d = jnp.arctan(jnp.cos(theta_d) * (u5 * jnp.sin(psi) - u6 * jnp.cos(psi)) / gravity)
-    return phi_d, theta_d
-
-
 def step(state: ControllerState, inputs: ControlInputs, params: Params, config: SimConfig):
     """One controller step: ``(new_state, ControlOutputs)``; ``u`` is the commanded
     ``(u1, u2, u3, u4)`` [N], ``u_xy`` the position loops' ``(u5, u6)``."""
@@ -94,17 +85,9 @@ def step(state: ControllerState, inputs: ControlInputs, params: Params, config: 
     )  # fmt: skip
     u4, u5, u6 = u_pos[0], u_pos[1], u_pos[2]
     phi_d, theta_d = virtual_control(u5, u6, x1hat[2], params.nominal.g)
-    rd = jnp.stack([phi_d, theta_d])
-
-    if RefDerivative(config.ref_derivative) is RefDerivative.FILTER:
-        wn, zeta = config.filter_wn, config.filter_zeta
-        r, r_dot = state.r, state.r_dot
-        r_next = r + dt * r_dot
-        r_dot_next = r_dot + dt * (wn**2 * (rd - r) - 2 * zeta * wn * r_dot)
-    else:
-        r = rd
-        r_dot = jnp.where(inputs.first_step, 0.0, (rd - state.rd_prev) / dt)
-        r_next, r_dot_next = rd, r_dot
+    filt, r, r_dot, _ = command_filter(
+        state.filt, jnp.stack([phi_d, theta_d]), inputs.first_step, config
+    )
 
     att_d = jnp.concatenate([r, inputs.psi_d[None]])
     att_d_dot = jnp.concatenate([r_dot, inputs.psi_d_dot[None]])
@@ -116,7 +99,7 @@ def step(state: ControllerState, inputs: ControlInputs, params: Params, config: 
     dtheta = jnp.concatenate([dth_att, dth_pos])
     deps = jnp.concatenate([deps_att, deps_pos])
     new_state = ControllerState(
-        state.theta_fuzzy + dt * dtheta, state.epsilon_hat + dt * deps, r_next, r_dot_next, rd
+        state.theta_fuzzy + dt * dtheta, state.epsilon_hat + dt * deps, filt
     )
     u = jnp.stack([u_att[0], u_att[1], u_att[2], u4])
     out = ControlOutputs(u, jnp.stack([u5, u6]), jnp.stack([phi_d, theta_d, inputs.psi_d]))

@@ -1,0 +1,55 @@
+r"""Pieces every controller of this plant shares: the virtual control (paper Eq 18) and the
+command filter that gives the attitude loops the rate of (phi_d, theta_d) (SPEC 2).
+
+Eq 18 turns the x and y loops' virtual accelerations into a desired roll and pitch, with
+the yaw estimate :math:`\hat\psi`:
+
+.. math::
+    \theta_d = \arctan\frac{u_5\cos\psi + u_6\sin\psi}{g},\qquad
+    \phi_d = \arctan\Big(\cos\theta_d\,\frac{u_5\sin\psi - u_6\cos\psi}{g}\Big).
+
+Command filter (resolution, SPEC 2): :math:`\ddot r = \omega_n^2(r_d - r) - 2\zeta\omega_n\dot r`
+per angle, from rest (:math:`r(0) = \dot r(0) = 0`), Euler at dt; its :math:`(r, \dot r,
+\ddot r)` are the attitude loops' reference, rate and acceleration. Option
+(``RefDerivative.BACKWARD``): :math:`r = r_d`, :math:`\dot r` its backward difference (zero at
+the first step), :math:`\ddot r = 0`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from quadjax.params import RefDerivative, SimConfig
+
+
+def virtual_control(u5, u6, psi, gravity):
+    """Eq 18: desired (phi_d, theta_d) from the virtual x, y inputs and the yaw estimate."""
+    theta_d = jnp.arctan((u5 * jnp.cos(psi) + u6 * jnp.sin(psi)) / gravity)
+    phi_d = jnp.arctan(jnp.cos(theta_d) * (u5 * jnp.sin(psi) - u6 * jnp.cos(psi)) / gravity)
+    return phi_d, theta_d
+
+
+class FilterState(NamedTuple):
+    r: jax.Array  # (2,) command-filter output for (phi_d, theta_d) [rad]
+    r_dot: jax.Array  # (2,) its rate [rad/s]
+    rd_prev: jax.Array  # (2,) previous (phi_d, theta_d), for the backward difference
+
+
+def filter_init(dtype=None) -> FilterState:
+    z2 = jnp.zeros((2,), dtype)
+    return FilterState(z2, z2, z2)
+
+
+def command_filter(state: FilterState, rd, first_step, config: SimConfig):
+    """``(next_state, r, r_dot, r_ddot)`` for the raw desired angles ``rd`` (2,)."""
+    dt = config.dt
+    if RefDerivative(config.ref_derivative) is RefDerivative.FILTER:
+        wn, zeta = config.filter_wn, config.filter_zeta
+        r, r_dot = state.r, state.r_dot
+        r_ddot = wn**2 * (rd - r) - 2 * zeta * wn * r_dot
+        return FilterState(r + dt * r_dot, r_dot + dt * r_ddot, rd), r, r_dot, r_ddot
+    r_dot = jnp.where(first_step, 0.0, (rd - state.rd_prev) / dt)
+    return FilterState(rd, r_dot, rd), rd, r_dot, jnp.zeros_like(rd)
