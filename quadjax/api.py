@@ -34,8 +34,8 @@ class Flight(NamedTuple):
 
     def summary(self) -> dict:
         """The metrics as plain Python values, named and ordered as :data:`quadjax.metrics.TABLE`
-        (the columns of a sweep's metrics.csv); a non-finite value is None."""
-        return metrics.to_python(self.metrics)
+        (the columns of a sweep's metrics.csv), with the controller; a non-finite value is None."""
+        return metrics.to_python(self.metrics, self.scenario.config.controller)
 
 
 def build(

@@ -1,4 +1,4 @@
-"""Command line: ``quadjax simulate | sweep | tune | battery``.
+"""Command line: ``quadjax simulate | sweep | tune | compare | battery``.
 
 Bad input is reported as one line on stderr with exit status 2, before anything is
 compiled: the library's :class:`~quadjax.validation.ValidationError` names a field, and
@@ -16,9 +16,10 @@ import sys
 import numpy as np
 
 from quadjax import api, battery, io, metrics, sweep
+from quadjax import compare as comparison
 from quadjax import tune as tuning
 from quadjax.battery_flight import flight_time
-from quadjax.controllers import CONTROLLERS
+from quadjax.controllers import CONTROLLERS, get_controller
 from quadjax.metrics import t_window
 from quadjax.scenarios import get_scenario
 from quadjax.validation import ValidationError, check_range
@@ -121,7 +122,8 @@ def _parser():
     t.add_argument("--steps", type=int, default=30, help="optimisation steps")
     t.add_argument("--batch", type=int, default=16, help="gust seeds and inertia draws per step")
     t.add_argument("--seed", type=int, default=0, help="base seed")
-    t.add_argument("--tune", default="c1,c2,gamma", help="comma-separated gain names")
+    t.add_argument("--tune", default=None,
+                   help="comma-separated gain names (default: the controller's, afbc: c1,c2,gamma)")  # fmt: skip
     t.add_argument("--lr", type=float, default=0.05, help="adam learning rate on the log-gains")
     t.add_argument(
         "--inertia-spread", type=float, default=0.4, help="inertia factors in [1-F, 1+F]"
@@ -130,6 +132,23 @@ def _parser():
                    help="minimise the mean of the worst fraction instead of the mean")  # fmt: skip
     t.add_argument("--val-every", type=int, default=5, help="validate every K steps")
     t.add_argument("--val-count", type=int, default=64, help="validation trajectories")
+
+    c = sub.add_parser(
+        "compare", help="every controller on the same sweep of scenario 2 and on scenario 3: "
+        "compare.csv, summary.json, figures", **kw,
+    )  # fmt: skip
+    c.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated names")
+    c.add_argument("--seeds", type=int, default=1000, help="gust seeds x inertia draws")
+    c.add_argument("--duration", type=float, default=None, help="scenario 2 flight length [s] (60)")
+    c.add_argument(
+        "--inertia-spread", type=float, default=0.4, help="inertia factors in [1-F, 1+F]"
+    )
+    c.add_argument("--seed", type=int, default=4242, help="base seed (held out from tuning)")
+    c.add_argument("--tuned-dir", default=None, metavar="DIR",
+                   help="also compare the gains in DIR/<controller>/gains.json (from quadjax tune)")  # fmt: skip
+    c.add_argument("--envelope", type=int, default=64, help="flights in the p95 envelope")
+    c.add_argument("--out", default=None, help="output folder (default: a new one under runs/)")
+    c.add_argument("--force", action="store_true", help="overwrite results already in --out")
 
     b = sub.add_parser(
         "battery", help="discharge the pack alone at constant current or power to its cut-off", **kw
@@ -209,12 +228,12 @@ def cmd_sweep(a) -> int:
 
 def cmd_tune(a) -> int:
     sc = _build(a)
-    names = tuple(n.strip() for n in a.tune.split(",") if n.strip())
+    names = tuple(n.strip() for n in a.tune.split(",") if n.strip()) if a.tune else None
     spec = tuning.TuneSpec(a.steps, a.batch, a.seed, names, a.lr, a.inertia_spread, a.cvar,
                            a.val_every, a.val_count)  # fmt: skip
     out = io.prepare_out(a.out, f"runs/tune{a.scenario}", a.force)
     print(f"quadjax tune: scenario {a.scenario}, {a.controller}, {spec.steps} steps of "
-          f"{spec.batch} flights of {sc.config.duration:g} s, tuning {', '.join(names)} -> {out}")  # fmt: skip
+          f"{spec.batch} flights of {sc.config.duration:g} s -> {out}")  # fmt: skip
     result = tuning.tune(sc, spec, progress=True)
     io.write_tune(out, result, spec, sc)
     first = result.history[0]["val_loss"]
@@ -222,9 +241,39 @@ def cmd_tune(a) -> int:
     print(f"  validation score (mean position rms [m]): starting gains {first:.4f}, best "
           f"{best:.4f} at step {result.best_step}")  # fmt: skip
     print(f"  first step (compile) {result.compile_s:.1f} s, then {result.step_s:.2f} s per step")
-    for n in names:
+    for n in result.names:
         print(f"  {n}: {np.round(getattr(result.gains, n), 4).tolist()}")
     print(f"  wrote {out}/gains.json, history.csv, summary.json and loss.png")
+    return 0
+
+
+def cmd_compare(a) -> int:
+    from pathlib import Path
+
+    names = tuple(n.strip() for n in a.controllers.split(",") if n.strip())
+    for n in names:
+        get_controller(n)
+    gains = {"default": {}}
+    if a.tuned_dir:
+        gains["tuned"] = {n: io.load_gains(Path(a.tuned_dir) / n / "gains.json", n) for n in names}
+    out = io.prepare_out(a.out, "runs/compare", a.force)
+    print(f"quadjax compare: {', '.join(names)} ({', '.join(gains)} gains) on {a.seeds} draws of "
+          f"scenario 2 and on scenario 3 -> {out}")  # fmt: skip
+    result = comparison.compare(
+        names, gains, count=a.seeds, duration=a.duration, inertia_spread=a.inertia_spread,
+        base_seed=a.seed, envelope=a.envelope, progress=True,
+    )  # fmt: skip
+    io.write_compare(out, result)
+    print(
+        f"  {'controller':>12} {'gains':>7} sc  diverged  pos rms p50/p95/max [m]   "
+        "max err p95 [m]  max tilt [deg]  energy [J]"
+    )
+    for r in result["rows"]:
+        print(f"  {r['controller']:>12} {r['gains']:>7} {r['scenario']:>2}  {r['diverged']:>4}/"
+              f"{r['flights']:<4} {r['pos_rms_p50']:.3f} / {r['pos_rms_p95']:.3f} / "
+              f"{r['pos_rms_max']:.3f}      {r['max_pos_err_p95']:.3f}        "
+              f"{r['max_tilt_deg']:5.1f}      {r['energy_j_mean']:7.1f}")  # fmt: skip
+    print(f"  wrote {out}/compare.csv, summary.json and figures")
     return 0
 
 
@@ -269,7 +318,10 @@ def cmd_battery(a) -> int:
     return 0
 
 
-COMMANDS = {"simulate": cmd_simulate, "sweep": cmd_sweep, "tune": cmd_tune, "battery": cmd_battery}
+COMMANDS = {
+    "simulate": cmd_simulate, "sweep": cmd_sweep, "tune": cmd_tune, "compare": cmd_compare,
+    "battery": cmd_battery,
+}  # fmt: skip
 
 
 def _message(e: ValidationError, parser_flags: set) -> str:
@@ -282,7 +334,7 @@ def _message(e: ValidationError, parser_flags: set) -> str:
 def main(argv=None) -> int:
     parser = _parser()
     a = parser.parse_args(argv)
-    if a.command in ("sweep", "tune"):
+    if a.command in ("sweep", "tune", "compare"):
         _expose_cpu_cores()
     os.environ.setdefault("MPLBACKEND", "Agg")  # headless figures
     sub = parser._subparsers._group_actions[0].choices[a.command]

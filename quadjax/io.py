@@ -216,9 +216,13 @@ def write_sweep(out: Path, result: dict):
 
     table, columns = result["table"], result["columns"]
     ints = {"index", "seed", *(m.name for m in metrics.TABLE if m.kind is bool)}
-    rows = [[int(x) if c in ints else f"{x:.9g}" for c, x in zip(columns, r, strict=True)]
-            for r in table]  # fmt: skip
-    write_csv(out / "metrics.csv", columns, rows)
+    n_draw = len(columns) - len(metrics.NAMES)  # the draw columns come first, then the metrics
+    header = [*columns[:n_draw], *metrics.LABELS, *columns[n_draw:]]
+    rows = []
+    for r in table:
+        vals = [int(x) if c in ints else f"{x:.9g}" for c, x in zip(columns, r, strict=True)]
+        rows.append([*vals[:n_draw], result["controller"], *vals[n_draw:]])
+    write_csv(out / "metrics.csv", header, rows)
     write_json(out / "summary.json", result["summary"])
     if "envelope" in result:
         write_npz(out / "envelope.npz", **result["envelope"])
@@ -237,6 +241,7 @@ def write_tune(out: Path, result, spec, sc):
     write_json(out / "summary.json", {
         "scenario": sc.number, "controller": sc.config.controller,
         "observer_xy": sc.config.observer_xy.value, "duration": sc.config.duration,
+        "tuned": list(result.names),
         "spec": {k: (v._asdict() if hasattr(v, "_asdict") else v)
                  for k, v in dataclasses.asdict(spec).items()},
         "steps": len(result.history) - 1,
@@ -245,3 +250,17 @@ def write_tune(out: Path, result, spec, sc):
         "compile_s": result.compile_s, "step_s": result.step_s, "jax_version": jax.__version__,
     })  # fmt: skip
     save_figures({"loss": plotting.loss_figure(result.history)}, out)
+
+
+def write_compare(out: Path, result: dict):
+    """A comparison's compare.csv (one row per controller, gains and scenario),
+    summary.json and figures."""
+    from quadjax import plotting  # deferred: matplotlib loads only when figures are written
+
+    fields = result["fields"]
+    fmt = lambda v: f"{v:.6g}" if isinstance(v, float) else v  # noqa: E731
+    write_csv(out / "compare.csv", fields, [[fmt(r[f]) for f in fields] for r in result["rows"]])
+    write_json(
+        out / "summary.json", {"spec": dataclasses.asdict(result["spec"]), "rows": result["rows"]}
+    )
+    save_figures(plotting.compare_figures(result), out)

@@ -170,6 +170,9 @@ TABLE: tuple[Metric, ...] = (
 )  # fmt: skip
 
 NAMES = tuple(m.name for m in TABLE)
+#: Per-flight labels that go with the metrics everywhere they are written (metrics.csv,
+#: summary.json's ``metrics``, ``Flight.summary()``): which controller flew.
+LABELS = ("controller",)
 UNITS = {m.name: m.unit for m in TABLE}
 ACCUMULATORS = {**SHARED, **{m.name: m.acc for m in TABLE if m.acc is not None}}
 
@@ -209,9 +212,10 @@ def finalise(acc: dict, battery_state, battery_model, diverged, config) -> Metri
     return Metrics(*(m.finalise(c) for m in TABLE))
 
 
-def to_python(m: Metrics) -> dict:
-    """Plain Python values of one flight's metrics (None for a non-finite float)."""
-    out = {}
+def to_python(m: Metrics, controller: str) -> dict:
+    """Plain Python values of one flight's metrics (None for a non-finite float), and its
+    labels."""
+    out = {"controller": controller}
     for spec in TABLE:
         v = np.asarray(getattr(m, spec.name))
         if spec.kind is bool:
@@ -224,7 +228,7 @@ def to_python(m: Metrics) -> dict:
 
 def format_lines(values: dict, per_line: int = 4) -> list[str]:
     """The CLI printout: ``name value unit`` for every metric, a few per line."""
-    items = []
+    items = [f"controller {values['controller']}"]
     for spec in TABLE:
         v = values[spec.name]
         if v is None:
@@ -237,16 +241,16 @@ def format_lines(values: dict, per_line: int = 4) -> list[str]:
     return ["  " + ", ".join(items[i : i + per_line]) for i in range(0, len(items), per_line)]
 
 
-def statistics(values: np.ndarray) -> dict:
+def statistics(values: np.ndarray, controller: str) -> dict:
     """Statistics over flights of a table whose columns are :data:`NAMES` (one row per
     flight): ``count``, ``diverged`` and, per metric, mean / std / p5 / p50 / p95 / max
     over the healthy flights (the finite values), or for a boolean metric its count and
-    fraction over every flight."""
+    fraction over every flight; the labels as they are."""
     values = np.asarray(values, np.float64).reshape(-1, len(NAMES))
     col = {n: i for i, n in enumerate(NAMES)}
     diverged = values[:, col["diverged"]] > 0.5
     ok = values[~diverged]
-    stats = {}
+    stats = {"controller": controller}
     for spec in TABLE:
         if spec.kind is bool:
             flag = values[:, col[spec.name]] > 0.5

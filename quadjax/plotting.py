@@ -181,3 +181,33 @@ def loss_figure(history):
     ax.grid(alpha=0.3)
     fig.tight_layout()
     return fig
+
+
+def compare_figures(result: dict) -> dict:
+    """Position-rms distributions per controller and gains (scenario 2), and the p95
+    envelope of the position error over time."""
+    tables, envs = result["tables"], result["envelopes"]
+    keys = list(tables)
+    col = {c: i for i, c in enumerate(result["columns"])}
+    fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(keys)), 4))
+    data = [np.sqrt(sum(tables[k][:, col[f"rms_{a}"]] ** 2 for a in "xyz")) for k in keys]
+    ax.boxplot(data, whis=(5, 95), showfliers=True)
+    ax.set_xticks(range(1, len(keys) + 1), [f"{c}\n{g}" for c, g in keys])
+    ax.set_ylabel("position rms after 10 s [m]")
+    ax.set_title(f"Scenario 2, {len(data[0])} gusts x inertia draws (whiskers 5-95 %)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    figs = {"errors": fig}
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for k in keys:
+        e = envs[k]
+        ax.plot(e["t"], np.nanpercentile(e["pos_err"], 95, axis=0), label=f"{k[0]} ({k[1]})")
+    ax.set_yscale("log")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("p95 |position error| [m]")
+    ax.set_title("p95 envelope over the first flights of the sweep")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    figs["envelope"] = fig
+    return figs

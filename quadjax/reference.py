@@ -75,3 +75,9 @@ def hover(t, p: HoverParams):
 def evaluate(fn, t, params):
     """Reference (x, y, z, psi) and its time derivative at ``t``, both (4,)."""
     return jax.jvp(lambda s: fn(s, params), (t,), (jnp.ones_like(t),))
+
+
+def acceleration(fn, t, params):
+    """The reference's second time derivative at ``t`` (4,) (a jvp of :func:`evaluate`'s
+    rate; unused, it costs nothing: XLA drops it)."""
+    return jax.jvp(lambda s: evaluate(fn, s, params)[1], (t,), (jnp.ones_like(t),))[1]

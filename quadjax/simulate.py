@@ -124,11 +124,13 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
     t = state.k.astype(dtype) * config.dt
     t_ref = t if config.reference_period is None else jnp.mod(t, config.reference_period)
     ref, ref_dot = reference.evaluate(ref_fn, t_ref, params.reference)  # (x, y, z, psi)
+    ref_ddot = reference.acceleration(ref_fn, t_ref, params.reference)
 
     obs = state.observer
     ctrl_in = ControlInputs(
-        obs.x1hat, obs.x2hat, _zxy(ref), _zxy(ref_dot), ref[3], ref_dot[3], state.k == 0
-    )
+        obs.x1hat, obs.x2hat, _zxy(ref), _zxy(ref_dot), _zxy(ref_ddot), ref[3], ref_dot[3],
+        ref_ddot[3], state.k == 0,
+    )  # fmt: skip
     ctrl_next, ctrl = get_controller(config.controller).step(
         state.controller, ctrl_in, params, config
     )

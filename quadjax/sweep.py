@@ -227,11 +227,12 @@ def run_sweep(
             "duration": cfg.duration,
         },  # fmt: skip
         "scenario": describe(sc),
-        **metrics.statistics(table[:, len(DRAW_COLUMNS) :]),
+        **metrics.statistics(table[:, len(DRAW_COLUMNS) :], cfg.controller),
         "seeds": {"base_seed": spec.base_seed, "indices": [0, spec.count - 1]},
         "performance": {k: (_finite(v) if isinstance(v, float) else v) for k, v in perf.items()},
     }
-    result = {"table": table, "columns": COLUMNS, "summary": summary, "spec": spec}
+    result = {"table": table, "columns": COLUMNS, "summary": summary, "spec": spec,
+              "controller": cfg.controller}  # fmt: skip
     if spec.envelope:
         result["envelope"] = envelope_series(sc, params, spec)
     return result

@@ -67,6 +67,7 @@ class LossWeights(NamedTuple):
 @dataclasses.dataclass
 class TuneResult:
     gains: NamedTuple  # best gains by validation (the controller's gains pytree)
+    names: tuple  # the gains tuned
     history: list  # one dict per optimisation step
     best_step: int
     compile_s: float
@@ -162,10 +163,15 @@ def validation_score(table_summary: dict, energy_ref: float | None) -> float:
     return score
 
 
+_SUBSYSTEMS = ("phi", "theta", "psi", "z", "x", "y")
+
+
 def _row(step, loss, val, gnorm, gains, names) -> dict:
     row = {"step": step, "train_loss": loss, "val_loss": val, "grad_norm": gnorm}
     for n in names:
-        for sub, v in zip(("phi", "theta", "psi", "z", "x", "y"), getattr(gains, n), strict=True):
+        values = np.asarray(getattr(gains, n)).reshape(-1)
+        labels = _SUBSYSTEMS if len(values) == 6 else range(len(values))
+        for sub, v in zip(labels, values, strict=True):
             row[f"{n}_{sub}"] = float(v)
     return row
 
@@ -177,7 +183,7 @@ class TuneSpec:
     steps: int = 30  # optimisation steps
     batch: int = 16  # gust seeds and inertia draws per step
     base_seed: int = 0
-    names: tuple = ("c1", "c2", "gamma")  # the gains tuned
+    names: tuple | None = None  # the gains tuned (default: the controller's tunable ones)
     lr: float = 0.05  # adam learning rate on the log-gains
     inertia_spread: float = 0.4
     cvar: float | None = None  # minimise the mean of the worst fraction instead of the mean
@@ -195,18 +201,20 @@ class TuneSpec:
         if self.cvar is not None:
             object.__setattr__(self, "cvar", check_range("cvar", self.cvar, 0.0, 1.0,
                                                          lo_open=True, hi_open=False))  # fmt: skip
-        names = (self.names,) if isinstance(self.names, str) else tuple(self.names)
-        if not names:
-            fail("names", self.names, "at least one gain name")
-        object.__setattr__(self, "names", names)
+        if self.names is not None:
+            names = (self.names,) if isinstance(self.names, str) else tuple(self.names)
+            if not names:
+                fail("names", self.names, "at least one gain name")
+            object.__setattr__(self, "names", names)
 
 
 def tune(sc: Scenario, spec: TuneSpec = TuneSpec(), *, progress: bool = False) -> TuneResult:
-    """Tune ``spec.names`` of ``sc``'s controller gains; see the module docstring for the loss."""
+    """Tune ``names`` of ``sc``'s controller gains; see the module docstring for the loss."""
     if not isinstance(spec, TuneSpec):
         fail("spec", spec, "a quadjax.tune.TuneSpec")
     controller = get_controller(sc.config.controller)
-    for n in spec.names:
+    names = spec.names or controller.tunable
+    for n in names:
         if n not in controller.gains._fields:
             fail("names", n, f"gain names of the {controller.name} controller among "
                  f"{', '.join(controller.gains._fields)}")  # fmt: skip
@@ -214,7 +222,7 @@ def tune(sc: Scenario, spec: TuneSpec = TuneSpec(), *, progress: bool = False) -
     params = as_arrays(sc.params)
     train_cfg = sc.config.replace(record_every=0, saturation=Saturation.SMOOTH)
     opt = optax.chain(optax.zero_nans(), optax.clip_by_global_norm(1.0), optax.adam(spec.lr))
-    log_gains = {n: jnp.log(getattr(params.gains, n)) for n in spec.names}
+    log_gains = {n: jnp.log(getattr(params.gains, n)) for n in names}
     opt_state = opt.init(log_gains)
     train_seed = stream_seed(spec.base_seed, TRAIN_STREAM)
     val_seed = stream_seed(spec.base_seed, VALIDATION_STREAM)
@@ -238,7 +246,7 @@ def tune(sc: Scenario, spec: TuneSpec = TuneSpec(), *, progress: bool = False) -
     e_stats = paper_val[1]["metrics"]["energy_j"]
     energy_ref = float(e_stats["mean"]) if e_stats else None
     best = (validation_score(paper_val, energy_ref), 0, current_gains(log_gains))
-    history, t_steps, compile_s = [_row(0, None, best[0], None, best[2], spec.names)], [], 0.0
+    history, t_steps, compile_s = [_row(0, None, best[0], None, best[2], names)], [], 0.0
     history[0]["train_diverged"] = None
     bar = Progress(spec.steps, progress, unit="step")
     for step in range(1, spec.steps + 1):
@@ -260,12 +268,17 @@ def tune(sc: Scenario, spec: TuneSpec = TuneSpec(), *, progress: bool = False) -
             score = validation_score(validate(gains), energy_ref)
             if score < best[0]:
                 best = (score, step, gains)
-        row = _row(step, loss, score, gnorm, gains, spec.names)
+        row = _row(step, loss, score, gnorm, gains, names)
         row["train_diverged"] = int(n_div)
         history.append(row)
         val = f", val {score:.4f}" if score is not None else ""
         bar.update(1, text=f": train loss {loss:.4f}{val}, |grad| {gnorm:.3g}")
     bar.close()
     return TuneResult(
-        best[2], history, best[1], compile_s, float(np.mean(t_steps)) if t_steps else float("nan")
+        best[2],
+        names,
+        history,
+        best[1],
+        compile_s,
+        float(np.mean(t_steps)) if t_steps else float("nan"),
     )

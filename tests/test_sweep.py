@@ -169,7 +169,8 @@ def test_cli_sweep_writes_the_contract(tmp_path):
     # one table of metrics: the same names in metrics.csv, summary.json and Flight.summary()
     names = set(header) - {"index", "seed", "inertia_x", "inertia_y", "inertia_z", "mass"}
     flight = quadjax.simulate(1, duration=0.5)
-    assert names == set(s["metrics"]) == set(flight.summary()) == set(quadjax.metrics.NAMES)
+    expected = set(quadjax.metrics.NAMES) | set(quadjax.metrics.LABELS)
+    assert names == set(s["metrics"]) == set(flight.summary()) == expected
     assert (out / "distributions.png").exists() and (out / "envelope.png").exists()
     before = (out / "metrics.csv").read_bytes()
     assert main(args) == 2  # refuses a full --out

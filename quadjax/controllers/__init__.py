@@ -5,11 +5,14 @@ record, and an entry in :data:`CONTROLLERS`; the closed loop, sweeps, tuning and
 pick it up by name (``SimConfig.controller``, ``--controller``).
 """
 
-from quadjax.controllers import afbc
+from quadjax.controllers import afbc, backstepping, geometric, pid
 from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
 from quadjax.validation import fail
 
-CONTROLLERS: dict[str, Controller] = {c.name: c for c in (afbc.CONTROLLER,)}
+CONTROLLERS: dict[str, Controller] = {
+    c.name: c
+    for c in (afbc.CONTROLLER, backstepping.CONTROLLER, pid.CONTROLLER, geometric.CONTROLLER)
+}
 
 
 def get_controller(name: str) -> Controller:

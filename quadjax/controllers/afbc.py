@@ -113,5 +113,6 @@ CONTROLLER = Controller(
     step=step,
     positive=("c1", "c2", "iota", "k1", "k2"),
     nonnegative=("gamma", "sigma1", "eta", "sigma2"),
+    tunable=("c1", "c2", "gamma"),
     doc="the paper's observer-based adaptive fuzzy backstepping controller",
 )

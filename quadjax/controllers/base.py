@@ -25,8 +25,10 @@ class ControlInputs(NamedTuple):
     x2hat: jax.Array  # (6,) observer's pose-rate estimate
     pos_d: jax.Array  # (3,) desired (z, x, y) [m]
     pos_d_dot: jax.Array  # (3,) its rate [m/s]
+    pos_d_ddot: jax.Array  # (3,) its acceleration [m/s^2]
     psi_d: jax.Array  # () desired yaw [rad]
     psi_d_dot: jax.Array  # () its rate [rad/s]
+    psi_d_ddot: jax.Array  # () its acceleration [rad/s^2]
     first_step: jax.Array  # () bool, t = 0
 
 
@@ -43,4 +45,5 @@ class Controller(NamedTuple):
     step: Callable  # step(state, ControlInputs, params, config) -> (state, ControlOutputs)
     positive: tuple = ()  # gains that must be > 0
     nonnegative: tuple = ()  # gains that must be >= 0
+    tunable: tuple = ()  # the gains `quadjax tune` tunes by default
     doc: str = ""  # one line for --help and errors
