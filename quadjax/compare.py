@@ -50,12 +50,14 @@ def compare(
     inertia_spread: float = 0.4,
     base_seed: int = 4242,
     envelope: int = 64,
+    scenario3_duration: float | None = None,
     progress: bool = False,
 ) -> dict:
     """Run every controller in ``controllers`` with each gains set of ``gains`` (``{label:
     {controller: gains or None}}``; None: its defaults; default ``{"default": {}}``) on
     scenario 2 and scenario 3. Returns ``{"rows": [...]`` (of :data:`ROW_FIELDS`)``, "tables":
-    {(c, label): table}, "envelopes": {(c, label): {"t", "pos_err"}}, ...}``."""
+    {(c, label): table}, "envelopes": {(c, label): {"t", "pos_err"}}, ...}``. ``duration``
+    and ``scenario3_duration`` default to the scenarios' own (60 s and 40 s)."""
     gains = {"default": {}} if gains is None else gains
     if not controllers:
         fail("controllers", controllers, "at least one controller name")
@@ -70,7 +72,7 @@ def compare(
             r = run_sweep(sc2, spec, progress=progress)
             tables[c, label], envelopes[c, label] = r["table"], r["envelope"]
             rows.append(_row(c, label, 2, r["table"]))
-            f3 = api.simulate(3, controller=c, gains=g, record_every=0)
+            f3 = api.simulate(3, controller=c, gains=g, record_every=0, duration=scenario3_duration)
             one = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], f3.metrics)
             rows.append(_row(c, label, 3, metrics_table([0], 0, [[1.4, 1.4, 1.4, 1.0]], one)))
     return {"rows": rows, "fields": ROW_FIELDS, "columns": COLUMNS, "tables": tables,

@@ -46,9 +46,10 @@ class PhysParams(NamedTuple):
         return self._replace(ix=self.ix * fx, iy=self.iy * fy, iz=self.iz * fz)
 
 
-def _arr6(*values) -> np.ndarray:
-    """A read-only float64 array: class defaults are shared by every instance, so an
-    in-place write (``g.c1 *= 2``, ``g.c1[4] = 8``) must fail instead of changing them."""
+def readonly(*values) -> np.ndarray:
+    """A read-only float64 array, for the defaults of gains pytrees: class defaults are
+    shared by every instance, so an in-place write (``g.c1 *= 2``, ``g.c1[4] = 8``) must fail
+    instead of changing them."""
     a = np.asarray(values, dtype=np.float64)
     a.setflags(write=False)
     return a
@@ -58,15 +59,15 @@ class Gains(NamedTuple):
     """The AFBC's gains (SPEC 2, :mod:`quadjax.controllers.afbc`) and the shared observer's
     (SPEC 3, k1 and k2), each an array of 6, one per subsystem."""
 
-    c1: np.ndarray = _arr6(0.3, 0.4, 1.0, 3.0, 5.0, 3.0)  # (6,) backstepping, position error
-    c2: np.ndarray = _arr6(0.6, 0.8, 2.0, 6.0, 10.0, 6.0)  # (6,) backstepping, velocity error
-    gamma: np.ndarray = _arr6(0.9, 0.9, 0.9, 1.8, 0.9, 0.9)  # (6,) fuzzy adaptation rate
-    sigma1: np.ndarray = _arr6(*[0.01] * 6)  # (6,) sigma-modification of Theta
-    iota: np.ndarray = _arr6(*[0.001] * 6)  # (6,) robust-term boundary layer
-    eta: np.ndarray = _arr6(*[0.03] * 6)  # (6,) robust-term adaptation rate
-    sigma2: np.ndarray = _arr6(*[0.01] * 6)  # (6,) sigma-modification of epsilon_hat
-    k1: np.ndarray = _arr6(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)  # (6,) observer gain
-    k2: np.ndarray = _arr6(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)  # (6,) observer gain
+    c1: np.ndarray = readonly(0.3, 0.4, 1.0, 3.0, 5.0, 3.0)  # (6,) backstepping, position error
+    c2: np.ndarray = readonly(0.6, 0.8, 2.0, 6.0, 10.0, 6.0)  # (6,) backstepping, velocity error
+    gamma: np.ndarray = readonly(0.9, 0.9, 0.9, 1.8, 0.9, 0.9)  # (6,) fuzzy adaptation rate
+    sigma1: np.ndarray = readonly(*[0.01] * 6)  # (6,) sigma-modification of Theta
+    iota: np.ndarray = readonly(*[0.001] * 6)  # (6,) robust-term boundary layer
+    eta: np.ndarray = readonly(*[0.03] * 6)  # (6,) robust-term adaptation rate
+    sigma2: np.ndarray = readonly(*[0.01] * 6)  # (6,) sigma-modification of epsilon_hat
+    k1: np.ndarray = readonly(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)  # (6,) observer gain
+    k2: np.ndarray = readonly(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)  # (6,) observer gain
 
 
 GAIN_NAMES = Gains._fields
@@ -123,10 +124,10 @@ class BatteryParams(NamedTuple):
 class InitialConditions(NamedTuple):
     """Initial plant and observer states (paper Sec. 5). Each (6,)."""
 
-    x1: np.ndarray = _arr6(0.0, 0.0, 0.0, 1.0, 0.0, 0.0)
-    x2: np.ndarray = _arr6(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    x1hat: np.ndarray = _arr6(0.0, 0.0, 0.179, 2.0, 0.0, 0.0)
-    x2hat: np.ndarray = _arr6(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    x1: np.ndarray = readonly(0.0, 0.0, 0.0, 1.0, 0.0, 0.0)
+    x2: np.ndarray = readonly(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    x1hat: np.ndarray = readonly(0.0, 0.0, 0.179, 2.0, 0.0, 0.0)
+    x2hat: np.ndarray = readonly(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 class Params(NamedTuple):

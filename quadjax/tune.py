@@ -1,7 +1,7 @@
 r"""Gain tuning by gradient descent through whole flights (optax).
 
-The tuned gains (default ``c1, c2, gamma``, each an array of 6) are kept positive by a log
-parametrisation, :math:`g = e^{\lambda}`. Each optimisation step draws a fresh batch of
+The tuned gains (by default the controller's ``tunable`` ones: the AFBC's ``c1, c2,
+gamma``, each an array of 6) are kept positive by a log parametrisation, :math:`g = e^{\lambda}`. Each optimisation step draws a fresh batch of
 ``batch`` gust seeds and inertia factors (uniform in :math:`[1 - F, 1 + F]`) and
 minimises
 
@@ -16,8 +16,9 @@ with :math:`t_w` the metrics window start (``SimConfig.t_transient``, at most ha
 flight), :math:`E` the rotor energy [J]. Defaults: ``w_effort = 1e-3`` [1/(N^2 s)] and
 ``w_energy = 1e-3`` [1/J] (an energy rise of 10 J costs as much as 0.01 m^2 s of tracking),
 ``w_tilt = 0.3`` [1/(rad^2 s)] (a robustness margin: flights that start to rock in roll and
-pitch cost more before they flip, which with the paper's gains one in three draws of a
-+-40 % inertia does; without it the tuned gains still lost about one flight in 600),
+pitch cost more before they flip; it was chosen when round 1's observer reading flipped
+one draw in three of a +-40 % inertia, and is kept as a guard against gains that trade
+tilt for tracking),
 ``lr = 0.05`` on the log-gains (about 5 % per step), adam with global-norm clipping at 1
 and NaN gradients zeroed (a flight that diverges is frozen by the divergence guard, but the
 backward pass through its last block can be NaN).

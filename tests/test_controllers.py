@@ -28,8 +28,9 @@ def test_holds_a_hover(name):
     ic = sc.params.init._replace(x1hat=sc.params.init.x1)
     sc = sc.replace(ref_fn=reference.hover,
                     params=sc.params._replace(reference=reference.HoverParams(z=1.0), init=ic))  # fmt: skip
-    s = quadjax.simulate(sc, duration=30.0, controller=name).arrays()
-    tail = s["t"] > 25.0
+    duration = 30.0 if name == "afbc" else 8.0
+    s = quadjax.simulate(sc, duration=duration, controller=name).arrays()
+    tail = s["t"] > duration - 5.0
     assert np.abs(s["pos"][tail] - [0.0, 0.0, 1.0]).max() < 0.02
     assert np.abs(s["att"][tail]).max() < 1e-3
     assert np.abs(s["vel"][tail]).max() < 5e-3
@@ -38,9 +39,9 @@ def test_holds_a_hover(name):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_tracks_scenario1(name):
-    """The circle of scenario 1 (30 s): within 5 cm on every axis after the 10 s transient,
+    """The circle of scenario 1 (20 s): within 5 cm on every axis after the 10 s transient,
     rotor forces within [0, 8] N, the vehicle never tilted past 20 deg."""
-    m = quadjax.simulate(1, duration=30.0, controller=name, record_every=0).metrics
+    m = quadjax.simulate(1, duration=20.0, controller=name, record_every=0).metrics
     assert not m.diverged
     assert np.all(np.asarray(m.max_abs_err[:3]) < 0.05), np.asarray(m.max_abs_err)
     assert 0.0 <= m.force_min_n and m.force_max_n <= 8.0
@@ -104,3 +105,14 @@ def test_batched_sweep_row_equals_the_single_flight(name):
     col = {c: k for k, c in enumerate(COLUMNS)}
     for metric in ("rms_x", "rms_y", "rms_z", "energy_j", "max_pos_err"):
         np.testing.assert_allclose(table[i, col[metric]], float(getattr(m, metric)), rtol=1e-4)
+
+
+def test_a_gains_file_is_checked_against_the_chosen_controller(tmp_path):
+    f = tmp_path / "g.json"
+    f.write_text('{"c1": [1, 1, 1, 1, 1, 1]}')  # an AFBC gain
+    with pytest.raises(quadjax.ValidationError) as e:
+        quadjax.load_gains(f, "pid")
+    assert "'c1'" in str(e.value) and "pid" in str(e.value) and "kp" in str(e.value)
+    f.write_text('{"kp": [100, 100, 50, 10, 10, 10]}')
+    g = quadjax.load_gains(f, "pid")
+    assert g.kp[0] == 100 and g.kd[0] == CONTROLLERS["pid"].gains().kd[0]

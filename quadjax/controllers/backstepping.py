@@ -39,22 +39,16 @@ import numpy as np
 
 from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
 from quadjax.controllers.common import FilterState, command_filter, filter_init, virtual_control
-from quadjax.params import Params, SimConfig
-
-
-def _ro(*v):
-    a = np.asarray(v, np.float64)
-    a.setflags(write=False)
-    return a
+from quadjax.params import Params, SimConfig, readonly
 
 
 class BacksteppingGains(NamedTuple):
     """Each an array of 6 in subsystem order (phi, theta, psi, z, x, y)."""
 
-    c1: np.ndarray = _ro(10.0, 10.0, 5.0, 3.0, 5.0, 3.0)  # position-error gain [1/s]
-    c2: np.ndarray = _ro(10.0, 10.0, 8.0, 6.0, 10.0, 6.0)  # velocity-error gain [1/s]
-    k1: np.ndarray = _ro(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)  # observer gain (the paper's)
-    k2: np.ndarray = _ro(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)  # observer gain (the paper's)
+    c1: np.ndarray = readonly(10.0, 10.0, 5.0, 3.0, 5.0, 3.0)  # position-error gain [1/s]
+    c2: np.ndarray = readonly(10.0, 10.0, 8.0, 6.0, 10.0, 6.0)  # velocity-error gain [1/s]
+    k1: np.ndarray = readonly(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)  # observer gain (the paper's)
+    k2: np.ndarray = readonly(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)  # observer gain (the paper's)
 
 
 class State(NamedTuple):

@@ -48,24 +48,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
-from quadjax.params import Params, SimConfig
+from quadjax.params import Params, SimConfig, readonly
 
 _M, _IX, _IZ = 0.486, 0.0038, 0.0076  # the paper's mass and inertia, for the default gains
 
 
-def _ro(*v):
-    a = np.asarray(v, np.float64)
-    a.setflags(write=False)
-    return a
-
-
 class GeometricGains(NamedTuple):
-    kx: np.ndarray = _ro(16 * _M, 16 * _M, 16 * _M)  # (x, y, z) position gain [N/m]
-    kv: np.ndarray = _ro(8 * _M, 8 * _M, 8 * _M)  # (x, y, z) velocity gain [N s/m]
-    kR: np.ndarray = _ro(400 * _IX, 400 * _IX, 64 * _IZ)  # (roll, pitch, yaw) [N m/rad]
-    kOmega: np.ndarray = _ro(40 * _IX, 40 * _IX, 16 * _IZ)  # [N m s/rad]
-    k1: np.ndarray = _ro(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)  # observer gain (the paper's)
-    k2: np.ndarray = _ro(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)  # observer gain (the paper's)
+    kx: np.ndarray = readonly(16 * _M, 16 * _M, 16 * _M)  # (x, y, z) position gain [N/m]
+    kv: np.ndarray = readonly(8 * _M, 8 * _M, 8 * _M)  # (x, y, z) velocity gain [N s/m]
+    kR: np.ndarray = readonly(400 * _IX, 400 * _IX, 64 * _IZ)  # (roll, pitch, yaw) [N m/rad]
+    kOmega: np.ndarray = readonly(40 * _IX, 40 * _IX, 16 * _IZ)  # [N m s/rad]
+    k1: np.ndarray = readonly(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)  # observer gain (the paper's)
+    k2: np.ndarray = readonly(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)  # observer gain (the paper's)
 
 
 class State(NamedTuple):

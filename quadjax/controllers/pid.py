@@ -33,24 +33,18 @@ import numpy as np
 
 from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
 from quadjax.controllers.common import FilterState, command_filter, filter_init, virtual_control
-from quadjax.params import Params, SimConfig
-
-
-def _ro(*v):
-    a = np.asarray(v, np.float64)
-    a.setflags(write=False)
-    return a
+from quadjax.params import Params, SimConfig, readonly
 
 
 class PIDGains(NamedTuple):
     """Each an array of 6 in subsystem order (phi, theta, psi, z, x, y)."""
 
-    kp: np.ndarray = _ro(225.0, 225.0, 64.0, 16.0, 16.0, 16.0)  # [1/s^2]
-    ki: np.ndarray = _ro(0.0, 0.0, 0.0, 4.0, 4.0, 4.0)  # [1/s^3]
-    kd: np.ndarray = _ro(30.0, 30.0, 16.0, 8.0, 8.0, 8.0)  # [1/s]
-    i_max: np.ndarray = _ro(0.1, 0.1, 0.1, 1.0, 1.0, 1.0)  # integrator clamp [rad s, m s]
-    k1: np.ndarray = _ro(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)  # observer gain (the paper's)
-    k2: np.ndarray = _ro(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)  # observer gain (the paper's)
+    kp: np.ndarray = readonly(225.0, 225.0, 64.0, 16.0, 16.0, 16.0)  # [1/s^2]
+    ki: np.ndarray = readonly(0.0, 0.0, 0.0, 4.0, 4.0, 4.0)  # [1/s^3]
+    kd: np.ndarray = readonly(30.0, 30.0, 16.0, 8.0, 8.0, 8.0)  # [1/s]
+    i_max: np.ndarray = readonly(0.1, 0.1, 0.1, 1.0, 1.0, 1.0)  # integrator clamp [rad s, m s]
+    k1: np.ndarray = readonly(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)  # observer gain (the paper's)
+    k2: np.ndarray = readonly(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)  # observer gain (the paper's)
 
 
 class State(NamedTuple):
