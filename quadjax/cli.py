@@ -177,7 +177,7 @@ def cmd_simulate(a) -> int:
                "duration": sc.config.duration, "dt": sc.config.dt,
                "metrics": flight.summary()}  # fmt: skip
     if a.until_empty:
-        summary["flight_time"] = flight_time(sc, seed=a.seed)
+        summary.update(flight_time(sc, seed=a.seed))  # flight_time_s, ... beside the metrics
     io.write_npz(out / "trajectory.npz", **flight.arrays())
     api.plot_flight(flight, out)
     io.write_json(out / "summary.json", summary)
@@ -186,9 +186,8 @@ def cmd_simulate(a) -> int:
           f"dt = {cfg.dt:g} s, seed {a.seed}; errors and means for t >= {t_window(cfg):g} s")  # fmt: skip
     print("\n".join(metrics.format_lines(summary["metrics"])))
     if a.until_empty:
-        ft = summary["flight_time"]
-        print(f"  flight time to cut-off: {ft['flight_time_s'] / 60:.1f} min simulated, "
-              f"{ft['flight_time_estimate_s'] / 60:.1f} min estimated from the SOC slope")  # fmt: skip
+        print(f"  flight time to cut-off: {summary['flight_time_s'] / 60:.1f} min simulated, "
+              f"{summary['flight_time_estimate_s'] / 60:.1f} min estimated from the SOC slope")  # fmt: skip
     print(f"  wrote {out}/trajectory.npz, summary.json and figures")
     return 0
 

@@ -149,24 +149,85 @@ def _metric_own(name, unit, doc, acc, post=lambda x: x):
 _AXES = ("x", "y", "z", "yaw")
 _AXIS_UNIT = ("m", "m", "m", "rad")
 
+
+def _sum(f):
+    """A running sum of f(q) over the flight."""
+    return Acc(_zeros(), lambda a, q: a + f(q))
+
+
+def _max(f):
+    """A running max of f(q) over the flight."""
+    return Acc(_zeros(), lambda a, q: jnp.maximum(a, f(q)))
+
+
+def _axes(metric):
+    """One entry per error axis (x, y, z, yaw)."""
+    return tuple(metric(i, a, u) for i, (a, u) in enumerate(zip(_AXES, _AXIS_UNIT, strict=True)))
+
+
+def _abs_err(i):
+    return lambda q: jnp.abs(q.err[i])
+
+
 TABLE: tuple[Metric, ...] = (
-    *(Metric(f"rms_{a}", u, f"rms {a} error in the window", _rms(i)) for i, (a, u) in enumerate(zip(_AXES, _AXIS_UNIT, strict=True))),
-    *(_metric_own(f"max_err_{a}", u, f"max |{a} error| in the window", _windowed_max(lambda q, i=i: jnp.abs(q.err[i]))) for i, (a, u) in enumerate(zip(_AXES, _AXIS_UNIT, strict=True))),
-    _metric_own("max_pos_err", "m", "max Euclidean position error in the window", _windowed_max(lambda q: q.pos_err)),
-    _metric_own("max_roll_deg", "deg", "max |roll| over the flight", Acc(_zeros(), lambda a, q: jnp.maximum(a, jnp.abs(q.att[0]))), jnp.degrees),
-    _metric_own("max_pitch_deg", "deg", "max |pitch| over the flight", Acc(_zeros(), lambda a, q: jnp.maximum(a, jnp.abs(q.att[1]))), jnp.degrees),
-    _metric_own("energy_j", "J", "rotor energy over the flight", _kahan(lambda q: q.power * q.dt), lambda a: a[0]),
+    *_axes(lambda i, a, u: Metric(f"rms_{a}", u, f"rms {a} error in the window", _rms(i))),
+    *_axes(
+        lambda i, a, u: _metric_own(
+            f"max_err_{a}", u, f"max |{a} error| in the window", _windowed_max(_abs_err(i))
+        )
+    ),
+    _metric_own(
+        "max_pos_err", "m", "max Euclidean position error in the window",
+        _windowed_max(lambda q: q.pos_err),
+    ),
+    _metric_own(
+        "max_roll_deg", "deg", "max |roll| over the flight",
+        _max(lambda q: jnp.abs(q.att[0])), jnp.degrees,
+    ),
+    _metric_own(
+        "max_pitch_deg", "deg", "max |pitch| over the flight",
+        _max(lambda q: jnp.abs(q.att[1])), jnp.degrees,
+    ),
+    _metric_own(
+        "energy_j", "J", "rotor energy over the flight",
+        _kahan(lambda q: q.power * q.dt), lambda a: a[0],
+    ),
     Metric("mean_power_w", "W", "mean rotor power in the window", _mean_power),
-    Metric("tracking_cost", "m^2 s", "integral of |e_pos|^2 + e_yaw^2 over the window", lambda c: jnp.sum(c.acc["sq_err"]) * c.dt),
-    _metric_own("effort", "N^2 s", "integral of sum_j (F_j - m g / 4)^2 over the flight", Acc(_zeros(), lambda a, q: a + jnp.sum((q.forces - q.hover) ** 2) * q.dt)),
-    _metric_own("tilt_cost", "rad^2 s", "integral of roll^2 + pitch^2 over the flight", Acc(_zeros(), lambda a, q: a + (q.att[0] ** 2 + q.att[1] ** 2) * q.dt)),
-    _metric_own("force_min_n", "N", "smallest rotor force over the flight", Acc(_const(jnp.inf), lambda a, q: jnp.minimum(a, q.forces.min()))),
-    _metric_own("force_max_n", "N", "largest rotor force over the flight", Acc(_const(-jnp.inf), lambda a, q: jnp.maximum(a, q.forces.max()))),
-    Metric("soc_final", "%", "state of charge at the end", lambda c: battery.soc(c.battery_model, c.battery.it)),
+    Metric(
+        "tracking_cost", "m^2 s", "integral of |e_pos|^2 + e_yaw^2 over the window",
+        lambda c: jnp.sum(c.acc["sq_err"]) * c.dt,
+    ),
+    _metric_own(
+        "effort", "N^2 s", "integral of sum_j (F_j - m g / 4)^2 over the flight",
+        _sum(lambda q: jnp.sum((q.forces - q.hover) ** 2) * q.dt),
+    ),
+    _metric_own(
+        "tilt_cost", "rad^2 s", "integral of roll^2 + pitch^2 over the flight",
+        _sum(lambda q: (q.att[0] ** 2 + q.att[1] ** 2) * q.dt),
+    ),
+    _metric_own(
+        "force_min_n", "N", "smallest rotor force over the flight",
+        Acc(_const(jnp.inf), lambda a, q: jnp.minimum(a, q.forces.min())),
+    ),
+    _metric_own(
+        "force_max_n", "N", "largest rotor force over the flight",
+        Acc(_const(-jnp.inf), lambda a, q: jnp.maximum(a, q.forces.max())),
+    ),
+    Metric(
+        "soc_final", "%", "state of charge at the end",
+        lambda c: battery.soc(c.battery_model, c.battery.it),
+    ),
     Metric("voltage_final_v", "V", "pack voltage at the end", lambda c: c.battery.voltage),
     Metric("battery_empty", "", "the pack reached its cut-off", lambda c: c.battery.empty, kind=bool),
-    Metric("endurance_min", "min", "minutes to the cut-off from a full pack at mean_power_w (battery model alone; NaN if diverged)", _endurance),
-    Metric("diverged", "", "the flight turned non-finite, left the bound or flipped", lambda c: c.diverged, kind=bool),
+    Metric(
+        "endurance_min", "min",
+        "minutes to the cut-off from a full pack at mean_power_w (battery alone; NaN if diverged)",
+        _endurance,
+    ),
+    Metric(
+        "diverged", "", "the flight turned non-finite, left the bound or flipped",
+        lambda c: c.diverged, kind=bool,
+    ),
 )  # fmt: skip
 
 NAMES = tuple(m.name for m in TABLE)

@@ -134,7 +134,11 @@ def _short_cost(saturation):
     return jax.jit(cost), x0
 
 
-@pytest.mark.parametrize("saturation", list(Saturation))
+@pytest.mark.parametrize(
+    "saturation",
+    # the smooth one is also covered by tests/test_controllers.py (AFBC, smooth saturation)
+    [Saturation.HARD, pytest.param(Saturation.SMOOTH, marks=pytest.mark.slow)],
+)
 def test_gradient_matches_central_differences_float64(saturation):
     with jax.enable_x64(True):
         cost, x0 = _short_cost(saturation)

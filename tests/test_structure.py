@@ -97,3 +97,15 @@ def test_load_gains_names_the_file_not_a_flag(tmp_path):
     with pytest.raises(ValidationError) as e:
         quadjax.load_gains(junk)
     assert str(junk) in str(e.value) and "--" not in str(e.value)
+
+
+def test_an_out_that_cannot_be_created_exits_2_in_one_line(tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    for out in (str(blocker / "sub"), "/proc/quadjax-cannot-create/x"):
+        r = subprocess.run(
+            [sys.executable, "-m", "quadjax.cli", "simulate", "--duration", "0.1", "--out", out],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1 and "--out" in r.stderr

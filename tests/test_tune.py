@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+import pytest
 
 import quadjax
 from quadjax import io, tune
@@ -49,6 +50,7 @@ def test_tuning_gradient_matches_central_differences_float64():
             assert abs(ad - fd) <= 1e-5 * abs(fd) + 1e-10, (ad, fd)
 
 
+@pytest.mark.slow  # the float64 gradient check and the end-to-end run cover this in CI
 def test_loss_falls_on_a_small_problem():
     _, loss, lg = _problem(1.0, 4, jnp.float32)
     opt = optax.adam(0.05)
