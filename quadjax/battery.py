@@ -321,7 +321,17 @@ def discharge_to_cutoff(
     cut-off (the battery alone, no flight). Returns numpy arrays ``t, voltage, soc,
     current`` up to the cut-off, ``time_to_cutoff_s`` (interpolated between the two steps
     around the crossing; None if ``max_hours`` ran out first) and the electric energy the
-    pack delivered, ``energy_wh`` = integral of V I dt."""
+    pack delivered, ``energy_wh`` = integral of V I dt. Bad input raises
+    :class:`~quadjax.validation.ValidationError` naming the field."""
+    if (current is None) == (power is None):
+        fail("current", current, "exactly one of current or power")
+    if current is not None:
+        check_range("current", current, 0.0, 1e4, lo_open=True)
+    else:
+        check_range("power", power, 0.0, 1e6, lo_open=True)
+    dt = check_range("dt", dt, 1e-3, 60.0, hi_open=False)
+    max_hours = check_range("max_hours", max_hours, 0.0, 1000.0, lo_open=True, hi_open=False)
+    check_battery(bp, extraction)
     dtype = jnp.result_type(float)
     bpa = BatteryParams(*(jnp.asarray(x, dtype) for x in bp))
     m = derive(bpa, extraction)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -19,10 +20,10 @@ from quadjax import api, battery, io, metrics, sweep
 from quadjax import compare as comparison
 from quadjax import tune as tuning
 from quadjax.battery_flight import flight_time
-from quadjax.controllers import CONTROLLERS, get_controller
+from quadjax.controllers import CONTROLLERS
 from quadjax.metrics import t_window
 from quadjax.scenarios import get_scenario
-from quadjax.validation import ValidationError, check_range
+from quadjax.validation import ValidationError
 
 # library field -> the flag that sets it, where the names differ
 FLAG_OF_FIELD = {"names": "--tune", "base_seed": "--seed", "count": "--seeds"}
@@ -247,11 +248,7 @@ def cmd_tune(a) -> int:
 
 
 def cmd_compare(a) -> int:
-    from pathlib import Path
-
     names = tuple(n.strip() for n in a.controllers.split(",") if n.strip())
-    for n in names:
-        get_controller(n)
     gains = {"default": {}}
     if a.tuned_dir:
         gains["tuned"] = {n: io.load_gains(Path(a.tuned_dir) / n / "gains.json", n) for n in names}
@@ -279,14 +276,8 @@ def cmd_compare(a) -> int:
 def cmd_battery(a) -> int:
     bp = io.load_battery(a.params) if a.params else battery.PRESETS[a.preset or "paper"]
     name = a.params or a.preset or "paper"
-    check_range("dt", a.dt, 1e-3, 60.0, hi_open=False)
-    check_range("max_hours", a.max_hours, 0.0, 1000.0, lo_open=True, hi_open=False)
-    if a.current is not None:
-        check_range("current", a.current, 0.0, 1e4, lo_open=True)
-    else:
-        check_range("power", a.power, 0.0, 1e6, lo_open=True)
     out = io.prepare_out(a.out, "", a.force) if a.out else None
-    r = battery.discharge_to_cutoff(
+    r = battery.discharge_to_cutoff(  # checks its inputs before it compiles
         bp, current=a.current, power=a.power, extraction=a.battery_extraction, dt=a.dt,
         max_hours=a.max_hours,
     )  # fmt: skip

@@ -15,7 +15,7 @@ import numpy as np
 
 from quadjax import api
 from quadjax.controllers import get_controller
-from quadjax.sweep import COLUMNS, SweepSpec, metrics_table, run_sweep
+from quadjax.sweep import COLUMNS, SweepSpec, metrics_table, position_rms, run_sweep
 from quadjax.validation import fail
 
 ROW_FIELDS = (
@@ -27,7 +27,7 @@ ROW_FIELDS = (
 
 def _row(controller, gains_label, scenario, table) -> dict:
     col = {c: i for i, c in enumerate(COLUMNS)}
-    pos = np.sqrt(sum(table[:, col[f"rms_{a}"]] ** 2 for a in "xyz"))
+    pos = position_rms(table)
     mpe = table[:, col["max_pos_err"]]
     tilt = np.maximum(table[:, col["max_roll_deg"]], table[:, col["max_pitch_deg"]])
     p = lambda v, q: float(np.percentile(v, q))  # noqa: E731
@@ -56,7 +56,7 @@ def compare(
     """Run every controller in ``controllers`` with each gains set of ``gains`` (``{label:
     {controller: gains or None}}``; None: its defaults; default ``{"default": {}}``) on
     scenario 2 and scenario 3. Returns ``{"rows": [...]`` (of :data:`ROW_FIELDS`)``, "tables":
-    {(c, label): table}, "envelopes": {(c, label): {"t", "pos_err"}}, ...}``. ``duration``
+    {(c, label): table}, "pos_rms": {(c, label): per-flight position rms}, "envelopes": {(c, label): {"t", "pos_err"}}, ...}``. ``duration``
     and ``scenario3_duration`` default to the scenarios' own (60 s and 40 s)."""
     gains = {"default": {}} if gains is None else gains
     if not controllers:
@@ -75,5 +75,6 @@ def compare(
             f3 = api.simulate(3, controller=c, gains=g, record_every=0, duration=scenario3_duration)
             one = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], f3.metrics)
             rows.append(_row(c, label, 3, metrics_table([0], 0, [[1.4, 1.4, 1.4, 1.0]], one)))
-    return {"rows": rows, "fields": ROW_FIELDS, "columns": COLUMNS, "tables": tables,
+    pos_rms = {k: position_rms(t) for k, t in tables.items()}
+    return {"rows": rows, "fields": ROW_FIELDS, "tables": tables, "pos_rms": pos_rms,
             "envelopes": envelopes, "spec": spec}  # fmt: skip

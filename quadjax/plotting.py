@@ -13,6 +13,18 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 
+def _finish(fig, ax, xlabel, ylabel, title, legend=True):
+    """The labels, legend, grid and layout every single-panel figure here ends with."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    if legend:
+        ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
 def _tracking(t, actual, desired, labels, units, title):
     fig, axes = plt.subplots(len(labels), 1, figsize=(7, 2.2 * len(labels)), sharex=True)
     for i, ax in enumerate(axes):
@@ -116,13 +128,8 @@ def sweep_figures(table, columns, envelope=None) -> dict:
         ax.fill_between(t, p25, p75, alpha=0.45, color="tab:blue", label="25-75 %")
         ax.plot(t, p50, "b", lw=1.2, label="median")
         ax.set_yscale("log")
-        ax.set_xlabel("t [s]")
-        ax.set_ylabel("|position error| [m]")
-        ax.set_title(f"Error envelope over the first {e.shape[0]} trajectories")
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        figs["envelope"] = fig
+        figs["envelope"] = _finish(fig, ax, "t [s]", "|position error| [m]",
+                                   f"Error envelope over the first {e.shape[0]} trajectories")  # fmt: skip
     if "endurance_min" in col:
         v = ok[:, col["endurance_min"]]
         v = v[np.isfinite(v)]
@@ -132,13 +139,8 @@ def sweep_figures(table, columns, envelope=None) -> dict:
             for q, ls in ((5, ":"), (50, "-"), (95, "--")):
                 x = np.percentile(v, q)
                 ax.axvline(x, color="k", ls=ls, lw=1, label=f"p{q} {x:.1f} min")
-            ax.set_xlabel("endurance at the flight's mean power [min]")
-            ax.set_ylabel("flights")
-            ax.set_title("Endurance to the battery cut-off")
-            ax.legend(fontsize=8)
-            ax.grid(alpha=0.3)
-            fig.tight_layout()
-            figs["endurance"] = fig
+            figs["endurance"] = _finish(fig, ax, "endurance at the flight's mean power [min]",
+                                        "flights", "Endurance to the battery cut-off")  # fmt: skip
     return figs
 
 
@@ -186,28 +188,19 @@ def loss_figure(history):
 def compare_figures(result: dict) -> dict:
     """Position-rms distributions per controller and gains (scenario 2), and the p95
     envelope of the position error over time."""
-    tables, envs = result["tables"], result["envelopes"]
-    keys = list(tables)
-    col = {c: i for i, c in enumerate(result["columns"])}
+    envs = result["envelopes"]
+    keys = list(result["pos_rms"])
     fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(keys)), 4))
-    data = [np.sqrt(sum(tables[k][:, col[f"rms_{a}"]] ** 2 for a in "xyz")) for k in keys]
+    data = [result["pos_rms"][k] for k in keys]
     ax.boxplot(data, whis=(5, 95), showfliers=True)
     ax.set_xticks(range(1, len(keys) + 1), [f"{c}\n{g}" for c, g in keys])
-    ax.set_ylabel("position rms after 10 s [m]")
-    ax.set_title(f"Scenario 2, {len(data[0])} gusts x inertia draws (whiskers 5-95 %)")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    figs = {"errors": fig}
+    title = f"Scenario 2, {len(data[0])} gusts x inertia draws (whiskers 5-95 %)"
+    figs = {"errors": _finish(fig, ax, "", "position rms after 10 s [m]", title, legend=False)}
     fig, ax = plt.subplots(figsize=(7, 4))
     for k in keys:
         e = envs[k]
         ax.plot(e["t"], np.nanpercentile(e["pos_err"], 95, axis=0), label=f"{k[0]} ({k[1]})")
     ax.set_yscale("log")
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("p95 |position error| [m]")
-    ax.set_title("p95 envelope over the first flights of the sweep")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    figs["envelope"] = fig
+    figs["envelope"] = _finish(fig, ax, "t [s]", "p95 |position error| [m]",
+                               "p95 envelope over the first flights of the sweep")  # fmt: skip
     return figs

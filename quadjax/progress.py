@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import sys
-import time
 
 
 class Progress:
     def __init__(self, total: int, enabled: bool, unit: str = "traj"):
         self.total, self.done, self.enabled, self.unit = total, 0, enabled, unit
-        self.t0 = time.perf_counter()
 
     def update(self, n: int, rate: float | None = None, text: str = ""):
         self.done += n

@@ -95,6 +95,11 @@ def describe(sc: Scenario) -> dict:
     return {"scenario": sc.number, "config": cfg, "params": params}
 
 
+def position_rms(table: np.ndarray) -> np.ndarray:
+    """Per flight, sqrt(rms_x^2 + rms_y^2 + rms_z^2) [m] from a table of :data:`COLUMNS`."""
+    return np.sqrt(sum(table[:, COLUMNS.index(f"rms_{a}")] ** 2 for a in "xyz"))
+
+
 def partition(count: int, process_index: int, process_count: int) -> range:
     """The contiguous share of ``range(count)`` that process ``process_index`` computes."""
     if not 0 <= process_index < process_count:

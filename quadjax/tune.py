@@ -55,7 +55,7 @@ from quadjax.sampling import (
 )
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
-from quadjax.sweep import COLUMNS, SweepSpec, run_sweep
+from quadjax.sweep import COLUMNS, SweepSpec, position_rms, run_sweep
 from quadjax.validation import check_count, check_range, check_seed, fail
 
 
@@ -152,11 +152,7 @@ def validation_score(table_summary: dict, energy_ref: float | None) -> float:
     rows, _ = table_summary
     col = {c: i for i, c in enumerate(COLUMNS)}
     ok = rows[:, col["diverged"]] < 0.5
-    pos = np.sqrt(
-        rows[ok][:, col["rms_x"]] ** 2
-        + rows[ok][:, col["rms_y"]] ** 2
-        + rows[ok][:, col["rms_z"]] ** 2
-    )
+    pos = position_rms(rows[ok])
     score = float(pos.mean()) if ok.any() else 1e3
     score += 10.0 * float((~ok).mean())
     if energy_ref and ok.any():

@@ -27,16 +27,6 @@ def fail(field, value, accepted):
     raise ValidationError(f"{field} = {value!r} is invalid: expected {accepted}", field)
 
 
-def check_finite(field, value):
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        fail(field, value, "finite numbers")
-    if not np.all(np.isfinite(arr)):
-        fail(field, value, "finite numbers")
-    return arr
-
-
 def check_positive(field, value):
     try:
         arr = np.asarray(value, dtype=float)

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 
 from quadjax import fuzzy
 from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
-from quadjax.controllers.common import FilterState, command_filter, filter_init, virtual_control
+from quadjax.controllers.common import FilterState, attitude_reference, filter_init
 from quadjax.params import Gains, Params, SimConfig
 
 
@@ -84,15 +84,9 @@ def step(state: ControllerState, inputs: ControlInputs, params: Params, config: 
         state.epsilon_hat[3:], g_pos, centres[3:], widths[3:], position=True,
     )  # fmt: skip
     u4, u5, u6 = u_pos[0], u_pos[1], u_pos[2]
-    phi_d, theta_d = virtual_control(u5, u6, x1hat[2], params.nominal.g)
-    filt, r, r_dot, _ = command_filter(
-        state.filt, jnp.stack([phi_d, theta_d]), inputs.first_step, config
-    )
-
-    att_d = jnp.concatenate([r, inputs.psi_d[None]])
-    att_d_dot = jnp.concatenate([r_dot, inputs.psi_d_dot[None]])
+    filt, ref = attitude_reference(state.filt, u5, u6, inputs, params, config)
     u_att, dth_att, deps_att = _loops(
-        att_d, att_d_dot, x1hat[:3], x2hat[:3], state.theta_fuzzy[:3], state.epsilon_hat[:3],
+        ref.att, ref.rate, x1hat[:3], x2hat[:3], state.theta_fuzzy[:3], state.epsilon_hat[:3],
         g_att, centres[:3], widths[:3], position=False,
     )  # fmt: skip
 
@@ -102,7 +96,7 @@ def step(state: ControllerState, inputs: ControlInputs, params: Params, config: 
         state.theta_fuzzy + dt * dtheta, state.epsilon_hat + dt * deps, filt
     )
     u = jnp.stack([u_att[0], u_att[1], u_att[2], u4])
-    out = ControlOutputs(u, jnp.stack([u5, u6]), jnp.stack([phi_d, theta_d, inputs.psi_d]))
+    out = ControlOutputs(u, jnp.stack([u5, u6]), ref.raw)
     return new_state, out
 
 

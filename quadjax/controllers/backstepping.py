@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
-from quadjax.controllers.common import FilterState, command_filter, filter_init, virtual_control
+from quadjax.controllers.common import FilterState, attitude_reference, filter_init
 from quadjax.params import Params, SimConfig, readonly
 
 
@@ -74,14 +74,8 @@ def step(state: State, inputs: ControlInputs, params: Params, config: SimConfig)
     tilt = jnp.cos(x1hat[0]) * jnp.cos(x1hat[1])
     u4 = p.m * (v_pos[0] + p.g) / tilt
     u5, u6 = v_pos[1], v_pos[2]
-    phi_d, theta_d = virtual_control(u5, u6, x1hat[2], p.g)
-    filt, r, r_dot, r_ddot = command_filter(
-        state.filt, jnp.stack([phi_d, theta_d]), inputs.first_step, config
-    )
-    att_d = jnp.concatenate([r, inputs.psi_d[None]])
-    att_d_dot = jnp.concatenate([r_dot, inputs.psi_d_dot[None]])
-    att_d_ddot = jnp.concatenate([r_ddot, inputs.psi_d_ddot[None]])
-    v_att = _law(att_d, att_d_dot, att_d_ddot, x1hat[:3], x2hat[:3], g.c1[:3], g.c2[:3])
+    filt, ref = attitude_reference(state.filt, u5, u6, inputs, params, config)
+    v_att = _law(ref.att, ref.rate, ref.accel, x1hat[:3], x2hat[:3], g.c1[:3], g.c2[:3])
     dphi, dtheta, dpsi = x2hat[0], x2hat[1], x2hat[2]
     f_att = jnp.stack([
         dtheta * dpsi * (p.iy - p.iz) / p.ix,
@@ -91,7 +85,7 @@ def step(state: State, inputs: ControlInputs, params: Params, config: SimConfig)
     g_att = jnp.stack([p.l / p.ix, p.l / p.iy, p.d / (p.b * p.iz)])
     u_att = (v_att - f_att) / g_att
     u = jnp.stack([u_att[0], u_att[1], u_att[2], u4])
-    out = ControlOutputs(u, jnp.stack([u5, u6]), jnp.stack([phi_d, theta_d, inputs.psi_d]))
+    out = ControlOutputs(u, jnp.stack([u5, u6]), ref.raw)
     return State(filt), out
 
 

@@ -53,3 +53,28 @@ def command_filter(state: FilterState, rd, first_step, config: SimConfig):
         return FilterState(r + dt * r_dot, r_dot + dt * r_ddot, rd), r, r_dot, r_ddot
     r_dot = jnp.where(first_step, 0.0, (rd - state.rd_prev) / dt)
     return FilterState(rd, r_dot, rd), rd, r_dot, jnp.zeros_like(rd)
+
+
+class AttitudeReference(NamedTuple):
+    """What the attitude loops track, from the position loops' (u5, u6)."""
+
+    att: jax.Array  # (3,) filtered (phi_d, theta_d) and psi_d [rad]
+    rate: jax.Array  # (3,) their rates [rad/s]
+    accel: jax.Array  # (3,) their accelerations [rad/s^2]
+    raw: jax.Array  # (3,) Eq 18's (phi_d, theta_d) before the filter, and psi_d [rad]
+
+
+def attitude_reference(filt: FilterState, u5, u6, inputs, params, config: SimConfig):
+    """Eq 18 on the yaw estimate, then the command filter: ``(next_filter_state,
+    AttitudeReference)``. ``inputs`` is the step's :class:`~quadjax.controllers.base.ControlInputs`."""
+    phi_d, theta_d = virtual_control(u5, u6, inputs.x1hat[2], params.nominal.g)
+    filt, r, r_dot, r_ddot = command_filter(
+        filt, jnp.stack([phi_d, theta_d]), inputs.first_step, config
+    )
+    ref = AttitudeReference(
+        jnp.concatenate([r, inputs.psi_d[None]]),
+        jnp.concatenate([r_dot, inputs.psi_d_dot[None]]),
+        jnp.concatenate([r_ddot, inputs.psi_d_ddot[None]]),
+        jnp.stack([phi_d, theta_d, inputs.psi_d]),
+    )
+    return filt, ref

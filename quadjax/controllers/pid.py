@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
-from quadjax.controllers.common import FilterState, command_filter, filter_init, virtual_control
+from quadjax.controllers.common import FilterState, attitude_reference, filter_init
 from quadjax.params import Params, SimConfig, readonly
 
 
@@ -65,12 +65,9 @@ def step(state: State, inputs: ControlInputs, params: Params, config: SimConfig)
     )
     u4 = p.m * (p.g + a_pos[0]) / (jnp.cos(x1hat[0]) * jnp.cos(x1hat[1]))
     u5, u6 = a_pos[1], a_pos[2]
-    phi_d, theta_d = virtual_control(u5, u6, x1hat[2], p.g)
-    filt, r, r_dot, _ = command_filter(
-        state.filt, jnp.stack([phi_d, theta_d]), inputs.first_step, config
-    )
-    e_att = jnp.concatenate([r, inputs.psi_d[None]]) - x1hat[:3]
-    e_att_dot = jnp.concatenate([r_dot, inputs.psi_d_dot[None]]) - x2hat[:3]
+    filt, ref = attitude_reference(state.filt, u5, u6, inputs, params, config)
+    e_att = ref.att - x1hat[:3]
+    e_att_dot = ref.rate - x2hat[:3]
     a_att = g.kp[:3] * e_att + g.ki[:3] * state.integral[:3] + g.kd[:3] * e_att_dot
     u_att = a_att * jnp.stack([p.ix / p.l, p.iy / p.l, p.iz * p.b / p.d])
 
@@ -79,7 +76,7 @@ def step(state: State, inputs: ControlInputs, params: Params, config: SimConfig)
     winding = (jnp.abs(state.integral) >= g.i_max) & (state.integral * e > 0)
     integral = jnp.clip(state.integral + jnp.where(winding, 0.0, dt * e), -g.i_max, g.i_max)
     u = jnp.stack([u_att[0], u_att[1], u_att[2], u4])
-    out = ControlOutputs(u, jnp.stack([u5, u6]), jnp.stack([phi_d, theta_d, inputs.psi_d]))
+    out = ControlOutputs(u, jnp.stack([u5, u6]), ref.raw)
     return State(integral, filt), out
 
 
