@@ -26,6 +26,7 @@ import quadjax
 from quadjax import tune
 from quadjax.params import Saturation, as_arrays
 from quadjax.sampling import perturb, sample_factors, trajectory_keys
+from quadjax.simulate import rollout
 
 
 def measure(duration, batch, remat):
@@ -38,17 +39,11 @@ def measure(duration, batch, remat):
     opt = optax.adam(0.05)
     w = tune.LossWeights()
 
-    def loss(lg):
-        def one(k, f):
-            from quadjax.simulate import rollout
-
-            gains = params.gains._replace(**{n: jnp.exp(v) for n, v in lg.items()})
-            _, _, m = rollout(
-                perturb(params._replace(gains=gains), f), k, sc.ref_fn, cfg, remat=remat
-            )
-            return m.tracking_cost + w.effort * m.effort + w.energy * m.energy_j
-
-        return jnp.mean(jax.vmap(one)(gk, fac))
+    def loss(lg):  # one batch-last rollout of the whole batch
+        gains = params.gains._replace(**{n: jnp.exp(v) for n, v in lg.items()})
+        p = perturb(params._replace(gains=gains), fac.T)
+        _, _, m = rollout(p, gk, sc.ref_fn, cfg, remat=remat)
+        return jnp.mean(m.tracking_cost + w.effort * m.effort + w.energy * m.energy_j)
 
     def step(lg, s):
         l, g = jax.value_and_grad(loss)(lg)

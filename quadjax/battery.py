@@ -212,10 +212,11 @@ def soc(m: BatteryModel, it):
     return jnp.clip(100.0 * (1.0 - it / m.q), 0.0, 100.0)
 
 
-def init(m: BatteryModel) -> BatteryState:
-    it = (1.0 - m.soc0 / 100.0) * m.q
+def init(m: BatteryModel, batch_shape=()) -> BatteryState:
+    """A full pack (``soc0``), every leaf of shape ``batch_shape``."""
+    it = jnp.broadcast_to((1.0 - m.soc0 / 100.0) * m.q, batch_shape)
     zero = jnp.zeros_like(it)
-    return BatteryState(it, zero, zero, voltage(m, it, zero, zero), jnp.zeros((), bool))
+    return BatteryState(it, zero, zero, voltage(m, it, zero, zero), jnp.zeros(batch_shape, bool))
 
 
 def kahan_add(total, comp, x):
@@ -283,8 +284,8 @@ def endurance(m: BatteryModel, power, valid=True, dt=2.0, max_hours=48.0):
     A ``while_loop`` of Euler steps of ``dt`` (2 s: the current lag is 30 s and a discharge
     takes hours, so the step costs under 0.1 % of the time); ``max_hours`` when the cut-off
     is never reached. NaN where ``valid`` is False or the power is not positive (a diverged
-    flight has no meaningful mean power); such entries stop the loop at once, which
-    matters under ``vmap``, where the loop runs until its longest member ends. Not
+    flight has no meaningful mean power); such entries stop at once. ``power`` may be a
+    batch: the loop runs until its longest member ends, each counting its own steps. Not
     differentiable: the power goes through ``stop_gradient``.
     """
     power = jax.lax.stop_gradient(power)
@@ -292,16 +293,20 @@ def endurance(m: BatteryModel, power, valid=True, dt=2.0, max_hours=48.0):
     max_steps = int(max_hours * 3600.0 / dt)
 
     def cond(c):
-        s, k = c
-        return ~s.empty & (k < max_steps)
+        s, _, n = c
+        return jnp.any(~s.empty) & (n < max_steps)
 
     def body(c):
-        s, k = c
-        return advance(s, power_current(s, power, m), m, dt), k + 1
+        s, k, n = c
+        running = ~s.empty  # a pack that reached its cut-off stays there, its count stops
+        s2 = advance(s, power_current(s, power, m), m, dt)
+        s2 = jax.tree_util.tree_map(lambda new, old: jnp.where(running, new, old), s2, s)
+        return s2, k + running.astype(jnp.int32), n + 1
 
-    s0 = init(m)
+    s0 = init(m, jnp.shape(power))
     s0 = s0._replace(empty=s0.empty | ~ok)
-    _, k = jax.lax.while_loop(cond, body, (s0, jnp.zeros((), jnp.int32)))
+    zero = jnp.zeros(jnp.shape(power), jnp.int32)
+    _, k, _ = jax.lax.while_loop(cond, body, (s0, zero, jnp.zeros((), jnp.int32)))
     return jnp.where(ok, k.astype(m.q.dtype) * dt, jnp.nan)
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from quadjax import api, battery, io, metrics, sweep
+from quadjax import api, battery, distributed, io, metrics, sweep
 from quadjax import compare as comparison
 from quadjax import tune as tuning
 from quadjax.battery_flight import flight_time
@@ -116,6 +116,11 @@ def _parser():
     w.add_argument("--envelope", type=int, default=32,
                    help="record the first K trajectories for the envelope plot")  # fmt: skip
     w.add_argument("--resume", action="store_true", help="reuse the finished chunks in --out")
+    w.add_argument("--processes", default="1",
+                   help="local processes joined by jax.distributed, each with cores / N "
+                   "devices, or 'auto' (default: 1)")  # fmt: skip
+    w.add_argument("--cluster", action="store_true",
+                   help="join a cluster launcher's processes (srun; jax.distributed reads SLURM)")  # fmt: skip
 
     t = sub.add_parser("tune", help="tune gains by gradient descent: gains.json, history.csv, "
                        "summary.json, loss.png", **kw)  # fmt: skip
@@ -193,22 +198,67 @@ def cmd_simulate(a) -> int:
     return 0
 
 
+def _processes(value: str) -> int:
+    if value == "auto":
+        return distributed.AUTO_PROCESSES
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= 256:
+        raise ValidationError(f"processes = {value!r}: expected an integer in [1, 256] or 'auto'",
+                              "processes")  # fmt: skip
+    return n
+
+
+def _without(argv: list[str], flag: str, takes_value: bool) -> list[str]:
+    """``argv`` with ``flag`` (and its value) removed, in both ``--f v`` and ``--f=v`` forms."""
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == flag:
+            skip = takes_value
+        elif not arg.startswith(flag + "="):
+            out.append(arg)
+    return out
+
+
 def cmd_sweep(a) -> int:
     sc = _build(a)
     spec = sweep.SweepSpec(a.seeds, a.inertia_spread, a.mass_spread, a.seed, a.envelope)
     if a.resume and a.out is None:
         raise ValidationError("resume needs out (the folder of the interrupted sweep)", "out")
-    out = io.prepare_out(a.out, f"runs/sweep{a.scenario}", a.force or a.resume)
+    n_proc = _processes(a.processes)
+    if a.cluster and n_proc > 1:
+        raise ValidationError("processes: a cluster launcher starts the processes (give "
+                              "--processes 1 with --cluster)", "processes")  # fmt: skip
+    worker = distributed.ENV[0] in os.environ
+    if worker or a.cluster:
+        writer = distributed.is_writer()
+        out = Path(a.out)
+    else:
+        writer = True
+        out = io.prepare_out(a.out, f"runs/sweep{a.scenario}", a.force or a.resume)
+    if n_proc > 1 and not worker:  # start the workers: every one of them runs this command
+        argv = _without(_without(a.argv, "--processes", True), "--out", True)
+        print(f"quadjax sweep: {n_proc} local processes joined by jax.distributed -> {out}")
+        return distributed.launch_local(argv + ["--out", str(out)], n_proc)
+    if not writer:
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - the other processes stay quiet
     print(f"quadjax sweep: scenario {a.scenario}, {a.controller}, {spec.count} trajectories, "
           f"inertia spread {spec.inertia_spread:g}, {sc.config.duration:g} s -> {out}")  # fmt: skip
     try:
-        result = sweep.run_sweep(sc, spec, chunk=a.chunk, out=out, resume=a.resume, progress=True)
+        result = sweep.run_sweep(sc, spec, chunk=a.chunk, out=out, resume=a.resume,
+                                 progress=writer)  # fmt: skip
     except KeyboardInterrupt:
         sys.stderr.write(
             f"\nquadjax sweep: interrupted; finished chunks are saved in {out}/chunks. "
             f"Resume with the same command plus --resume --out {out}\n"
         )
         return 130
+    if not writer:
+        return 0
     io.write_sweep(out, result)
     s = result["summary"]
     print(f"  {s['count']} trajectories, {s['diverged']} diverged; over the healthy ones:")
@@ -323,9 +373,16 @@ def _message(e: ValidationError, parser_flags: set) -> str:
 
 def main(argv=None) -> int:
     parser = _parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     a = parser.parse_args(argv)
+    a.argv = argv
     if a.command in ("sweep", "tune", "compare"):
         _expose_cpu_cores()
+    if a.command == "sweep":  # before JAX's first computation
+        if distributed.initialize_from_env():
+            pass
+        elif a.cluster:
+            distributed.initialize_cluster()
     os.environ.setdefault("MPLBACKEND", "Agg")  # headless figures
     sub = parser._subparsers._group_actions[0].choices[a.command]
     flags = {s for act in sub._actions for s in act.option_strings}

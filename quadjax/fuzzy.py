@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from quadjax.layout import lift
+
 ANGLE_CENTRES = (-0.26, 0.0, 0.26)
 ANGLE_WIDTH = 0.1
 POSITION_CENTRES = (-10.0, 0.0, 10.0)
@@ -30,31 +32,34 @@ def centres_and_widths(dtype=None):
 
 
 def normalised_sets(v, centres, width):
-    """Normalised memberships of ``v`` (...,) in three sets: (..., 3), summing to 1."""
-    d = (v[..., None] - centres) / width[..., None]
+    """Normalised memberships (n, 3, *batch), summing to 1 over the sets, of the inputs ``v``
+    (n, *batch) of ``n`` subsystems with centres (n, 3) and widths (n,)."""
+    nb = v.ndim - 1
+    w = lift(width, nb)
     # Beyond |d| = 1e4 the result is one-hot in any float precision; clipping there keeps
     # d**2 finite for any finite input (1e30, 3e38 in float32) without changing the value.
-    d = jnp.clip(d, -_D_MAX, _D_MAX)
+    d = [jnp.clip((v - lift(centres[:, k], nb)) / w, -_D_MAX, _D_MAX) for k in range(3)]
     # The 3-way softmax written out element by element: the same numbers as
-    # jax.nn.softmax, but no reduction, so XLA fuses it into the surrounding loop
-    # (reductions over an axis of 3 become separate, slow kernels on CPU).
-    l0, l1, l2 = (-0.5 * d[..., k] ** 2 for k in range(3))
+    # jax.nn.softmax, but no reduction over the sets, so it fuses into the step's loop.
+    l0, l1, l2 = (-0.5 * dk**2 for dk in d)
     top = jnp.maximum(jnp.maximum(l0, l1), l2)
     e0, e1, e2 = jnp.exp(l0 - top), jnp.exp(l1 - top), jnp.exp(l2 - top)
     total = e0 + e1 + e2
-    return jnp.stack([e0 / total, e1 / total, e2 / total], axis=-1)
+    return jnp.stack([e0 / total, e1 / total, e2 / total], axis=1)
 
 
 def basis(v1, v2, centres, width):
-    """The nine rule activations (..., 9) for inputs ``v1``, ``v2`` (...,): sum to 1."""
+    """The nine rule activations (n, 9, *batch) for inputs ``v1``, ``v2`` (n, *batch); they
+    sum to 1 over the rules. Rule ``3 a + b`` is set ``a`` of ``v1`` and set ``b`` of ``v2``."""
     p = normalised_sets(v1, centres, width)
     q = normalised_sets(v2, centres, width)
-    return (p[..., :, None] * q[..., None, :]).reshape(*p.shape[:-1], 9)
+    return jnp.stack([p[:, a] * q[:, b] for a in range(3) for b in range(3)], axis=1)
 
 
 def weighted_sum(theta, phi):
-    """Theta^T phi over the nine rules, (...,), written as explicit adds (no reduction)."""
-    out = theta[..., 0] * phi[..., 0]
+    """Theta^T phi over the nine rules (axis 1 of ``theta``, ``phi`` (n, 9, *batch)):
+    (n, *batch), written as explicit adds (no reduction)."""
+    out = theta[:, 0] * phi[:, 0]
     for k in range(1, 9):
-        out = out + theta[..., k] * phi[..., k]
+        out = out + theta[:, k] * phi[:, k]
     return out

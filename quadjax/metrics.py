@@ -9,6 +9,9 @@ Accumulation runs once per step on the step's :class:`~quadjax.simulate.Sample` 
 instant t_k): errors are ``(x, y, z, yaw)`` of the true pose against the reference; the
 *window* is t >= ``t_window`` (:func:`t_window`). Shared running sums (those several
 metrics use) are in :data:`SHARED`.
+
+Layout (:mod:`quadjax.layout`): a running value is ``core + batch`` (``(4, *batch)`` for the
+squared errors), and a finalised metric has the batch shape.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax import battery
+from quadjax.layout import sum0
 
 
 def t_window(config) -> float:
@@ -31,14 +35,14 @@ def t_window(config) -> float:
 class StepQuantities(NamedTuple):
     """What the accumulators read at one step (derived once from the sample)."""
 
-    err: jax.Array  # (4,) x, y, z, yaw error [m, m, m, rad]
-    pos_err: jax.Array  # () Euclidean position error [m]
-    in_window: jax.Array  # () bool
+    err: jax.Array  # (4, *batch) x, y, z, yaw error [m, m, m, rad]
+    pos_err: jax.Array  # batch: Euclidean position error [m]
+    in_window: jax.Array  # () bool (the time is shared by the batch)
     w: jax.Array  # () in_window as a float
-    power: jax.Array  # () rotor power [W]
-    forces: jax.Array  # (4,) realised rotor forces [N]
-    att: jax.Array  # (3,) true attitude [rad]
-    hover: jax.Array  # () hover force per rotor, m g / 4 [N]
+    power: jax.Array  # batch: rotor power [W]
+    forces: jax.Array  # (4, *batch) realised rotor forces [N]
+    att: jax.Array  # (3, *batch) true attitude [rad]
+    hover: jax.Array  # batch or (): hover force per rotor, m g / 4 [N]
     dt: float
 
 
@@ -46,7 +50,7 @@ def quantities(sample, params, config) -> StepQuantities:
     err = jnp.concatenate([sample.pos - sample.pos_ref, (sample.att[2] - sample.att_ref[2])[None]])
     in_window = sample.t >= t_window(config) - 0.5 * config.dt
     return StepQuantities(
-        err, jnp.sqrt(jnp.sum(err[:3] ** 2)), in_window, in_window.astype(err.dtype),
+        err, jnp.sqrt(err[0] ** 2 + err[1] ** 2 + err[2] ** 2), in_window, in_window.astype(err.dtype),
         sample.power, sample.forces, sample.att, params.plant.m * params.plant.g / 4, config.dt,
     )  # fmt: skip
 
@@ -54,16 +58,16 @@ def quantities(sample, params, config) -> StepQuantities:
 class Acc(NamedTuple):
     """A running value: its initial value (given the float dtype) and its update."""
 
-    init: Callable  # init(dtype) -> array
+    init: Callable  # init(dtype, batch_shape) -> array
     update: Callable  # update(value, q: StepQuantities) -> value
 
 
-def _zeros(shape=()):
-    return lambda dt: jnp.zeros(shape, dt)
+def _zeros(shape=(), dtype=None):
+    return lambda dt, batch: jnp.zeros(tuple(shape) + tuple(batch), dtype or dt)
 
 
 def _const(v):
-    return lambda dt: jnp.asarray(v, dt)
+    return lambda dt, batch: jnp.full(batch, v, dt)
 
 
 def _kahan(f):
@@ -74,7 +78,7 @@ def _kahan(f):
         total, comp = battery.kahan_add(a[0], a[1], f(q))
         return jnp.stack([total, comp])
 
-    return Acc(_zeros(2), update)
+    return Acc(_zeros((2,)), update)
 
 
 def _windowed_max(f):
@@ -82,15 +86,11 @@ def _windowed_max(f):
 
 
 SHARED = {
-    "sq_err": Acc(_zeros(4), lambda a, q: a + q.w * q.err**2),  # in the window
-    "sq_err_all": Acc(_zeros(4), lambda a, q: a + q.err**2),  # over the flight
+    "sq_err": Acc(_zeros((4,)), lambda a, q: a + q.w * q.err**2),  # in the window
+    "sq_err_all": Acc(_zeros((4,)), lambda a, q: a + q.err**2),  # over the flight
     # step counts as integers (a float32 count stops at 2^24 steps, 4.7 h at 1 ms)
-    "n_window": Acc(
-        lambda dt: jnp.zeros((), jnp.int32), lambda a, q: a + q.in_window.astype(jnp.int32)
-    ),
-    "n_all": Acc(
-        lambda dt: jnp.zeros((), jnp.int32), lambda a, q: a + 1
-    ),  # steps flown (stops when frozen)
+    "n_window": Acc(_zeros(dtype=jnp.int32), lambda a, q: a + q.in_window.astype(jnp.int32)),
+    "n_all": Acc(_zeros(dtype=jnp.int32), lambda a, q: a + 1),  # steps flown (stops when frozen)
     "energy_window": _kahan(lambda q: q.w * q.power * q.dt),
 }
 
@@ -165,6 +165,14 @@ def _axes(metric):
     return tuple(metric(i, a, u) for i, (a, u) in enumerate(zip(_AXES, _AXIS_UNIT, strict=True)))
 
 
+def _min0(x):
+    return jnp.minimum(jnp.minimum(x[0], x[1]), jnp.minimum(x[2], x[3]))
+
+
+def _max0(x):
+    return jnp.maximum(jnp.maximum(x[0], x[1]), jnp.maximum(x[2], x[3]))
+
+
 def _abs_err(i):
     return lambda q: jnp.abs(q.err[i])
 
@@ -195,11 +203,11 @@ TABLE: tuple[Metric, ...] = (
     Metric("mean_power_w", "W", "mean rotor power in the window", _mean_power),
     Metric(
         "tracking_cost", "m^2 s", "integral of |e_pos|^2 + e_yaw^2 over the window",
-        lambda c: jnp.sum(c.acc["sq_err"]) * c.dt,
+        lambda c: sum0(c.acc["sq_err"]) * c.dt,
     ),
     _metric_own(
         "effort", "N^2 s", "integral of sum_j (F_j - m g / 4)^2 over the flight",
-        _sum(lambda q: jnp.sum((q.forces - q.hover) ** 2) * q.dt),
+        _sum(lambda q: sum0((q.forces - q.hover) ** 2) * q.dt),
     ),
     _metric_own(
         "tilt_cost", "rad^2 s", "integral of roll^2 + pitch^2 over the flight",
@@ -207,11 +215,11 @@ TABLE: tuple[Metric, ...] = (
     ),
     _metric_own(
         "force_min_n", "N", "smallest rotor force over the flight",
-        Acc(_const(jnp.inf), lambda a, q: jnp.minimum(a, q.forces.min())),
+        Acc(_const(jnp.inf), lambda a, q: jnp.minimum(a, _min0(q.forces))),
     ),
     _metric_own(
         "force_max_n", "N", "largest rotor force over the flight",
-        Acc(_const(-jnp.inf), lambda a, q: jnp.maximum(a, q.forces.max())),
+        Acc(_const(-jnp.inf), lambda a, q: jnp.maximum(a, _max0(q.forces))),
     ),
     Metric(
         "soc_final", "%", "state of charge at the end",
@@ -244,7 +252,7 @@ class _MetricsFields(NamedTuple("_MetricsFields", [(n, jax.Array) for n in NAMES
 
 class Metrics(_MetricsFields):
     """One flight's metrics, one field per :data:`TABLE` entry (in its unit), computed in
-    the graph; under ``vmap`` each field has the batch axis."""
+    the graph; each field has the batch shape."""
 
     __slots__ = ()
 
@@ -259,8 +267,8 @@ class Metrics(_MetricsFields):
         return jnp.stack([self.max_err_x, self.max_err_y, self.max_err_z, self.max_err_yaw], -1)
 
 
-def init(dtype) -> dict:
-    return {name: a.init(dtype) for name, a in ACCUMULATORS.items()}
+def init(dtype, batch_shape=()) -> dict:
+    return {name: a.init(dtype, batch_shape) for name, a in ACCUMULATORS.items()}
 
 
 def accumulate(acc: dict, sample, params, config) -> dict:

@@ -18,6 +18,9 @@ Dynamics, with :math:`W = \omega_1 - \omega_2 + \omega_3 - \omega_4` and gust :m
 
 Resolution (SPEC 1): the commanded forces are saturated to :math:`[0, F_{max}]` and the
 realised :math:`u_1..u_4` are recomputed from them; plant and observer both see them.
+
+Layout (:mod:`quadjax.layout`): components first, batch last; a pose is ``(6, *batch)``, a
+force vector ``(4, *batch)``.
 """
 
 from __future__ import annotations
@@ -27,27 +30,28 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from quadjax.layout import sum0
 from quadjax.params import Integrator, PhysParams, Saturation, SimConfig
 
 _SPEED_EPS = 1e-9  # [N]: below this a rotor counts as stopped (safe sqrt)
 
 
 class PlantState(NamedTuple):
-    x1: jax.Array  # (6,) pose (phi, theta, psi, z, x, y) [rad, m]
-    x2: jax.Array  # (6,) its rate [rad/s, m/s]
+    x1: jax.Array  # (6, *batch) pose (phi, theta, psi, z, x, y) [rad, m]
+    x2: jax.Array  # (6, *batch) its rate [rad/s, m/s]
 
 
 def mixing(forces: jax.Array) -> jax.Array:
-    """Rotor forces (..., 4) [N] to inputs (u1, u2, u3, u4) (..., 4) [N]."""
-    f1, f2, f3, f4 = jnp.moveaxis(forces, -1, 0)
-    return jnp.stack([f3 - f1, f4 - f2, f1 - f2 + f3 - f4, f1 + f2 + f3 + f4], axis=-1)
+    """Rotor forces (4, *batch) [N] to inputs (u1, u2, u3, u4) (4, *batch) [N]."""
+    f1, f2, f3, f4 = forces[0], forces[1], forces[2], forces[3]
+    return jnp.stack([f3 - f1, f4 - f2, f1 - f2 + f3 - f4, f1 + f2 + f3 + f4])
 
 
 def inverse_mixing(u: jax.Array) -> jax.Array:
-    """Inputs (u1, u2, u3, u4) (..., 4) to rotor forces (..., 4) [N]."""
-    u1, u2, u3, u4 = jnp.moveaxis(u, -1, 0)
+    """Inputs (u1, u2, u3, u4) (4, *batch) to rotor forces (4, *batch) [N]."""
+    u1, u2, u3, u4 = u[0], u[1], u[2], u[3]
     return 0.25 * jnp.stack(
-        [u4 + u3 - 2 * u1, u4 - u3 - 2 * u2, u4 + u3 + 2 * u1, u4 - u3 + 2 * u2], axis=-1
+        [u4 + u3 - 2 * u1, u4 - u3 - 2 * u2, u4 + u3 + 2 * u1, u4 - u3 + 2 * u2]
     )
 
 
@@ -77,16 +81,17 @@ def rotor_speeds(forces, b):
 
 def rotor_power(speeds, d):
     """Rotor power P = sum_j tau_j w_j = d sum_j w_j^3 [W] (SPEC 5)."""
-    return d * jnp.sum(speeds**3, axis=-1)
+    return d * sum0(speeds**3)
 
 
 def gyro_speed(speeds):
     """W = w1 - w2 + w3 - w4 [rad/s]."""
-    return speeds[..., 0] - speeds[..., 1] + speeds[..., 2] - speeds[..., 3]
+    return speeds[0] - speeds[1] + speeds[2] - speeds[3]
 
 
 def acceleration(x1, x2, u, gyro, p: PhysParams, w=None):
-    """Second derivative of the pose, (6,), for pose ``x1``, rate ``x2``, inputs ``u`` (4,)."""
+    """Second derivative of the pose (6, *batch) for pose ``x1``, rate ``x2`` (6, *batch),
+    inputs ``u`` (4, *batch) and parameters ``p`` (scalars or ``batch``-shaped)."""
     phi, theta, psi = x1[0], x1[1], x1[2]
     dphi, dtheta, dpsi = x2[0], x2[1], x2[2]
     a1 = (p.iy - p.iz) / p.ix
@@ -113,10 +118,12 @@ def acceleration(x1, x2, u, gyro, p: PhysParams, w=None):
 
 
 class PlantInputs(NamedTuple):
-    u: jax.Array  # (4,) realised inputs (u1..u4) after saturation [N]
-    gyro: jax.Array  # () gyroscopic rotor speed W [rad/s]
-    w_acc: jax.Array  # (6,) disturbance added to the accelerations (acceleration coupling)
-    v_gust: jax.Array  # (6,) gust added to the pose rate (kinematic coupling); zeros if unused
+    u: jax.Array  # (4, *batch) realised inputs (u1..u4) after saturation [N]
+    gyro: jax.Array  # batch: gyroscopic rotor speed W [rad/s]
+    w_acc: jax.Array  # (6, *batch) disturbance added to the accelerations (acceleration coupling)
+    v_gust: (
+        jax.Array
+    )  # (6, *batch) gust added to the pose rate (kinematic coupling); zeros if unused
 
 
 def step(state: PlantState, inputs: PlantInputs, p: PhysParams, config: SimConfig):
@@ -143,5 +150,6 @@ def step(state: PlantState, inputs: PlantInputs, p: PhysParams, config: SimConfi
 
 
 def hover_forces(p: PhysParams):
-    """Rotor forces that hold a level hover: m g / 4 each."""
-    return jnp.full((4,), p.m * p.g / 4)
+    """Rotor forces (4, *batch) that hold a level hover: m g / 4 each."""
+    h = jnp.asarray(p.m * p.g / 4)
+    return jnp.stack([h, h, h, h])

@@ -43,7 +43,9 @@ def sample_factors(base_seed: int, indices, inertia_spread: float, mass_spread: 
 
 
 def perturb(params: Params, factors) -> Params:
-    """Plant parameters scaled by one row of factors (the controller keeps the nominal)."""
+    """Plant parameters scaled by the factors (4, *batch) of :func:`sample_factors` (its rows
+    transposed; (4,) for one flight): the plant's inertia and mass get the batch shape, the
+    controller keeps the nominal."""
     p = params.plant
     plant = p._replace(
         ix=p.ix * factors[0], iy=p.iy * factors[1], iz=p.iz * factors[2], m=p.m * factors[3]

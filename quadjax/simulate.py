@@ -27,6 +27,13 @@ carry, so memory is O(records), and O(1) when nothing is recorded. Each block is
 A trajectory whose state turns non-finite, leaves ``divergence_bound`` or flips (roll or
 pitch beyond ``max_tilt``) is frozen at the start of the block in which that happened and
 flagged (:func:`guard`); its metrics stay finite.
+
+Batches (:mod:`quadjax.layout`): the rollout runs a batch of flights as one, every state
+leaf components first and batch last. The batch shape is the shape of ``key`` (one typed
+key per flight; ``()`` for a single flight); the plant, nominal and gains parameters may be
+shared (their plain shapes) or per flight (the batch appended, as a sweep's perturbed
+inertia). The step counter and the time are shared. The wind and battery parameters and
+the reference's are shared by the batch.
 """
 
 from __future__ import annotations
@@ -38,7 +45,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from quadjax import battery, metrics, observer, plant, reference, wind
+from quadjax import battery, layout, metrics, observer, plant, reference, wind
 from quadjax.controllers import ControlInputs, get_controller
 from quadjax.metrics import Metrics, t_window
 from quadjax.params import GustCoupling, Params, SimConfig
@@ -51,16 +58,17 @@ class SimState(NamedTuple):
     plant: plant.PlantState
     observer: observer.ObserverState
     controller: Any  # the controller's own state pytree
-    wind: jax.Array  # (5,) Dryden filter state
+    wind: jax.Array  # (5, *batch) Dryden filter state
     battery: battery.BatteryState
     acc: dict  # running values of quadjax.metrics
-    diverged: jax.Array  # () bool
+    diverged: jax.Array  # batch, bool
 
 
 class Sample(NamedTuple):
-    """One recorded instant (the arrays of a :class:`Trajectory` have a leading time axis)."""
+    """One recorded instant (the arrays of a :class:`Trajectory` have a leading time axis;
+    a batch appends its axes to each, as everywhere: ``pos`` is ``(3, *batch)``)."""
 
-    t: jax.Array  # () [s]
+    t: jax.Array  # () [s], shared by the batch
     pos: jax.Array  # (3,) true x, y, z [m]
     pos_ref: jax.Array  # (3,) desired x, y, z [m]
     att: jax.Array  # (3,) true phi, theta, psi [rad]
@@ -91,19 +99,35 @@ def derive_models(params: Params, config: SimConfig) -> Models:
 
 
 def init_state(params: Params, models: Models, key, config: SimConfig) -> SimState:
-    ic = params.init
+    """The state at t = 0 of the flights whose gust keys are ``key`` (batch shape
+    ``key.shape``); the initial conditions are shared."""
+    ic, batch = params.init, key.shape
     dtype = jnp.asarray(ic.x1).dtype
-    f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
-    w0 = wind.init(models.wind, key) if config.wind else jnp.zeros(wind.N_STATES, dtype)
+    f = lambda x: layout.broadcast(jnp.asarray(x, dtype), batch)  # noqa: E731
+    if config.wind:
+        w0 = wind.init(models.wind, key)
+    else:
+        w0 = layout.zeros((wind.N_STATES,), batch, dtype)
     return SimState(
         jnp.zeros((), jnp.int32),
         plant.PlantState(f(ic.x1), f(ic.x2)),
         observer.ObserverState(f(ic.x1hat), f(ic.x2hat)),
-        get_controller(config.controller).init(dtype),
+        get_controller(config.controller).init(dtype, batch),
         w0,
-        battery.init(models.battery),
-        metrics.init(dtype),
-        jnp.zeros((), bool),
+        battery.init(models.battery, batch),
+        metrics.init(dtype, batch),
+        jnp.zeros(batch, bool),
+    )
+
+
+def conform_params(params: Params, batch_shape: tuple) -> Params:
+    """``params`` in the batch-last layout (:func:`quadjax.layout.conform`): the plant's and
+    the nominal model's scalars and the gains' per-channel arrays lifted, or kept where they
+    already carry the batch."""
+    return params._replace(
+        plant=layout.conform(params.plant, 0, batch_shape, "params.plant"),
+        nominal=layout.conform(params.nominal, 0, batch_shape, "params.nominal"),
+        gains=layout.conform(params.gains, 1, batch_shape, "params.gains"),
     )
 
 
@@ -119,12 +143,16 @@ def _xyz(v6):
 
 def step(state: SimState, params: Params, models: Models, key, ref_fn, config: SimConfig):
     """One closed-loop step (wiring only): returns ``(next_state, sample at t_k)``; the
-    metrics' running values are left to :func:`advance`."""
+    metrics' running values are left to :func:`advance`. ``params`` are conformed
+    (:func:`conform_params`) and ``key`` holds the flights' gust keys."""
     dtype = state.plant.x1.dtype
+    batch = key.shape
     t = state.k.astype(dtype) * config.dt
     t_ref = t if config.reference_period is None else jnp.mod(t, config.reference_period)
     ref, ref_dot = reference.evaluate(ref_fn, t_ref, params.reference)  # (x, y, z, psi)
     ref_ddot = reference.acceleration(ref_fn, t_ref, params.reference)
+    # evaluated once for the whole batch (the time is shared), then laid out per flight
+    ref, ref_dot, ref_ddot = (layout.broadcast(r, batch) for r in (ref, ref_dot, ref_ddot))
 
     obs = state.observer
     ctrl_in = ControlInputs(
@@ -146,7 +174,7 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
     gyro = plant.gyro_speed(speeds)
     power = plant.rotor_power(speeds, params.plant.d)
 
-    zeros3 = jnp.zeros(3, dtype)
+    zeros3 = layout.zeros((3,), batch, dtype)
     if config.wind:
         wind_next, g_xyz = wind.step(state.wind, wind.WindInputs(key, state.k), models.wind)
     else:
@@ -154,9 +182,9 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
     g_zxy = _zxy(g_xyz)
     if GustCoupling(config.coupling) is GustCoupling.ACCELERATION:
         w_acc = jnp.concatenate([zeros3, params.wind.k_w * g_zxy])
-        v_gust = jnp.zeros(6, dtype)
+        v_gust = layout.zeros((6,), batch, dtype)
     else:
-        w_acc = jnp.zeros(6, dtype)
+        w_acc = layout.zeros((6,), batch, dtype)
         v_gust = jnp.concatenate([zeros3, g_zxy])
 
     plant_next, y = plant.step(
@@ -198,16 +226,15 @@ def guard(start: SimState, end: SimState, bound, max_tilt) -> SimState:
 
 
 def _healthy(s: SimState, bound, max_tilt) -> jax.Array:
-    """Plant, observer and every floating leaf of the controller's state finite and in
-    bound, and the vehicle upright."""
+    """Per flight (batch shape): plant, observer and every floating leaf of the
+    controller's state finite and in bound, and the vehicle upright."""
+    batch = s.diverged.shape
     leaves = [s.plant.x1, s.plant.x2, s.observer.x1hat, s.observer.x2hat] + [
-        x.reshape(-1)
-        for x in jax.tree_util.tree_leaves(s.controller)
-        if jnp.issubdtype(x.dtype, jnp.floating)
+        x for x in jax.tree_util.tree_leaves(s.controller) if jnp.issubdtype(x.dtype, jnp.floating)
     ]
-    vals = jnp.concatenate(leaves)
-    upright = jnp.all(jnp.abs(s.plant.x1[:2]) < max_tilt)
-    return jnp.all(jnp.isfinite(vals)) & jnp.all(jnp.abs(vals) < bound) & upright
+    vals = jnp.concatenate([x.reshape((-1,) + batch) for x in leaves])
+    upright = jnp.all(jnp.abs(s.plant.x1[:2]) < max_tilt, axis=0)
+    return jnp.all(jnp.isfinite(vals) & (jnp.abs(vals) < bound), axis=0) & upright
 
 
 def finalise(state: SimState, models: Models, config: SimConfig) -> Metrics:
@@ -223,15 +250,19 @@ def rollout(
     remat: bool = False,
     stop: Callable[[SimState], jax.Array] | None = None,
 ):
-    """Run one flight. Returns ``(final_state, samples or None, metrics)``.
+    """Run one flight, or a batch of them: ``key`` is a typed key (one flight) or an array of
+    them (a batch of that shape, see the module docstring). Returns ``(final_state, samples
+    or None, metrics)``, each leaf with the batch axes last.
 
     ``samples`` has a leading axis of ``n_steps // record_every + 1`` (the last one is the
-    final state) when ``config.record_every > 0``. With ``stop`` (a function of the state,
-    checked after every block; needs ``record_every = 0``) the flight ends early where it
-    holds; ``final_state.k`` is the steps flown. Pure and traceable: jit, vmap and grad it
-    (grad without ``stop``).
+    final state) when ``config.record_every > 0``. With ``stop`` (a function of the state
+    returning a bool per flight, checked after every block; needs ``record_every = 0``) each
+    flight ends where it holds and the loop when all have; ``final_state.k`` is the steps
+    flown by the longest and ``metrics`` count each flight's own. Pure and traceable: jit and
+    grad it (grad without ``stop``).
     """
     models = derive_models(params, config)
+    params = conform_params(params, key.shape)
     state = init_state(params, models, key, config)
     n = config.n_steps
     rec = config.record_every
@@ -254,14 +285,21 @@ def rollout(
         state, samples = jax.lax.scan(lambda s, _: run_block(s), state, None, length=n_blocks)
         stopped = jnp.zeros((), bool)
     else:
+
+        def run_until(s):  # a flight that has stopped stays as it was; the counter moves on
+            done, s_end = stop(s), run_block(s)[0]
+            held = jax.tree_util.tree_map(lambda new, old: jnp.where(done, old, new), s_end, s)
+            return held._replace(k=s_end.k)
+
         state = jax.lax.while_loop(
-            lambda s: (s.k < n_blocks * block) & ~stop(s), lambda s: run_block(s)[0], state
+            lambda s: (s.k < n_blocks * block) & ~jnp.all(stop(s)), run_until, state
         )
         samples, stopped = None, stop(state)
     if rest:
         s_end, _ = jax.lax.scan(one, state, None, length=rest)
         s_end = guard(state, s_end, config.divergence_bound, config.max_tilt)
-        state = jax.tree_util.tree_map(lambda old, new: jnp.where(stopped, old, new), state, s_end)
+        held = jax.tree_util.tree_map(lambda old, new: jnp.where(stopped, old, new), state, s_end)
+        state = held._replace(k=jnp.where(jnp.all(stopped), state.k, s_end.k))
     if rec > 0:
         _, last = step(state, params, models, key, ref_fn, config)
         samples = jax.tree_util.tree_map(

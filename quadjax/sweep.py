@@ -6,8 +6,9 @@ seed) applied to a scenario; the draws of trajectory ``i`` come from (seed, i) a
 (:mod:`quadjax.sampling`), so results do not depend on the sweep's size, the chunk size, the
 number of devices or of hosts.
 
-Execution: each chunk is one ``jit(vmap(rollout))`` with the batch axis sharded over a 1-D
-device mesh (``jax.sharding``). On a CPU-only machine the CLI exposes every core as a
+Execution: each chunk is one jitted batch :func:`~quadjax.simulate.rollout` (batch-last,
+:mod:`quadjax.layout`) with the batch axis sharded over a 1-D device mesh
+(``jax.sharding``). On a CPU-only machine the CLI exposes every core as a
 device (``--xla_force_host_platform_device_count``) unless the user set ``XLA_FLAGS`` or
 ``JAX_PLATFORMS``. Metrics are computed in the graph, so memory is O(chunk), not
 O(chunk x steps). Finished chunks are saved under ``DIR/chunks/``, named by the hash of
@@ -115,13 +116,11 @@ def _mesh():
 
 @functools.partial(jax.jit, static_argnames=("ref_fn", "config", "record"))
 def batch_rollout(params, gust_keys, factors, ref_fn, config, record=False):
-    """``vmap`` of :func:`rollout` over (gust key, factors): metrics, and samples if asked."""
-
-    def one(k, f):
-        _, samples, m = rollout(perturb(params, f), k, ref_fn, config)
-        return (samples if record else None), m
-
-    return jax.vmap(one)(gust_keys, factors)
+    """The batch of flights with gust keys ``gust_keys`` (B,) and perturbation ``factors``
+    (B, 4) (rows as :func:`~quadjax.sampling.sample_factors` gives them): metrics (each
+    (B,)), and samples if asked (batch last: ``pos`` is (T, 3, B))."""
+    _, samples, m = rollout(perturb(params, factors.T), gust_keys, ref_fn, config)
+    return (samples if record else None), m
 
 
 def metrics_table(indices, base_seed, factors, m: metrics.Metrics) -> np.ndarray:
@@ -212,7 +211,13 @@ def run_sweep(
     wall = time.perf_counter() - t_start
     table = np.concatenate(tables) if tables else np.zeros((0, len(COLUMNS)))
     if jax.process_count() > 1:
-        table = np.asarray(multihost_utils.process_allgather(table, tiled=True))
+        table = _gather(table, spec.count)
+        # every process's steady-state work and time: the group's rate is their total work
+        # over the slowest process's time
+        each = np.asarray(multihost_utils.process_allgather(
+            np.asarray([steady_traj, steady_time, compile_s or 0.0]), tiled=False))  # fmt: skip
+        steady_traj, steady_time = int(each[:, 0].sum()), float(each[:, 1].max())
+        compile_s = float(each[:, 2].max())
     perf = {
         "traj_steps_per_s": (steady_traj * cfg.n_steps / steady_time) if steady_time else None,
         "compile_s": compile_s,
@@ -243,6 +248,18 @@ def run_sweep(
     return result
 
 
+def _gather(table: np.ndarray, count: int) -> np.ndarray:
+    """Every process's rows, in index order, on every process (CPU collectives). The shares
+    differ by at most one row: each is padded to the largest, gathered, and cut back."""
+    n_proc = jax.process_count()
+    size = math.ceil(count / n_proc)
+    padded = np.full((size, table.shape[1]), np.nan)
+    padded[: len(table)] = table
+    every = np.asarray(multihost_utils.process_allgather(padded, tiled=True))
+    shares = [len(partition(count, p, n_proc)) for p in range(n_proc)]
+    return np.concatenate([every[p * size : p * size + n] for p, n in enumerate(shares)])
+
+
 def _finite(x):
     return x if math.isfinite(x) else None
 
@@ -256,5 +273,5 @@ def envelope_series(sc, params, spec: SweepSpec):
     cfg = sc.config.replace(record_every=max(1, int(round(0.05 / sc.config.dt))))
     s, _ = batch_rollout(params, gkeys, jnp.asarray(factors, jnp.result_type(float)), sc.ref_fn,
                          cfg, record=True)  # fmt: skip
-    err = np.linalg.norm(np.asarray(s.pos) - np.asarray(s.pos_ref), axis=-1)
-    return {"t": np.asarray(s.t[0]), "pos_err": err}
+    err = np.linalg.norm(np.asarray(s.pos) - np.asarray(s.pos_ref), axis=1).T  # (n, T)
+    return {"t": np.asarray(s.t), "pos_err": err}

@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from quadjax import layout
 from quadjax.controllers import get_controller
 from quadjax.params import Saturation, as_arrays
 from quadjax.progress import Progress
@@ -75,12 +76,14 @@ class TuneResult:
     step_s: float  # mean seconds per optimisation step after the first
 
 
-def flight_cost(log_gains: dict, params, gust_key, factors, *, ref_fn, config, weights):
-    """One trajectory's cost J_i and its divergence flag, differentiable in ``log_gains``
-    (the tuned gains' logarithms; the others stay ``params.gains``)."""
+def flight_costs(log_gains: dict, params, gust_keys, factors, *, ref_fn, config, weights):
+    """The costs J_i (B,) and divergence flags (B,) of the batch of flights with gust keys
+    ``gust_keys`` (B,) and perturbation ``factors`` (B, 4), differentiable in ``log_gains``
+    (the tuned gains' logarithms, shared ``(6,)`` or per flight ``(6, B)``; the others stay
+    ``params.gains``). One batch-last rollout (:mod:`quadjax.layout`)."""
     gains = params.gains._replace(**{k: jnp.exp(v) for k, v in log_gains.items()})
-    p = perturb(params._replace(gains=gains), factors)
-    _, _, m = rollout(p, gust_key, ref_fn, config, remat=True)
+    p = perturb(params._replace(gains=gains), factors.T)
+    _, _, m = rollout(p, gust_keys, ref_fn, config, remat=True)
     cost = (
         m.tracking_cost
         + weights.effort * m.effort
@@ -88,12 +91,6 @@ def flight_cost(log_gains: dict, params, gust_key, factors, *, ref_fn, config, w
         + weights.tilt * m.tilt_cost
     )
     return cost, m.diverged
-
-
-def flight_costs(log_gains, params, gust_keys, factors, *, ref_fn, config, weights):
-    """Per-trajectory costs (batch,) (the divergence flags dropped)."""
-    kw = {"ref_fn": ref_fn, "config": config, "weights": weights}
-    return jax.vmap(lambda k, f: flight_cost(log_gains, params, k, f, **kw)[0])(gust_keys, factors)
 
 
 def _norm(tree):
@@ -116,29 +113,26 @@ def aggregate_weights(costs, usable, cvar: float | None):
 @functools.partial(jax.jit, static_argnames=("ref_fn", "config", "weights", "cvar", "opt"))
 def _train_step(log_gains, opt_state, params, gust_keys, factors, *, ref_fn, config, weights,
                 cvar, opt):  # fmt: skip
-    """One adam step. Gradients are taken per trajectory and a trajectory that diverged (or
-    whose gradient is not finite) is left out by selection, not by multiplication, so its
-    NaN cannot leak into the others."""
+    """One adam step. Gradients are taken per trajectory: the log-gains are given to every
+    flight of the batch as its own copy (6, B), so column i of the gradient of sum_i J_i is
+    flight i's gradient alone (the flights never mix). A trajectory that diverged (or whose
+    gradient is not finite) is left out by selection, not by multiplication, so its NaN
+    cannot leak into the others."""
+    per_flight = {k: layout.broadcast(v, gust_keys.shape) for k, v in log_gains.items()}
 
-    def one(k, f):
-        return jax.value_and_grad(flight_cost, has_aux=True)(
-            log_gains, params, k, f, ref_fn=ref_fn, config=config, weights=weights
+    def total(lg):
+        costs, diverged = flight_costs(
+            lg, params, gust_keys, factors, ref_fn=ref_fn, config=config, weights=weights
         )
+        return jnp.sum(costs), (costs, diverged)
 
-    (costs, diverged), grads = jax.vmap(one)(gust_keys, factors)
-    finite = jax.vmap(
-        lambda g: jnp.all(
-            jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(g)])
-        )
-    )(grads)
+    grads, (costs, diverged) = jax.grad(total, has_aux=True)(per_flight)  # leaves (6, B)
+    finite = jnp.stack(
+        [jnp.all(jnp.isfinite(g), axis=0) for g in jax.tree_util.tree_leaves(grads)]
+    ).all(axis=0)
     usable = ~diverged & finite & jnp.isfinite(costs)
     w = aggregate_weights(costs, usable, cvar)
-    grad = jax.tree_util.tree_map(
-        lambda g: jnp.tensordot(
-            w, jnp.where(usable.reshape((-1,) + (1,) * (g.ndim - 1)), g, 0.0), axes=1
-        ),
-        grads,
-    )
+    grad = jax.tree_util.tree_map(lambda g: jnp.sum(w * jnp.where(usable, g, 0.0), axis=-1), grads)
     loss = jnp.sum(w * jnp.where(usable, costs, 0.0))
     updates, opt_state = opt.update(grad, opt_state, log_gains)
     return (optax.apply_updates(log_gains, updates), opt_state, loss, _norm(grad),

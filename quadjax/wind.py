@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import expm
 
+from quadjax import layout
 from quadjax.params import WindParams
 from quadjax.validation import check_count, check_positive, check_range
 
@@ -126,33 +127,35 @@ def discretise(wp: WindParams, dt, intensity=math.pi) -> WindModel:
 
 
 def init(model: WindModel, key) -> jax.Array:
-    """Initial filter state (5,), drawn from the stationary distribution."""
-    n = jax.random.normal(jax.random.fold_in(key, 0), (N_STATES,), model.a_d.dtype)
-    return model.stationary_chol @ n
+    """Initial filter state (5, *key.shape), drawn from the stationary distribution; ``key``
+    is one trajectory's gust key or a batch of them."""
+    n = layout.normal(layout.fold_in(key, 0), N_STATES, model.a_d.dtype)
+    return _matvec(model.stationary_chol, n)
 
 
 class WindInputs(NamedTuple):
-    key: jax.Array  # the trajectory's gust key
-    k: jax.Array  # () int, the step index
+    key: jax.Array  # batch: the trajectories' gust keys
+    k: jax.Array  # () int, the step index (shared by the batch)
 
 
 def step(x, inputs: WindInputs, model: WindModel, config=None):
-    """``(filter state after step k, gust velocity at t_k (x, y, z) [m/s])`` of the
-    trajectory with gust key ``inputs.key``. (The discretisation step is in ``model``.)"""
-    noise_key = jax.random.fold_in(jax.random.fold_in(inputs.key, 1), inputs.k)
-    n = jax.random.normal(noise_key, (N_STATES,), x.dtype)
+    """``(filter state after step k, gust velocity at t_k (x, y, z) [m/s])``, (5, *batch) and
+    (3, *batch), of the trajectories with gust keys ``inputs.key``. (The discretisation step
+    is in ``model``.)"""
+    noise_key = layout.fold_in(layout.fold_in(inputs.key, 1), inputs.k)
+    n = layout.normal(noise_key, N_STATES, x.dtype)
     return _matvec(model.a_d, x) + _matvec(model.noise_chol, n), gust(x, model)
 
 
 def gust(x, model: WindModel) -> jax.Array:
-    """Gust velocity (x, y, z) [m/s] (3,) of filter state ``x``."""
+    """Gust velocity (x, y, z) [m/s] (3, *batch) of filter state ``x`` (5, *batch)."""
     return _matvec(model.c, x)
 
 
 def _matvec(m, x):
-    # m @ x for these tiny matrices, written as elementwise multiply-adds: under vmap a
-    # dot_general of (5, 5) by (batch, 5) becomes a separate library call per step on CPU,
-    # the unrolled form fuses with the rest of the step.
+    # m @ x for these tiny matrices and x (n, *batch), written as elementwise multiply-adds:
+    # a dot_general of (5, 5) by (5, batch) becomes a separate library call per step on
+    # CPU, the unrolled form fuses with the rest of the step.
     return jnp.stack([sum(m[i, j] * x[j] for j in range(m.shape[1])) for i in range(m.shape[0])])
 
 

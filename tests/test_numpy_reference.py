@@ -25,12 +25,12 @@ def test_numpy_reference_agrees_on_a_short_batched_run():
         sc = quadjax.build(1, duration=n * dt, record_every=0)
         gk, _ = trajectory_keys(0, np.arange(3))
 
-        def one(k, f):
-            s, _, met = rollout(perturb(as_arrays(sc.params), f), k, sc.ref_fn, sc.config)
+        def batch(k, f):  # one batch-last rollout: x1 is (6, batch)
+            s, _, met = rollout(perturb(as_arrays(sc.params), f.T), k, sc.ref_fn, sc.config)
             return s.plant.x1, met
 
-        x1, m = jax.jit(jax.vmap(one))(gk, jnp.asarray(factors))
-        np.testing.assert_allclose(np.asarray(x1), ref["x1"], rtol=1e-7, atol=1e-9)
+        x1, m = jax.jit(batch)(gk, jnp.asarray(factors))
+        np.testing.assert_allclose(np.asarray(x1).T, ref["x1"], rtol=1e-7, atol=1e-9)
         np.testing.assert_allclose(np.asarray(m.energy_j), ref["energy"], rtol=1e-9)
         np.testing.assert_allclose(np.asarray(m.rms), ref["rms"], rtol=1e-6, atol=1e-12)
         np.testing.assert_allclose(np.asarray(m.soc_final), ref["soc"], rtol=1e-9)

@@ -9,9 +9,9 @@ from quadjax.params import Integrator, PhysParams, Saturation, SimConfig, as_arr
 
 def test_mixing_round_trip():
     rng = np.random.default_rng(0)
-    f = jnp.asarray(rng.uniform(0, 8, size=(100, 4)), jnp.float32)
+    f = jnp.asarray(rng.uniform(0, 8, size=(4, 100)), jnp.float32)  # (4, batch)
     np.testing.assert_allclose(plant.inverse_mixing(plant.mixing(f)), f, atol=1e-5)
-    u = jnp.asarray(rng.normal(size=(100, 4)), jnp.float32)
+    u = jnp.asarray(rng.normal(size=(4, 100)), jnp.float32)
     np.testing.assert_allclose(plant.mixing(plant.inverse_mixing(u)), u, atol=1e-5)
 
 

@@ -26,7 +26,7 @@ def _problem(duration, batch, dtype):
     lg = {n: jnp.log(getattr(params.gains, n)) for n in ("c1", "c2", "gamma")}
 
     def loss(lg):
-        costs = tune.flight_costs(
+        costs, _ = tune.flight_costs(
             lg, params, gk, fac, ref_fn=sc.ref_fn, config=cfg, weights=tune.LossWeights()
         )
         return jnp.mean(costs)
@@ -87,3 +87,25 @@ def test_tune_end_to_end_small(tmp_path):
     assert (tmp_path / "loss.png").exists()
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["observer_xy"] == "virtual" and summary["steps"] == 3
+
+
+def test_per_flight_gradient_columns_are_each_flights_own():
+    """The tuner's per-trajectory gradients: with the log-gains copied to every flight
+    (6, B), column i of the gradient of sum_i J_i is flight i's gradient alone."""
+    with jax.enable_x64(True):
+        sc = quadjax.build(2, duration=0.2)
+        cfg = sc.config.replace(record_every=0, saturation=Saturation.SMOOTH)
+        params = as_arrays(sc.params)
+        gk, _ = trajectory_keys(3, np.arange(3))
+        fac = jnp.asarray(sample_factors(3, np.arange(3), 0.4), jnp.float64)
+        lg = {"c1": jnp.log(params.gains.c1)}
+        kw = {"ref_fn": sc.ref_fn, "config": cfg, "weights": tune.LossWeights()}
+
+        def total(lg, k, f):
+            return jnp.sum(tune.flight_costs(lg, params, k, f, **kw)[0])
+
+        per_flight = {"c1": jnp.broadcast_to(lg["c1"][:, None], (6, 3))}
+        cols = jax.grad(total)(per_flight, gk, fac)["c1"]
+        for i in range(3):
+            own = jax.grad(total)(lg, gk[i : i + 1], fac[i : i + 1])["c1"]
+            np.testing.assert_allclose(cols[:, i], own, rtol=1e-9, atol=1e-14)

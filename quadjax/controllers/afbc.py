@@ -41,21 +41,28 @@ import jax.numpy as jnp
 from quadjax import fuzzy
 from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
 from quadjax.controllers.common import FilterState, attitude_reference, filter_init
+from quadjax.layout import zeros
 from quadjax.params import Gains, Params, SimConfig
 
 
 class ControllerState(NamedTuple):
-    theta_fuzzy: jax.Array  # (6, 9) fuzzy weights Theta_i
-    epsilon_hat: jax.Array  # (6,) robust-term gains
+    theta_fuzzy: jax.Array  # (6, 9, *batch) fuzzy weights Theta_i
+    epsilon_hat: jax.Array  # (6, *batch) robust-term gains
     filt: FilterState  # the command filter of (phi_d, theta_d)
 
 
-def init(dtype=None) -> ControllerState:
-    return ControllerState(jnp.zeros((6, 9), dtype), jnp.zeros((6,), dtype), filter_init(dtype))
+def init(dtype=None, batch_shape=()) -> ControllerState:
+    return ControllerState(
+        zeros((6, 9), batch_shape, dtype),
+        zeros((6,), batch_shape, dtype),
+        filter_init(dtype, batch_shape),
+    )
 
 
 def _loops(x1d, x1d_dot, x1hat, x2hat, theta, eps, g: Gains, centres, widths, position: bool):
-    """Backstepping, fuzzy, robust and PD terms for a group of subsystems (vectorised)."""
+    """Backstepping, fuzzy, robust and PD terms for a group of subsystems: states (n, *batch),
+    weights ``theta`` (n, 9, *batch); ``[:, None]`` puts a per-subsystem value beside the
+    rule axis."""
     z1 = x1d - x1hat
     alpha = x1d_dot + g.c1 * z1
     z2 = alpha - x2hat

@@ -55,8 +55,8 @@ class State(NamedTuple):
     filt: FilterState
 
 
-def init(dtype=None) -> State:
-    return State(filter_init(dtype))
+def init(dtype=None, batch_shape=()) -> State:
+    return State(filter_init(dtype, batch_shape))
 
 
 def _law(x1d, x1d_dot, x1d_ddot, x1hat, x2hat, c1, c2):

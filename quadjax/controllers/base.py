@@ -1,13 +1,18 @@
 """The controller interface of the closed loop (docs/architecture.md).
 
 A controller is a :class:`Controller`: a name, a gains pytree type (whose default instance is
-the controller's default gains), ``init(dtype) -> state`` and one step of the loop's common
+the controller's default gains), ``init(dtype, batch_shape) -> state`` and one step of the loop's common
 shape, ``step(state, ControlInputs, params, config) -> (state, ControlOutputs)``, where
 ``params`` is the whole :class:`~quadjax.params.Params` (the gains are ``params.gains``) and
 ``config`` the :class:`~quadjax.params.SimConfig`. Every controller reads the same high-gain
 observer's estimates (velocities are not measured) and the same references, and its
 commands go through the same mixing and rotor saturation. Every gains pytree carries the
 observer's gains ``k1, k2`` (the observer is shared, its gains are tuned with the rest).
+
+Layout (:mod:`quadjax.layout`): every array is components first, batch last; the shapes
+below are written for one flight, and a batch appends its axes (``(6, *batch)``). The gains
+arrive lifted (a shared ``(6,)`` gain as ``(6, 1)`` for a batch of rank 1), so they
+broadcast against the states.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import jax
 class ControlInputs(NamedTuple):
     """What a controller sees at t_k. Subsystem order (phi, theta, psi, z, x, y)."""
 
-    x1hat: jax.Array  # (6,) observer's pose estimate
+    x1hat: jax.Array  # (6, *batch) observer's pose estimate
     x2hat: jax.Array  # (6,) observer's pose-rate estimate
     pos_d: jax.Array  # (3,) desired (z, x, y) [m]
     pos_d_dot: jax.Array  # (3,) its rate [m/s]
@@ -41,7 +46,7 @@ class ControlOutputs(NamedTuple):
 class Controller(NamedTuple):
     name: str
     gains: type  # NamedTuple of arrays; gains() are the defaults
-    init: Callable  # init(dtype) -> state pytree
+    init: Callable  # init(dtype, batch_shape) -> state pytree
     step: Callable  # step(state, ControlInputs, params, config) -> (state, ControlOutputs)
     positive: tuple = ()  # gains that must be > 0
     nonnegative: tuple = ()  # gains that must be >= 0

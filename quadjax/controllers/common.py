@@ -22,6 +22,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from quadjax.layout import zeros
 from quadjax.params import RefDerivative, SimConfig
 
 
@@ -38,13 +39,13 @@ class FilterState(NamedTuple):
     rd_prev: jax.Array  # (2,) previous (phi_d, theta_d), for the backward difference
 
 
-def filter_init(dtype=None) -> FilterState:
-    z2 = jnp.zeros((2,), dtype)
+def filter_init(dtype=None, batch_shape=()) -> FilterState:
+    z2 = zeros((2,), batch_shape, dtype)
     return FilterState(z2, z2, z2)
 
 
 def command_filter(state: FilterState, rd, first_step, config: SimConfig):
-    """``(next_state, r, r_dot, r_ddot)`` for the raw desired angles ``rd`` (2,)."""
+    """``(next_state, r, r_dot, r_ddot)`` for the raw desired angles ``rd`` (2, *batch)."""
     dt = config.dt
     if RefDerivative(config.ref_derivative) is RefDerivative.FILTER:
         wn, zeta = config.filter_wn, config.filter_zeta

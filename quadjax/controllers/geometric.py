@@ -66,12 +66,39 @@ class State(NamedTuple):
     pass
 
 
-def init(dtype=None) -> State:
+def init(dtype=None, batch_shape=()) -> State:
     return State()
 
 
+# 3-vectors and 3x3 matrices, components first (a vector (3, *batch), a matrix (3, 3,
+# *batch)), written out component by component: no reduction over an axis of 3.
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a, b):
+    return jnp.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                      a[0] * b[1] - a[1] * b[0]])  # fmt: skip
+
+
+def _unit(v):
+    return v / jnp.sqrt(_dot(v, v))
+
+
+def _tmul(a, b):
+    """A^T B."""
+    return jnp.stack([jnp.stack([_dot(a[:, i], b[:, j]) for j in range(3)]) for i in range(3)])
+
+
+def _tvec(a, v):
+    """A^T v."""
+    return jnp.stack([_dot(a[:, i], v) for i in range(3)])
+
+
 def rotation(phi, theta, psi):
-    """R = Rz(psi) Ry(theta) Rx(phi) (3, 3)."""
+    """R = Rz(psi) Ry(theta) Rx(phi) (3, 3, *batch)."""
     cf, sf, ct, st, cp, sp = (jnp.cos(phi), jnp.sin(phi), jnp.cos(theta), jnp.sin(theta),
                               jnp.cos(psi), jnp.sin(psi))  # fmt: skip
     return jnp.stack([
@@ -85,33 +112,33 @@ def _vee(s):
     return jnp.stack([s[2, 1], s[0, 2], s[1, 0]])
 
 
-def _unit(v):
-    return v / jnp.sqrt(jnp.sum(v**2))
-
-
 def step(state: State, inputs: ControlInputs, params: Params, config: SimConfig):
     g, p = params.gains, params.nominal
     x1hat, x2hat = inputs.x1hat, inputs.x2hat
     xyz = lambda v: jnp.stack([v[1], v[2], v[0]])  # noqa: E731  (z, x, y) -> (x, y, z)
     e_x = jnp.stack([x1hat[4], x1hat[5], x1hat[3]]) - xyz(inputs.pos_d)
     e_v = jnp.stack([x2hat[4], x2hat[5], x2hat[3]]) - xyz(inputs.pos_d_dot)
-    e3 = jnp.asarray([0.0, 0.0, 1.0], x1hat.dtype)
-    f_d = -g.kx * e_x - g.kv * e_v + p.m * p.g * e3 + p.m * xyz(inputs.pos_d_ddot)
+    a_d = xyz(inputs.pos_d_ddot)
+    f_pd = -g.kx * e_x - g.kv * e_v
+    # F_d = -kx e_x - kv e_v + m g e3 + m a_d
+    f_d = jnp.stack([f_pd[0] + p.m * a_d[0], f_pd[1] + p.m * a_d[1],
+                     f_pd[2] + p.m * (p.g + a_d[2])])  # fmt: skip
 
     r = rotation(x1hat[0], x1hat[1], x1hat[2])
-    thrust = jnp.dot(f_d, r[:, 2])
+    thrust = _dot(f_d, r[:, 2])
     b3d = _unit(f_d)
-    b1c = jnp.stack([jnp.cos(inputs.psi_d), jnp.sin(inputs.psi_d), jnp.zeros_like(inputs.psi_d)])
-    b2d = _unit(jnp.cross(b3d, b1c))
-    rd = jnp.stack([jnp.cross(b2d, b3d), b2d, b3d], axis=1)
+    zero = jnp.zeros_like(inputs.psi_d)
+    b1c = jnp.stack([jnp.cos(inputs.psi_d), jnp.sin(inputs.psi_d), zero])
+    b2d = _unit(_cross(b3d, b1c))
+    rd = jnp.stack([_cross(b2d, b3d), b2d, b3d], axis=1)  # columns b1d, b2d, b3d
 
-    e_r = 0.5 * _vee(rd.T @ r - r.T @ rd)
+    e_r = 0.5 * _vee(_tmul(rd, r) - _tmul(r, rd))
     omega = x2hat[:3]
-    omega_d = jnp.stack([jnp.zeros_like(inputs.psi_d_dot), jnp.zeros_like(inputs.psi_d_dot),
-                         inputs.psi_d_dot])  # fmt: skip
-    e_w = omega - r.T @ rd @ omega_d
-    j = jnp.stack([p.ix, p.iy, p.iz])
-    moment = -g.kR * e_r - g.kOmega * e_w + jnp.cross(omega, j * omega)
+    omega_d = jnp.stack([zero, zero, inputs.psi_d_dot])
+    # R^T R_d Omega_d
+    e_w = omega - _tvec(r, jnp.stack([_dot(rd[i], omega_d) for i in range(3)]))
+    j_omega = jnp.stack([p.ix * omega[0], p.iy * omega[1], p.iz * omega[2]])
+    moment = -g.kR * e_r - g.kOmega * e_w + _cross(omega, j_omega)
     u = jnp.stack([moment[0] / p.l, moment[1] / p.l, moment[2] * p.b / p.d, thrust])
     att_d = jnp.stack([jnp.arctan2(rd[2, 1], rd[2, 2]), -jnp.arcsin(jnp.clip(rd[2, 0], -1, 1)),
                        inputs.psi_d])  # fmt: skip

@@ -33,6 +33,7 @@ import numpy as np
 
 from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
 from quadjax.controllers.common import FilterState, attitude_reference, filter_init
+from quadjax.layout import zeros
 from quadjax.params import Params, SimConfig, readonly
 
 
@@ -48,12 +49,12 @@ class PIDGains(NamedTuple):
 
 
 class State(NamedTuple):
-    integral: jax.Array  # (6,) integrated error, subsystem order
+    integral: jax.Array  # (6, *batch) integrated error, subsystem order
     filt: FilterState
 
 
-def init(dtype=None) -> State:
-    return State(jnp.zeros((6,), dtype), filter_init(dtype))
+def init(dtype=None, batch_shape=()) -> State:
+    return State(zeros((6,), batch_shape, dtype), filter_init(dtype, batch_shape))
 
 
 def step(state: State, inputs: ControlInputs, params: Params, config: SimConfig):

@@ -1,0 +1,87 @@
+r"""The batch-last layout of every array in the loop, and its few helpers.
+
+Every state, input and output of a step is laid out **components first, batch last**: a
+pose is ``(6, *batch)``, the fuzzy weights ``(6, 9, *batch)``, a rotor-force vector
+``(4, *batch)``, a scalar per flight ``batch``. One flight is the batch shape ``()``, a
+sweep chunk ``(B,)``: the same functions run both (there is no second copy of the physics
+for speed). Every formula is elementwise over the batch, and the component axes are taken
+apart by indexing (``x[0]``) and put together by ``jnp.stack`` on axis 0, never reduced
+with ``sum(axis=...)`` over an axis of 3 or 6: so XLA fuses a whole step into a few loops
+over the contiguous batch axis, which is what vectorises on a CPU (a batch-major ``(B, 6)``
+layout gives dozens of small, poorly vectorised loops).
+
+Parameters broadcast against the state by trailing axes: a shared gain ``(6,)`` is lifted
+to ``(6, 1)`` for a batch of rank 1, a shared scalar ``()`` to ``(1,)``, and a
+per-trajectory one is ``(6, B)`` or ``(B,)`` (:func:`conform`). The step counter and the
+time are shared scalars, so the reference is evaluated once per step for the whole batch.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def lift(x, batch_ndim: int):
+    """``x`` with ``batch_ndim`` trailing singleton axes (broadcasts against a batch)."""
+    x = jnp.asarray(x)
+    return x.reshape(x.shape + (1,) * batch_ndim)
+
+
+def broadcast(x, batch_shape: tuple):
+    """A shared array ``x`` (components only) broadcast to ``x.shape + batch_shape``."""
+    x = jnp.asarray(x)
+    return jnp.broadcast_to(lift(x, len(batch_shape)), x.shape + tuple(batch_shape))
+
+
+def zeros(core_shape, batch_shape: tuple, dtype=None):
+    """Zeros of ``core_shape + batch_shape``."""
+    return jnp.zeros(tuple(core_shape) + tuple(batch_shape), dtype)
+
+
+def conform(tree, core_ndim: int, batch_shape: tuple, name: str):
+    """Every leaf of ``tree`` (whose components have ``core_ndim`` axes) in the layout: a
+    shared leaf (``core_ndim`` axes) is lifted, a batched one (``core_ndim + len(batch)``
+    axes, trailing axes broadcastable to ``batch_shape``) is kept. Anything else raises
+    ``ValueError`` naming the leaf (a static shape error, found while tracing)."""
+    nb = len(batch_shape)
+
+    def one(path, x):
+        x = jnp.asarray(x)
+        if x.ndim == core_ndim:
+            return lift(x, nb)
+        if x.ndim == core_ndim + nb:
+            try:
+                jnp.broadcast_shapes(x.shape[core_ndim:], tuple(batch_shape))
+                return x
+            except ValueError:
+                pass
+        raise ValueError(
+            f"{name}{jax.tree_util.keystr(path)} has shape {x.shape}: expected {core_ndim} "
+            f"component axes, optionally followed by the batch shape {tuple(batch_shape)}"
+        )
+
+    return jax.tree_util.tree_map_with_path(one, tree)
+
+
+def sum0(x):
+    """Sum over the leading (component) axis, written as adds (no reduction kernel)."""
+    out = x[0]
+    for i in range(1, x.shape[0]):
+        out = out + x[i]
+    return out
+
+
+def fold_in(keys, data):
+    """``jax.random.fold_in(key, data)`` for every key of the batch of typed keys ``keys``
+    (``data`` shared)."""
+    flat = keys.reshape(-1)
+    return jax.vmap(lambda k: jax.random.fold_in(k, data))(flat).reshape(keys.shape)
+
+
+def normal(keys, n: int, dtype=None):
+    """Standard normals ``(n, *keys.shape)``: ``jax.random.normal(key, (n,))`` for every key
+    of the batch of typed keys ``keys``, components first."""
+    flat = keys.reshape(-1)
+    draws = jax.vmap(lambda k: jax.random.normal(k, (n,), dtype))(flat)  # (size, n)
+    return draws.T.reshape((n,) + keys.shape)
