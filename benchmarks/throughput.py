@@ -1,11 +1,13 @@
 """Sweep throughput (trajectory-steps per second) against batch size, scenarios 1 and 2,
-float32 and float64, compile time apart from steady state; plus the end-to-end 1000-seed
-x 60 s scenario-2 sweep of the performance goal, and the NumPy baseline.
+float32 and float64, compile time apart from steady state; the speed goals measured side
+by side with the scalar C loop (``c_reference.py``, run before and after them on every
+core); the end-to-end 1000-seed x 60 s scenario-2 sweep; ``--processes 2`` against one
+process; the NumPy baseline; and a GPU row where JAX finds a GPU.
 
-    python benchmarks/throughput.py            # full table (a few minutes on 2 cores)
+    python benchmarks/throughput.py            # full table (about 10 minutes on 2 cores)
     python benchmarks/throughput.py --quick    # small sizes
 
-Writes ``benchmarks/results/throughput_<machine>.json`` and ``.png``. Every CPU core is
+Writes ``benchmarks/results/throughput_<full|quick>.json`` and ``.png``. Every CPU core is
 exposed as a JAX device (as the CLI does) unless XLA_FLAGS is set.
 """
 
@@ -22,6 +24,24 @@ from pathlib import Path
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results"
+
+
+def _goal_rows(goal_batch, goal_duration):
+    """The goal measurements: a ``goal_batch``-seed sweep (spread 0.4) of each scenario."""
+    import quadjax
+    from quadjax.sweep import SweepSpec, run_sweep
+
+    rows = []
+    for scenario in (1, 2):
+        r = run_sweep(quadjax.build(scenario, duration=goal_duration), SweepSpec(goal_batch, 0.4),
+                      chunk=goal_batch)  # fmt: skip
+        p = r["summary"]["performance"]
+        rows.append({"scenario": scenario, "batch": goal_batch, "duration": goal_duration,
+                     "traj_steps_per_s": p["traj_steps_per_s"], "compile_s": p["compile_s"]})  # fmt: skip
+        print(f"  goal row, scenario {scenario}, {goal_batch} x {goal_duration:g} s: "
+              f"{p['traj_steps_per_s'] / 1e6:.2f} M traj-steps/s, compile {p['compile_s']:.1f} s",
+              flush=True)  # fmt: skip
+    return rows
 
 
 def _measure(dtype_name, batches, scenarios, duration, end_to_end):
@@ -54,7 +74,7 @@ def _measure(dtype_name, batches, scenarios, duration, end_to_end):
         print(f"  1000 seeds x 60 s, scenario 2, {dtype_name}: {wall:.1f} s wall incl. compile "
               f"({p['compile_s']:.1f} s), {p['traj_steps_per_s'] / 1e6:.2f} M traj-steps/s", flush=True)  # fmt: skip
     return {"rows": rows, "end_to_end": e2e, "devices": [str(d) for d in jax.local_devices()],
-            "jax_version": jax.__version__}  # fmt: skip
+            "jax_version": jax.__version__, "backend": jax.default_backend()}  # fmt: skip
 
 
 def main():
@@ -64,6 +84,10 @@ def main():
     a = ap.parse_args()
     batches = [64, 256] if a.quick else [64, 256, 1024, 4096, 8192]
     duration = 0.5 if a.quick else 2.0
+    goal_batch, goal_duration = (256, 0.5) if a.quick else (4096, 10.0)
+    if a.child == "goal":
+        print("RESULT " + json.dumps(_goal_rows(goal_batch, goal_duration)))
+        return
     if a.child:
         out = _measure(
             a.child, batches, (1, 2), duration, end_to_end=not a.quick and a.child == "float32"
@@ -75,18 +99,57 @@ def main():
         env["XLA_FLAGS"] = (
             env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={os.cpu_count()}"
         ).strip()
-    results = {"machine": f"{platform.machine()} {platform.processor()}".strip(),
+    results = {"machine": _cpu_name(),
                "cpu_count": os.cpu_count(), "python": platform.python_version(), "runs": {}}  # fmt: skip
-    for dtype_name, x64 in (("float32", "0"), ("float64", "1")):
-        print(f"{dtype_name}:", flush=True)
-        proc = subprocess.run([sys.executable, __file__, "--child", dtype_name] + (["--quick"] if a.quick else []),
-                              env=dict(env, JAX_ENABLE_X64=x64), capture_output=True, text=True, check=True)  # fmt: skip
+    sys.path.insert(0, str(HERE))
+    import c_reference
+
+    def child(name, child_env):
+        proc = subprocess.run([sys.executable, __file__, "--child", name] + (["--quick"] if a.quick else []),
+                              env=child_env, capture_output=True, text=True, check=True)  # fmt: skip
         for line in proc.stdout.splitlines():
             if line.startswith("RESULT "):
-                results["runs"][dtype_name] = json.loads(line[7:])
-            else:
-                print(line)
-    sys.path.insert(0, str(HERE))
+                return json.loads(line[7:])
+            print(line)
+        return None
+
+    # the goals: the scalar C loop on every core, then the sweeps, then the C loop again
+    exe = c_reference.build()
+    c_flights, c_steps = (64, 2000) if a.quick else (256, 10_000)
+    c_runs = [c_reference.run(exe, c_flights, c_steps)] if exe else []
+    print("goal rows (float32):", flush=True)
+    goal = child("goal", dict(env, JAX_ENABLE_X64="0"))
+    if exe:
+        c_runs.append(c_reference.run(exe, c_flights, c_steps))
+    c_rate = sum(r["traj_steps_per_s"] for r in c_runs) / len(c_runs) if c_runs else None
+    results["c_loop"] = {"runs": c_runs, "mean_traj_steps_per_s": c_rate}
+    results["goal"] = goal
+    if c_rate:
+        print(
+            f"  scalar C loop ({len(c_runs)} runs around them): {c_rate / 1e6:.2f} M traj-steps/s"
+        )
+        for row in goal:
+            row["vs_c_loop"] = row["traj_steps_per_s"] / c_rate
+            print(f"  scenario {row['scenario']}: {row['vs_c_loop']:.2f} x the C loop")
+    s1, s2 = (r["traj_steps_per_s"] for r in goal)
+    results["scenario2_cost_per_step_vs_scenario1"] = s1 / s2
+    print(f"  scenario 2 costs {s1 / s2:.2f} x scenario 1 per step")
+
+    for dtype_name, x64 in (("float32", "0"), ("float64", "1")):
+        print(f"{dtype_name}:", flush=True)
+        results["runs"][dtype_name] = child(dtype_name, dict(env, JAX_ENABLE_X64=x64))
+    e2e = results["runs"]["float32"]["end_to_end"]
+    if e2e and c_rate:
+        c_time = 1000 * 60_000 / c_rate
+        e2e["c_loop_s"] = c_time
+        e2e["vs_c_loop_time"] = e2e["wall_s"] / c_time
+        print(f"  1000 x 60 s sweep: {e2e['wall_s']:.1f} s against {c_time:.1f} s for the C loop "
+              f"({e2e['vs_c_loop_time']:.2f} of its time)")  # fmt: skip
+    results["processes"] = _processes_row(a.quick)
+    gpu = _gpu_env()
+    results["gpu"] = child("float32", gpu) if gpu else "no GPU on this machine: no GPU row"
+    if not gpu:
+        print("  no GPU on this machine: no GPU row")
     from numpy_baseline import rollout_numpy
 
     rollout_numpy(5, batch=1024)
@@ -104,6 +167,47 @@ def main():
     print(f"wrote {path}")
 
 
+def _processes_row(quick):
+    """A scenario-2 sweep as ``--processes 2`` (1 device each) against 1 process x 2 devices:
+    steady-state rates from their summary.json."""
+    import tempfile
+
+    n, duration = (256, 0.5) if quick else (2048, 5.0)
+    row = {}
+    for procs in (1, 2):
+        out = Path(tempfile.mkdtemp()) / "sweep"
+        cmd = [sys.executable, "-m", "quadjax", "sweep", "--seeds", str(n), "--duration",
+               str(duration), "--envelope", "0", "--processes", str(procs), "--out", str(out)]  # fmt: skip
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        t0 = time.perf_counter()
+        subprocess.run(cmd, env=env, check=True, capture_output=True)
+        wall = time.perf_counter() - t0
+        perf = json.loads((out / "summary.json").read_text())["performance"]
+        row[f"{procs}_process"] = {"traj_steps_per_s": perf["traj_steps_per_s"], "wall_s": wall,
+                                   "compile_s": perf["compile_s"]}  # fmt: skip
+        print(f"  {procs} process(es), {n} x {duration:g} s: {perf['traj_steps_per_s'] / 1e6:.2f} M "
+              f"traj-steps/s steady, {wall:.1f} s wall with start-up", flush=True)  # fmt: skip
+    return row
+
+
+def _cpu_name():
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return f"{platform.machine()} {line.split(':', 1)[1].strip()}"
+    except OSError:
+        pass
+    return f"{platform.machine()} {platform.processor()}".strip()
+
+
+def _gpu_env():
+    """The environment of a GPU child run, or None when JAX finds no GPU."""
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS")}
+    probe = subprocess.run([sys.executable, "-c", "import jax; print(jax.default_backend())"],
+                           env=env, capture_output=True, text=True)  # fmt: skip
+    return env if probe.stdout.strip() == "gpu" else None
+
+
 def _plot(results, path):
     import matplotlib
 
@@ -119,6 +223,9 @@ def _plot(results, path):
     ax.axhline(
         results["numpy_baseline_traj_steps_per_s"] / 1e6, color="k", ls="--", label="NumPy baseline"
     )
+    if results.get("c_loop", {}).get("mean_traj_steps_per_s"):
+        ax.axhline(results["c_loop"]["mean_traj_steps_per_s"] / 1e6, color="r", ls=":",
+                   label="scalar C loop, every core")  # fmt: skip
     ax.set_xscale("log", base=2)
     ax.set_xlabel("batch (trajectories per compiled chunk)")
     ax.set_ylabel("M trajectory-steps / s")

@@ -48,18 +48,15 @@ def normalised_sets(v, centres, width):
     return jnp.stack([e0 / total, e1 / total, e2 / total], axis=1)
 
 
+def rules(v1, v2, centres, width):
+    """The nine rule activations of :func:`basis` as a list of nine (n, *batch) arrays (the
+    AFBC's step uses them rule by rule, so the (n, 9, *batch) stack is never built)."""
+    p = normalised_sets(v1, centres, width)
+    q = normalised_sets(v2, centres, width)
+    return [p[:, a] * q[:, b] for a in range(3) for b in range(3)]
+
+
 def basis(v1, v2, centres, width):
     """The nine rule activations (n, 9, *batch) for inputs ``v1``, ``v2`` (n, *batch); they
     sum to 1 over the rules. Rule ``3 a + b`` is set ``a`` of ``v1`` and set ``b`` of ``v2``."""
-    p = normalised_sets(v1, centres, width)
-    q = normalised_sets(v2, centres, width)
-    return jnp.stack([p[:, a] * q[:, b] for a in range(3) for b in range(3)], axis=1)
-
-
-def weighted_sum(theta, phi):
-    """Theta^T phi over the nine rules (axis 1 of ``theta``, ``phi`` (n, 9, *batch)):
-    (n, *batch), written as explicit adds (no reduction)."""
-    out = theta[:, 0] * phi[:, 0]
-    for k in range(1, 9):
-        out = out + theta[:, k] * phi[:, k]
-    return out
+    return jnp.stack(rules(v1, v2, centres, width), axis=1)

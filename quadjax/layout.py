@@ -70,18 +70,3 @@ def sum0(x):
     for i in range(1, x.shape[0]):
         out = out + x[i]
     return out
-
-
-def fold_in(keys, data):
-    """``jax.random.fold_in(key, data)`` for every key of the batch of typed keys ``keys``
-    (``data`` shared)."""
-    flat = keys.reshape(-1)
-    return jax.vmap(lambda k: jax.random.fold_in(k, data))(flat).reshape(keys.shape)
-
-
-def normal(keys, n: int, dtype=None):
-    """Standard normals ``(n, *keys.shape)``: ``jax.random.normal(key, (n,))`` for every key
-    of the batch of typed keys ``keys``, components first."""
-    flat = keys.reshape(-1)
-    draws = jax.vmap(lambda k: jax.random.normal(k, (n,), dtype))(flat)  # (size, n)
-    return draws.T.reshape((n,) + keys.shape)

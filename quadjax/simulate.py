@@ -141,12 +141,13 @@ def _xyz(v6):
     return jnp.stack([v6[4], v6[5], v6[3]])
 
 
-def step(state: SimState, params: Params, models: Models, key, ref_fn, config: SimConfig):
+def step(state: SimState, params: Params, models: Models, noise, ref_fn, config: SimConfig):
     """One closed-loop step (wiring only): returns ``(next_state, sample at t_k)``; the
     metrics' running values are left to :func:`advance`. ``params`` are conformed
-    (:func:`conform_params`) and ``key`` holds the flights' gust keys."""
+    (:func:`conform_params`) and ``noise`` (5, *batch) are the step's gust normals
+    (:func:`quadjax.wind.block_noise`; None without wind)."""
     dtype = state.plant.x1.dtype
-    batch = key.shape
+    batch = state.diverged.shape
     t = state.k.astype(dtype) * config.dt
     t_ref = t if config.reference_period is None else jnp.mod(t, config.reference_period)
     ref, ref_dot = reference.evaluate(ref_fn, t_ref, params.reference)  # (x, y, z, psi)
@@ -176,7 +177,7 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
 
     zeros3 = layout.zeros((3,), batch, dtype)
     if config.wind:
-        wind_next, g_xyz = wind.step(state.wind, wind.WindInputs(key, state.k), models.wind)
+        wind_next, g_xyz = wind.step(state.wind, wind.WindInputs(noise), models.wind)
     else:
         wind_next, g_xyz = state.wind, zeros3
     g_zxy = _zxy(g_xyz)
@@ -205,9 +206,9 @@ def step(state: SimState, params: Params, models: Models, key, ref_fn, config: S
     return nxt, sample
 
 
-def advance(state: SimState, params: Params, models: Models, key, ref_fn, config: SimConfig):
+def advance(state: SimState, params: Params, models: Models, noise, ref_fn, config: SimConfig):
     """:func:`step` plus the metrics' accumulation: ``(next_state, sample at t_k)``."""
-    nxt, sample = step(state, params, models, key, ref_fn, config)
+    nxt, sample = step(state, params, models, noise, ref_fn, config)
     return nxt._replace(acc=metrics.accumulate(state.acc, sample, params, config)), sample
 
 
@@ -271,11 +272,17 @@ def rollout(
     block = rec if rec > 0 else min(n, 100)
     n_blocks, rest = divmod(n, block)
 
-    def one(s, _):
-        return advance(s, params, models, key, ref_fn, config)
+    keys = wind.noise_keys(key) if config.wind else None
+    dtype = state.plant.x1.dtype
+
+    def noise(s, n):  # the gust normals of the next n steps, drawn at once
+        return wind.block_noise(keys, s.k, n, dtype) if config.wind else None
+
+    def one(s, n):
+        return advance(s, params, models, n, ref_fn, config)
 
     def run_block(s):
-        s_end, samples = jax.lax.scan(one, s, None, length=block)
+        s_end, samples = jax.lax.scan(one, s, noise(s, block), length=block)
         s_end = guard(s, s_end, config.divergence_bound, config.max_tilt)
         return s_end, (jax.tree_util.tree_map(lambda x: x[0], samples) if rec > 0 else None)
 
@@ -296,12 +303,14 @@ def rollout(
         )
         samples, stopped = None, stop(state)
     if rest:
-        s_end, _ = jax.lax.scan(one, state, None, length=rest)
+        s_end, _ = jax.lax.scan(one, state, noise(state, rest), length=rest)
         s_end = guard(state, s_end, config.divergence_bound, config.max_tilt)
         held = jax.tree_util.tree_map(lambda old, new: jnp.where(stopped, old, new), state, s_end)
         state = held._replace(k=jnp.where(jnp.all(stopped), state.k, s_end.k))
     if rec > 0:
-        _, last = step(state, params, models, key, ref_fn, config)
+        n_last = noise(state, 1)
+        _, last = step(state, params, models, None if n_last is None else n_last[0], ref_fn,
+                       config)  # fmt: skip
         samples = jax.tree_util.tree_map(
             lambda xs, x: jnp.concatenate([xs, x[None]]), samples, last
         )

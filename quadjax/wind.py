@@ -20,7 +20,9 @@ no start-up transient. Axes: (u, v, w) map to (x, y, z).
 
 Randomness: a trajectory's gust is a pure function of its key. The initial state uses
 ``fold_in(key, 0)``; the noise of step k uses ``fold_in(fold_in(key, 1), k)``, so it does not
-depend on how many steps are recorded or how runs are batched.
+depend on how many steps are recorded or how runs are batched. The rollout draws the noise
+of a whole block of steps at once (:func:`block_noise`), outside the step's loop: the same
+numbers, drawn in one large vectorised computation instead of a small one per step.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import expm
 
-from quadjax import layout
+from quadjax import rng
 from quadjax.params import WindParams
 from quadjax.validation import check_count, check_positive, check_range
 
@@ -129,22 +131,32 @@ def discretise(wp: WindParams, dt, intensity=math.pi) -> WindModel:
 def init(model: WindModel, key) -> jax.Array:
     """Initial filter state (5, *key.shape), drawn from the stationary distribution; ``key``
     is one trajectory's gust key or a batch of them."""
-    n = layout.normal(layout.fold_in(key, 0), N_STATES, model.a_d.dtype)
+    n = rng.normal(rng.fold_in(key, 0), N_STATES, model.a_d.dtype)
     return _matvec(model.stationary_chol, n)
 
 
+def noise_keys(key):
+    """The trajectories' noise keys ``fold_in(key, 1)`` (batch shape ``key.shape``)."""
+    return rng.fold_in(key, 1)
+
+
+def block_noise(keys, k0, n: int, dtype=None):
+    """The unit normals (n, 5, *batch) that drive steps ``k0 .. k0 + n - 1`` of the
+    trajectories with noise keys ``keys`` (:func:`noise_keys`): step k's are
+    ``normal(fold_in(noise_key, k), (5,))``."""
+    ks = (k0 + jnp.arange(n, dtype=jnp.int32)).reshape((n,) + (1,) * keys.ndim)
+    return jnp.moveaxis(rng.normal(rng.fold_in(keys, ks), N_STATES, dtype), 0, 1)
+
+
 class WindInputs(NamedTuple):
-    key: jax.Array  # batch: the trajectories' gust keys
-    k: jax.Array  # () int, the step index (shared by the batch)
+    noise: jax.Array  # (5, *batch) the step's unit normals (block_noise)
 
 
 def step(x, inputs: WindInputs, model: WindModel, config=None):
-    """``(filter state after step k, gust velocity at t_k (x, y, z) [m/s])``, (5, *batch) and
-    (3, *batch), of the trajectories with gust keys ``inputs.key``. (The discretisation step
-    is in ``model``.)"""
-    noise_key = layout.fold_in(layout.fold_in(inputs.key, 1), inputs.k)
-    n = layout.normal(noise_key, N_STATES, x.dtype)
-    return _matvec(model.a_d, x) + _matvec(model.noise_chol, n), gust(x, model)
+    """``(filter state after the step, gust velocity at its start (x, y, z) [m/s])``,
+    (5, *batch) and (3, *batch), driven by the step's normals ``inputs.noise``. (The
+    discretisation step is in ``model``.)"""
+    return _matvec(model.a_d, x) + _matvec(model.noise_chol, inputs.noise), gust(x, model)
 
 
 def gust(x, model: WindModel) -> jax.Array:
@@ -171,11 +183,12 @@ def dryden_gust(key, n_steps: int, dt: float, params: WindParams | None = None) 
 @functools.partial(jax.jit, static_argnums=(1, 2))
 def _dryden_gust(key, n_steps, dt, params):
     model = discretise(params, dt)
+    noise = block_noise(noise_keys(key), 0, n_steps, model.a_d.dtype)
 
-    def body(x, k):
-        return step(x, WindInputs(key, k), model)
+    def body(x, n):
+        return step(x, WindInputs(n), model)
 
-    _, out = jax.lax.scan(body, init(model, key), jnp.arange(n_steps))
+    _, out = jax.lax.scan(body, init(model, key), noise)
     return out
 
 

@@ -191,3 +191,26 @@ def test_inertia_sweep_of_scenario2_keeps_every_flight_with_the_paper_observer()
     thrust = sweep.run_sweep(thrust_sc, SweepSpec(32, 0.4, base_seed=11))["table"]
     assert thrust[:, col].sum() >= 1
     np.testing.assert_array_equal(paper[:, 2:6], thrust[:, 2:6])  # the same draws
+
+
+def test_two_local_processes_give_the_one_process_table(tmp_path):
+    """--processes 2: two processes joined by jax.distributed (CPU collectives), each with
+    its share of an odd count, gather the same metrics.csv as one process."""
+    args = ["sweep", "--scenario", "2", "--duration", "0.3", "--seeds", "7", "--envelope", "0"]
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    tables = {}
+    for n in (1, 2):
+        out = tmp_path / f"p{n}"
+        r = subprocess.run([sys.executable, "-m", "quadjax", *args, "--processes", str(n),
+                            "--out", str(out)], env=env, capture_output=True, text=True,
+                           timeout=600)  # fmt: skip
+        assert r.returncode == 0, r.stderr[-2000:]
+        rows = (out / "metrics.csv").read_text().splitlines()
+        header = rows[0].split(",")
+        tables[n] = np.array([[float(v) if v not in ("afbc",) else 0.0 for v in row.split(",")]
+                              for row in rows[1:]])  # fmt: skip
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["performance"]["process_count"] == n
+    assert tables[1].shape == (7, len(header))
+    np.testing.assert_allclose(tables[2], tables[1], rtol=1e-6, equal_nan=True)

@@ -12,7 +12,7 @@ import scipy.signal
 
 import quadjax
 from quadjax import wind
-from quadjax.params import WindParams
+from quadjax.params import WindParams, as_arrays
 
 SIGMA = np.array([0.68, 0.68, 0.34])
 
@@ -112,3 +112,37 @@ def test_altitude_formulas_reproduce_the_papers_numbers_in_feet():
     # 3 m is 9.84 ft: longer scales, same W20
     wp3 = wind.wind_params_from_altitude(3.0, 3.4)
     assert wp3.l_w == pytest.approx(3.0) and wp3.l_u > 20
+
+
+@pytest.mark.parametrize("x64", [False, True])
+def test_batch_last_draws_are_jax_randoms_bit_for_bit(x64):
+    """quadjax.rng hashes batch-last; its numbers are jax.random's, exactly."""
+    from quadjax import rng
+
+    with jax.enable_x64(x64):
+        dtype = jnp.float64 if x64 else jnp.float32
+        keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(11), i))(jnp.arange(9))
+        steps = jnp.arange(4).reshape(4, 1)
+        got = rng.fold_in(keys, steps)  # (4, 9)
+        want = jax.vmap(lambda k: jax.vmap(lambda s: jax.random.fold_in(k, s))(steps[:, 0]))(keys)
+        assert np.array_equal(
+            jax.random.key_data(got), np.swapaxes(jax.random.key_data(want), 0, 1)
+        )
+        normals = jax.jit(lambda k: rng.normal(k, 5, dtype))(got)  # (5, 4, 9)
+        ref = jax.vmap(jax.vmap(lambda k: jax.random.normal(k, (5,), dtype)))(got)  # (4, 9, 5)
+        assert normals.dtype == dtype
+        np.testing.assert_array_equal(np.asarray(normals), np.moveaxis(np.asarray(ref), -1, 0))
+
+
+def test_a_batch_flies_the_gusts_of_dryden_gust():
+    """In a batch-last rollout every trajectory's gust is dryden_gust of its own key."""
+    from quadjax.sampling import trajectory_keys
+    from quadjax.simulate import rollout
+
+    sc = quadjax.build(2, duration=0.2, record_every=1)
+    gk, _ = trajectory_keys(4, np.arange(3))
+    _, s, _ = jax.jit(lambda k: rollout(as_arrays(sc.params), k, sc.ref_fn, sc.config))(gk)
+    assert s.gust.shape == (201, 3, 3)  # (time, xyz, batch)
+    for i in range(3):
+        g = np.asarray(quadjax.dryden_gust(gk[i], 200, 1e-3))
+        np.testing.assert_allclose(np.asarray(s.gust)[:200, :, i], g, rtol=1e-5, atol=1e-6)

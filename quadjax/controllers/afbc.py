@@ -46,35 +46,40 @@ from quadjax.params import Gains, Params, SimConfig
 
 
 class ControllerState(NamedTuple):
-    theta_fuzzy: jax.Array  # (6, 9, *batch) fuzzy weights Theta_i
-    epsilon_hat: jax.Array  # (6, *batch) robust-term gains
+    """Kept per group of loops, attitude (phi, theta, psi) and position (z, x, y), as the
+    step computes them (a concatenation of the two would copy the weights every step)."""
+
+    theta_att: jax.Array  # (3, 9, *batch) fuzzy weights Theta_i of the attitude loops
+    theta_pos: jax.Array  # (3, 9, *batch) of the position loops
+    eps_att: jax.Array  # (3, *batch) robust-term gains epsilon_hat_i, attitude loops
+    eps_pos: jax.Array  # (3, *batch) position loops
     filt: FilterState  # the command filter of (phi_d, theta_d)
 
 
 def init(dtype=None, batch_shape=()) -> ControllerState:
-    return ControllerState(
-        zeros((6, 9), batch_shape, dtype),
-        zeros((6,), batch_shape, dtype),
-        filter_init(dtype, batch_shape),
-    )
+    z9, z = zeros((3, 9), batch_shape, dtype), zeros((3,), batch_shape, dtype)
+    return ControllerState(z9, z9, z, z, filter_init(dtype, batch_shape))
 
 
-def _loops(x1d, x1d_dot, x1hat, x2hat, theta, eps, g: Gains, centres, widths, position: bool):
-    """Backstepping, fuzzy, robust and PD terms for a group of subsystems: states (n, *batch),
-    weights ``theta`` (n, 9, *batch); ``[:, None]`` puts a per-subsystem value beside the
-    rule axis."""
+def _loops(x1d, x1d_dot, x1hat, x2hat, theta, eps, g: Gains, centres, widths, dt, position):
+    """Backstepping, fuzzy, robust and PD terms of a group of subsystems, and the Euler step
+    of its adaptive laws: states (n, *batch), weights ``theta`` (n, 9, *batch); ``[:, None]``
+    puts a per-subsystem value beside the rule axis. Returns ``(u, theta_next, eps_next)``."""
     z1 = x1d - x1hat
     alpha = x1d_dot + g.c1 * z1
     z2 = alpha - x2hat
     if position:
-        phi = fuzzy.basis(z1, x1d_dot - x2hat, centres, widths)
+        phi = fuzzy.rules(z1, x1d_dot - x2hat, centres, widths)
     else:
-        phi = fuzzy.basis(x1hat, x2hat, centres, widths)
+        phi = fuzzy.rules(x1hat, x2hat, centres, widths)
     robust = jnp.tanh(z2 / g.iota)
-    u = fuzzy.weighted_sum(theta, phi) + eps * robust + g.c2 * z2
-    dtheta = g.gamma[:, None] * z2[:, None] * phi - g.sigma1[:, None] * theta
-    deps = g.eta * z2 * robust - g.sigma2 * eps
-    return u, dtheta, deps
+    u = sum(theta[:, k] * phi[k] for k in range(9)) + eps * robust + g.c2 * z2  # Theta^T phi
+    theta_next = jnp.stack(
+        [theta[:, k] + dt * (g.gamma * z2 * phi[k] - g.sigma1 * theta[:, k]) for k in range(9)],
+        axis=1,
+    )
+    eps_next = eps + dt * (g.eta * z2 * robust - g.sigma2 * eps)
+    return u, theta_next, eps_next
 
 
 def step(state: ControllerState, inputs: ControlInputs, params: Params, config: SimConfig):
@@ -86,22 +91,18 @@ def step(state: ControllerState, inputs: ControlInputs, params: Params, config: 
     g_att = jax.tree_util.tree_map(lambda a: a[:3], gains)
     g_pos = jax.tree_util.tree_map(lambda a: a[3:], gains)
 
-    u_pos, dth_pos, deps_pos = _loops(
-        inputs.pos_d, inputs.pos_d_dot, x1hat[3:], x2hat[3:], state.theta_fuzzy[3:],
-        state.epsilon_hat[3:], g_pos, centres[3:], widths[3:], position=True,
+    u_pos, theta_pos, eps_pos = _loops(
+        inputs.pos_d, inputs.pos_d_dot, x1hat[3:], x2hat[3:], state.theta_pos, state.eps_pos,
+        g_pos, centres[3:], widths[3:], dt, position=True,
     )  # fmt: skip
     u4, u5, u6 = u_pos[0], u_pos[1], u_pos[2]
     filt, ref = attitude_reference(state.filt, u5, u6, inputs, params, config)
-    u_att, dth_att, deps_att = _loops(
-        ref.att, ref.rate, x1hat[:3], x2hat[:3], state.theta_fuzzy[:3], state.epsilon_hat[:3],
-        g_att, centres[:3], widths[:3], position=False,
+    u_att, theta_att, eps_att = _loops(
+        ref.att, ref.rate, x1hat[:3], x2hat[:3], state.theta_att, state.eps_att, g_att,
+        centres[:3], widths[:3], dt, position=False,
     )  # fmt: skip
 
-    dtheta = jnp.concatenate([dth_att, dth_pos])
-    deps = jnp.concatenate([deps_att, deps_pos])
-    new_state = ControllerState(
-        state.theta_fuzzy + dt * dtheta, state.epsilon_hat + dt * deps, filt
-    )
+    new_state = ControllerState(theta_att, theta_pos, eps_att, eps_pos, filt)
     u = jnp.stack([u_att[0], u_att[1], u_att[2], u4])
     out = ControlOutputs(u, jnp.stack([u5, u6]), ref.raw)
     return new_state, out
