@@ -1,4 +1,4 @@
-r"""Batch-last Threefry draws: the numbers of ``jax.random``, bit for bit, for a batch of keys.
+r"""Batch-last Threefry draws for a batch of keys: jax.random's numbers, and the gust stream.
 
 ``jax.random.normal(key, (n,))`` for each key of a batch, under ``vmap``, runs the Threefry
 hash on batch-major ``(B, n)`` counters, which XLA on CPU vectorises poorly: in a sweep the
@@ -10,8 +10,10 @@ The draws are JAX's own (``jax_threefry_partitionable``, the default since JAX 0
 ``fold_in(key, d)`` hashes the counter ``(0, d)``; 32-bit random bits ``j`` of a key are
 ``h1 ^ h2`` of the hash of ``(0, j)`` (64-bit: ``h1 << 32 | h2``); a uniform fills the
 mantissa of a float in [1, 2); a normal is :math:`\sqrt2\,\mathrm{erfinv}(u)` with ``u``
-uniform in (-1, 1). ``tests/test_wind.py`` checks every function against ``jax.random``,
-and with the option off the functions fall back to ``vmap`` of ``jax.random``.
+uniform in (-1, 1). ``tests/test_wind.py`` checks :func:`fold_in` and :func:`normal`
+against ``jax.random``, and with the option off they fall back to ``vmap`` of
+``jax.random``. :func:`counter_normals` is the gusts' own stream (hashes of counters, both
+output words used), which costs half the hashes.
 """
 
 from __future__ import annotations
@@ -51,6 +53,22 @@ def fold_in(keys, data):
     return _keys(o1, o2, keys)
 
 
+def _normals_from_bits(bits, dtype):
+    """jax.random's bits-to-normal map: fill a float's mantissa in [1, 2), shift to a uniform
+    in (-1, 1), then sqrt(2) erfinv."""
+    finfo = jnp.finfo(dtype)
+    uint = bits.dtype
+    one_bits = np.array(1.0, dtype).view(np.dtype(uint))
+    mant = lax.shift_right_logical(bits, jnp.array(finfo.bits - finfo.nmant, uint))
+    floats = lax.bitcast_convert_type(mant | jnp.asarray(one_bits, uint), dtype) - jnp.array(
+        1.0, dtype
+    )
+    lo = np.nextafter(np.array(-1.0, dtype), np.array(0.0, dtype), dtype=dtype)
+    hi = np.array(1.0, dtype)
+    u = lax.max(jnp.asarray(lo), floats * jnp.asarray(hi - lo) + jnp.asarray(lo))
+    return lax.mul(jnp.asarray(np.sqrt(2), dtype), lax.erf_inv(u))
+
+
 def normal(keys, n: int, dtype=None):
     """Standard normals ``(n, *keys.shape)``: ``jax.random.normal(key, (n,), dtype)`` of every
     key of the batch, components first."""
@@ -65,18 +83,30 @@ def normal(keys, n: int, dtype=None):
     k1, k2 = (jnp.broadcast_to(k[None], shape) for k in (k1, k2))
     lo_count = jnp.broadcast_to(jnp.arange(n, dtype=jnp.uint32).reshape((n,) + (1,) * nb), shape)
     h1, h2 = threefry2x32_p.bind(k1, k2, jnp.zeros(shape, jnp.uint32), lo_count)
-    finfo = jnp.finfo(dtype)
-    if finfo.bits == 64:
+    if jnp.finfo(dtype).bits == 64:
         bits = (h1.astype(jnp.uint64) << np.uint64(32)) | h2.astype(jnp.uint64)
-        uint = jnp.uint64
     else:
-        bits, uint = h1 ^ h2, jnp.uint32
-    one_bits = np.array(1.0, dtype).view(np.dtype(uint))
-    mant = lax.shift_right_logical(bits, jnp.array(finfo.bits - finfo.nmant, uint))
-    floats = lax.bitcast_convert_type(mant | jnp.asarray(one_bits, uint), dtype) - jnp.array(
-        1.0, dtype
-    )
-    lo = np.nextafter(np.array(-1.0, dtype), np.array(0.0, dtype), dtype=dtype)
-    hi = np.array(1.0, dtype)
-    u = lax.max(jnp.asarray(lo), floats * jnp.asarray(hi - lo) + jnp.asarray(lo))
-    return lax.mul(jnp.asarray(np.sqrt(2), dtype), lax.erf_inv(u))
+        bits = h1 ^ h2
+    return _normals_from_bits(bits, dtype)
+
+
+def counter_normals(keys, counter, n: int, dtype=None):
+    """``n`` standard normals per (key, counter) pair, ``(n, *shape)`` with ``shape`` the
+    broadcast of ``keys.shape`` and ``jnp.shape(counter)``: the Threefry hash of the key at
+    the counter pairs ``(counter, m)``, both output words used (float32: ``ceil(n / 2)``
+    hashes for ``n`` normals; float64: one per normal, its two words making 64 bits), and
+    jax.random's bits-to-normal map. A pure function of (key, counter), the gust stream of
+    :mod:`quadjax.wind`: half the hashes of ``normal(fold_in(key, counter), (n,))``."""
+    dtype = jnp.dtype(dtype or jnp.result_type(float))
+    shape = jnp.broadcast_shapes(keys.shape, jnp.shape(counter))
+    k1, k2 = (jnp.broadcast_to(w, shape) for w in _words(keys))
+    c = jnp.broadcast_to(jnp.asarray(counter).astype(jnp.uint32), shape)
+    wide = jnp.finfo(dtype).bits == 64
+    words = []
+    for m in range(n if wide else -(-n // 2)):
+        h1, h2 = threefry2x32_p.bind(k1, k2, c, jnp.full(shape, m, jnp.uint32))
+        if wide:
+            words.append((h1.astype(jnp.uint64) << np.uint64(32)) | h2.astype(jnp.uint64))
+        else:
+            words.extend([h1, h2])
+    return _normals_from_bits(jnp.stack(words[:n]), dtype)

@@ -130,6 +130,24 @@ def metrics_table(indices, base_seed, factors, m: metrics.Metrics) -> np.ndarray
     return np.stack([np.asarray(c, dtype=np.float64) for c in cols], axis=1)
 
 
+#: XLA options for the sweep's compiled chunks on CPU: the classic loop emitters instead of
+#: the newer fusion emitters measured 10-25 % faster steady state and 30 % less compile
+#: time on this batch-last step (README, Performance). Given per compilation, not in
+#: XLA_FLAGS, and dropped if this XLA does not know them.
+CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+def compile_lowered(lowered):
+    """``lowered.compile()`` with :data:`CPU_COMPILER_OPTIONS` on a CPU backend (falling back
+    to XLA's defaults where an option is unknown)."""
+    if jax.default_backend() == "cpu":
+        try:
+            return lowered.compile(CPU_COMPILER_OPTIONS)
+        except Exception:  # noqa: BLE001 - an XLA that renamed or dropped the option
+            pass
+    return lowered.compile()
+
+
 def default_chunk(n_devices: int) -> int:
     """Chunk size from memory: metrics-only chunks need O(chunk) memory."""
     try:
@@ -193,7 +211,7 @@ def run_sweep(
         f_dev = jax.device_put(jnp.asarray(factors, dtype), sharding)
         t0 = time.perf_counter()
         if compile_s is None:
-            compiled = batch_rollout.lower(params, gkeys, f_dev, sc.ref_fn, cfg).compile()
+            compiled = compile_lowered(batch_rollout.lower(params, gkeys, f_dev, sc.ref_fn, cfg))
             compile_s = time.perf_counter() - t0
             t0 = time.perf_counter()
         _, m = compiled(params, gkeys, f_dev)

@@ -19,10 +19,16 @@ state is drawn from the stationary covariance :math:`P = A_d P A_d^\top + Q_d`, 
 no start-up transient. Axes: (u, v, w) map to (x, y, z).
 
 Randomness: a trajectory's gust is a pure function of its key. The initial state uses
-``fold_in(key, 0)``; the noise of step k uses ``fold_in(fold_in(key, 1), k)``, so it does not
-depend on how many steps are recorded or how runs are batched. The rollout draws the noise
-of a whole block of steps at once (:func:`block_noise`), outside the step's loop: the same
-numbers, drawn in one large vectorised computation instead of a small one per step.
+``jax.random.normal(fold_in(key, 0), (5,))``; the five normals of step k are
+:func:`quadjax.rng.counter_normals` of the noise key ``fold_in(key, 1)`` at counter k (the
+Threefry hash of the counter pairs (k, 0), (k, 1), (k, 2), all six output words used). So a
+gust does not depend on how many steps are recorded or how runs are batched, and
+:func:`dryden_gust` gives the same numbers as a sweep. Resolution (speed issue): this
+stream replaced ``normal(fold_in(noise_key, k), (5,))``, which costs six hashes per step
+(a fold-in, then one per 32-bit word) against three here, and made the gust draws cost
+scenario 2 half a step of scenario 1; the statistics are the same (the variance, spectrum
+and autocorrelation tests), the realisations are not. The rollout draws the noise of a
+whole block of steps at once (:func:`block_noise`), outside the step's loop.
 """
 
 from __future__ import annotations
@@ -132,7 +138,7 @@ def init(model: WindModel, key) -> jax.Array:
     """Initial filter state (5, *key.shape), drawn from the stationary distribution; ``key``
     is one trajectory's gust key or a batch of them."""
     n = rng.normal(rng.fold_in(key, 0), N_STATES, model.a_d.dtype)
-    return _matvec(model.stationary_chol, n)
+    return _matvec(model.stationary_chol, n, lower=True)
 
 
 def noise_keys(key):
@@ -143,9 +149,9 @@ def noise_keys(key):
 def block_noise(keys, k0, n: int, dtype=None):
     """The unit normals (n, 5, *batch) that drive steps ``k0 .. k0 + n - 1`` of the
     trajectories with noise keys ``keys`` (:func:`noise_keys`): step k's are
-    ``normal(fold_in(noise_key, k), (5,))``."""
+    ``counter_normals(noise_key, k, 5)``."""
     ks = (k0 + jnp.arange(n, dtype=jnp.int32)).reshape((n,) + (1,) * keys.ndim)
-    return jnp.moveaxis(rng.normal(rng.fold_in(keys, ks), N_STATES, dtype), 0, 1)
+    return jnp.moveaxis(rng.counter_normals(keys, ks, N_STATES, dtype), 0, 1)
 
 
 class WindInputs(NamedTuple):
@@ -156,19 +162,34 @@ def step(x, inputs: WindInputs, model: WindModel, config=None):
     """``(filter state after the step, gust velocity at its start (x, y, z) [m/s])``,
     (5, *batch) and (3, *batch), driven by the step's normals ``inputs.noise``. (The
     discretisation step is in ``model``.)"""
-    return _matvec(model.a_d, x) + _matvec(model.noise_chol, inputs.noise), gust(x, model)
+    return _matvec(model.a_d, x) + _matvec(model.noise_chol, inputs.noise, lower=True), gust(
+        x, model
+    )
 
 
 def gust(x, model: WindModel) -> jax.Array:
-    """Gust velocity (x, y, z) [m/s] (3, *batch) of filter state ``x`` (5, *batch)."""
-    return _matvec(model.c, x)
+    """Gust velocity (x, y, z) [m/s] (3, *batch) of filter state ``x`` (5, *batch): axis a
+    reads its own filter's states."""
+    return jnp.stack([sum(model.c[a, j] * x[j] for j in _BLOCKS[a]) for a in range(3)])
 
 
-def _matvec(m, x):
-    # m @ x for these tiny matrices and x (n, *batch), written as elementwise multiply-adds:
-    # a dot_general of (5, 5) by (5, batch) becomes a separate library call per step on
-    # CPU, the unrolled form fuses with the rest of the step.
-    return jnp.stack([sum(m[i, j] * x[j] for j in range(m.shape[1])) for i in range(m.shape[0])])
+# The filters are independent: the states of u (0), v (1, 2) and w (3, 4) form blocks, and
+# A_d, chol(Q_d) and C have no entries across them (chol(Q_d) is lower triangular within
+# each). The products below skip the zeros: 9 + 7 + 5 multiply-adds per step instead of
+# 25 + 25 + 15 (a check in tests/test_wind.py holds them to the dense products).
+_BLOCKS = ((0,), (1, 2), (3, 4))
+_BLOCK_OF = (0, 1, 1, 2, 2)
+
+
+def _matvec(m, x, lower: bool = False):
+    """``m @ x`` for a block-diagonal (5, 5) ``m`` (lower triangular within blocks if
+    ``lower``) and x (5, *batch), as elementwise multiply-adds: a dot_general of (5, 5) by
+    (5, batch) becomes a separate library call per step on CPU, this fuses with the step."""
+    rows = []
+    for i in range(m.shape[0]):
+        cols = [j for j in _BLOCKS[_BLOCK_OF[i]] if not lower or j <= i]
+        rows.append(sum(m[i, j] * x[j] for j in cols))
+    return jnp.stack(rows)
 
 
 def dryden_gust(key, n_steps: int, dt: float, params: WindParams | None = None) -> jax.Array:

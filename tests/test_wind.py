@@ -146,3 +146,20 @@ def test_a_batch_flies_the_gusts_of_dryden_gust():
     for i in range(3):
         g = np.asarray(quadjax.dryden_gust(gk[i], 200, 1e-3))
         np.testing.assert_allclose(np.asarray(s.gust)[:200, :, i], g, rtol=1e-5, atol=1e-6)
+
+
+def test_the_filter_matrices_have_no_entries_across_filters():
+    """wind._matvec skips the zeros of the block structure: they must be exact zeros."""
+    with jax.enable_x64(True):
+        m = wind.discretise(WindParams(), 1e-3)
+        block = np.array(wind._BLOCK_OF)
+        across = block[:, None] != block[None, :]
+        for a in (m.a_d, m.noise_chol, m.stationary_chol):
+            assert np.all(np.asarray(a)[across] == 0.0)
+        for a in (m.noise_chol, m.stationary_chol):
+            assert np.all(np.triu(np.asarray(a), 1) == 0.0)
+        assert np.all(np.asarray(m.c)[np.arange(3)[:, None] != block[None, :]] == 0.0)
+        x = jnp.asarray(np.random.default_rng(0).normal(size=(5, 7)))
+        for a, lower in ((m.a_d, False), (m.noise_chol, True)):
+            np.testing.assert_allclose(wind._matvec(a, x, lower), a @ x, rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(wind.gust(x, m), m.c @ x, rtol=1e-13, atol=1e-15)
