@@ -285,7 +285,7 @@ def cmd_tune(a) -> int:
     print(f"quadjax tune: scenario {a.scenario}, {a.controller}, {spec.steps} steps of "
           f"{spec.batch} flights of {sc.config.duration:g} s -> {out}")  # fmt: skip
     result = tuning.tune(sc, spec, progress=True)
-    io.write_tune(out, result, spec, sc)
+    io.write_tune(out, result, spec, sc, command=" ".join(["quadjax", *a.argv]))
     first = result.history[0]["val_loss"]
     best = min(r["val_loss"] for r in result.history if r["val_loss"] is not None)
     print(f"  validation score (mean position rms [m]): starting gains {first:.4f}, best "

@@ -14,12 +14,13 @@ import io
 import json
 import os
 import tempfile
+from importlib.metadata import version
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from quadjax import battery, metrics
+from quadjax import battery, metrics, sampling
 from quadjax.battery import check_battery
 from quadjax.checks import gains_from_mapping
 from quadjax.controllers import Controller, get_controller
@@ -141,13 +142,20 @@ def read_json(path, what: str):
         ) from None
 
 
+#: The key of a gains file that holds where the gains came from (``quadjax tune`` writes it);
+#: it is kept apart from the gain arrays and never read as a gain.
+PROVENANCE = "provenance"
+
+
 def load_gains(path, controller: str | Controller = "afbc", base=None):
     """Read a gains JSON file (the format :func:`save_gains` writes): any subset of
-    ``controller``'s gain names, each an array; the rest from ``base`` (its defaults)."""
+    ``controller``'s gain names, each an array; the rest from ``base`` (its defaults). A
+    :data:`PROVENANCE` entry is ignored."""
     ctrl = get_controller(controller) if isinstance(controller, str) else controller
     d = read_json(path, "gains")
     if not isinstance(d, dict):
         fail(f"gains file {path}", type(d).__name__, "a JSON object of gain arrays")
+    d = {k: v for k, v in d.items() if k != PROVENANCE}
     return gains_from_mapping(d, ctrl, base, source=f"gains file {path}")
 
 
@@ -205,8 +213,13 @@ def gains_to_dict(gains) -> dict:
     return out
 
 
-def save_gains(path, gains):
-    write_json(path, gains_to_dict(gains))
+def save_gains(path, gains, provenance: dict | None = None):
+    """A gains file: every gain as an array, and where they came from under
+    :data:`PROVENANCE` if given."""
+    d = gains_to_dict(gains)
+    if provenance is not None:
+        d[PROVENANCE] = provenance
+    write_json(path, d)
 
 
 def write_sweep(out: Path, result: dict):
@@ -229,11 +242,29 @@ def write_sweep(out: Path, result: dict):
     save_figures(plotting.sweep_figures(table, columns, result.get("envelope")), out)
 
 
-def write_tune(out: Path, result, spec, sc):
-    """A tuning run's gains.json, history.csv, summary.json and loss.png."""
+def tune_provenance(result, spec, sc, command: str | None = None) -> dict:
+    """Where tuned gains came from: the command, seeds, method and loss, the versions and
+    the validation score (gains.json's :data:`PROVENANCE`)."""
+    scores = [r["val_loss"] for r in result.history if r["val_loss"] is not None]
+    return {
+        "command": command, "scenario": sc.number, "controller": sc.config.controller,
+        "method": "adam", "loss": "mean" if spec.cvar is None else f"cvar {spec.cvar:g}",
+        "tuned": list(result.names), "steps": len(result.history) - 1, "batch": spec.batch,
+        "duration": sc.config.duration, "base_seed": spec.base_seed,
+        "train_seed": sampling.stream_seed(spec.base_seed, sampling.TRAIN_STREAM),
+        "validation_seed": sampling.stream_seed(spec.base_seed, sampling.VALIDATION_STREAM),
+        "validation_count": spec.val_count, "validation_score_start": scores[0] if scores else None,
+        "validation_score_best": min(scores) if scores else None, "best_step": result.best_step,
+        "quadjax_version": version("quadjax"), "jax_version": jax.__version__,
+    }  # fmt: skip
+
+
+def write_tune(out: Path, result, spec, sc, command: str | None = None):
+    """A tuning run's gains.json (with its provenance), history.csv, summary.json and
+    loss.png."""
     from quadjax import plotting  # deferred: matplotlib loads only when figures are written
 
-    save_gains(out / "gains.json", result.gains)
+    save_gains(out / "gains.json", result.gains, tune_provenance(result, spec, sc, command))
     header = list(result.history[0].keys())
     fmt = lambda v: "" if v is None else (f"{v:.9g}" if isinstance(v, float) else v)  # noqa: E731
     write_csv(out / "history.csv", header, [[fmt(r[h]) for h in header] for r in result.history])

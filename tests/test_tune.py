@@ -109,3 +109,21 @@ def test_per_flight_gradient_columns_are_each_flights_own():
         for i in range(3):
             own = jax.grad(total)(lg, gk[i : i + 1], fac[i : i + 1])["c1"]
             np.testing.assert_allclose(cols[:, i], own, rtol=1e-9, atol=1e-14)
+
+
+def test_gains_json_keeps_its_provenance_apart(tmp_path):
+    """gains.json carries where it came from; --gains reads the arrays and ignores it."""
+    from quadjax import io
+
+    sc = quadjax.build(2, duration=0.2)
+    res = tune.TuneResult(quadjax.Gains(c1=np.array([1.0, 1, 1, 2, 2, 2])), ("c1",),
+                          [{"val_loss": 0.3}, {"val_loss": 0.2}], 1, 0.0, 0.0)  # fmt: skip
+    spec = tune.TuneSpec(steps=1, batch=2, base_seed=5)
+    io.save_gains(tmp_path / "g.json", res.gains, io.tune_provenance(res, spec, sc, "quadjax tune"))
+    d = json.loads((tmp_path / "g.json").read_text())
+    p = d["provenance"]
+    assert p["method"] == "adam" and p["loss"] == "mean" and p["base_seed"] == 5
+    assert p["validation_score_best"] == 0.2 and p["jax_version"] == jax.__version__
+    assert p["command"] == "quadjax tune" and p["quadjax_version"]
+    g = quadjax.load_gains(tmp_path / "g.json")
+    np.testing.assert_array_equal(g.c1, [1.0, 1, 1, 2, 2, 2])
