@@ -378,15 +378,13 @@ def main(argv=None) -> int:
     a.argv = argv
     if a.command in ("sweep", "tune", "compare"):
         _expose_cpu_cores()
-    if a.command == "sweep":  # before JAX's first computation
-        if distributed.initialize_from_env():
-            pass
-        elif a.cluster:
-            distributed.initialize_cluster()
     os.environ.setdefault("MPLBACKEND", "Agg")  # headless figures
     sub = parser._subparsers._group_actions[0].choices[a.command]
     flags = {s for act in sub._actions for s in act.option_strings}
     try:
+        if a.command == "sweep":  # before JAX's first computation
+            if not distributed.initialize_from_env() and a.cluster:
+                distributed.initialize_cluster()
         return COMMANDS[a.command](a)
     except ValidationError as e:
         sys.stderr.write(f"quadjax {a.command}: error: {_message(e, flags)}\n")

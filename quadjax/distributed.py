@@ -25,6 +25,10 @@ import sys
 import tempfile
 import time
 
+import jax
+
+from quadjax.validation import ValidationError
+
 ENV = ("QUADJAX_COORDINATOR", "QUADJAX_NUM_PROCESSES", "QUADJAX_PROCESS_ID")
 #: ``--processes auto``: one process with every core as a device (2 x 1 measured no faster
 #: on this machine's two cores; see the README, Performance)
@@ -32,8 +36,6 @@ AUTO_PROCESSES = 1
 
 
 def _use_cpu_collectives():
-    import jax
-
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
 
 
@@ -42,25 +44,25 @@ def initialize_from_env() -> bool:
     variables of :data:`ENV` are set); must run before JAX's first computation."""
     if ENV[0] not in os.environ:
         return False
-    import jax
-
     _use_cpu_collectives()
     jax.distributed.initialize(os.environ[ENV[0]], int(os.environ[ENV[1]]), int(os.environ[ENV[2]]))
     return True
 
 
 def initialize_cluster():
-    """Join a cluster launcher's group (SLURM and the others ``jax.distributed`` detects)."""
-    import jax
-
+    """Join a cluster launcher's group (SLURM and the others ``jax.distributed`` detects).
+    Raises :class:`~quadjax.validation.ValidationError` (field ``cluster``) where no
+    launcher's environment is found."""
     _use_cpu_collectives()
-    jax.distributed.initialize()
+    try:
+        jax.distributed.initialize()
+    except (ValueError, RuntimeError) as e:
+        raise ValidationError(f"no cluster launcher found ({e}); run under srun, "
+                              "or use --processes N on one machine", "cluster") from None  # fmt: skip
 
 
 def is_writer() -> bool:
     """Whether this process writes results and prints (process 0, or the only one)."""
-    import jax
-
     return jax.process_index() == 0
 
 

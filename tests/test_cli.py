@@ -76,3 +76,12 @@ def test_out_with_results_needs_force(tmp_path):
     assert main(args[:-2] + ["--duration", "0.7", "--out", str(out)]) == 2
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert main(args + ["--force"]) == 0
+
+
+def test_distributed_flags_fail_in_one_line(tmp_path):
+    for args, flag in ((["--processes", "0"], "--processes"), (["--cluster"], "--cluster")):
+        r = subprocess.run([sys.executable, "-m", "quadjax", "sweep", "--seeds", "2", "--duration",
+                            "0.1", "--out", str(tmp_path / flag[2:]), *args],
+                           capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert r.returncode == 2 and "Traceback" not in r.stderr
+        assert r.stderr.strip().splitlines()[-1].startswith(f"quadjax sweep: error: {flag}")
