@@ -137,6 +137,14 @@ def metrics_table(indices, base_seed, factors, m: metrics.Metrics) -> np.ndarray
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
+#: Flights per device in a CPU chunk come in multiples of this. XLA's CPU loops run a
+#: vectorised body and a scalar remainder whose transcendentals round differently (by
+#: about 1e-6 in float32), so a flight's result would depend on its position in the chunk,
+#: and a sweep on its chunk size; padding every device's share to a multiple of 64 flights
+#: keeps every flight in the vectorised body (chunk invariance is tested to 1e-6).
+LANES = 64
+
+
 def compile_lowered(lowered):
     """``lowered.compile()`` with :data:`CPU_COMPILER_OPTIONS` on a CPU backend (falling back
     to XLA's defaults where an option is unknown)."""
@@ -182,10 +190,12 @@ def run_sweep(
     if chunk is not None:
         chunk = check_count("chunk", chunk)
     mine = partition(spec.count, jax.process_index(), jax.process_count())
-    # never larger than this process's share (padding costs compute), always a multiple of
-    # the device count (the batch is sharded evenly)
+    # never larger than this process's share (padding costs compute), always a whole number
+    # of LANES per device (the batch is sharded evenly, and every flight is computed by the
+    # vectorised body of XLA's loops: see LANES)
+    quantum = n_dev * (LANES if jax.default_backend() == "cpu" else 1)
     chunk = min(chunk or default_chunk(n_dev), max(len(mine), 1))
-    chunk = max(n_dev, math.ceil(chunk / n_dev) * n_dev)
+    chunk = max(quantum, math.ceil(chunk / quantum) * quantum)
     cfg = sc.config.replace(record_every=0)
     params = as_arrays(sc.params)
     dtype = str(jnp.result_type(float))

@@ -37,6 +37,15 @@ def test_prefix_and_chunk_invariance(sc2, base):
     np.testing.assert_allclose(other_chunk, base, rtol=1e-6)
 
 
+def test_chunk_size_does_not_change_a_single_bit():
+    """Every flight is computed by the vectorised body of XLA's loops (sweep.LANES), so two
+    chunkings of the same sweep agree exactly."""
+    sc = quadjax.build(2, duration=0.1)
+    one = sweep.run_sweep(sc, SweepSpec(160, 0.4, base_seed=9), chunk=256)["table"]
+    two = sweep.run_sweep(sc, SweepSpec(160, 0.4, base_seed=9), chunk=128)["table"]
+    np.testing.assert_array_equal(one, two)
+
+
 def test_factors_cover_the_spread():
     f = sampling.sample_factors(0, np.arange(4000), 0.4)
     assert f[:, :3].min() >= 0.6 and f[:, :3].max() <= 1.4
@@ -102,7 +111,8 @@ def test_divergence_is_isolated_and_the_summary_stays_finite():
     )
 
 
-def test_resume_gives_the_uninterrupted_result(sc2, base, tmp_path):
+def test_resume_gives_the_uninterrupted_result(sc2, base, tmp_path, monkeypatch):
+    monkeypatch.setattr(sweep, "LANES", 1)  # chunks of 4 flights (2 per device), three files
     full = sweep.run_sweep(sc2, SweepSpec(12, 0.4, base_seed=3), chunk=4, out=tmp_path)["table"]
     chunks = sorted((tmp_path / "chunks").glob("*.npz"))
     assert len(chunks) == 3
@@ -111,7 +121,8 @@ def test_resume_gives_the_uninterrupted_result(sc2, base, tmp_path):
         sc2, SweepSpec(12, 0.4, base_seed=3), chunk=4, out=tmp_path, resume=True
     )["table"]
     np.testing.assert_array_equal(resumed, full)
-    np.testing.assert_allclose(full, base, rtol=1e-6)
+    # without the padding to LANES a flight's position in its chunk rounds differently
+    np.testing.assert_allclose(full, base, rtol=1e-5)
 
 
 @pytest.mark.parametrize("count,procs", [(10, 3), (7, 7), (3, 5), (1000, 4)])
