@@ -145,11 +145,14 @@ def test_float64_agrees_with_float32():
 
 
 def test_sigint_then_resume_gives_the_uninterrupted_metrics(tmp_path):
-    # chunks long enough (8 flights of 20 s, about 0.3 s each) that the signal lands mid-sweep
-    args = ["sweep", "--scenario", "1", "--seeds", "48", "--inertia-spread", "0.4",
-            "--duration", "20", "--chunk", "8", "--envelope", "0"]  # fmt: skip
+    # chunks long enough (128 flights of 4 s, a second or so each) that the signal lands
+    # mid-sweep; a CPU chunk is at least 64 flights per device (quadjax.sweep.LANES)
+    args = ["sweep", "--scenario", "1", "--seeds", "384", "--inertia-spread", "0.4",
+            "--duration", "4", "--chunk", "128", "--envelope", "0"]  # fmt: skip
     full = tmp_path / "full"
     assert _cli(*args, "--out", str(full)).returncode == 0
+    n_chunks = len(list((full / "chunks").glob("*.npz")))
+    assert n_chunks >= 2
     part = tmp_path / "part"
     proc = subprocess.Popen([sys.executable, "-m", "quadjax.cli", *args, "--out", str(part)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
@@ -163,7 +166,7 @@ def test_sigint_then_resume_gives_the_uninterrupted_metrics(tmp_path):
     assert "--resume" in err and "Traceback" not in err
     assert not (part / "metrics.csv").exists()
     done = len(list((part / "chunks").glob("*.npz")))
-    assert 1 <= done < 6
+    assert 1 <= done < n_chunks
     r = _cli(*args, "--out", str(part), "--resume")
     assert r.returncode == 0, r.stderr
     assert (part / "metrics.csv").read_text() == (full / "metrics.csv").read_text()
