@@ -81,7 +81,9 @@ def test_tune_end_to_end_small(tmp_path):
         np.testing.assert_array_equal(
             np.asarray(getattr(back, n)), np.asarray(getattr(res.gains, n))
         )
-    assert set(json.loads((tmp_path / "gains.json").read_text())) == set(quadjax.params.GAIN_NAMES)
+    written = json.loads((tmp_path / "gains.json").read_text())
+    assert set(written) == {*quadjax.params.GAIN_NAMES, "provenance"}
+    assert written["provenance"]["steps"] == 3 and written["provenance"]["method"] == "adam"
     header = (tmp_path / "history.csv").read_text().splitlines()[0].split(",")
     assert header[:4] == ["step", "train_loss", "val_loss", "grad_norm"] and "c1_z" in header
     assert (tmp_path / "loss.png").exists()
