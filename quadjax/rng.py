@@ -1,19 +1,17 @@
-r"""Batch-last Threefry draws for a batch of keys: jax.random's numbers, and the gust stream.
+r"""Random draws for a batch of typed keys, components first: jax.random's, and the gusts'.
 
-``jax.random.normal(key, (n,))`` for each key of a batch, under ``vmap``, runs the Threefry
-hash on batch-major ``(B, n)`` counters, which XLA on CPU vectorises poorly: in a sweep the
-gust draws cost scenario 2 about half a step more than scenario 1. Here the same hash
-(``jax.extend.random.threefry2x32_p``, JAX's own primitive) runs elementwise on
-``(n, *batch)`` words, so it fuses and vectorises like the rest of the step.
+:func:`fold_in` and :func:`normal` are ``jax.random``'s own, mapped over a batch of keys and
+laid out batch last; a flight draws them once (its noise key, its filter's initial state),
+outside the step's loop.
 
-The draws are JAX's own (``jax_threefry_partitionable``, the default since JAX 0.5):
-``fold_in(key, d)`` hashes the counter ``(0, d)``; 32-bit random bits ``j`` of a key are
-``h1 ^ h2`` of the hash of ``(0, j)`` (64-bit: ``h1 << 32 | h2``); a uniform fills the
-mantissa of a float in [1, 2); a normal is :math:`\sqrt2\,\mathrm{erfinv}(u)` with ``u``
-uniform in (-1, 1). ``tests/test_wind.py`` checks :func:`fold_in` and :func:`normal`
-against ``jax.random``, and with the option off they fall back to ``vmap`` of
-``jax.random``. :func:`counter_normals` is the gusts' own stream (hashes of counters, both
-output words used), which costs half the hashes.
+:func:`counter_normals` is the gust stream, drawn every step. ``jax.random.normal(
+fold_in(key, k), (5,))`` under ``vmap`` costs six Threefry hashes per step (a fold-in, then
+one per 32-bit word) on batch-major counters, which XLA on CPU vectorises poorly: it made
+the gust draws cost scenario 2 half a step of scenario 1. Here JAX's own Threefry primitive
+(``jax.extend.random.threefry2x32_p``) hashes the counters (k, m) of the key elementwise on
+``(n, *batch)`` words and both output words are used: three hashes for five float32
+normals. The bits become normals by jax.random's map (a uniform filling a float's mantissa,
+then :math:`\sqrt2\,\mathrm{erfinv}`).
 """
 
 from __future__ import annotations
@@ -25,32 +23,20 @@ from jax import lax
 from jax.extend.random import threefry2x32_p
 
 
-def _fast() -> bool:
-    return bool(jax.config.jax_threefry_partitionable)
-
-
-def _words(keys):
-    """A batch of typed Threefry keys as its two uint32 words, each of shape ``keys.shape``."""
-    data = jax.random.key_data(keys)
-    return data[..., 0], data[..., 1]
-
-
-def _keys(w1, w2, like):
-    return jax.random.wrap_key_data(jnp.stack([w1, w2], axis=-1), impl=jax.random.key_impl(like))
-
-
 def fold_in(keys, data):
     """``jax.random.fold_in(key, d)`` for every key of ``keys`` and integer ``d`` of ``data``,
     broadcast together (``data`` of shape ``(n, 1)`` and keys ``(B,)`` give ``(n, B)``)."""
     shape = jnp.broadcast_shapes(jnp.shape(data), keys.shape)
-    if not _fast():
-        flat_k = jnp.broadcast_to(keys, shape).reshape(-1)
-        flat_d = jnp.broadcast_to(jnp.asarray(data), shape).reshape(-1)
-        return jax.vmap(jax.random.fold_in)(flat_k, flat_d).reshape(shape)
-    k1, k2 = (jnp.broadcast_to(w, shape) for w in _words(keys))
-    d = jnp.broadcast_to(jnp.asarray(data).astype(jnp.uint32), shape)
-    o1, o2 = threefry2x32_p.bind(k1, k2, jnp.zeros(shape, jnp.uint32), d)
-    return _keys(o1, o2, keys)
+    flat_k = jnp.broadcast_to(keys, shape).reshape(-1)
+    flat_d = jnp.broadcast_to(jnp.asarray(data), shape).reshape(-1)
+    return jax.vmap(jax.random.fold_in)(flat_k, flat_d).reshape(shape)
+
+
+def normal(keys, n: int, dtype=None):
+    """Standard normals ``(n, *keys.shape)``: ``jax.random.normal(key, (n,), dtype)`` of every
+    key of the batch, components first."""
+    draws = jax.vmap(lambda k: jax.random.normal(k, (n,), dtype))(keys.reshape(-1))
+    return draws.T.reshape((n,) + keys.shape)
 
 
 def _normals_from_bits(bits, dtype):
@@ -69,27 +55,6 @@ def _normals_from_bits(bits, dtype):
     return lax.mul(jnp.asarray(np.sqrt(2), dtype), lax.erf_inv(u))
 
 
-def normal(keys, n: int, dtype=None):
-    """Standard normals ``(n, *keys.shape)``: ``jax.random.normal(key, (n,), dtype)`` of every
-    key of the batch, components first."""
-    dtype = jnp.dtype(dtype or jnp.result_type(float))
-    if not _fast():
-        flat = keys.reshape(-1)
-        draws = jax.vmap(lambda k: jax.random.normal(k, (n,), dtype))(flat)
-        return draws.T.reshape((n,) + keys.shape)
-    k1, k2 = _words(keys)
-    nb = keys.ndim
-    shape = (n,) + keys.shape
-    k1, k2 = (jnp.broadcast_to(k[None], shape) for k in (k1, k2))
-    lo_count = jnp.broadcast_to(jnp.arange(n, dtype=jnp.uint32).reshape((n,) + (1,) * nb), shape)
-    h1, h2 = threefry2x32_p.bind(k1, k2, jnp.zeros(shape, jnp.uint32), lo_count)
-    if jnp.finfo(dtype).bits == 64:
-        bits = (h1.astype(jnp.uint64) << np.uint64(32)) | h2.astype(jnp.uint64)
-    else:
-        bits = h1 ^ h2
-    return _normals_from_bits(bits, dtype)
-
-
 def counter_normals(keys, counter, n: int, dtype=None):
     """``n`` standard normals per (key, counter) pair, ``(n, *shape)`` with ``shape`` the
     broadcast of ``keys.shape`` and ``jnp.shape(counter)``: the Threefry hash of the key at
@@ -99,7 +64,8 @@ def counter_normals(keys, counter, n: int, dtype=None):
     :mod:`quadjax.wind`: half the hashes of ``normal(fold_in(key, counter), (n,))``."""
     dtype = jnp.dtype(dtype or jnp.result_type(float))
     shape = jnp.broadcast_shapes(keys.shape, jnp.shape(counter))
-    k1, k2 = (jnp.broadcast_to(w, shape) for w in _words(keys))
+    words32 = jax.random.key_data(keys)  # (*keys.shape, 2) uint32
+    k1, k2 = (jnp.broadcast_to(words32[..., i], shape) for i in (0, 1))
     c = jnp.broadcast_to(jnp.asarray(counter).astype(jnp.uint32), shape)
     wide = jnp.finfo(dtype).bits == 64
     words = []
