@@ -89,17 +89,32 @@ def gyro_speed(speeds):
     return speeds[0] - speeds[1] + speeds[2] - speeds[3]
 
 
+class Coefficients(NamedTuple):
+    """The model's coefficients (paper Eq 6): inertial couplings a1..a5, input gains b1..b3."""
+
+    a1: jax.Array
+    a2: jax.Array
+    a3: jax.Array
+    a4: jax.Array
+    a5: jax.Array
+    b1: jax.Array
+    b2: jax.Array
+    b3: jax.Array
+
+
+def coefficients(p: PhysParams) -> Coefficients:
+    return Coefficients(
+        (p.iy - p.iz) / p.ix, p.ir / p.ix, (p.iz - p.ix) / p.iy, -p.ir / p.iy,
+        (p.ix - p.iy) / p.iz, p.l / p.ix, p.l / p.iy, p.d / (p.b * p.iz),
+    )  # fmt: skip
+
+
 def acceleration(x1, x2, u, gyro, p: PhysParams, w=None):
     """Second derivative of the pose (6, *batch) for pose ``x1``, rate ``x2`` (6, *batch),
     inputs ``u`` (4, *batch) and parameters ``p`` (scalars or ``batch``-shaped)."""
     phi, theta, psi = x1[0], x1[1], x1[2]
     dphi, dtheta, dpsi = x2[0], x2[1], x2[2]
-    a1 = (p.iy - p.iz) / p.ix
-    a2 = p.ir / p.ix
-    a3 = (p.iz - p.ix) / p.iy
-    a4 = -p.ir / p.iy
-    a5 = (p.ix - p.iy) / p.iz
-    b1, b2, b3 = p.l / p.ix, p.l / p.iy, p.d / (p.b * p.iz)
+    a1, a2, a3, a4, a5, b1, b2, b3 = coefficients(p)
     cphi, sphi = jnp.cos(phi), jnp.sin(phi)
     cth, sth = jnp.cos(theta), jnp.sin(theta)
     cpsi, spsi = jnp.cos(psi), jnp.sin(psi)

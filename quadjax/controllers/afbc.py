@@ -39,8 +39,8 @@ import jax
 import jax.numpy as jnp
 
 from quadjax import fuzzy
-from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
-from quadjax.controllers.common import FilterState, attitude_reference, filter_init
+from quadjax.controllers.base import ControlInputs, Controller
+from quadjax.controllers.common import FilterState, attitude_reference, eq18_outputs, filter_init
 from quadjax.layout import zeros
 from quadjax.params import Gains, Params, SimConfig
 
@@ -103,9 +103,7 @@ def step(state: ControllerState, inputs: ControlInputs, params: Params, config: 
     )  # fmt: skip
 
     new_state = ControllerState(theta_att, theta_pos, eps_att, eps_pos, filt)
-    u = jnp.stack([u_att[0], u_att[1], u_att[2], u4])
-    out = ControlOutputs(u, jnp.stack([u5, u6]), ref.raw)
-    return new_state, out
+    return new_state, eq18_outputs(u_att, u4, u5, u6, ref)
 
 
 CONTROLLER = Controller(

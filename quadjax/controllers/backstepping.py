@@ -37,8 +37,14 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
-from quadjax.controllers.common import FilterState, attitude_reference, filter_init
+from quadjax import plant
+from quadjax.controllers.base import ControlInputs, Controller
+from quadjax.controllers.common import (
+    FilterState,
+    attitude_reference,
+    eq18_outputs,
+    filter_init,
+)
 from quadjax.params import Params, SimConfig, readonly
 
 
@@ -77,16 +83,10 @@ def step(state: State, inputs: ControlInputs, params: Params, config: SimConfig)
     filt, ref = attitude_reference(state.filt, u5, u6, inputs, params, config)
     v_att = _law(ref.att, ref.rate, ref.accel, x1hat[:3], x2hat[:3], g.c1[:3], g.c2[:3])
     dphi, dtheta, dpsi = x2hat[0], x2hat[1], x2hat[2]
-    f_att = jnp.stack([
-        dtheta * dpsi * (p.iy - p.iz) / p.ix,
-        dphi * dpsi * (p.iz - p.ix) / p.iy,
-        dphi * dtheta * (p.ix - p.iy) / p.iz,
-    ])  # fmt: skip
-    g_att = jnp.stack([p.l / p.ix, p.l / p.iy, p.d / (p.b * p.iz)])
-    u_att = (v_att - f_att) / g_att
-    u = jnp.stack([u_att[0], u_att[1], u_att[2], u4])
-    out = ControlOutputs(u, jnp.stack([u5, u6]), ref.raw)
-    return State(filt), out
+    c = plant.coefficients(p)
+    f_att = jnp.stack([dtheta * dpsi * c.a1, dphi * dpsi * c.a3, dphi * dtheta * c.a5])
+    u_att = (v_att - f_att) / jnp.stack([c.b1, c.b2, c.b3])
+    return State(filt), eq18_outputs(u_att, u4, u5, u6, ref)
 
 
 CONTROLLER = Controller(

@@ -22,6 +22,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from quadjax.controllers.base import ControlOutputs
 from quadjax.layout import zeros
 from quadjax.params import RefDerivative, SimConfig
 
@@ -63,6 +64,14 @@ class AttitudeReference(NamedTuple):
     rate: jax.Array  # (3,) their rates [rad/s]
     accel: jax.Array  # (3,) their accelerations [rad/s^2]
     raw: jax.Array  # (3,) Eq 18's (phi_d, theta_d) before the filter, and psi_d [rad]
+
+
+def eq18_outputs(u_att, u4, u5, u6, ref: AttitudeReference) -> ControlOutputs:
+    """The outputs of an Eq-18 controller: ``u = (u1, u2, u3, u4)`` from the attitude
+    loops' ``u_att`` (3, *batch) and the thrust ``u4``; the observer's x, y input
+    ``(u5, u6)``; Eq 18's desired attitude."""
+    return ControlOutputs(jnp.stack([u_att[0], u_att[1], u_att[2], u4]), jnp.stack([u5, u6]),
+                          ref.raw)  # fmt: skip
 
 
 def attitude_reference(filt: FilterState, u5, u6, inputs, params, config: SimConfig):

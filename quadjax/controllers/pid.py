@@ -31,8 +31,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
-from quadjax.controllers.common import FilterState, attitude_reference, filter_init
+from quadjax import plant
+from quadjax.controllers.base import ControlInputs, Controller
+from quadjax.controllers.common import (
+    FilterState,
+    attitude_reference,
+    eq18_outputs,
+    filter_init,
+)
 from quadjax.layout import zeros
 from quadjax.params import Params, SimConfig, readonly
 
@@ -70,15 +76,14 @@ def step(state: State, inputs: ControlInputs, params: Params, config: SimConfig)
     e_att = ref.att - x1hat[:3]
     e_att_dot = ref.rate - x2hat[:3]
     a_att = g.kp[:3] * e_att + g.ki[:3] * state.integral[:3] + g.kd[:3] * e_att_dot
-    u_att = a_att * jnp.stack([p.ix / p.l, p.iy / p.l, p.iz * p.b / p.d])
+    c = plant.coefficients(p)
+    u_att = a_att / jnp.stack([c.b1, c.b2, c.b3])
 
     e = jnp.concatenate([e_att, e_pos])
     # anti-windup: no integration while clamped and growing; then clamp
     winding = (jnp.abs(state.integral) >= g.i_max) & (state.integral * e > 0)
     integral = jnp.clip(state.integral + jnp.where(winding, 0.0, dt * e), -g.i_max, g.i_max)
-    u = jnp.stack([u_att[0], u_att[1], u_att[2], u4])
-    out = ControlOutputs(u, jnp.stack([u5, u6]), ref.raw)
-    return State(integral, filt), out
+    return State(integral, filt), eq18_outputs(u_att, u4, u5, u6, ref)
 
 
 CONTROLLER = Controller(
