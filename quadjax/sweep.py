@@ -137,11 +137,12 @@ def metrics_table(indices, base_seed, factors, m: metrics.Metrics) -> np.ndarray
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
 
-#: Flights per device in a CPU chunk come in multiples of this. XLA's CPU loops run a
-#: vectorised body and a scalar remainder whose transcendentals round differently (by
-#: about 1e-6 in float32), so a flight's result would depend on its position in the chunk,
-#: and a sweep on its chunk size; padding every device's share to a multiple of 64 flights
-#: keeps every flight in the vectorised body (chunk invariance is tested to 1e-6).
+#: Flights per device in a CPU chunk come in multiples of this. The loops that
+#: :data:`CPU_COMPILER_OPTIONS` select run a vectorised body and a scalar remainder whose
+#: transcendentals round differently (by about 2e-6 in float32), so a flight's result would
+#: depend on its position in the chunk, and a sweep on its chunk size; padding every
+#: device's share to a multiple of 64 flights keeps every flight in the vectorised body
+#: (two chunkings are tested equal to the last bit).
 LANES = 64
 
 

@@ -44,7 +44,7 @@ import optax
 
 from quadjax import layout
 from quadjax.controllers import get_controller
-from quadjax.params import Saturation, as_arrays
+from quadjax.params import SUBSYSTEMS, Saturation, as_arrays
 from quadjax.progress import Progress
 from quadjax.sampling import (
     TRAIN_STREAM,
@@ -154,14 +154,11 @@ def validation_score(table_summary: dict, energy_ref: float | None) -> float:
     return score
 
 
-_SUBSYSTEMS = ("phi", "theta", "psi", "z", "x", "y")
-
-
 def _row(step, loss, val, gnorm, gains, names) -> dict:
     row = {"step": step, "train_loss": loss, "val_loss": val, "grad_norm": gnorm}
     for n in names:
         values = np.asarray(getattr(gains, n)).reshape(-1)
-        labels = _SUBSYSTEMS if len(values) == 6 else range(len(values))
+        labels = SUBSYSTEMS if len(values) == 6 else range(len(values))
         for sub, v in zip(labels, values, strict=True):
             row[f"{n}_{sub}"] = float(v)
     return row
