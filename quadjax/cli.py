@@ -233,13 +233,16 @@ def cmd_sweep(a) -> int:
     if a.cluster and n_proc > 1:
         raise ValidationError("processes: a cluster launcher starts the processes (give "
                               "--processes 1 with --cluster)", "processes")  # fmt: skip
-    worker = distributed.ENV[0] in os.environ
-    if worker or a.cluster:
-        writer = distributed.is_writer()
-        out = Path(a.out)
-    else:
-        writer = True
-        out = io.prepare_out(a.out, f"runs/sweep{a.scenario}", a.force or a.resume)
+    worker = distributed.launched_locally()
+    if (worker or a.cluster) and a.out is None:
+        raise ValidationError("a sweep over several processes needs out, the folder they "
+                              "share", "out")  # fmt: skip
+    writer = distributed.is_writer() if worker or a.cluster else True
+    out = (
+        io.prepare_out(a.out, f"runs/sweep{a.scenario}", a.force or a.resume)
+        if writer
+        else Path(a.out)
+    )
     if n_proc > 1 and not worker:  # start the workers: every one of them runs this command
         argv = _without(_without(a.argv, "--processes", True), "--out", True)
         print(f"quadjax sweep: {n_proc} local processes joined by jax.distributed -> {out}")

@@ -39,10 +39,15 @@ def _use_cpu_collectives():
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
 
 
+def launched_locally() -> bool:
+    """Whether :func:`launch_local` started this process (the variables of :data:`ENV`)."""
+    return ENV[0] in os.environ
+
+
 def initialize_from_env() -> bool:
-    """Join the local group if this process was started by :func:`launch_local` (the
-    variables of :data:`ENV` are set); must run before JAX's first computation."""
-    if ENV[0] not in os.environ:
+    """Join the local group if this process was started by :func:`launch_local`; must run
+    before JAX's first computation."""
+    if not launched_locally():
         return False
     _use_cpu_collectives()
     jax.distributed.initialize(os.environ[ENV[0]], int(os.environ[ENV[1]]), int(os.environ[ENV[2]]))
