@@ -13,8 +13,8 @@ import numpy as np
 
 from quadjax.battery import check_battery
 from quadjax.controllers import Controller, get_controller
-from quadjax.params import Params, SimConfig
-from quadjax.validation import ValidationError, check_positive, fail
+from quadjax.params import SUBSYSTEMS, Params, Realism, SimConfig
+from quadjax.validation import ValidationError, check_positive, check_range, fail
 from quadjax.wind import check_wind
 
 _PHYS_FIELDS = ("m", "l", "ix", "iy", "iz", "ir", "b", "d", "g", "f_max")
@@ -75,6 +75,34 @@ def check_phys(p, source="plant"):
         check_positive(f"{source}.{name}", getattr(p, name))
 
 
+def check_realism(r: Realism, source="realism"):
+    """Sensor-noise standard deviations (6 finite numbers >= 0, [rad, m]) and a rotor time
+    constant in (0, 1] s."""
+    std = np.asarray(r.sensor_std, dtype=float)
+    if std.shape != (6,) or not np.all(np.isfinite(std)) or not np.all(std >= 0):
+        fail(f"{source}.sensor_std", std.tolist(),
+             f"6 finite numbers >= 0 ({', '.join(SUBSYSTEMS)}) [rad, m]")  # fmt: skip
+    check_range(f"{source}.rotor_tau", r.rotor_tau, 0.0, 1.0, lo_open=True, hi_open=False)
+
+
+def realism_from_dict(d, source="sensor noise") -> np.ndarray:
+    """Per-channel sensor-noise standard deviations from a mapping of any subset of the
+    channel names (phi, theta, psi [rad], z, x, y [m]); the others keep the cited defaults."""
+    if not isinstance(d, Mapping):
+        fail(source, type(d).__name__, f"a JSON object with any of {', '.join(SUBSYSTEMS)}")
+    unknown = sorted(set(d) - set(SUBSYSTEMS))
+    if unknown:
+        raise ValidationError(f"{source}: unknown channel {unknown[0]!r}: expected any of "
+                              f"{', '.join(SUBSYSTEMS)}", f"{source}.{unknown[0]}")  # fmt: skip
+    std = np.array(Realism().sensor_std, dtype=float)
+    for name, value in d.items():
+        v = value if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+        if v is None or not np.isfinite(v) or v < 0:
+            fail(f"{source}.{name}", value, "a finite number >= 0 [rad or m]")
+        std[SUBSYSTEMS.index(name)] = v
+    return std
+
+
 def check_params(params: Params, config: SimConfig):
     """Validate a whole :class:`~quadjax.params.Params` (concrete values) for ``config``."""
     check_phys(params.plant, "plant")
@@ -82,6 +110,7 @@ def check_params(params: Params, config: SimConfig):
     check_gains(params.gains, get_controller(config.controller))
     check_wind(params.wind)
     check_battery(params.battery, config.battery_extraction)
+    check_realism(params.realism)
     for name in ("x1", "x2", "x1hat", "x2hat"):
         arr = np.asarray(getattr(params.init, name), dtype=float)
         if arr.shape != (6,) or not np.all(np.isfinite(arr)):

@@ -22,6 +22,7 @@ from quadjax import tune as tuning
 from quadjax.battery_flight import flight_time
 from quadjax.controllers import CONTROLLERS
 from quadjax.metrics import t_window
+from quadjax.params import ROTOR_TAU_TYPICAL, SENSOR_STD_TYPICAL, Realism
 from quadjax.scenarios import get_scenario
 from quadjax.validation import ValidationError
 
@@ -45,10 +46,14 @@ def _expose_cpu_cores():
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
 
 
-def _common(p, scenario_default: int):
-    p.add_argument(
-        "--scenario", type=int, default=scenario_default, help="paper scenario: 1, 2 or 3"
-    )
+def _common(p, scenario_default: int, scenario_list: bool = False):
+    if scenario_list:
+        p.add_argument("--scenario", type=_scenario_list, default=(scenario_default,),
+                       help="paper scenario(s): 1, 2 or 3, or a list (2,3: their mixture)")  # fmt: skip
+    else:
+        p.add_argument(
+            "--scenario", type=int, default=scenario_default, help="paper scenario: 1, 2 or 3"
+        )
     p.add_argument(
         "--duration", type=float, default=None, help="flight length [s] (the scenario's)"
     )
@@ -67,8 +72,28 @@ def _common(p, scenario_default: int):
     _extraction(p)
     p.add_argument("--voltage-sag", action="store_true",
                    help="rotor-force limit scales with (V / V_full)^2")  # fmt: skip
+    p.add_argument(
+        "--sensor-noise", nargs="?", const="typical", default=None, metavar="FILE",
+        help="white noise on the measured pose: the cited defaults (phi, theta, psi "
+        f"{SENSOR_STD_TYPICAL[0]:g} rad; z, x, y {SENSOR_STD_TYPICAL[3]:g} m), or a JSON file "
+        "of per-channel standard deviations",
+    )  # fmt: skip
+    p.add_argument(
+        "--rotor-tau", type=float, default=None, metavar="SECONDS",
+        help=f"first-order rotor lag with this time constant (typical: {ROTOR_TAU_TYPICAL:g} s)",
+    )  # fmt: skip
     p.add_argument("--out", default=None, help="output folder (default: a new one under runs/)")
     p.add_argument("--force", action="store_true", help="overwrite results already in --out")
+
+
+def _scenario_list(text: str) -> tuple:
+    try:
+        numbers = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        numbers = ()
+    if not numbers or len(set(numbers)) != len(numbers) or not set(numbers) <= {1, 2, 3}:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 1, 2 or 3, or a list like 2,3")
+    return numbers
 
 
 def _extraction(p):
@@ -80,13 +105,29 @@ def _extraction(p):
 
 def _build(a, **extra):
     """The scenario of the common flags."""
-    base = get_scenario(a.scenario).params  # validates the scenario number
-    params = base._replace(battery=io.battery_preset_or_file(a.battery))
+    return _build_scenario(a, a.scenario, **extra)
+
+
+def _realism(a) -> Realism:
+    """The sensor noise and rotor lag of ``--sensor-noise`` and ``--rotor-tau``."""
+    r = Realism()
+    if a.sensor_noise not in (None, "typical"):
+        r = r._replace(sensor_std=io.load_sensor_noise(a.sensor_noise))
+    if a.rotor_tau is not None:
+        r = r._replace(rotor_tau=a.rotor_tau)
+    return r
+
+
+def _build_scenario(a, number: int, **extra):
+    """Scenario ``number`` with the common flags."""
+    base = get_scenario(number).params  # validates the scenario number
+    params = base._replace(battery=io.battery_preset_or_file(a.battery), realism=_realism(a))
     gains = io.load_gains(a.gains, a.controller) if a.gains else None
     return api.build(
-        a.scenario, duration=a.duration, gains=gains, params=params, controller=a.controller,
+        number, duration=a.duration, gains=gains, params=params, controller=a.controller,
         observer_xy=a.observer_xy, battery_extraction=a.battery_extraction,
-        voltage_sag=a.voltage_sag, **extra,
+        voltage_sag=a.voltage_sag, sensor_noise=a.sensor_noise is not None,
+        rotor_lag=a.rotor_tau is not None, **extra,
     )  # fmt: skip
 
 
@@ -122,11 +163,20 @@ def _parser():
     w.add_argument("--cluster", action="store_true",
                    help="join a cluster launcher's processes (srun; jax.distributed reads SLURM)")  # fmt: skip
 
-    t = sub.add_parser("tune", help="tune gains by gradient descent: gains.json, history.csv, "
-                       "summary.json, loss.png", **kw)  # fmt: skip
-    _common(t, 2)
+    t = sub.add_parser("tune", help="tune gains (adam, CMA-ES or random search): gains.json, "
+                       "history.csv, summary.json, loss.png", **kw)  # fmt: skip
+    _common(t, 2, scenario_list=True)
+    t.add_argument("--method", choices=tuning.METHODS, default="adam",
+                   help="adam (gradients), cmaes (evosax, the cmaes extra) or random search")  # fmt: skip
     t.add_argument("--steps", type=int, default=30, help="optimisation steps")
-    t.add_argument("--batch", type=int, default=16, help="gust seeds and inertia draws per step")
+    t.add_argument("--batch", type=int, default=16, help="flights simulated per step")
+    t.add_argument("--population", type=int, default=None,
+                   help="cmaes / random: candidates per step, each flying batch / population "
+                   "draws (default: batch / 2)")  # fmt: skip
+    t.add_argument("--sigma", type=float, default=0.3,
+                   help="cmaes initial step / random spread in the log-gains")  # fmt: skip
+    t.add_argument("--resume", action="store_true",
+                   help="continue the interrupted run in --out from its checkpoint")  # fmt: skip
     t.add_argument("--seed", type=int, default=0, help="base seed")
     t.add_argument("--tune", default=None,
                    help="comma-separated gain names (default: the controller's, afbc: c1,c2,gamma)")  # fmt: skip
@@ -280,15 +330,30 @@ def cmd_sweep(a) -> int:
 
 
 def cmd_tune(a) -> int:
-    sc = _build(a)
+    scs = [_build_scenario(a, n) for n in a.scenario]
     names = tuple(n.strip() for n in a.tune.split(",") if n.strip()) if a.tune else None
     spec = tuning.TuneSpec(a.steps, a.batch, a.seed, names, a.lr, a.inertia_spread, a.cvar,
-                           a.val_every, a.val_count)  # fmt: skip
-    out = io.prepare_out(a.out, f"runs/tune{a.scenario}", a.force)
-    print(f"quadjax tune: scenario {a.scenario}, {a.controller}, {spec.steps} steps of "
-          f"{spec.batch} flights of {sc.config.duration:g} s -> {out}")  # fmt: skip
-    result = tuning.tune(sc, spec, progress=True)
-    io.write_tune(out, result, spec, sc, command=" ".join(["quadjax", *a.argv]))
+                           a.val_every, a.val_count, method=a.method, population=a.population,
+                           sigma=a.sigma)  # fmt: skip
+    if a.resume and a.out is None:
+        raise ValidationError("resume needs out (the folder of the interrupted run)", "out")
+    label = ",".join(map(str, a.scenario))
+    out = io.prepare_out(a.out, f"runs/tune{label.replace(',', '_')}", a.force or a.resume)
+    extra = [n for n, on in (("sensor noise", scs[0].config.sensor_noise),
+                             ("rotor lag", scs[0].config.rotor_lag)) if on]  # fmt: skip
+    print(f"quadjax tune: scenario {label}, {a.controller}, {a.method}, {spec.steps} steps of "
+          f"{spec.batch} flights of {scs[0].config.duration:g} s"
+          f"{' with ' + ' and '.join(extra) if extra else ''} -> {out}")  # fmt: skip
+    try:
+        result = tuning.tune(scs, spec, progress=True, checkpoint=out / tuning.CHECKPOINT,
+                             resume=a.resume)  # fmt: skip
+    except KeyboardInterrupt:
+        sys.stderr.write(
+            f"\nquadjax tune: interrupted; the last finished step is saved in "
+            f"{out}/{tuning.CHECKPOINT}. Resume with the same command plus --resume --out {out}\n"
+        )
+        return 130
+    io.write_tune(out, result, spec, scs[0], command=" ".join(["quadjax", *a.argv]))
     first = result.history[0]["val_loss"]
     best = min(r["val_loss"] for r in result.history if r["val_loss"] is not None)
     print(f"  validation score (mean position rms [m]): starting gains {first:.4f}, best "
@@ -296,6 +361,10 @@ def cmd_tune(a) -> int:
     print(f"  first step (compile) {result.compile_s:.1f} s, then {result.step_s:.2f} s per step")
     for n in result.names:
         print(f"  {n}: {np.round(getattr(result.gains, n), 4).tolist()}")
+    if result.order:
+        r = np.round(result.order["ratio"], 2).tolist()
+        print(f"  observer / loop pole-rate ratio per channel: {r} (bound "
+              f"{np.round(result.order['bound'], 2).tolist()})")  # fmt: skip
     print(f"  wrote {out}/gains.json, history.csv, summary.json and loss.png")
     return 0
 
@@ -369,9 +438,12 @@ COMMANDS = {
 
 def _message(e: ValidationError, parser_flags: set) -> str:
     """The library's message, prefixed with the flag that set the field it names."""
-    field = (e.field or "").split(".")[0].split(" ")[0]
-    flag = FLAG_OF_FIELD.get(field, "--" + field.replace("_", "-"))
-    return f"{flag}: {e}" if flag in parser_flags else str(e)
+    parts = (e.field or "").split(" ")[0].split(".")
+    for field in (parts[0], parts[-1]):  # "seeds", or "realism.rotor_tau"
+        flag = FLAG_OF_FIELD.get(field, "--" + field.replace("_", "-"))
+        if flag in parser_flags:
+            return f"{flag}: {e}"
+    return str(e)
 
 
 def main(argv=None) -> int:

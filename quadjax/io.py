@@ -22,7 +22,7 @@ import numpy as np
 
 from quadjax import battery, metrics, sampling
 from quadjax.battery import check_battery
-from quadjax.checks import gains_from_mapping
+from quadjax.checks import gains_from_mapping, realism_from_dict
 from quadjax.controllers import Controller, get_controller
 from quadjax.params import BatteryParams
 from quadjax.validation import ValidationError, fail
@@ -159,6 +159,12 @@ def load_gains(path, controller: str | Controller = "afbc", base=None):
     return gains_from_mapping(d, ctrl, base, source=f"gains file {path}")
 
 
+def load_sensor_noise(path) -> np.ndarray:
+    """Per-channel sensor-noise standard deviations from a JSON object (any subset of phi,
+    theta, psi [rad], z, x, y [m]; :func:`quadjax.checks.realism_from_dict`)."""
+    return realism_from_dict(read_json(path, "sensor noise"), source=f"sensor noise file {path}")
+
+
 def battery_from_dict(d: dict, source: str = "battery") -> BatteryParams:
     """A cell's datasheet and pack layout from a mapping with exactly the keys of
     :data:`quadjax.battery.DATASHEET_FIELDS` (volts, amp-hours, ohms, amps per cell)."""
@@ -246,15 +252,20 @@ def tune_provenance(result, spec, sc, command: str | None = None) -> dict:
     """Where tuned gains came from: the command, seeds, method and loss, the versions and
     the validation score (gains.json's :data:`PROVENANCE`)."""
     scores = [r["val_loss"] for r in result.history if r["val_loss"] is not None]
+    scenarios = list(result.scenarios) or [sc.number]
     return {
-        "command": command, "scenario": sc.number, "controller": sc.config.controller,
-        "method": "adam", "loss": "mean" if spec.cvar is None else f"cvar {spec.cvar:g}",
+        "command": command, "scenario": scenarios[0] if len(scenarios) == 1 else scenarios,
+        "controller": sc.config.controller, "method": result.method,
+        "loss": "mean" if spec.cvar is None else f"cvar {spec.cvar:g}",
         "tuned": list(result.names), "steps": len(result.history) - 1, "batch": spec.batch,
+        "population": None if result.method == "adam" else spec.population_size,
         "duration": sc.config.duration, "base_seed": spec.base_seed,
+        "sensor_noise": sc.config.sensor_noise, "rotor_lag": sc.config.rotor_lag,
         "train_seed": sampling.stream_seed(spec.base_seed, sampling.TRAIN_STREAM),
         "validation_seed": sampling.stream_seed(spec.base_seed, sampling.VALIDATION_STREAM),
         "validation_count": spec.val_count, "validation_score_start": scores[0] if scores else None,
         "validation_score_best": min(scores) if scores else None, "best_step": result.best_step,
+        "order": result.order,
         "quadjax_version": version("quadjax"), "jax_version": jax.__version__,
     }  # fmt: skip
 
@@ -264,21 +275,18 @@ def write_tune(out: Path, result, spec, sc, command: str | None = None):
     loss.png."""
     from quadjax import plotting  # deferred: matplotlib loads only when figures are written
 
-    save_gains(out / "gains.json", result.gains, tune_provenance(result, spec, sc, command))
+    provenance = tune_provenance(result, spec, sc, command)
+    save_gains(out / "gains.json", result.gains, provenance)
     header = list(result.history[0].keys())
     fmt = lambda v: "" if v is None else (f"{v:.9g}" if isinstance(v, float) else v)  # noqa: E731
     write_csv(out / "history.csv", header, [[fmt(r[h]) for h in header] for r in result.history])
-    scores = [r["val_loss"] for r in result.history if r["val_loss"] is not None]
     write_json(out / "summary.json", {
-        "scenario": sc.number, "controller": sc.config.controller,
-        "observer_xy": sc.config.observer_xy.value, "duration": sc.config.duration,
-        "tuned": list(result.names),
+        **provenance, "observer_xy": sc.config.observer_xy.value,
         "spec": {k: (v._asdict() if hasattr(v, "_asdict") else v)
                  for k, v in dataclasses.asdict(spec).items()},
-        "steps": len(result.history) - 1,
         "validation_paper_gains": result.history[0]["val_loss"],
-        "validation_best": min(scores) if scores else None, "best_step": result.best_step,
-        "compile_s": result.compile_s, "step_s": result.step_s, "jax_version": jax.__version__,
+        "validation_best": provenance["validation_score_best"],
+        "compile_s": result.compile_s, "step_s": result.step_s,
     })  # fmt: skip
     save_figures({"loss": plotting.loss_figure(result.history)}, out)
 

@@ -121,6 +121,26 @@ class BatteryParams(NamedTuple):
     soc0: float = 100.0  # initial state of charge [%]
 
 
+# Cited defaults of the realism options (SimConfig.sensor_noise, SimConfig.rotor_lag).
+# Sensor noise, per channel (phi, theta, psi [rad], z, x, y [m]): the odometry sensor of the
+# RotorS simulator (ETH Zurich ASL, rotors_simulator, as its MAV models configure it:
+# noise_normal_position 0.01 m, noise_normal_quaternion 0.017, about 1 deg), typical of a
+# motion-capture or a visual-inertial pose estimate.
+SENSOR_STD_TYPICAL = (0.017, 0.017, 0.017, 0.01, 0.01, 0.01)
+# Rotor time constant [s]: RotorS's motor model spins up with 0.0125 s and down with 0.025 s
+# (its 2300 KV motors); one first-order constant takes the slower, 0.025 s.
+ROTOR_TAU_TYPICAL = 0.025
+
+
+class Realism(NamedTuple):
+    """What a real vehicle adds to the paper's model, used only where ``SimConfig`` turns it
+    on (off by default, so the paper's scenarios stay the paper's; :mod:`quadjax.simulate`):
+    Gaussian noise on the measured pose and a first-order lag of the rotor forces."""
+
+    sensor_std: np.ndarray = readonly(*SENSOR_STD_TYPICAL)  # (6,) [rad, m] per channel
+    rotor_tau: float = ROTOR_TAU_TYPICAL  # [s] rotor-force time constant
+
+
 class InitialConditions(NamedTuple):
     """Initial plant and observer states (paper Sec. 5). Each (6,)."""
 
@@ -140,6 +160,7 @@ class Params(NamedTuple):
     battery: BatteryParams = BatteryParams()
     init: InitialConditions = InitialConditions()
     reference: tuple = ()  # parameters of the reference function (a pytree)
+    realism: Realism = Realism()  # sensor noise and rotor lag (where SimConfig turns them on)
 
 
 class Integrator(str, enum.Enum):
@@ -213,6 +234,8 @@ class SimConfig:
     observer_xy: ObserverXY = ObserverXY.VIRTUAL  # the paper's form; "thrust": round 1's
     battery_extraction: BatteryExtraction = BatteryExtraction.MATLAB
     voltage_sag: bool = False  # rotor-force limit scales with (V / V_full)^2
+    sensor_noise: bool = False  # the observer measures the pose with Params.realism.sensor_std
+    rotor_lag: bool = False  # rotor forces lag the commanded ones by Params.realism.rotor_tau
     record_every: int = 10  # record one sample every this many steps (0: record nothing)
     t_transient: float = 10.0  # metrics (rms, max) are taken over t >= t_transient
     divergence_bound: float = 1e3  # |state| above this (or non-finite) flags divergence
@@ -243,7 +266,7 @@ class SimConfig:
         ):
             v.fail("record_every", self.record_every, "a non-negative integer")
         object.__setattr__(self, "record_every", int(self.record_every))
-        for name in ("wind", "voltage_sag"):
+        for name in ("wind", "voltage_sag", "sensor_noise", "rotor_lag"):
             v.check_bool(name, getattr(self, name))
         v.check_range("t_transient", self.t_transient, 0.0, math.inf)
         for name in ("smooth_sharpness", "filter_wn", "filter_zeta", "divergence_bound"):

@@ -164,6 +164,15 @@ def step(state: PlantState, inputs: PlantInputs, p: PhysParams, config: SimConfi
     return nxt, x1
 
 
+def lag_forces(previous, commanded, tau, dt):
+    r"""First-order rotor lag :math:`\tau\dot F = F_{cmd} - F`, discretised exactly for a
+    command held over the step: :math:`F_k = F_{k-1} + (1 - e^{-dt/\tau})(F_{cmd,k} -
+    F_{k-1})`. Resolution: step k's realised force is the filter's value after step k's
+    command (so ``tau -> 0`` gives the unlagged loop exactly, not a one-step delay); it stays
+    in ``[0, F_max]`` when the commands do (a convex combination)."""
+    return previous + (1.0 - jnp.exp(-dt / tau)) * (commanded - previous)
+
+
 def hover_forces(p: PhysParams):
     """Rotor forces (4, *batch) that hold a level hover: m g / 4 each."""
     h = jnp.asarray(p.m * p.g / 4)

@@ -76,3 +76,11 @@ def counter_normals(keys, counter, n: int, dtype=None):
         else:
             words.extend([h1, h2])
     return _normals_from_bits(jnp.stack(words[:n]), dtype)
+
+
+def block_normals(keys, k0, steps: int, n: int, dtype=None):
+    """The per-step streams of ``steps`` consecutive steps from step ``k0``: ``(steps, n,
+    *keys.shape)``, step k's being ``counter_normals(keys, k, n)``. Drawn once per block of
+    steps (outside the step's loop); a step's draws depend on (key, k) alone."""
+    ks = (k0 + jnp.arange(steps, dtype=jnp.int32)).reshape((steps,) + (1,) * keys.ndim)
+    return jnp.moveaxis(counter_normals(keys, ks, n, dtype), 0, 1)

@@ -9,10 +9,12 @@ the battery and the gust filter. One closed-loop step at time :math:`t_k = k\,dt
 1. reference :math:`(x_d, y_d, z_d, \psi_d)` and its rate (``jax.jvp``);
 2. controller on the observer's estimates -> commanded :math:`u` and the virtual
    :math:`(u_5, u_6)`;
-3. inverse mixing, rotor saturation (optionally with the battery's voltage sag), realised
-   :math:`u`, rotor speeds, power;
+3. inverse mixing, rotor saturation (optionally with the battery's voltage sag), optionally
+   the first-order rotor lag (``SimConfig.rotor_lag``, :func:`quadjax.plant.lag_forces`;
+   the forces start at hover, :math:`m g / 4`), realised :math:`u`, rotor speeds, power;
 4. gust (Dryden filter state) -> disturbance;
-5. plant, observer (measurement :math:`y = x_1(t_k)`), battery and gust filter advance.
+5. plant, observer (measurement :math:`y = x_1(t_k)`, plus white noise with
+   ``SimConfig.sensor_noise``, :mod:`quadjax.sensors`), battery and gust filter advance.
 
 It returns the next state and the :class:`Sample` of the instant :math:`t_k`; the metrics
 (:mod:`quadjax.metrics`) accumulate from that sample in :func:`advance`, and the rollout
@@ -45,7 +47,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from quadjax import battery, layout, metrics, observer, plant, reference, wind
+from quadjax import battery, layout, metrics, observer, plant, reference, sensors, wind
 from quadjax.controllers import ControlInputs, get_controller
 from quadjax.metrics import Metrics, t_window
 from quadjax.params import GustCoupling, Params, SimConfig
@@ -59,6 +61,7 @@ class SimState(NamedTuple):
     observer: observer.ObserverState
     controller: Any  # the controller's own state pytree
     wind: jax.Array  # (5, *batch) Dryden filter state
+    rotors: jax.Array  # (4, *batch) realised rotor forces of the last step [N] (rotor lag)
     battery: battery.BatteryState
     acc: dict  # running values of quadjax.metrics
     diverged: jax.Array  # batch, bool
@@ -101,7 +104,7 @@ def derive_models(params: Params, config: SimConfig) -> Models:
 def init_state(params: Params, models: Models, key, config: SimConfig) -> SimState:
     """The state at t = 0 of the flights whose gust keys are ``key`` (batch shape
     ``key.shape``); the initial conditions are shared."""
-    ic, batch = params.init, key.shape
+    ic, batch = params.init, key.shape  # params conformed (conform_params)
     dtype = jnp.asarray(ic.x1).dtype
     f = lambda x: layout.broadcast(jnp.asarray(x, dtype), batch)  # noqa: E731
     if config.wind:
@@ -114,6 +117,7 @@ def init_state(params: Params, models: Models, key, config: SimConfig) -> SimSta
         observer.ObserverState(f(ic.x1hat), f(ic.x2hat)),
         get_controller(config.controller).init(dtype, batch),
         w0,
+        jnp.broadcast_to(plant.hover_forces(params.plant), (4,) + tuple(batch)).astype(dtype),
         battery.init(models.battery, batch),
         metrics.init(dtype, batch),
         jnp.zeros(batch, bool),
@@ -128,6 +132,10 @@ def conform_params(params: Params, batch_shape: tuple) -> Params:
         plant=layout.conform(params.plant, 0, batch_shape, "params.plant"),
         nominal=layout.conform(params.nominal, 0, batch_shape, "params.nominal"),
         gains=layout.conform(params.gains, 1, batch_shape, "params.gains"),
+        realism=params.realism._replace(
+            sensor_std=layout.lift(params.realism.sensor_std, len(batch_shape)),
+            rotor_tau=layout.lift(params.realism.rotor_tau, len(batch_shape)),
+        ),
     )
 
 
@@ -144,8 +152,10 @@ def _xyz(v6):
 def step(state: SimState, params: Params, models: Models, noise, ref_fn, config: SimConfig):
     """One closed-loop step (wiring only): returns ``(next_state, sample at t_k)``; the
     metrics' running values are left to :func:`advance`. ``params`` are conformed
-    (:func:`conform_params`) and ``noise`` (5, *batch) are the step's gust normals
-    (:func:`quadjax.wind.block_noise`; None without wind)."""
+    (:func:`conform_params`) and ``noise`` is the step's pair (gust normals (5, *batch),
+    sensor normals (6, *batch)) (:func:`quadjax.wind.block_noise`,
+    :func:`quadjax.sensors.block_noise`; each None where its option is off)."""
+    gust_noise, sensor_noise = noise
     dtype = state.plant.x1.dtype
     batch = state.diverged.shape
     t = state.k.astype(dtype) * config.dt
@@ -170,6 +180,8 @@ def step(state: SimState, params: Params, models: Models, noise, ref_fn, config:
     forces = plant.saturate(
         plant.inverse_mixing(ctrl.u), f_max, config.saturation, config.smooth_sharpness
     )
+    if config.rotor_lag:
+        forces = plant.lag_forces(state.rotors, forces, params.realism.rotor_tau, config.dt)
     u = plant.mixing(forces)
     speeds = plant.rotor_speeds(forces, params.plant.b)
     gyro = plant.gyro_speed(speeds)
@@ -177,7 +189,7 @@ def step(state: SimState, params: Params, models: Models, noise, ref_fn, config:
 
     zeros3 = layout.zeros((3,), batch, dtype)
     if config.wind:
-        wind_next, g_xyz = wind.step(state.wind, wind.WindInputs(noise), models.wind)
+        wind_next, g_xyz = wind.step(state.wind, wind.WindInputs(gust_noise), models.wind)
     else:
         wind_next, g_xyz = state.wind, zeros3
     g_zxy = _zxy(g_xyz)
@@ -191,11 +203,16 @@ def step(state: SimState, params: Params, models: Models, noise, ref_fn, config:
     plant_next, y = plant.step(
         state.plant, plant.PlantInputs(u, gyro, w_acc, v_gust), params.plant, config
     )
-    obs_next, _ = observer.step(obs, observer.ObserverInputs(y, u, gyro, ctrl.u_xy), params, config)
+    y_meas = (
+        y if sensor_noise is None else sensors.measure(y, params.realism.sensor_std, sensor_noise)
+    )
+    obs_next, _ = observer.step(
+        obs, observer.ObserverInputs(y_meas, u, gyro, ctrl.u_xy), params, config
+    )
     bat_next, current = battery.step(state.battery, power, models.battery, config)
 
     nxt = SimState(
-        state.k + 1, plant_next, obs_next, ctrl_next, wind_next, bat_next, state.acc,
+        state.k + 1, plant_next, obs_next, ctrl_next, wind_next, forces, bat_next, state.acc,
         state.diverged,
     )  # fmt: skip
     sample = Sample(
@@ -272,11 +289,15 @@ def rollout(
     block = rec if rec > 0 else min(n, 100)
     n_blocks, rest = divmod(n, block)
 
-    keys = wind.noise_keys(key) if config.wind else None
+    gust_keys = wind.noise_keys(key) if config.wind else None
+    sensor_keys = sensors.noise_keys(key) if config.sensor_noise else None
     dtype = state.plant.x1.dtype
 
-    def noise(s, n):  # the gust normals of the next n steps, drawn at once
-        return wind.block_noise(keys, s.k, n, dtype) if config.wind else None
+    def noise(s, n):  # the gust and sensor normals of the next n steps, drawn at once
+        return (
+            None if gust_keys is None else wind.block_noise(gust_keys, s.k, n, dtype),
+            None if sensor_keys is None else sensors.block_noise(sensor_keys, s.k, n, dtype),
+        )
 
     def one(s, n):
         return advance(s, params, models, n, ref_fn, config)
@@ -308,9 +329,8 @@ def rollout(
         held = jax.tree_util.tree_map(lambda old, new: jnp.where(stopped, old, new), state, s_end)
         state = held._replace(k=jnp.where(jnp.all(stopped), state.k, s_end.k))
     if rec > 0:
-        n_last = noise(state, 1)
-        _, last = step(state, params, models, None if n_last is None else n_last[0], ref_fn,
-                       config)  # fmt: skip
+        n_last = jax.tree_util.tree_map(lambda x: x[0], noise(state, 1))
+        _, last = step(state, params, models, n_last, ref_fn, config)
         samples = jax.tree_util.tree_map(
             lambda xs, x: jnp.concatenate([xs, x[None]]), samples, last
         )

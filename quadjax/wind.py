@@ -149,9 +149,8 @@ def noise_keys(key):
 def block_noise(keys, k0, n: int, dtype=None):
     """The unit normals (n, 5, *batch) that drive steps ``k0 .. k0 + n - 1`` of the
     trajectories with noise keys ``keys`` (:func:`noise_keys`): step k's are
-    ``counter_normals(noise_key, k, 5)``."""
-    ks = (k0 + jnp.arange(n, dtype=jnp.int32)).reshape((n,) + (1,) * keys.ndim)
-    return jnp.moveaxis(rng.counter_normals(keys, ks, N_STATES, dtype), 0, 1)
+    ``counter_normals(noise_key, k, 5)`` (:func:`quadjax.rng.block_normals`)."""
+    return rng.block_normals(keys, k0, n, N_STATES, dtype)
 
 
 class WindInputs(NamedTuple):

@@ -129,3 +129,63 @@ def test_gains_json_keeps_its_provenance_apart(tmp_path):
     assert p["command"] == "quadjax tune" and p["quadjax_version"]
     g = quadjax.load_gains(tmp_path / "g.json")
     np.testing.assert_array_equal(g.c1, [1.0, 1, 1, 2, 2, 2])
+
+
+def test_order_ratios_are_the_pole_rates_of_observer_and_loop():
+    """The paper's x channel: observer s^2 + 8 s + 16 (double pole at 4 rad/s), loop
+    s^2 + 15 s + 51 (poles 5.21 and 9.79 rad/s); psi: observer s^2 + 5 s + 10 (complex, rate
+    2.5), loop s^2 + 3 s + 3 (complex, rate 1.5)."""
+    with jax.enable_x64(True):
+        r = np.asarray(tune.order_ratios(as_arrays(quadjax.Gains())))
+        loop_x = min(abs(np.roots([1, 15, 51])))
+        assert r[4] == pytest.approx(4.0 / loop_x, rel=1e-12)
+        assert r[2] == pytest.approx(2.5 / 1.5, rel=1e-12)
+        g = as_arrays(quadjax.Gains())
+        bound = jnp.minimum(1.0, tune.order_ratios(g))
+        assert float(tune.order_penalty(g, bound)) == 0.0  # the start is feasible
+        fast = g._replace(c1=g.c1.at[3].set(12.0))  # z loop at ~12 rad/s, observer at 4
+        expect = tune.ORDER_WEIGHT * (1.0 - float(tune.order_ratios(fast)[3])) ** 2
+        assert float(tune.order_penalty(fast, bound)) == pytest.approx(expect, rel=1e-12)
+        grad = jax.grad(lambda k1: tune.order_penalty(fast._replace(k1=k1), bound))(g.k1)
+        assert np.all(np.isfinite(grad)) and grad[3] < 0  # a faster observer lowers it
+
+
+def _interrupt_at(step):
+    def hook(s):
+        if s == step:
+            raise KeyboardInterrupt
+
+    return hook
+
+
+@pytest.mark.parametrize("method", ["adam", "random", "cmaes"])
+def test_resume_after_an_interrupt_gives_the_uninterrupted_result(method, tmp_path):
+    if method == "cmaes":
+        pytest.importorskip("evosax")
+    sc = quadjax.build(2, duration=0.5)
+    spec = tune.TuneSpec(steps=4, batch=4, val_every=2, val_count=4, method=method)
+    whole = tune.tune(sc, spec)
+    ck = tmp_path / tune.CHECKPOINT
+    with pytest.raises(KeyboardInterrupt):
+        tune.tune(sc, spec, checkpoint=ck, on_step=_interrupt_at(2))
+    resumed = tune.tune(sc, spec, checkpoint=ck, resume=True)
+    for n in quadjax.params.GAIN_NAMES:
+        np.testing.assert_array_equal(getattr(resumed.gains, n), getattr(whole.gains, n))
+    assert resumed.best_step == whole.best_step
+    drop = ("step_s", "wall_s")
+    strip = lambda h: [{k: v for k, v in r.items() if k not in drop} for r in h]  # noqa: E731
+    assert strip(resumed.history) == strip(whole.history)
+    assert [r["flights"] for r in resumed.history] == [0, 4, 8, 12, 16]
+    other = tune.TuneSpec(steps=4, batch=4, val_every=2, val_count=4, method=method, lr=0.1)
+    with pytest.raises(quadjax.ValidationError, match="another run"):
+        tune.tune(sc, other, checkpoint=ck, resume=True)
+
+
+def test_mixture_and_bad_method_settings():
+    s2, s3 = quadjax.build(2, duration=0.3), quadjax.build(3, duration=0.3)
+    res = tune.tune([s2, s3], tune.TuneSpec(steps=1, batch=4, val_every=1, val_count=2))
+    assert res.scenarios == (2, 3) and res.history[1]["flights"] == 4
+    with pytest.raises(quadjax.ValidationError, match="population"):
+        tune.TuneSpec(batch=16, method="random", population=5)
+    with pytest.raises(quadjax.ValidationError, match="method"):
+        tune.TuneSpec(method="sgd")

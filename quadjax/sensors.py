@@ -1,0 +1,36 @@
+r"""Measurement noise on the pose the observer sees (``SimConfig.sensor_noise``).
+
+The observer's measurement is :math:`y_k = x_1(t_k) + \sigma \odot n_k` with
+:math:`n_k \sim \mathcal N(0, I_6)` and the per-channel standard deviations
+:math:`\sigma` of ``Params.realism.sensor_std`` (subsystem order phi, theta, psi [rad], z, x,
+y [m]; the cited defaults are :data:`quadjax.params.SENSOR_STD_TYPICAL`). The metrics and the
+recorded pose stay the true ones.
+
+Resolution: the noise is white and drawn at every step ``dt`` (the measurement arrives at
+the control rate), independent between channels. Like the gust, step k's normals of a
+trajectory are a pure function of (seed, index, k): the counter stream
+:func:`quadjax.rng.counter_normals` of the trajectory's sensor key ``fold_in(gust key, 2)``
+(the gust filter uses ``fold_in(., 0)`` and ``fold_in(., 1)``), so a flight measures the same
+noise alone, in a sweep chunk of any size, or in a tuning batch.
+"""
+
+from __future__ import annotations
+
+from quadjax import rng
+
+N_CHANNELS = 6
+
+
+def noise_keys(key):
+    """The trajectories' sensor-noise keys ``fold_in(key, 2)`` (batch shape ``key.shape``)."""
+    return rng.fold_in(key, 2)
+
+
+def block_noise(keys, k0, n: int, dtype=None):
+    """The unit normals (n, 6, *batch) of steps ``k0 .. k0 + n - 1``."""
+    return rng.block_normals(keys, k0, n, N_CHANNELS, dtype)
+
+
+def measure(pose, std, noise):
+    """The measured pose ``pose + std * noise`` (6, *batch)."""
+    return pose + std * noise
