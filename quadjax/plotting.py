@@ -185,6 +185,38 @@ def loss_figure(history):
     return fig
 
 
+def tuning_report_figure(report: dict):
+    """Left: the validation score (held-out draws) against flights simulated, per run.
+    Right: the held-out per-flight position rms of the paper's gains and of every run
+    (realism as each was trained: off, or noise and lag on)."""
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.5), width_ratios=(1, 1.3))
+    for r in report["runs"]:
+        pts = [(h["flights"], h["val_loss"]) for h in r["history"] if h["val_loss"] is not None]
+        a1.plot(*zip(*pts, strict=True), "o-", ms=3, label=r["label"])
+    a1.set_xlabel("flights simulated")
+    a1.set_ylabel("validation score (mean position rms [m])")
+    a1.set_title("Held-out cost against flights simulated", fontsize=10)
+    a1.grid(alpha=0.3)
+    a1.legend(fontsize=7)
+    data, labels = [], []
+    for key in ("off", "on"):
+        data.append(report["paper"][key]["pos_rms"])
+        labels.append(f"paper\n{key}")
+        for r in report["runs"]:
+            if ("on" if r["realism"] else "off") == key:
+                data.append(r["held_out"][key]["pos_rms"])
+                labels.append(f"{r['label']}\n{key}")
+    a2.boxplot(data, whis=(5, 95), showfliers=True)
+    a2.set_xticks(range(1, len(labels) + 1), labels, fontsize=7, rotation=30)
+    a2.set_ylabel("held-out position rms per flight [m]")
+    n = report["settings"]["held_out_count"]
+    a2.set_title(f"Before and after, {n} held-out flights (off: paper model; on: noise and "
+                 "rotor lag)", fontsize=10)  # fmt: skip
+    a2.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    return fig
+
+
 def compare_figures(result: dict) -> dict:
     """Position-rms distributions per controller and gains (scenario 2), and the p95
     envelope of the position error over time."""

@@ -1,0 +1,77 @@
+"""Tuning methods and losses at an equal budget, on held-out draws (issue: tuning depth).
+
+Runs, each ``--steps`` steps of ``--batch`` flights of ``--duration`` s on scenario 2 (the
+check's size is the default: 30 x 16 x 10 s), with the same seeds:
+
+- adam, CMA-ES and random search on the mean loss, and adam on CVaR (worst 20 %);
+- the same four with sensor noise and rotor lag on in training (SimConfig.sensor_noise,
+  rotor_lag, at the cited defaults);
+- adam on c1, c2, gamma plus the observer gains k1, k2 and the robust-term rate eta (off, on);
+- adam on the mixture of scenarios 2 and 3.
+
+Every tuned set and the paper's gains fly the same ``--held-out`` flights (seed 4242,
+spread 0.4), with realism off and on. Writes results/tuning_report.json, .png and prints a
+table. ``python benchmarks/tuning_report.py`` (about 25 min on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+from quadjax import io, plotting
+from quadjax.tuning_report import Run, run_report
+
+BIG = ("c1", "c2", "gamma", "k1", "k2", "eta")
+
+RUNS = [
+    Run("adam mean"), Run("adam cvar0.2", cvar=0.2), Run("cmaes mean", method="cmaes"),
+    Run("random mean", method="random"),
+    Run("adam mean +nl", realism=True), Run("adam cvar0.2 +nl", cvar=0.2, realism=True),
+    Run("cmaes mean +nl", method="cmaes", realism=True),
+    Run("random mean +nl", method="random", realism=True),
+    Run("adam mean big", names=BIG), Run("adam mean big +nl", names=BIG, realism=True),
+    Run("adam mean sc2,3", scenarios=(2, 3)),
+]  # fmt: skip
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=30)
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--duration", type=float, default=10.0)
+    p.add_argument("--held-out", type=int, default=1000)
+    p.add_argument("--only", default=None, help="comma-separated run labels")
+    p.add_argument("--out", default=str(Path(__file__).parent / "results" / "tuning_report"))
+    a = p.parse_args(argv)
+    runs = [r for r in RUNS if a.only is None or r.label in a.only.split(",")]
+    t0 = time.perf_counter()
+    rep = run_report(runs, steps=a.steps, batch=a.batch, duration=a.duration,
+                     held_out_count=a.held_out, progress=True)  # fmt: skip
+    rep["machine"] = {"platform": platform.platform(), "processor": platform.processor(),
+                      "jax": jax.__version__, "dtype": str(jax.numpy.result_type(float)),
+                      "devices": [str(d) for d in jax.devices()],
+                      "wall_s": time.perf_counter() - t0}  # fmt: skip
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    io.write_json(out.with_suffix(".json"), rep)
+    io.save_figure(plotting.tuning_report_figure(rep), out.with_suffix(".png"))
+    print(f"{'run':>20} {'held-out mean off/on [m]':>26} {'worst decile off/on':>22} "
+          f"{'diverged':>9} {'energy off [J]':>15} {'wall [s]':>9}")  # fmt: skip
+    rows = [("paper", rep["paper"], None)] + [(r["label"], r["held_out"], r) for r in rep["runs"]]
+    for label, h, r in rows:
+        print(f"{label:>20} {h['off']['mean']:12.4f} / {h['on']['mean']:.4f} "
+              f"{h['off']['worst_decile']:12.4f} / {h['on']['worst_decile']:.4f} "
+              f"{h['off']['diverged']:4d}/{h['on']['diverged']:<4d} {h['off']['energy_j']:12.2f} "
+              f"{(r or {}).get('wall_s', 0):9.0f}")  # fmt: skip
+    print(f"wrote {out.with_suffix('.json')} and .png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,101 @@
+"""The tuning report: methods and losses at an equal budget, judged on held-out draws.
+
+:func:`held_out` flies a gains set on a held-out sweep (seeds neither training nor
+validation draws) and gives the numbers the report compares: the mean position rms, the
+worst decile (the mean of the worst 10 % of per-flight position rms), the diverged flights
+and the mean energy. :func:`run_report` tunes each :class:`Run` of a list (method, loss,
+gains tuned, scenarios, realism), evaluates every result and the paper's gains on the same
+held-out flights, and keeps each run's validation curve against the flights it simulated.
+:func:`quadjax.plotting.tuning_report_figure` draws it; ``benchmarks/tuning_report.py``
+runs it at the issue's size and notebook 03 at a small one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from quadjax import api
+from quadjax import tune as tuning
+from quadjax.sweep import COLUMNS, SweepSpec, position_rms, run_sweep
+
+HELD_OUT_SEED = 4242  # the base seed of held-out sweeps (quadjax compare's too)
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One tuning run of the report."""
+
+    label: str
+    method: str = "adam"
+    cvar: float | None = None
+    names: tuple | None = None  # default: the controller's tunable gains
+    scenarios: tuple = (2,)
+    realism: bool = False  # sensor noise and rotor lag on, in training
+
+
+def worst_decile(values) -> float:
+    """The mean of the worst (largest) 10 % of ``values`` (at least one)."""
+    v = np.sort(np.asarray(values, float))
+    k = max(1, int(np.ceil(0.1 * len(v))))
+    return float(v[-k:].mean())
+
+
+def held_out(sc, gains, count: int, inertia_spread: float = 0.4, seed: int = HELD_OUT_SEED):
+    """``gains`` on ``count`` held-out flights of ``sc``: a dict of the report's numbers
+    and the per-flight position rms (a diverged flight at the rms it flew)."""
+    s = sc.replace(params=sc.params._replace(gains=gains))
+    table = run_sweep(s, SweepSpec(count, inertia_spread, base_seed=seed))["table"]
+    pos = position_rms(table)
+    col = {c: i for i, c in enumerate(COLUMNS)}
+    return {
+        "mean": float(pos.mean()), "worst_decile": worst_decile(pos),
+        "diverged": int((table[:, col["diverged"]] > 0.5).sum()),
+        "energy_j": float(table[:, col["energy_j"]].mean()), "pos_rms": pos.tolist(),
+    }  # fmt: skip
+
+
+def _scenario(number, duration, realism: bool):
+    return api.build(number, duration=duration, sensor_noise=realism, rotor_lag=realism)
+
+
+def run_report(runs, *, steps=30, batch=16, duration=10.0, val_every=5, val_count=64,
+               held_out_count=1000, seed=0, progress=False) -> dict:  # fmt: skip
+    """Tune every run of ``runs`` with the same budget and seeds, then evaluate the paper's
+    gains and every tuned set on the same held-out scenario-2 flights, with the realism
+    options off and on. Returns ``{"settings", "paper", "runs": [...]}``; each run has its
+    ``history`` (validation score against flights simulated), ``gains`` and ``held_out``
+    (``{"off": ..., "on": ...}``)."""
+    evaluation = {k: _scenario(2, duration, k == "on") for k in ("off", "on")}
+    paper_gains = evaluation["off"].params.gains
+    out = {
+        "settings": {"steps": steps, "batch": batch, "duration": duration,
+                     "val_every": val_every, "val_count": val_count,
+                     "held_out_count": held_out_count, "held_out_seed": HELD_OUT_SEED,
+                     "seed": seed},
+        "paper": {k: held_out(sc, paper_gains, held_out_count) for k, sc in evaluation.items()},
+        "runs": [],
+    }  # fmt: skip
+    for run in runs:
+        scs = [_scenario(n, duration, run.realism) for n in run.scenarios]
+        spec = tuning.TuneSpec(steps, batch, seed, run.names, cvar=run.cvar, val_every=val_every,
+                               val_count=val_count, method=run.method)  # fmt: skip
+        t0 = time.perf_counter()
+        res = tuning.tune(scs, spec, progress=progress)
+        wall = time.perf_counter() - t0
+        gains = {n: np.asarray(getattr(res.gains, n)).tolist() for n in res.gains._fields}
+        out["runs"].append({
+            **dataclasses.asdict(run), "wall_s": wall, "best_step": res.best_step,
+            "step_s": res.step_s, "compile_s": res.compile_s, "order": res.order, "gains": gains,
+            "history": [{k: r[k] for k in ("step", "flights", "wall_s", "val_loss", "train_loss")}
+                        for r in res.history],
+            "held_out": {k: held_out(sc, res.gains, held_out_count)
+                         for k, sc in evaluation.items()},
+        })  # fmt: skip
+        if progress:
+            h = out["runs"][-1]["held_out"]
+            print(f"  {run.label}: held-out mean {h['off']['mean']:.4f} m (off), "
+                  f"{h['on']['mean']:.4f} m (on); {wall:.0f} s")  # fmt: skip
+    return out
