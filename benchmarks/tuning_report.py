@@ -46,13 +46,15 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--duration", type=float, default=10.0)
     p.add_argument("--held-out", type=int, default=1000)
+    p.add_argument("--across", type=int, default=256,
+                   help="held-out scenario-2 flights (60 s) of the scenarios 1-3 table")  # fmt: skip
     p.add_argument("--only", default=None, help="comma-separated run labels")
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "tuning_report"))
     a = p.parse_args(argv)
     runs = [r for r in RUNS if a.only is None or r.label in a.only.split(",")]
     t0 = time.perf_counter()
     rep = run_report(runs, steps=a.steps, batch=a.batch, duration=a.duration,
-                     held_out_count=a.held_out, progress=True)  # fmt: skip
+                     held_out_count=a.held_out, across_count=a.across, progress=True)  # fmt: skip
     rep["machine"] = {"platform": platform.platform(), "processor": platform.processor(),
                       "jax": jax.__version__, "dtype": str(jax.numpy.result_type(float)),
                       "devices": [str(d) for d in jax.devices()],
@@ -69,6 +71,15 @@ def main(argv=None) -> int:
               f"{h['off']['worst_decile']:12.4f} / {h['on']['worst_decile']:.4f} "
               f"{h['off']['diverged']:4d}/{h['on']['diverged']:<4d} {h['off']['energy_j']:12.2f} "
               f"{(r or {}).get('wall_s', 0):9.0f}")  # fmt: skip
+    if rep["across_paper"]:
+        print("\nacross scenarios: position rms [m] (max tilt [deg]); scenario 2: held-out mean "
+              f"/ worst decile of {a.across} flights of 60 s")  # fmt: skip
+        rows = [("paper", rep["across_paper"])] + [(r["label"], r["across"]) for r in rep["runs"]]
+        for label, x in rows:
+            s1, s2, s3 = x["scenario1"], x["scenario2"], x["scenario3"]
+            print(f"{label:>20}  sc1 {s1['pos_rms']:.4f} ({s1['max_tilt_deg']:.1f})  sc2 "
+                  f"{s2['mean']:.4f} / {s2['worst_decile']:.4f} ({s2['diverged']} div)  sc3 "
+                  f"{s3['pos_rms']:.4f} ({s3['max_tilt_deg']:.1f}{', diverged' if s3['diverged'] else ''})")  # fmt: skip
     print(f"wrote {out.with_suffix('.json')} and .png")
     return 0
 

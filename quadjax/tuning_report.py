@@ -57,17 +57,36 @@ def held_out(sc, gains, count: int, inertia_spread: float = 0.4, seed: int = HEL
     }  # fmt: skip
 
 
+def across_scenarios(gains, held_out_flights: int = 256) -> dict:
+    """What tuning on one scenario costs on the others: ``gains`` on scenario 1 (the circle,
+    60 s, one flight), scenario 2 (``held_out_flights`` held-out gusts x inertia draws,
+    60 s, their mean and worst decile) and scenario 3 (the spiral with +40 % inertia, 40 s,
+    one flight): position rms [m], max tilt [deg], energy [J], diverged."""
+    out = {}
+    for number in (1, 3):
+        m = api.simulate(number, gains=gains, record_every=0).summary()
+        pos = float(np.sqrt(m["rms_x"] ** 2 + m["rms_y"] ** 2 + m["rms_z"] ** 2))
+        out[f"scenario{number}"] = {
+            "pos_rms": pos, "max_tilt_deg": max(m["max_roll_deg"], m["max_pitch_deg"]),
+            "energy_j": m["energy_j"], "diverged": bool(m["diverged"]),
+        }  # fmt: skip
+    h = held_out(api.build(2), api.build(2, gains=gains).params.gains, held_out_flights)
+    out["scenario2"] = {k: h[k] for k in ("mean", "worst_decile", "diverged", "energy_j")}
+    return out
+
+
 def _scenario(number, duration, realism: bool):
     return api.build(number, duration=duration, sensor_noise=realism, rotor_lag=realism)
 
 
 def run_report(runs, *, steps=30, batch=16, duration=10.0, val_every=5, val_count=64,
-               held_out_count=1000, seed=0, progress=False) -> dict:  # fmt: skip
+               held_out_count=1000, across_count=0, seed=0, progress=False) -> dict:  # fmt: skip
     """Tune every run of ``runs`` with the same budget and seeds, then evaluate the paper's
     gains and every tuned set on the same held-out scenario-2 flights, with the realism
     options off and on. Returns ``{"settings", "paper", "runs": [...]}``; each run has its
     ``history`` (validation score against flights simulated), ``gains`` and ``held_out``
-    (``{"off": ..., "on": ...}``)."""
+    (``{"off": ..., "on": ...}``); with ``across_count``, also :func:`across_scenarios`
+    (``across``, and ``across_paper`` for the paper's gains)."""
     evaluation = {k: _scenario(2, duration, k == "on") for k in ("off", "on")}
     paper_gains = evaluation["off"].params.gains
     out = {
@@ -77,6 +96,7 @@ def run_report(runs, *, steps=30, batch=16, duration=10.0, val_every=5, val_coun
                      "seed": seed},
         "paper": {k: held_out(sc, paper_gains, held_out_count) for k, sc in evaluation.items()},
         "runs": [],
+        "across_paper": across_scenarios(paper_gains, across_count) if across_count else None,
     }  # fmt: skip
     for run in runs:
         scs = [_scenario(n, duration, run.realism) for n in run.scenarios]
@@ -88,11 +108,12 @@ def run_report(runs, *, steps=30, batch=16, duration=10.0, val_every=5, val_coun
         gains = {n: np.asarray(getattr(res.gains, n)).tolist() for n in res.gains._fields}
         out["runs"].append({
             **dataclasses.asdict(run), "wall_s": wall, "best_step": res.best_step,
-            "step_s": res.step_s, "compile_s": res.compile_s, "order": res.order, "gains": gains,
+            "step_s": res.step_s if np.isfinite(res.step_s) else None, "compile_s": res.compile_s, "order": res.order, "gains": gains,
             "history": [{k: r[k] for k in ("step", "flights", "wall_s", "val_loss", "train_loss")}
                         for r in res.history],
             "held_out": {k: held_out(sc, res.gains, held_out_count)
                          for k, sc in evaluation.items()},
+            "across": across_scenarios(res.gains, across_count) if across_count else None,
         })  # fmt: skip
         if progress:
             h = out["runs"][-1]["held_out"]
