@@ -76,31 +76,37 @@ def check_phys(p, source="plant"):
 
 
 def check_realism(r: Realism, source="realism"):
-    """Sensor-noise standard deviations (6 finite numbers >= 0, [rad, m]) and a rotor time
-    constant in (0, 1] s."""
+    """Sensor-noise standard deviations (6 finite numbers >= 0, [rad, m]), a sensor period and
+    a rotor time constant in (0, 1] s."""
     std = np.asarray(r.sensor_std, dtype=float)
     if std.shape != (6,) or not np.all(np.isfinite(std)) or not np.all(std >= 0):
         fail(f"{source}.sensor_std", std.tolist(),
              f"6 finite numbers >= 0 ({', '.join(SUBSYSTEMS)}) [rad, m]")  # fmt: skip
     check_range(f"{source}.rotor_tau", r.rotor_tau, 0.0, 1.0, lo_open=True, hi_open=False)
+    check_range(f"{source}.sensor_period", r.sensor_period, 0.0, 1.0, lo_open=True, hi_open=False)
 
 
-def realism_from_dict(d, source="sensor noise") -> np.ndarray:
-    """Per-channel sensor-noise standard deviations from a mapping of any subset of the
-    channel names (phi, theta, psi [rad], z, x, y [m]); the others keep the cited defaults."""
+def realism_from_dict(d, source="sensor noise") -> Realism:
+    """Sensor noise from a mapping of any subset of the channel names (per-channel standard
+    deviations: phi, theta, psi [rad], z, x, y [m]) and ``period`` (the sensor's sample
+    period [s]); the rest keep the cited defaults (:class:`~quadjax.params.Realism`)."""
+    keys = (*SUBSYSTEMS, "period")
     if not isinstance(d, Mapping):
-        fail(source, type(d).__name__, f"a JSON object with any of {', '.join(SUBSYSTEMS)}")
-    unknown = sorted(set(d) - set(SUBSYSTEMS))
+        fail(source, type(d).__name__, f"a JSON object with any of {', '.join(keys)}")
+    unknown = sorted(set(d) - set(keys))
     if unknown:
-        raise ValidationError(f"{source}: unknown channel {unknown[0]!r}: expected any of "
-                              f"{', '.join(SUBSYSTEMS)}", f"{source}.{unknown[0]}")  # fmt: skip
+        raise ValidationError(f"{source}: unknown key {unknown[0]!r}: expected any of "
+                              f"{', '.join(keys)}", f"{source}.{unknown[0]}")  # fmt: skip
     std = np.array(Realism().sensor_std, dtype=float)
     for name, value in d.items():
         v = value if isinstance(value, (int, float)) and not isinstance(value, bool) else None
         if v is None or not np.isfinite(v) or v < 0:
-            fail(f"{source}.{name}", value, "a finite number >= 0 [rad or m]")
-        std[SUBSYSTEMS.index(name)] = v
-    return std
+            fail(f"{source}.{name}", value, "a finite number >= 0 [rad, m or s]")
+        if name != "period":
+            std[SUBSYSTEMS.index(name)] = v
+    r = Realism(sensor_std=std, sensor_period=float(d.get("period", Realism().sensor_period)))
+    check_realism(r, source)
+    return r
 
 
 def check_params(params: Params, config: SimConfig):

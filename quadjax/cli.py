@@ -22,7 +22,7 @@ from quadjax import tune as tuning
 from quadjax.battery_flight import flight_time
 from quadjax.controllers import CONTROLLERS
 from quadjax.metrics import t_window
-from quadjax.params import ROTOR_TAU_TYPICAL, SENSOR_STD_TYPICAL, Realism
+from quadjax.params import ROTOR_TAU_TYPICAL, SENSOR_PERIOD_TYPICAL, SENSOR_STD_TYPICAL, Realism
 from quadjax.scenarios import get_scenario
 from quadjax.validation import ValidationError
 
@@ -75,8 +75,9 @@ def _common(p, scenario_default: int, scenario_list: bool = False):
     p.add_argument(
         "--sensor-noise", nargs="?", const="typical", default=None, metavar="FILE",
         help="white noise on the measured pose: the cited defaults (phi, theta, psi "
-        f"{SENSOR_STD_TYPICAL[0]:g} rad; z, x, y {SENSOR_STD_TYPICAL[3]:g} m), or a JSON file "
-        "of per-channel standard deviations",
+        f"{SENSOR_STD_TYPICAL[0]:g} rad; z, x, y {SENSOR_STD_TYPICAL[3]:g} m, held "
+        f"{SENSOR_PERIOD_TYPICAL:g} s), or a JSON file of per-channel standard deviations and "
+        "period",
     )  # fmt: skip
     p.add_argument(
         "--rotor-tau", type=float, default=None, metavar="SECONDS",
@@ -112,7 +113,7 @@ def _realism(a) -> Realism:
     """The sensor noise and rotor lag of ``--sensor-noise`` and ``--rotor-tau``."""
     r = Realism()
     if a.sensor_noise not in (None, "typical"):
-        r = r._replace(sensor_std=io.load_sensor_noise(a.sensor_noise))
+        r = io.load_sensor_noise(a.sensor_noise)
     if a.rotor_tau is not None:
         r = r._replace(rotor_tau=a.rotor_tau)
     return r

@@ -159,9 +159,9 @@ def load_gains(path, controller: str | Controller = "afbc", base=None):
     return gains_from_mapping(d, ctrl, base, source=f"gains file {path}")
 
 
-def load_sensor_noise(path) -> np.ndarray:
-    """Per-channel sensor-noise standard deviations from a JSON object (any subset of phi,
-    theta, psi [rad], z, x, y [m]; :func:`quadjax.checks.realism_from_dict`)."""
+def load_sensor_noise(path):
+    """Sensor noise (a :class:`~quadjax.params.Realism`) from a JSON object: any subset of
+    phi, theta, psi [rad], z, x, y [m] and period [s] (:func:`quadjax.checks.realism_from_dict`)."""
     return realism_from_dict(read_json(path, "sensor noise"), source=f"sensor noise file {path}")
 
 

@@ -127,6 +127,9 @@ class BatteryParams(NamedTuple):
 # noise_normal_position 0.01 m, noise_normal_quaternion 0.017, about 1 deg), typical of a
 # motion-capture or a visual-inertial pose estimate.
 SENSOR_STD_TYPICAL = (0.017, 0.017, 0.017, 0.01, 0.01, 0.01)
+# The rate a pose estimate arrives at (motion capture and visual-inertial odometry deliver
+# about 100 Hz): each noise sample is held for this period [s].
+SENSOR_PERIOD_TYPICAL = 0.01
 # Rotor time constant [s]: RotorS's motor model spins up with 0.0125 s and down with 0.025 s
 # (its 2300 KV motors); one first-order constant takes the slower, 0.025 s.
 ROTOR_TAU_TYPICAL = 0.025
@@ -138,6 +141,7 @@ class Realism(NamedTuple):
     Gaussian noise on the measured pose and a first-order lag of the rotor forces."""
 
     sensor_std: np.ndarray = readonly(*SENSOR_STD_TYPICAL)  # (6,) [rad, m] per channel
+    sensor_period: float = SENSOR_PERIOD_TYPICAL  # [s] a noise sample is held this long
     rotor_tau: float = ROTOR_TAU_TYPICAL  # [s] rotor-force time constant
 
 

@@ -135,6 +135,7 @@ def conform_params(params: Params, batch_shape: tuple) -> Params:
         realism=params.realism._replace(
             sensor_std=layout.lift(params.realism.sensor_std, len(batch_shape)),
             rotor_tau=layout.lift(params.realism.rotor_tau, len(batch_shape)),
+            sensor_period=layout.lift(params.realism.sensor_period, len(batch_shape)),
         ),
     )
 
@@ -291,12 +292,13 @@ def rollout(
 
     gust_keys = wind.noise_keys(key) if config.wind else None
     sensor_keys = sensors.noise_keys(key) if config.sensor_noise else None
+    hold = sensors.hold_steps(params.realism.sensor_period, config.dt)
     dtype = state.plant.x1.dtype
 
     def noise(s, n):  # the gust and sensor normals of the next n steps, drawn at once
         return (
             None if gust_keys is None else wind.block_noise(gust_keys, s.k, n, dtype),
-            None if sensor_keys is None else sensors.block_noise(sensor_keys, s.k, n, dtype),
+            None if sensor_keys is None else sensors.block_noise(sensor_keys, s.k, n, hold, dtype),
         )
 
     def one(s, n):

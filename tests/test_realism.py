@@ -89,6 +89,19 @@ def test_sensor_noise_is_white_unit_and_a_function_of_key_and_step():
                                   n[700:703, :, 5:7])  # fmt: skip
 
 
+def test_held_noise_changes_once_per_sensor_period():
+    keys = sensors.noise_keys(jax.random.split(jax.random.key(1), 4))
+    h = int(sensors.hold_steps(0.01, 1e-3))
+    n = np.asarray(sensors.block_noise(keys, 0, 60, h))  # (60, 6, 4)
+    assert h == 10
+    for j in range(6):
+        block = n[10 * j : 10 * (j + 1)]
+        np.testing.assert_array_equal(block, np.broadcast_to(block[:1], block.shape))
+    assert not np.any(n[9] == n[10])
+    np.testing.assert_array_equal(n[::10], np.asarray(sensors.block_noise(keys, 0, 6)))
+    assert int(sensors.hold_steps(1e-4, 1e-3)) == 1  # faster than the step: every step
+
+
 def test_a_batch_flies_each_flights_own_noise_and_lag():
     sc = quadjax.build(2, duration=1.0, record_every=0, sensor_noise=True, rotor_lag=True)
     keys = jax.random.split(jax.random.key(11), 3)
@@ -111,6 +124,12 @@ def test_bad_realism_names_the_field(bad):
 
 def test_cli_noise_file_errors_exit_2_in_one_line(tmp_path, capsys):
     f = tmp_path / "noise.json"
+    g = tmp_path / "ok.json"
+    g.write_text('{"x": 0.02, "period": 0.005}')
+    from quadjax import io
+
+    r = io.load_sensor_noise(g)
+    assert r.sensor_std[4] == 0.02 and r.sensor_std[0] == 0.017 and r.sensor_period == 0.005
     f.write_text('{"x": 0.02, "q": 1}')
     assert main(["simulate", "--sensor-noise", str(f), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

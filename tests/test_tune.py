@@ -189,3 +189,25 @@ def test_mixture_and_bad_method_settings():
         tune.TuneSpec(batch=16, method="random", population=5)
     with pytest.raises(quadjax.ValidationError, match="method"):
         tune.TuneSpec(method="sgd")
+
+
+@pytest.mark.parametrize(
+    "args, flag",
+    [
+        (["--resume"], "--out"),
+        (["--method", "random", "--population", "5"], "--population"),
+        (["--scenario", "2,4"], "--scenario"),
+        (["--sigma", "0"], "--sigma"),
+    ],
+)
+def test_cli_tune_bad_settings_exit_2_in_one_line(args, flag, tmp_path, capsys):
+    from quadjax.cli import main
+
+    out = [] if args == ["--resume"] else ["--out", str(tmp_path / "o")]
+    try:
+        rc = main(["tune", *args, *out])
+    except SystemExit as e:  # argparse's own errors exit from the parser
+        rc = e.code
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and flag in err[0], err
