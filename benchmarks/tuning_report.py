@@ -3,15 +3,17 @@
 Runs, each ``--steps`` steps of ``--batch`` flights of ``--duration`` s on scenario 2 (the
 check's size is the default: 30 x 16 x 10 s), with the same seeds:
 
-- adam, CMA-ES and random search on the mean loss, and adam on CVaR (worst 20 %);
-- the same four with sensor noise and rotor lag on in training (SimConfig.sensor_noise,
-  rotor_lag, at the cited defaults);
-- adam on c1, c2, gamma plus the observer gains k1, k2 and the robust-term rate eta (off, on);
+- adam, CMA-ES and random search on the mean loss, and adam on CVaR (worst 20 %), on the
+  AFBC's default set (c1, c2, gamma and the observer's k1, k2);
+- the same four with sensor noise and rotor lag on in training at the cited defaults
+  (``cited``), and adam at the stress level (``harsh``: 3x the noise, 50 ms lag);
+- adam on c1, c2, gamma alone, and with the robust-term rate eta added;
 - adam on the mixture of scenarios 2 and 3.
 
 Every tuned set and the paper's gains fly the same ``--held-out`` flights (seed 4242,
-spread 0.4), with realism off and on. Writes results/tuning_report.json, .png and prints a
-table. ``python benchmarks/tuning_report.py`` (about 25 min on 2 cores).
+spread 0.4) at every realism level (quadjax.tuning_report.REALISM), and scenarios 1-3 at
+full length (``--across`` held-out flights of scenario 2, 60 s). Writes results/tuning_report.json, .png and prints a
+table. ``python benchmarks/tuning_report.py`` (about 30 min on 2 cores).
 """
 
 from __future__ import annotations
@@ -27,15 +29,17 @@ import jax
 from quadjax import io, plotting
 from quadjax.tuning_report import Run, run_report
 
+C_ONLY = ("c1", "c2", "gamma")
 BIG = ("c1", "c2", "gamma", "k1", "k2", "eta")
 
 RUNS = [
     Run("adam mean"), Run("adam cvar0.2", cvar=0.2), Run("cmaes mean", method="cmaes"),
     Run("random mean", method="random"),
-    Run("adam mean +nl", realism=True), Run("adam cvar0.2 +nl", cvar=0.2, realism=True),
-    Run("cmaes mean +nl", method="cmaes", realism=True),
-    Run("random mean +nl", method="random", realism=True),
-    Run("adam mean big", names=BIG), Run("adam mean big +nl", names=BIG, realism=True),
+    Run("adam mean cited", realism="cited"), Run("adam cvar0.2 cited", cvar=0.2, realism="cited"),
+    Run("cmaes mean cited", method="cmaes", realism="cited"),
+    Run("random mean cited", method="random", realism="cited"),
+    Run("adam mean harsh", realism="harsh"),
+    Run("adam mean c-only", names=C_ONLY), Run("adam mean +eta", names=BIG),
     Run("adam mean sc2,3", scenarios=(2, 3)),
 ]  # fmt: skip
 
@@ -46,7 +50,7 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--duration", type=float, default=10.0)
     p.add_argument("--held-out", type=int, default=1000)
-    p.add_argument("--across", type=int, default=256,
+    p.add_argument("--across", type=int, default=1000,
                    help="held-out scenario-2 flights (60 s) of the scenarios 1-3 table")  # fmt: skip
     p.add_argument("--only", default=None, help="comma-separated run labels")
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "tuning_report"))
@@ -63,13 +67,14 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     io.write_json(out.with_suffix(".json"), rep)
     io.save_figure(plotting.tuning_report_figure(rep), out.with_suffix(".png"))
-    print(f"{'run':>20} {'held-out mean off/on [m]':>26} {'worst decile off/on':>22} "
-          f"{'diverged':>9} {'energy off [J]':>15} {'wall [s]':>9}")  # fmt: skip
+    levels = list(rep["paper"])
+    print(f"{'run':>20} " + " ".join(f"{'mean / worst decile ' + k + ' [m]':>30}" for k in levels)
+          + f" {'diverged':>10} {'energy off [J]':>15} {'wall [s]':>9}")  # fmt: skip
     rows = [("paper", rep["paper"], None)] + [(r["label"], r["held_out"], r) for r in rep["runs"]]
     for label, h, r in rows:
-        print(f"{label:>20} {h['off']['mean']:12.4f} / {h['on']['mean']:.4f} "
-              f"{h['off']['worst_decile']:12.4f} / {h['on']['worst_decile']:.4f} "
-              f"{h['off']['diverged']:4d}/{h['on']['diverged']:<4d} {h['off']['energy_j']:12.2f} "
+        cells = " ".join(f"{h[k]['mean']:21.4f} / {h[k]['worst_decile']:.4f}" for k in levels)
+        div = "/".join(str(h[k]["diverged"]) for k in levels)
+        print(f"{label:>20} {cells} {div:>10} {h['off']['energy_j']:15.2f} "
               f"{(r or {}).get('wall_s', 0):9.0f}")  # fmt: skip
     if rep["across_paper"]:
         print("\nacross scenarios: position rms [m] (max tilt [deg]); scenario 2: held-out mean "

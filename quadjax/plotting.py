@@ -187,9 +187,9 @@ def loss_figure(history):
 
 def tuning_report_figure(report: dict):
     """Left: the validation score (held-out draws) against flights simulated, per run.
-    Right: the held-out per-flight position rms of the paper's gains and of every run
-    (realism as each was trained: off, or noise and lag on)."""
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(13, 4.5), width_ratios=(1, 1.3))
+    Right: the held-out per-flight position rms of the paper's gains at every realism level
+    and of every run at the level it was trained at."""
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(15, 5), width_ratios=(1, 1.6))
     for r in report["runs"]:
         pts = [(h["flights"], h["val_loss"]) for h in r["history"] if h["val_loss"] is not None]
         a1.plot(*zip(*pts, strict=True), "o-", ms=3, label=r["label"])
@@ -199,19 +199,19 @@ def tuning_report_figure(report: dict):
     a1.grid(alpha=0.3)
     a1.legend(fontsize=7)
     data, labels = [], []
-    for key in ("off", "on"):
+    for key in report["paper"]:  # the realism levels, each with the sets trained at it
         data.append(report["paper"][key]["pos_rms"])
         labels.append(f"paper\n{key}")
         for r in report["runs"]:
-            if ("on" if r["realism"] else "off") == key:
+            if r["realism"] == key:
                 data.append(r["held_out"][key]["pos_rms"])
                 labels.append(f"{r['label']}\n{key}")
     a2.boxplot(data, whis=(5, 95), showfliers=True)
     a2.set_xticks(range(1, len(labels) + 1), labels, fontsize=7, rotation=30)
     a2.set_ylabel("held-out position rms per flight [m]")
     n = report["settings"]["held_out_count"]
-    a2.set_title(f"Before and after, {n} held-out flights (off: paper model; on: noise and "
-                 "rotor lag)", fontsize=10)  # fmt: skip
+    a2.set_title(f"Before and after, {n} held-out flights, judged as trained (off: the paper's "
+                 "model; cited / harsh: noise and rotor lag)", fontsize=9)  # fmt: skip
     a2.grid(alpha=0.3, axis="y")
     fig.tight_layout()
     return fig

@@ -19,9 +19,20 @@ import numpy as np
 
 from quadjax import api
 from quadjax import tune as tuning
+from quadjax.params import ROTOR_TAU_TYPICAL, SENSOR_STD_TYPICAL, Realism
 from quadjax.sweep import COLUMNS, SweepSpec, position_rms, run_sweep
 
 HELD_OUT_SEED = 4242  # the base seed of held-out sweeps (quadjax compare's too)
+# The realism levels a run trains at and every set is judged at: the paper's model, the cited
+# sensor noise and rotor lag (quadjax.params.SENSOR_STD_TYPICAL, ROTOR_TAU_TYPICAL), and a
+# stress level: three times the cited noise and twice the rotor time constant (50 ms).
+REALISM = {
+    "off": None,
+    "cited": Realism(),
+    "harsh": Realism(
+        sensor_std=3 * np.asarray(SENSOR_STD_TYPICAL), rotor_tau=2 * ROTOR_TAU_TYPICAL
+    ),
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,7 +44,7 @@ class Run:
     cvar: float | None = None
     names: tuple | None = None  # default: the controller's tunable gains
     scenarios: tuple = (2,)
-    realism: bool = False  # sensor noise and rotor lag on, in training
+    realism: str = "off"  # a level of REALISM, in training
 
 
 def worst_decile(values) -> float:
@@ -75,19 +86,23 @@ def across_scenarios(gains, held_out_flights: int = 256) -> dict:
     return out
 
 
-def _scenario(number, duration, realism: bool):
-    return api.build(number, duration=duration, sensor_noise=realism, rotor_lag=realism)
+def _scenario(number, duration, realism: str):
+    r = REALISM[realism]
+    if r is None:
+        return api.build(number, duration=duration)
+    params = api.build(number).params._replace(realism=r)
+    return api.build(number, duration=duration, params=params, sensor_noise=True, rotor_lag=True)
 
 
 def run_report(runs, *, steps=30, batch=16, duration=10.0, val_every=5, val_count=64,
                held_out_count=1000, across_count=0, seed=0, progress=False) -> dict:  # fmt: skip
     """Tune every run of ``runs`` with the same budget and seeds, then evaluate the paper's
-    gains and every tuned set on the same held-out scenario-2 flights, with the realism
-    options off and on. Returns ``{"settings", "paper", "runs": [...]}``; each run has its
+    gains and every tuned set on the same held-out scenario-2 flights, at every level of
+    :data:`REALISM`. Returns ``{"settings", "paper", "runs": [...]}``; each run has its
     ``history`` (validation score against flights simulated), ``gains`` and ``held_out``
-    (``{"off": ..., "on": ...}``); with ``across_count``, also :func:`across_scenarios`
-    (``across``, and ``across_paper`` for the paper's gains)."""
-    evaluation = {k: _scenario(2, duration, k == "on") for k in ("off", "on")}
+    (``{level: ...}``); with ``across_count``, also :func:`across_scenarios` (``across``,
+    and ``across_paper`` for the paper's gains)."""
+    evaluation = {k: _scenario(2, duration, k) for k in REALISM}
     paper_gains = evaluation["off"].params.gains
     out = {
         "settings": {"steps": steps, "batch": batch, "duration": duration,
@@ -117,6 +132,6 @@ def run_report(runs, *, steps=30, batch=16, duration=10.0, val_every=5, val_coun
         })  # fmt: skip
         if progress:
             h = out["runs"][-1]["held_out"]
-            print(f"  {run.label}: held-out mean {h['off']['mean']:.4f} m (off), "
-                  f"{h['on']['mean']:.4f} m (on); {wall:.0f} s")  # fmt: skip
+            print(f"  {run.label}: held-out mean " + ", ".join(
+                f"{h[k]['mean']:.4f} m ({k})" for k in REALISM) + f"; {wall:.0f} s")  # fmt: skip
     return out

@@ -113,6 +113,12 @@ CONTROLLER = Controller(
     step=step,
     positive=("c1", "c2", "iota", "k1", "k2"),
     nonnegative=("gamma", "sigma1", "eta", "sigma2"),
-    tunable=("c1", "c2", "gamma"),
+    tunable=(
+        "c1",
+        "c2",
+        "gamma",
+        "k1",
+        "k2",
+    ),  # the loop with the observer it must stay slower than
     doc="the paper's observer-based adaptive fuzzy backstepping controller",
 )

@@ -95,6 +95,6 @@ CONTROLLER = Controller(
     init=init,
     step=step,
     positive=("c1", "c2", "k1", "k2"),
-    tunable=("c1", "c2"),
+    tunable=("c1", "c2", "k1", "k2"),  # the loop with the observer it must stay slower than
     doc="model-based backstepping with the nominal model inverted (no fuzzy, no robust term)",
 )

@@ -93,6 +93,6 @@ CONTROLLER = Controller(
     step=step,
     positive=("kp", "kd", "k1", "k2"),
     nonnegative=("ki", "i_max"),
-    tunable=("kp", "ki", "kd"),
+    tunable=("kp", "ki", "kd", "k1", "k2"),  # the loop with the observer it must stay slower than
     doc="cascaded PID (position to attitude plus thrust) with a clamped integrator",
 )
