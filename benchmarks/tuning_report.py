@@ -19,6 +19,7 @@ table. ``python benchmarks/tuning_report.py`` (about 30 min on 2 cores).
 from __future__ import annotations
 
 import argparse
+import json
 import platform
 import sys
 import time
@@ -53,8 +54,16 @@ def main(argv=None) -> int:
     p.add_argument("--across", type=int, default=1000,
                    help="held-out scenario-2 flights (60 s) of the scenarios 1-3 table")  # fmt: skip
     p.add_argument("--only", default=None, help="comma-separated run labels")
+    p.add_argument("--plot-only", action="store_true",
+                   help="redraw the figure from the saved JSON (no runs)")  # fmt: skip
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "tuning_report"))
     a = p.parse_args(argv)
+    out = Path(a.out)
+    if a.plot_only:
+        rep = json.loads(out.with_suffix(".json").read_text())
+        io.save_figure(plotting.tuning_report_figure(rep), out.with_suffix(".png"))
+        print(f"wrote {out.with_suffix('.png')}")
+        return 0
     runs = [r for r in RUNS if a.only is None or r.label in a.only.split(",")]
     t0 = time.perf_counter()
     rep = run_report(runs, steps=a.steps, batch=a.batch, duration=a.duration,
@@ -63,7 +72,6 @@ def main(argv=None) -> int:
                       "jax": jax.__version__, "dtype": str(jax.numpy.result_type(float)),
                       "devices": [str(d) for d in jax.devices()],
                       "wall_s": time.perf_counter() - t0}  # fmt: skip
-    out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     io.write_json(out.with_suffix(".json"), rep)
     io.save_figure(plotting.tuning_report_figure(rep), out.with_suffix(".png"))

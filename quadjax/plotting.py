@@ -190,11 +190,14 @@ def tuning_report_figure(report: dict):
     Right: the held-out per-flight position rms of the paper's gains at every realism level
     and of every run at the level it was trained at."""
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(15, 5), width_ratios=(1, 1.6))
-    for r in report["runs"]:
+    colours = plt.cm.tab20(np.linspace(0, 1, 20))
+    styles = {"off": "-", "cited": "--", "harsh": ":"}
+    for i, r in enumerate(report["runs"]):
         pts = [(h["flights"], h["val_loss"]) for h in r["history"] if h["val_loss"] is not None]
-        a1.plot(*zip(*pts, strict=True), "o-", ms=3, label=r["label"])
+        a1.plot(*zip(*pts, strict=True), styles.get(r["realism"], "-"), marker="o", ms=3,
+                color=colours[(2 * i) % 20 + (i // 10) % 2], label=r["label"])  # fmt: skip
     a1.set_xlabel("flights simulated")
-    a1.set_ylabel("validation score (mean position rms [m])")
+    a1.set_ylabel("validation score (mean position rms [m]; a mixture: its mean)")
     a1.set_title("Held-out cost against flights simulated", fontsize=10)
     a1.grid(alpha=0.3)
     a1.legend(fontsize=7)
@@ -207,6 +210,12 @@ def tuning_report_figure(report: dict):
                 data.append(r["held_out"][key]["pos_rms"])
                 labels.append(f"{r['label']}\n{key}")
     a2.boxplot(data, whis=(5, 95), showfliers=True)
+    top = max(float(np.percentile(np.concatenate(data), 99.5)) * 1.3, 0.1)
+    a2.set_ylim(0, top)  # a few diverging flights would squash every box
+    clipped = sum(int(np.sum(np.asarray(d) > top)) for d in data)
+    if clipped:
+        a2.text(0.99, 0.97, f"{clipped} flights above {top:.2f} m not shown",
+                transform=a2.transAxes, ha="right", va="top", fontsize=7)  # fmt: skip
     a2.set_xticks(range(1, len(labels) + 1), labels, fontsize=7, rotation=30)
     a2.set_ylabel("held-out position rms per flight [m]")
     n = report["settings"]["held_out_count"]
