@@ -189,6 +189,8 @@ def _parser():
                    help="minimise the mean of the worst fraction instead of the mean")  # fmt: skip
     t.add_argument("--val-every", type=int, default=5, help="validate every K steps")
     t.add_argument("--val-count", type=int, default=64, help="validation trajectories")
+    t.add_argument("--val-duration", type=float, default=None,
+                   help="validation flight length [s] (default: the scenario's, at least --duration)")  # fmt: skip
 
     c = sub.add_parser(
         "compare", help="every controller on the same sweep of scenario 2 and on scenario 3: "
@@ -335,7 +337,7 @@ def cmd_tune(a) -> int:
     names = tuple(n.strip() for n in a.tune.split(",") if n.strip()) if a.tune else None
     spec = tuning.TuneSpec(a.steps, a.batch, a.seed, names, a.lr, a.inertia_spread, a.cvar,
                            a.val_every, a.val_count, method=a.method, population=a.population,
-                           sigma=a.sigma)  # fmt: skip
+                           sigma=a.sigma, val_duration=a.val_duration)  # fmt: skip
     if a.resume and a.out is None:
         raise ValidationError("resume needs out (the folder of the interrupted run)", "out")
     label = ",".join(map(str, a.scenario))

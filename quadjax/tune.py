@@ -57,7 +57,10 @@ A candidate's fitness is its loss over its draws (mean or CVaR) plus :math:`P_{o
 10 for each diverged flight.
 
 A fixed validation set (seeds from a stream training never draws from) is evaluated every
-``val_every`` steps with the sweep machinery (hard saturation, as a sweep runs). The gains
+``val_every`` steps with the sweep machinery (hard saturation, as a sweep runs), at the
+scenario's own length (60 s for scenario 2; ``val_duration`` overrides it), even when
+training flies shorter flights: a CMA-ES result once passed a 10 s validation and lost 127
+of 1000 flights of 60 s. The gains
 with the best validation score are returned. With ``checkpoint``, the state of the method,
 the history and the best point are saved after every step, and ``resume`` continues from
 them to the same result as an uninterrupted run (every step's draws and candidates are a
@@ -91,7 +94,7 @@ from quadjax.sampling import (
     stream_seed,
     trajectory_keys,
 )
-from quadjax.scenarios import Scenario
+from quadjax.scenarios import Scenario, get_scenario
 from quadjax.simulate import rollout
 from quadjax.sweep import COLUMNS, SweepSpec, position_rms, run_sweep
 from quadjax.validation import ValidationError, check_count, check_range, check_seed, fail
@@ -381,6 +384,7 @@ class TuneSpec:
     cvar: float | None = None  # minimise the mean of the worst fraction instead of the mean
     val_every: int = 5
     val_count: int = 64  # validation flights per scenario
+    val_duration: float | None = None  # validation flight length [s] (default: see tune)
     weights: LossWeights = LossWeights()
     method: str = "adam"  # adam, cmaes or random
     population: int | None = None  # cmaes / random candidates per step (default batch // 2)
@@ -399,6 +403,9 @@ class TuneSpec:
                                                          lo_open=True, hi_open=False))  # fmt: skip
         if self.method not in METHODS:
             fail("method", self.method, f"one of {', '.join(METHODS)}")
+        if self.val_duration is not None:
+            object.__setattr__(self, "val_duration", check_range(
+                "val_duration", self.val_duration, 0.0, 1e5, lo_open=True))  # fmt: skip
         if self.population is not None:
             object.__setattr__(self, "population", check_count("population", self.population))
         if self.method != "adam":
@@ -523,9 +530,17 @@ def tune(
         r = order_ratios(as_arrays(gains))
         return r is None or bool(jnp.all(r >= bound - ORDER_SLACK))
 
+    # validation flies the scenario's own length (at least the training flights'): a gain set
+    # can pass 10 s and diverge within 60 s (the tuning report found one)
+    val_scs = [
+        s.replace(config=s.config.replace(duration=spec.val_duration or max(
+            s.config.duration, get_scenario(s.number).config.duration)))
+        for s in scs
+    ]  # fmt: skip
+
     def validate(gains) -> list:
         out = []
-        for s, seed in zip(scs, val_seeds, strict=True):
+        for s, seed in zip(val_scs, val_seeds, strict=True):
             val = SweepSpec(spec.val_count, spec.inertia_spread, base_seed=seed)
             r = run_sweep(s.replace(params=s.params._replace(gains=gains)), val,
                           chunk=spec.val_count)  # fmt: skip

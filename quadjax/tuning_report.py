@@ -94,7 +94,7 @@ def _scenario(number, duration, realism: str):
     return api.build(number, duration=duration, params=params, sensor_noise=True, rotor_lag=True)
 
 
-def run_report(runs, *, steps=30, batch=16, duration=10.0, val_every=5, val_count=64,
+def run_report(runs, *, steps=30, batch=16, duration=10.0, val_every=5, val_count=64, val_duration=None,
                held_out_count=1000, across_count=0, seed=0, progress=False) -> dict:  # fmt: skip
     """Tune every run of ``runs`` with the same budget and seeds, then evaluate the paper's
     gains and every tuned set on the same held-out scenario-2 flights, at every level of
@@ -106,7 +106,7 @@ def run_report(runs, *, steps=30, batch=16, duration=10.0, val_every=5, val_coun
     paper_gains = evaluation["off"].params.gains
     out = {
         "settings": {"steps": steps, "batch": batch, "duration": duration,
-                     "val_every": val_every, "val_count": val_count,
+                     "val_every": val_every, "val_count": val_count, "val_duration": val_duration,
                      "held_out_count": held_out_count, "held_out_seed": HELD_OUT_SEED,
                      "seed": seed},
         "paper": {k: held_out(sc, paper_gains, held_out_count) for k, sc in evaluation.items()},
@@ -116,7 +116,7 @@ def run_report(runs, *, steps=30, batch=16, duration=10.0, val_every=5, val_coun
     for run in runs:
         scs = [_scenario(n, duration, run.realism) for n in run.scenarios]
         spec = tuning.TuneSpec(steps, batch, seed, run.names, cvar=run.cvar, val_every=val_every,
-                               val_count=val_count, method=run.method)  # fmt: skip
+                               val_count=val_count, method=run.method, val_duration=val_duration)  # fmt: skip
         t0 = time.perf_counter()
         res = tuning.tune(scs, spec, progress=progress)
         wall = time.perf_counter() - t0

@@ -68,7 +68,7 @@ def test_loss_falls_on_a_small_problem():
 
 def test_tune_end_to_end_small(tmp_path):
     sc = quadjax.build(2, duration=1.0)
-    spec = tune.TuneSpec(steps=3, batch=2, val_every=2, val_count=4)
+    spec = tune.TuneSpec(steps=3, batch=2, val_every=2, val_count=4, val_duration=1.0)
     res = tune.tune(sc, spec)
     for n in ("c1", "c2", "gamma"):
         v = np.asarray(getattr(res.gains, n))
@@ -163,7 +163,9 @@ def test_resume_after_an_interrupt_gives_the_uninterrupted_result(method, tmp_pa
     if method == "cmaes":
         pytest.importorskip("evosax")
     sc = quadjax.build(2, duration=0.5)
-    spec = tune.TuneSpec(steps=4, batch=4, val_every=2, val_count=4, method=method)
+    spec = tune.TuneSpec(
+        steps=4, batch=4, val_every=2, val_count=4, method=method, val_duration=0.5
+    )
     whole = tune.tune(sc, spec)
     ck = tmp_path / tune.CHECKPOINT
     with pytest.raises(KeyboardInterrupt):
@@ -176,14 +178,17 @@ def test_resume_after_an_interrupt_gives_the_uninterrupted_result(method, tmp_pa
     strip = lambda h: [{k: v for k, v in r.items() if k not in drop} for r in h]  # noqa: E731
     assert strip(resumed.history) == strip(whole.history)
     assert [r["flights"] for r in resumed.history] == [0, 4, 8, 12, 16]
-    other = tune.TuneSpec(steps=4, batch=4, val_every=2, val_count=4, method=method, lr=0.1)
+    other = tune.TuneSpec(
+        steps=4, batch=4, val_every=2, val_count=4, method=method, val_duration=0.5, lr=0.1
+    )
     with pytest.raises(quadjax.ValidationError, match="another run"):
         tune.tune(sc, other, checkpoint=ck, resume=True)
 
 
 def test_mixture_and_bad_method_settings():
     s2, s3 = quadjax.build(2, duration=0.3), quadjax.build(3, duration=0.3)
-    res = tune.tune([s2, s3], tune.TuneSpec(steps=1, batch=4, val_every=1, val_count=2))
+    spec = tune.TuneSpec(steps=1, batch=4, val_every=1, val_count=2, val_duration=0.3)
+    res = tune.tune([s2, s3], spec)
     assert res.scenarios == (2, 3) and res.history[1]["flights"] == 4
     with pytest.raises(quadjax.ValidationError, match="population"):
         tune.TuneSpec(batch=16, method="random", population=5)
