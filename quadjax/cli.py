@@ -74,7 +74,7 @@ def _common(p, scenario_default: int, scenario_list: bool = False):
                    help="rotor-force limit scales with (V / V_full)^2")  # fmt: skip
     p.add_argument(
         "--sensor-noise", nargs="?", const="typical", default=None, metavar="FILE",
-        help="white noise on the measured pose: the cited defaults (phi, theta, psi "
+        help="Gaussian noise on the measured pose, held at the sensor's rate: the cited defaults (phi, theta, psi "
         f"{SENSOR_STD_TYPICAL[0]:g} rad; z, x, y {SENSOR_STD_TYPICAL[3]:g} m, held "
         f"{SENSOR_PERIOD_TYPICAL:g} s), or a JSON file of per-channel standard deviations and "
         "period",
@@ -180,7 +180,7 @@ def _parser():
                    help="continue the interrupted run in --out from its checkpoint")  # fmt: skip
     t.add_argument("--seed", type=int, default=0, help="base seed")
     t.add_argument("--tune", default=None,
-                   help="comma-separated gain names (default: the controller's, afbc: c1,c2,gamma)")  # fmt: skip
+                   help="comma-separated gain names (default: the controller's, afbc: c1,c2,gamma,k1,k2)")  # fmt: skip
     t.add_argument("--lr", type=float, default=0.05, help="adam learning rate on the log-gains")
     t.add_argument(
         "--inertia-spread", type=float, default=0.4, help="inertia factors in [1-F, 1+F]"

@@ -253,16 +253,22 @@ def tune_provenance(result, spec, sc, command: str | None = None) -> dict:
     the validation score (gains.json's :data:`PROVENANCE`)."""
     scores = [r["val_loss"] for r in result.history if r["val_loss"] is not None]
     scenarios = list(result.scenarios) or [sc.number]
+    one = lambda xs: xs[0] if len(xs) == 1 else xs  # noqa: E731
     return {
-        "command": command, "scenario": scenarios[0] if len(scenarios) == 1 else scenarios,
+        "command": command, "scenario": one(scenarios),
         "controller": sc.config.controller, "method": result.method,
         "loss": "mean" if spec.cvar is None else f"cvar {spec.cvar:g}",
         "tuned": list(result.names), "steps": len(result.history) - 1, "batch": spec.batch,
         "population": None if result.method == "adam" else spec.population_size,
         "duration": sc.config.duration, "base_seed": spec.base_seed,
         "sensor_noise": sc.config.sensor_noise, "rotor_lag": sc.config.rotor_lag,
-        "train_seed": sampling.stream_seed(spec.base_seed, sampling.TRAIN_STREAM),
-        "validation_seed": sampling.stream_seed(spec.base_seed, sampling.VALIDATION_STREAM),
+        "realism": ({k: np.asarray(v).tolist() for k, v in sc.params.realism._asdict().items()}
+                    if sc.config.sensor_noise or sc.config.rotor_lag else None),
+        # scenario j of a mixture draws from the streams TRAIN_STREAM + j, VALIDATION_STREAM + j
+        "train_seed": one([sampling.stream_seed(spec.base_seed, sampling.TRAIN_STREAM + j)
+                           for j in range(len(scenarios))]),
+        "validation_seed": one([sampling.stream_seed(spec.base_seed, sampling.VALIDATION_STREAM + j)
+                                for j in range(len(scenarios))]),
         "validation_count": spec.val_count, "validation_score_start": scores[0] if scores else None,
         "validation_score_best": min(scores) if scores else None, "best_step": result.best_step,
         "order": result.order,

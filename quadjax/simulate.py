@@ -13,8 +13,9 @@ the battery and the gust filter. One closed-loop step at time :math:`t_k = k\,dt
    the first-order rotor lag (``SimConfig.rotor_lag``, :func:`quadjax.plant.lag_forces`;
    the forces start at hover, :math:`m g / 4`), realised :math:`u`, rotor speeds, power;
 4. gust (Dryden filter state) -> disturbance;
-5. plant, observer (measurement :math:`y = x_1(t_k)`, plus white noise with
-   ``SimConfig.sensor_noise``, :mod:`quadjax.sensors`), battery and gust filter advance.
+5. plant, observer (measurement :math:`y = x_1(t_k)`, plus Gaussian noise held at the
+   sensor's rate with ``SimConfig.sensor_noise``, :mod:`quadjax.sensors`), battery and gust
+   filter advance.
 
 It returns the next state and the :class:`Sample` of the instant :math:`t_k`; the metrics
 (:mod:`quadjax.metrics`) accumulate from that sample in :func:`advance`, and the rollout
