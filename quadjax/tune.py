@@ -30,8 +30,9 @@ channel starts at r = 0.77 (observer 4 rad/s, loop 5.2 rad/s), so the bound is t
 ratio where the start already breaks the order, 1 elsewhere. The tuning may never make a
 channel's observer slower relative to its loop than the starting gains had it. It is a
 penalty :math:`P_{order} = w_o \sum_i \max(0, r_{min,i} - r_i)^2` with :math:`w_o = 100`
-(10 % below the bound costs about as much as the whole tracking cost of a 10 s flight), and a
-validated point whose ratio falls more than 2 % below the bound is never returned as best.
+(a ratio 0.1 below the bound costs 1, more than the whole cost J of a 10 s flight at the
+paper's gains, about 0.6), and a validated point whose ratio falls more than
+``ORDER_SLACK = 0.02`` below the bound is never returned as best.
 The geometric controller has no such pair, so it has no penalty.
 
 **Methods** (``TuneSpec.method``), each simulating ``batch`` flights per step:
