@@ -104,11 +104,6 @@ def _extraction(p):
     )  # fmt: skip
 
 
-def _build(a, **extra):
-    """The scenario of the common flags."""
-    return _build_scenario(a, a.scenario, **extra)
-
-
 def _realism(a) -> Realism:
     """The sensor noise and rotor lag of ``--sensor-noise`` and ``--rotor-tau``."""
     r = Realism()
@@ -119,8 +114,9 @@ def _realism(a) -> Realism:
     return r
 
 
-def _build_scenario(a, number: int, **extra):
-    """Scenario ``number`` with the common flags."""
+def _build(a, number: int | None = None, **extra):
+    """Scenario ``number`` (default ``--scenario``) with the common flags."""
+    number = a.scenario if number is None else number
     base = get_scenario(number).params  # validates the scenario number
     params = base._replace(battery=io.battery_preset_or_file(a.battery), realism=_realism(a))
     gains = io.load_gains(a.gains, a.controller) if a.gains else None
@@ -333,7 +329,7 @@ def cmd_sweep(a) -> int:
 
 
 def cmd_tune(a) -> int:
-    scs = [_build_scenario(a, n) for n in a.scenario]
+    scs = [_build(a, n) for n in a.scenario]
     names = tuple(n.strip() for n in a.tune.split(",") if n.strip()) if a.tune else None
     spec = tuning.TuneSpec(a.steps, a.batch, a.seed, names, a.lr, a.inertia_spread, a.cvar,
                            a.val_every, a.val_count, method=a.method, population=a.population,

@@ -126,13 +126,17 @@ class TuneResult:
     order: dict | None = None  # ordering ratios and bounds of the returned gains
 
 
+def _with_log_gains(gains, log_gains):
+    """``gains`` with the tuned ones set from their logarithms."""
+    return gains._replace(**{k: jnp.exp(v) for k, v in log_gains.items()})
+
+
 def flight_costs(log_gains: dict, params, gust_keys, factors, *, ref_fn, config, weights):
     """The costs J_i (B,) and divergence flags (B,) of the batch of flights with gust keys
     ``gust_keys`` (B,) and perturbation ``factors`` (B, 4), differentiable in ``log_gains``
     (the tuned gains' logarithms, shared ``(6,)`` or per flight ``(6, B)``; the others stay
     ``params.gains``). One batch-last rollout (:mod:`quadjax.layout`)."""
-    gains = params.gains._replace(**{k: jnp.exp(v) for k, v in log_gains.items()})
-    p = perturb(params._replace(gains=gains), factors.T)
+    p = perturb(params._replace(gains=_with_log_gains(params.gains, log_gains)), factors.T)
     _, _, m = rollout(p, gust_keys, ref_fn, config, remat=True)
     cost = (
         m.tracking_cost
@@ -211,10 +215,6 @@ class Leg(NamedTuple):
     factors: jax.Array  # (B_j, 4) their perturbation factors
 
 
-def _with_log_gains(gains, log_gains):
-    return gains._replace(**{k: jnp.exp(v) for k, v in log_gains.items()})
-
-
 def _costs(per_flight, legs, *, ref_fns, configs, weights):
     """Costs and divergence flags of every leg's flights, concatenated; ``per_flight`` is one
     dict of (6, B_j) log-gains per leg."""
@@ -264,20 +264,17 @@ def _fitness(population, legs, bound, *, ref_fns, configs, weights, cvar):
     of the healthy flights), plus the ordering penalty and ``DIVERGED_COST`` per diverged
     flight. Also returns the number of diverged flights."""
     n_pop = jax.tree_util.tree_leaves(population)[0].shape[0]
-    per_flight, tiled = [], []
-    for leg in legs:
+    costs, diverged = [], []  # (P, D_j) per leg: candidate c's flights in row c
+    for leg, ref_fn, config in zip(legs, ref_fns, configs, strict=True):
         d = leg.keys.shape[0]
-        per_flight.append({k: jnp.repeat(v.T, d, axis=1) for k, v in population.items()})
-        tiled.append(leg._replace(keys=jnp.tile(leg.keys, n_pop),
-                                  factors=jnp.tile(leg.factors, (n_pop, 1))))  # fmt: skip
-    costs, diverged = jax.lax.stop_gradient(
-        _costs(per_flight, tiled, ref_fns=ref_fns, configs=configs, weights=weights)
-    )
-    # (P, D): candidate c's flights, leg by leg
-    splits = np.cumsum([n_pop * leg.keys.shape[0] for leg in legs])[:-1]
-    by_leg_c = [c.reshape(n_pop, -1) for c in jnp.split(costs, splits)]
-    by_leg_d = [x.reshape(n_pop, -1) for x in jnp.split(diverged, splits)]
-    c, dv = jnp.concatenate(by_leg_c, axis=1), jnp.concatenate(by_leg_d, axis=1)
+        c, dv = flight_costs(
+            {k: jnp.repeat(v.T, d, axis=1) for k, v in population.items()}, leg.params,
+            jnp.tile(leg.keys, n_pop), jnp.tile(leg.factors, (n_pop, 1)), ref_fn=ref_fn,
+            config=config, weights=weights,
+        )  # fmt: skip
+        costs.append(c.reshape(n_pop, d))
+        diverged.append(dv.reshape(n_pop, d))
+    c, dv = jnp.concatenate(costs, axis=1), jnp.concatenate(diverged, axis=1)
     usable = ~dv & jnp.isfinite(c)
     w = aggregate_weights(c, usable, cvar)
     loss = jnp.sum(w * jnp.where(usable, c, 0.0), axis=1)
@@ -311,11 +308,8 @@ class _Method:
             self.state = (log_gains0, jnp.asarray(jnp.inf, jnp.result_type(float)))
 
     def current(self):
-        if self.spec.method == "adam":
-            return self.state[0]
-        if self.spec.method == "cmaes":
-            return self.es.get_mean(self.state)
-        return self.state[0]
+        """The log-gains proposed now: adam's iterate, CMA-ES's mean, random search's best."""
+        return self.es.get_mean(self.state) if self.spec.method == "cmaes" else self.state[0]
 
     def step(self, step, legs, bound, static):
         """Advance one step; returns (train loss, gradient norm or None, diverged flights)."""
@@ -552,6 +546,8 @@ def tune(
         return float(np.mean([validation_score(v, e) for v, e in zip(vals, energy_refs,
                                                                       strict=True)]))  # fmt: skip
 
+    from quadjax import io  # deferred: io imports the whole package
+
     fingerprint = _fingerprint(spec, scs, names)
     path = None if checkpoint is None else Path(checkpoint)
     if resume:
@@ -602,8 +598,7 @@ def tune(
         if path is not None:
             _save_checkpoint(path, method, {
                 "fingerprint": fingerprint, "step": step, "history": history,
-                "best": [best[0], best[1], {k: np.asarray(getattr(best[2], k)).tolist()
-                                            for k in controller.gains._fields}],
+                "best": [best[0], best[1], io.gains_to_dict(best[2])],
                 "energy_refs": energy_refs, "compile_s": compile_s, "t_steps": t_steps,
                 "wall_s": row["wall_s"],
             })  # fmt: skip

@@ -81,7 +81,8 @@ def across_scenarios(gains, held_out_flights: int = 256) -> dict:
             "pos_rms": pos, "max_tilt_deg": max(m["max_roll_deg"], m["max_pitch_deg"]),
             "energy_j": m["energy_j"], "diverged": bool(m["diverged"]),
         }  # fmt: skip
-    h = held_out(api.build(2), api.build(2, gains=gains).params.gains, held_out_flights)
+    sc2 = api.build(2, gains=gains)
+    h = held_out(sc2, sc2.params.gains, held_out_flights)
     out["scenario2"] = {k: h[k] for k in ("mean", "worst_decile", "diverged", "energy_j")}
     return out
 
