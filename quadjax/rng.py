@@ -78,9 +78,12 @@ def counter_normals(keys, counter, n: int, dtype=None):
     return _normals_from_bits(jnp.stack(words[:n]), dtype)
 
 
-def block_normals(keys, k0, steps: int, n: int, dtype=None):
+def block_normals(keys, k0, steps: int, n: int, dtype=None, hold=1):
     """The per-step streams of ``steps`` consecutive steps from step ``k0``: ``(steps, n,
-    *keys.shape)``, step k's being ``counter_normals(keys, k, n)``. Drawn once per block of
-    steps (outside the step's loop); a step's draws depend on (key, k) alone."""
+    *keys.shape)``, step k's being ``counter_normals(keys, k // hold, n)`` (``hold`` > 1
+    repeats each draw for that many steps; shared, or broadcasting against the batch). Drawn
+    once per block of steps (outside the step's loop); a step's draws depend on (key, k)
+    alone."""
     ks = (k0 + jnp.arange(steps, dtype=jnp.int32)).reshape((steps,) + (1,) * keys.ndim)
+    ks = ks // jnp.asarray(hold, jnp.int32)
     return jnp.moveaxis(counter_normals(keys, ks, n, dtype), 0, 1)

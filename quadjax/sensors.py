@@ -41,9 +41,7 @@ def hold_steps(period, dt):
 def block_noise(keys, k0, n: int, hold=1, dtype=None):
     """The unit normals (n, 6, *batch) of steps ``k0 .. k0 + n - 1``, each sample held for
     ``hold`` steps (:func:`hold_steps`; shared, or with the batch's trailing shape)."""
-    ks = (k0 + jnp.arange(n, dtype=jnp.int32)).reshape((n,) + (1,) * keys.ndim)
-    counters = ks // jnp.asarray(hold, jnp.int32)
-    return jnp.moveaxis(rng.counter_normals(keys, counters, N_CHANNELS, dtype), 0, 1)
+    return rng.block_normals(keys, k0, n, N_CHANNELS, dtype, hold)
 
 
 def measure(pose, std, noise):

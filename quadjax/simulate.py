@@ -62,7 +62,7 @@ class SimState(NamedTuple):
     observer: observer.ObserverState
     controller: Any  # the controller's own state pytree
     wind: jax.Array  # (5, *batch) Dryden filter state
-    rotors: jax.Array  # (4, *batch) realised rotor forces of the last step [N] (rotor lag)
+    rotors: jax.Array | None  # (4, *batch) rotor lag's realised forces of the last step [N]
     battery: battery.BatteryState
     acc: dict  # running values of quadjax.metrics
     diverged: jax.Array  # batch, bool
@@ -118,7 +118,9 @@ def init_state(params: Params, models: Models, key, config: SimConfig) -> SimSta
         observer.ObserverState(f(ic.x1hat), f(ic.x2hat)),
         get_controller(config.controller).init(dtype, batch),
         w0,
-        jnp.broadcast_to(plant.hover_forces(params.plant), (4,) + tuple(batch)).astype(dtype),
+        jnp.broadcast_to(plant.hover_forces(params.plant), (4,) + tuple(batch)).astype(dtype)
+        if config.rotor_lag
+        else None,
         battery.init(models.battery, batch),
         metrics.init(dtype, batch),
         jnp.zeros(batch, bool),
@@ -214,8 +216,8 @@ def step(state: SimState, params: Params, models: Models, noise, ref_fn, config:
     bat_next, current = battery.step(state.battery, power, models.battery, config)
 
     nxt = SimState(
-        state.k + 1, plant_next, obs_next, ctrl_next, wind_next, forces, bat_next, state.acc,
-        state.diverged,
+        state.k + 1, plant_next, obs_next, ctrl_next, wind_next,
+        forces if config.rotor_lag else None, bat_next, state.acc, state.diverged,
     )  # fmt: skip
     sample = Sample(
         t, _xyz(y), ref[:3], y[:3], ctrl.att_d, _xyz(obs.x1hat), obs.x1hat[:3],
