@@ -9,13 +9,16 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from quadjax import disturbance as dist
 from quadjax import io, metrics
 from quadjax.checks import check_params, gains_from_mapping
 from quadjax.controllers import get_controller
+from quadjax.disturbance import Disturbance
 from quadjax.params import Gains, Params, SimConfig, as_arrays
 from quadjax.scenarios import Scenario, get_scenario
 from quadjax.simulate import Metrics, Sample, rollout_jit
 from quadjax.validation import check_seed, fail
+from quadjax.worst_case import MARGINS, WorstCase, WorstCaseSpec, search
 
 RECORD_DT = 0.01  # default recording interval [s]
 
@@ -26,7 +29,8 @@ class Flight(NamedTuple):
     samples: Sample  # numpy arrays with a leading time axis
     metrics: Metrics  # numpy scalars
     scenario: Scenario
-    seed: int
+    seed: int | None  # the gust seed (None: a given disturbance)
+    disturbance: Disturbance | None = None  # the random inputs it flew, when given
 
     def arrays(self) -> dict:
         """The trajectory as a flat dict of arrays (the keys of ``trajectory.npz``)."""
@@ -84,20 +88,56 @@ def build(
     return sc.replace(params=p, config=cfg)
 
 
-def simulate(scenario: int | Scenario = 1, *, seed: int = 0, **overrides) -> Flight:
+def simulate(
+    scenario: int | Scenario = 1,
+    *,
+    seed: int = 0,
+    disturbance: Disturbance | None = None,
+    **overrides,
+) -> Flight:
     """Simulate one flight of ``scenario`` (1, 2, 3 or a :class:`Scenario`).
 
     Keyword overrides: ``duration``, ``dt``, ``gains``, ``params``, ``record_every`` and any
-    :class:`~quadjax.params.SimConfig` field. ``seed`` picks the gust (scenario 2). Changing
-    gains, initial conditions, reference parameters or the seed never recompiles.
+    :class:`~quadjax.params.SimConfig` field. ``seed`` picks the gust (scenario 2); or
+    ``disturbance`` (one flight's :class:`~quadjax.disturbance.Disturbance`, a worst case's
+    say) gives every random input and the plant's factors instead. Changing gains, initial
+    conditions, reference parameters, the seed or the disturbance never recompiles.
     """
-    seed = check_seed(seed)
     sc = build(scenario, **overrides)
-    _, samples, metrics = rollout_jit(
-        as_arrays(sc.params), jax.random.key(seed), sc.ref_fn, sc.config
-    )
+    params = as_arrays(sc.params)
+    if disturbance is None:
+        seed, inputs = check_seed(seed), jax.random.key(check_seed(seed))
+    else:
+        dist.check(disturbance, params, sc.config)
+        if disturbance.batch_shape != ():
+            fail("disturbance", disturbance.batch_shape, "one flight's (batch shape ())")
+        seed, inputs = None, disturbance
+    _, samples, metrics = rollout_jit(params, inputs, sc.ref_fn, sc.config)
     to_np = lambda t: jax.tree_util.tree_map(np.asarray, t)  # noqa: E731
-    return Flight(to_np(samples), to_np(metrics), sc, seed)
+    return Flight(to_np(samples), to_np(metrics), sc, seed, disturbance)
+
+
+def from_settings(settings: dict, source: str = "flight settings") -> Scenario:
+    """The scenario that :func:`quadjax.io.flight_settings` describes (a worst case's
+    ``flight``), built and validated like any other."""
+    number, kwargs = io.build_kwargs_from_settings(settings, source)
+    return build(number, **kwargs)
+
+
+def worst_case(scenario: int | Scenario, spec: WorstCaseSpec | None = None, *,
+               progress: bool = False) -> WorstCase:  # fmt: skip
+    """The disturbance inside the sweep's box and the ball ``||u|| <= spec.beta`` that
+    drives ``spec.margin`` highest (:mod:`quadjax.worst_case`). The returned margin,
+    flag and metrics are those of flying it alone (:func:`simulate` with ``disturbance``),
+    so a replay reproduces them exactly."""
+    sc = scenario if isinstance(scenario, Scenario) else build(scenario)
+    spec = WorstCaseSpec() if spec is None else spec
+    found = search(sc, spec, progress=progress)
+    flight = simulate(sc, disturbance=found.disturbance, record_every=0)
+    return found._replace(
+        margin=float(MARGINS[spec.margin].of(flight.metrics)),
+        diverged=bool(flight.metrics.diverged), metrics=flight.summary(),
+    )  # fmt: skip
 
 
 def plot_flight(flight: Flight, out_dir=None) -> dict:

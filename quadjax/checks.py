@@ -121,3 +121,14 @@ def check_params(params: Params, config: SimConfig):
         arr = np.asarray(getattr(params.init, name), dtype=float)
         if arr.shape != (6,) or not np.all(np.isfinite(arr)):
             fail(f"init.{name}", arr.tolist(), "6 finite numbers (phi, theta, psi, z, x, y)")
+
+
+def gains_to_dict(gains) -> dict:
+    """Every gain of a gains pytree as a list of floats (finite)."""
+    out = {}
+    for n in gains._fields:
+        vals = np.asarray(getattr(gains, n), dtype=float).tolist()
+        if not np.all(np.isfinite(vals)):
+            fail(f"gains.{n}", vals, "finite numbers")
+        out[n] = vals
+    return out

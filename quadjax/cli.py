@@ -1,4 +1,4 @@
-"""Command line: ``quadjax simulate | sweep | tune | compare | battery``.
+"""Command line: ``quadjax simulate | sweep | tune | compare | worst-case | battery``.
 
 Bad input is reported as one line on stderr with exit status 2, before anything is
 compiled: the library's :class:`~quadjax.validation.ValidationError` names a field, and
@@ -10,13 +10,16 @@ figures with matplotlib's Agg backend.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import os
 import sys
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
-from quadjax import api, battery, distributed, io, metrics, sweep
+from quadjax import api, battery, distributed, disturbance, files, io, metrics, sweep, worst_case
 from quadjax import compare as comparison
 from quadjax import tune as tuning
 from quadjax.battery_flight import flight_time
@@ -140,6 +143,9 @@ def _parser():
     s.add_argument("--integrator", choices=("euler", "rk4"), default="euler")
     s.add_argument("--until-empty", action="store_true",
                    help="also fly the reference repeatedly until the battery cut-off")  # fmt: skip
+    s.add_argument("--replay", default=None, metavar="WORST.NPZ",
+                   help="fly a worst case again (quadjax worst-case): its disturbance and, "
+                   "from the worst.json beside it, its flight settings")  # fmt: skip
 
     w = sub.add_parser("sweep", help="Monte-Carlo sweep: metrics.csv, summary.json, figures", **kw)
     _common(w, 2)
@@ -188,6 +194,30 @@ def _parser():
     t.add_argument("--val-duration", type=float, default=None,
                    help="validation flight length [s] (default: the scenario's, at least --duration)")  # fmt: skip
 
+    wc = sub.add_parser(
+        "worst-case", help="the disturbance (gusts, sensor noise, inertia and mass factors) "
+        "that drives a failure margin highest, by gradient: worst.npz, worst.json, "
+        "comparison.csv, figures", **kw,
+    )  # fmt: skip
+    _common(wc, 2)
+    wc.add_argument("--margin", choices=tuple(worst_case.MARGINS), default="max_tilt",
+                    help="what to maximise: " + "; ".join(
+                        f"{m.name} ({m.doc})" for m in worst_case.MARGINS.values()))  # fmt: skip
+    wc.add_argument("--beta", type=float, default=4.75,
+                    help="radius of the ball of the driving standard normals: no failure "
+                    "inside it means a first-order failure probability below Phi(-beta) "
+                    "(4.75: 1e-6)")  # fmt: skip
+    wc.add_argument("--inertia-spread", type=float, default=0.4,
+                    help="inertia factors in [1-F, 1+F]")  # fmt: skip
+    wc.add_argument("--mass-spread", type=float, default=0.0, help="mass factor in [1-F, 1+F]")
+    wc.add_argument("--budget", type=int, default=512,
+                    help="flights simulated (a flight whose gradient is taken counts once)")  # fmt: skip
+    wc.add_argument("--starts", type=int, default=16, help="ascents run in one batch")
+    wc.add_argument("--seed", type=int, default=0, help="base seed")
+    wc.add_argument("--random", default="1", metavar="MULTIPLES",
+                    help="also fly random sweeps of these multiples of the budget (seed "
+                    "--seed, as quadjax sweep flies them), comma-separated; 0: none")  # fmt: skip
+
     c = sub.add_parser(
         "compare", help="every controller on the same sweep of scenario 2 and on scenario 3: "
         "compare.csv, summary.json, figures", **kw,
@@ -223,11 +253,42 @@ def _parser():
     return top
 
 
+def _hold(a, out: Path, fields: dict):
+    """Lock ``out`` until the command returns (a second command on it is refused) and record
+    in its run.json what it holds (a resume of another spec is refused):
+    :func:`quadjax.files.lock_folder`, :func:`quadjax.files.claim_folder`."""
+    a.stack.enter_context(files.lock_folder(out))
+    files.claim_folder(out, a.command, fields, resume=getattr(a, "resume", False), force=a.force)
+
+
+def _replay(path) -> tuple:
+    """A worst case's scenario, disturbance and recorded margin (worst.npz and the
+    worst.json beside it)."""
+    path = Path(path)
+    info = io.read_json(path.with_suffix(".json"), "worst case")
+    try:
+        with np.load(path) as z:
+            leaves = {k: jnp.asarray(z[k]) for k in z.files}
+    except (OSError, ValueError) as e:
+        raise ValidationError(f"replay file {path}: cannot read ({e})", "replay") from None
+    sc = api.from_settings(info.get("flight", {}), f"worst case {path}")
+    d = disturbance.Disturbance(*(leaves.get(n) for n in disturbance.Disturbance._fields))
+    if d.factors is None:
+        raise ValidationError(f"replay file {path}: no factors", "replay")
+    return sc, d, info
+
+
 def cmd_simulate(a) -> int:
-    sc = _build(a, dt=a.dt, integrator=a.integrator)
-    out = io.prepare_out(a.out, f"runs/scenario{a.scenario}", a.force)
-    flight = api.simulate(sc, seed=a.seed)
-    summary = {"scenario": sc.number, "seed": a.seed, "controller": sc.config.controller,
+    replayed = None
+    if a.replay:
+        sc, d, replayed = _replay(a.replay)
+        sc = api.build(sc, record_every=None)
+    else:
+        sc, d = _build(a, dt=a.dt, integrator=a.integrator), None
+    out = io.prepare_out(a.out, f"runs/scenario{sc.number}", a.force)
+    _hold(a, out, {"scenario": sweep.describe(sc), "seed": a.seed, "replay": a.replay})
+    flight = api.simulate(sc, seed=a.seed, disturbance=d)
+    summary = {"scenario": sc.number, "seed": flight.seed, "controller": sc.config.controller,
                "observer_xy": sc.config.observer_xy.value, "battery": a.battery,
                "duration": sc.config.duration, "dt": sc.config.dt,
                "metrics": flight.summary()}  # fmt: skip
@@ -237,9 +298,19 @@ def cmd_simulate(a) -> int:
     api.plot_flight(flight, out)
     io.write_json(out / "summary.json", summary)
     cfg = sc.config
+    what = f"replay of {a.replay}" if a.replay else f"seed {a.seed}"
     print(f"quadjax: scenario {sc.number} ({sc.title}), {cfg.controller}, {cfg.duration:g} s at "
-          f"dt = {cfg.dt:g} s, seed {a.seed}; errors and means for t >= {t_window(cfg):g} s")  # fmt: skip
+          f"dt = {cfg.dt:g} s, {what}; errors and means for t >= {t_window(cfg):g} s")  # fmt: skip
     print("\n".join(metrics.format_lines(summary["metrics"])))
+    if replayed is not None:
+        name = replayed["margin_name"]
+        again = float(worst_case.MARGINS[name].of(flight.metrics))
+        summary["replay"] = {"file": str(a.replay), "margin_name": name, "margin": again,
+                             "recorded_margin": replayed["margin"],
+                             "diverged": bool(flight.metrics.diverged)}  # fmt: skip
+        io.write_json(out / "summary.json", summary)
+        print(f"  replay of {a.replay}: {name} {again:.6g} (recorded {replayed['margin']:.6g}), "
+              f"diverged {bool(flight.metrics.diverged)}")  # fmt: skip
     if a.until_empty:
         print(f"  flight time to cut-off: {summary['flight_time_s'] / 60:.1f} min simulated, "
               f"{summary['flight_time_estimate_s'] / 60:.1f} min estimated from the SOC slope")  # fmt: skip
@@ -247,16 +318,28 @@ def cmd_simulate(a) -> int:
     return 0
 
 
+def _cores() -> int:
+    """CPU cores this process may run on (its affinity mask, else the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def _processes(value: str) -> int:
+    """``--processes``: 'auto' or 1 .. the cores (each local process needs a core as its
+    device)."""
     if value == "auto":
         return distributed.AUTO_PROCESSES
+    cores = _cores()
     try:
         n = int(value)
     except ValueError:
         n = 0
-    if not 1 <= n <= 256:
-        raise ValidationError(f"processes = {value!r}: expected an integer in [1, 256] or 'auto'",
-                              "processes")  # fmt: skip
+    if not 1 <= n <= cores:
+        raise ValidationError(f"processes = {value!r}: this machine has {cores} CPU core(s) "
+                              f"and each process needs one as its device: expected an integer "
+                              f"in [1, {cores}] or 'auto'", "processes")  # fmt: skip
     return n
 
 
@@ -273,12 +356,18 @@ def _without(argv: list[str], flag: str, takes_value: bool) -> list[str]:
     return out
 
 
+def _sweep_fields(sc, spec) -> dict:
+    """What determines a sweep's results (a folder's ``run.json``)."""
+    return {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc),
+            "dtype": str(np.dtype(jnp.result_type(float)))}  # fmt: skip
+
+
 def cmd_sweep(a) -> int:
+    n_proc = _processes(a.processes)  # before anything is built: a machine-bound range
     sc = _build(a)
     spec = sweep.SweepSpec(a.seeds, a.inertia_spread, a.mass_spread, a.seed, a.envelope)
     if a.resume and a.out is None:
         raise ValidationError("resume needs out (the folder of the interrupted sweep)", "out")
-    n_proc = _processes(a.processes)
     if a.cluster and n_proc > 1:
         raise ValidationError("processes: a cluster launcher starts the processes (give "
                               "--processes 1 with --cluster)", "processes")  # fmt: skip
@@ -287,15 +376,24 @@ def cmd_sweep(a) -> int:
         raise ValidationError("a sweep over several processes needs out, the folder they "
                               "share", "out")  # fmt: skip
     writer = distributed.is_writer() if worker or a.cluster else True
+    if worker:  # the launcher holds the folder: it has prepared, claimed and locked it
+        return _sweep_run(a, sc, spec, Path(a.out), writer)
     out = (
-        io.prepare_out(a.out, f"runs/sweep{a.scenario}", a.force or a.resume)
+        files.prepare_out(a.out, f"runs/sweep{a.scenario}", a.force or a.resume)
         if writer
         else Path(a.out)
     )
-    if n_proc > 1 and not worker:  # start the workers: every one of them runs this command
+    if not writer:
+        return _sweep_run(a, sc, spec, out, writer)
+    _hold(a, out, _sweep_fields(sc, spec))
+    if n_proc > 1:  # start the workers: every one of them runs this command
         argv = _without(_without(a.argv, "--processes", True), "--out", True)
         print(f"quadjax sweep: {n_proc} local processes joined by jax.distributed -> {out}")
         return distributed.launch_local(argv + ["--out", str(out)], n_proc)
+    return _sweep_run(a, sc, spec, out, writer)
+
+
+def _sweep_run(a, sc, spec, out: Path, writer: bool) -> int:
     if not writer:
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - the other processes stay quiet
     print(f"quadjax sweep: scenario {a.scenario}, {a.controller}, {spec.count} trajectories, "
@@ -338,6 +436,10 @@ def cmd_tune(a) -> int:
         raise ValidationError("resume needs out (the folder of the interrupted run)", "out")
     label = ",".join(map(str, a.scenario))
     out = io.prepare_out(a.out, f"runs/tune{label.replace(',', '_')}", a.force or a.resume)
+    started = (out / files.MANIFEST).exists()
+    _hold(a, out, {"spec": io.tune_spec_dict(spec), "scenarios": [sweep.describe(s) for s in scs]})
+    # a run of these options killed before its first step left no checkpoint: start over
+    resume = a.resume and not (started and not (out / tuning.CHECKPOINT).exists())
     extra = [n for n, on in (("sensor noise", scs[0].config.sensor_noise),
                              ("rotor lag", scs[0].config.rotor_lag)) if on]  # fmt: skip
     print(f"quadjax tune: scenario {label}, {a.controller}, {a.method}, {spec.steps} steps of "
@@ -345,7 +447,7 @@ def cmd_tune(a) -> int:
           f"{' with ' + ' and '.join(extra) if extra else ''} -> {out}")  # fmt: skip
     try:
         result = tuning.tune(scs, spec, progress=True, checkpoint=out / tuning.CHECKPOINT,
-                             resume=a.resume)  # fmt: skip
+                             resume=resume)  # fmt: skip
     except KeyboardInterrupt:
         sys.stderr.write(
             f"\nquadjax tune: interrupted; the last finished step is saved in "
@@ -368,12 +470,73 @@ def cmd_tune(a) -> int:
     return 0
 
 
+def _multiples(text: str) -> list:
+    try:
+        values = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        values = [-1.0]
+    if not values or any(not (v >= 0) or v > 100 for v in values):
+        raise ValidationError(f"random = {text!r}: expected multiples in [0, 100], "
+                              "comma-separated (0: no random sweep)", "random")  # fmt: skip
+    return [v for v in values if v > 0]
+
+
+def cmd_worst_case(a) -> int:
+    multiples = _multiples(a.random)
+    spec = worst_case.WorstCaseSpec(
+        margin=a.margin, beta=a.beta, inertia_spread=a.inertia_spread,
+        mass_spread=a.mass_spread, budget=a.budget, starts=a.starts, seed=a.seed,
+    )  # fmt: skip
+    sc = _build(a)
+    out = io.prepare_out(a.out, f"runs/worst{a.scenario}", a.force)
+    _hold(a, out, {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc),
+                   "random": multiples})  # fmt: skip
+    unit = worst_case.MARGINS[a.margin].unit
+    print(f"quadjax worst-case: scenario {sc.number}, {sc.config.controller}, "
+          f"{sc.config.duration:g} s flights, max {a.margin} inside the box (spread "
+          f"{spec.inertia_spread:g}) and the ball ||u|| <= {spec.beta:g} (Phi(-beta) = "
+          f"{worst_case.phi_minus(spec.beta):.2g}), {spec.budget} flights -> {out}")  # fmt: skip
+    found = api.worst_case(sc, spec, progress=True)
+    baselines = []
+    for m in multiples:
+        b = worst_case.random_worst(sc, spec, max(1, int(round(m * spec.budget))), spec.seed)
+        baselines.append({**b, "multiple": m})
+    flight = api.simulate(sc, disturbance=found.disturbance)  # recorded, for the figures
+    io.write_worst_case(out, found, spec, flight, baselines, command=" ".join(["quadjax", *a.argv]))
+    print(f"  worst {a.margin}: {found.margin:.5g} {unit}{' (diverged)' if found.diverged else ''}"
+          f" at ||u|| = {found.norm:.3g}, factors "
+          f"{np.round(np.asarray(found.disturbance.factors), 3).tolist()}; {found.flights} flights "
+          f"in {found.wall_s:.1f} s (compile {found.compile_s:.1f} s)")  # fmt: skip
+    for b in baselines:
+        print(f"  random x{b['multiple']:g}: worst {b['worst']:.5g} {unit} of {b['flights']} "
+              f"flights ({b['diverged']} diverged) in {b['wall_s']:.1f} s")  # fmt: skip
+    print(f"  wrote {out}/worst.npz, worst.json, comparison.csv and figures; replay it with "
+          f"quadjax simulate --replay {out}/worst.npz")  # fmt: skip
+    return 0
+
+
 def cmd_compare(a) -> int:
     names = tuple(n.strip() for n in a.controllers.split(",") if n.strip())
     gains = {"default": {}}
     if a.tuned_dir:
         gains["tuned"] = {n: io.load_gains(Path(a.tuned_dir) / n / "gains.json", n) for n in names}
     out = io.prepare_out(a.out, "runs/compare", a.force)
+    _hold(
+        a,
+        out,
+        {
+            k: getattr(a, k)
+            for k in (
+                "controllers",
+                "seeds",
+                "duration",
+                "inertia_spread",
+                "seed",
+                "tuned_dir",
+                "envelope",
+            )
+        },
+    )
     print(f"quadjax compare: {', '.join(names)} ({', '.join(gains)} gains) on {a.seeds} draws of "
           f"scenario 2 and on scenario 3 -> {out}")  # fmt: skip
     result = comparison.compare(
@@ -431,7 +594,7 @@ def cmd_battery(a) -> int:
 
 COMMANDS = {
     "simulate": cmd_simulate, "sweep": cmd_sweep, "tune": cmd_tune, "compare": cmd_compare,
-    "battery": cmd_battery,
+    "battery": cmd_battery, "worst-case": cmd_worst_case,
 }  # fmt: skip
 
 
@@ -450,19 +613,23 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     a = parser.parse_args(argv)
     a.argv = argv
-    if a.command in ("sweep", "tune", "compare"):
+    if a.command in ("sweep", "tune", "compare", "worst-case"):
         _expose_cpu_cores()
     os.environ.setdefault("MPLBACKEND", "Agg")  # headless figures
     sub = parser._subparsers._group_actions[0].choices[a.command]
     flags = {s for act in sub._actions for s in act.option_strings}
     try:
-        if a.command == "sweep":  # before JAX's first computation
-            if not distributed.initialize_from_env() and a.cluster:
-                distributed.initialize_cluster()
-        return COMMANDS[a.command](a)
+        with contextlib.ExitStack() as a.stack:  # what a command holds (its folder's lock)
+            if a.command == "sweep":  # before JAX's first computation
+                if not distributed.initialize_from_env() and a.cluster:
+                    distributed.initialize_cluster()
+            return COMMANDS[a.command](a)
     except ValidationError as e:
         sys.stderr.write(f"quadjax {a.command}: error: {_message(e, flags)}\n")
         return 2
+    except files.WriteError as e:  # disk full, file too large: nothing partial was left
+        sys.stderr.write(f"quadjax {a.command}: error: {e.strerror}\n")
+        return 1
     except KeyboardInterrupt:
         sys.stderr.write(f"quadjax {a.command}: interrupted\n")
         return 130

@@ -56,7 +56,7 @@ def compare(
     """Run every controller in ``controllers`` with each gains set of ``gains`` (``{label:
     {controller: gains or None}}``; None: its defaults; default ``{"default": {}}``) on
     scenario 2 and scenario 3. Returns ``{"rows": [...]`` (of :data:`ROW_FIELDS`)``, "tables":
-    {(c, label): table}, "pos_rms": {(c, label): per-flight position rms}, "envelopes": {(c, label): {"t", "pos_err"}}, ...}``. ``duration``
+    {(c, label): table}, "pos_rms": {(c, label): per-flight position rms}, "envelopes": {(c, label): {"t", "pos_err"}} (empty with envelope=0), ...}``. ``duration``
     and ``scenario3_duration`` default to the scenarios' own (60 s and 40 s)."""
     gains = {"default": {}} if gains is None else gains
     if not controllers:
@@ -70,7 +70,9 @@ def compare(
             g = per_controller.get(c)
             sc2 = api.build(2, duration=duration, controller=c, gains=g)
             r = run_sweep(sc2, spec, progress=progress)
-            tables[c, label], envelopes[c, label] = r["table"], r["envelope"]
+            tables[c, label] = r["table"]
+            if envelope:
+                envelopes[c, label] = r["envelope"]
             rows.append(_row(c, label, 2, r["table"]))
             f3 = api.simulate(3, controller=c, gains=g, record_every=0, duration=scenario3_duration)
             one = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], f3.metrics)

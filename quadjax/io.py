@@ -1,19 +1,11 @@
-"""Files: atomic writes, output folders that never silently overwrite, gains and battery JSON.
-
-Every result file is written to a temporary file in the same folder and renamed into
-place (``os.replace`` is atomic on POSIX), so an interrupted run never leaves a
-half-written npz, csv, json or png.
-"""
+"""Files of the application: gains, battery and sensor-noise JSON, and each command's
+report writer. The file primitives (atomic writes, checked npz files, output folders, the
+folder lock) are :mod:`quadjax.files`, re-exported here."""
 
 from __future__ import annotations
 
-import contextlib
-import csv
 import dataclasses
-import io
 import json
-import os
-import tempfile
 from importlib.metadata import version
 from pathlib import Path
 
@@ -22,60 +14,23 @@ import numpy as np
 
 from quadjax import battery, metrics, sampling
 from quadjax.battery import check_battery
-from quadjax.checks import gains_from_mapping, realism_from_dict
+from quadjax.checks import gains_from_mapping, gains_to_dict, realism_from_dict
 from quadjax.controllers import Controller, get_controller
-from quadjax.params import BatteryParams
+from quadjax.files import (  # noqa: F401 - re-exported: the primitives of every writer
+    RESULT_SUFFIXES,
+    atomic_path,
+    holds_results,
+    prepare_out,
+    save_figure,
+    write_bytes,
+    write_csv,
+    write_json,
+    write_npz,
+    write_text,
+)
+from quadjax.params import BatteryParams, Realism
+from quadjax.scenarios import get_scenario
 from quadjax.validation import ValidationError, fail
-
-RESULT_SUFFIXES = (".npz", ".csv", ".json", ".png")
-
-
-@contextlib.contextmanager
-def atomic_path(path):
-    """Yield a temporary path beside ``path``; on success rename it onto ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
-def write_bytes(path, data: bytes):
-    with atomic_path(path) as tmp:
-        tmp.write_bytes(data)
-
-
-def write_text(path, text: str):
-    write_bytes(path, text.encode())
-
-
-def write_json(path, obj):
-    write_text(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=False) + "\n")
-
-
-def write_npz(path, **arrays):
-    buf = io.BytesIO()
-    np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
-    write_bytes(path, buf.getvalue())
-
-
-def write_csv(path, header, rows):
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    w.writerows(rows)
-    write_text(path, buf.getvalue())
-
-
-def save_figure(fig, path, dpi=110):
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi, format=Path(path).suffix.lstrip(".") or "png")
 
 
 def save_figures(figs: dict, out_dir):
@@ -85,46 +40,6 @@ def save_figures(figs: dict, out_dir):
     for name, fig in figs.items():
         save_figure(fig, Path(out_dir) / f"{name}.png")
         plt.close(fig)
-
-
-def holds_results(folder) -> bool:
-    folder = Path(folder)
-    return folder.is_dir() and any(
-        p.suffix in RESULT_SUFFIXES for p in folder.iterdir() if p.is_file()
-    )
-
-
-def _mkdir(path: Path):
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ValidationError(
-            f"out = {str(path)!r}: cannot create the folder ({e.strerror})", "out"
-        ) from None
-
-
-def prepare_out(out, default: str, force: bool) -> Path:
-    """The output folder. An explicit ``out`` holding results needs ``force``; the default
-    name never collides (``runs/scenario1``, then ``runs/scenario1-2``, ...)."""
-    if out is None:
-        base = Path(default)
-        cand, i = base, 1
-        while holds_results(cand):
-            i += 1
-            cand = base.with_name(f"{base.name}-{i}")
-        _mkdir(cand)
-        return cand
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        fail("out", str(out), "a folder, not a file")
-    if holds_results(out) and not force:
-        raise ValidationError(
-            f"out = {str(out)!r} already holds results: expected an empty or new folder "
-            "(or force to overwrite)",
-            "out",
-        )
-    _mkdir(out)
-    return out
 
 
 def read_json(path, what: str):
@@ -208,17 +123,6 @@ def battery_preset_or_file(name_or_path) -> BatteryParams:
     return load_battery(name_or_path)
 
 
-def gains_to_dict(gains) -> dict:
-    """Every gain of a gains pytree as a list of floats (finite)."""
-    out = {}
-    for n in gains._fields:
-        vals = np.asarray(getattr(gains, n), dtype=float).tolist()
-        if not np.all(np.isfinite(vals)):
-            fail(f"gains.{n}", vals, "finite numbers")
-        out[n] = vals
-    return out
-
-
 def save_gains(path, gains, provenance: dict | None = None):
     """A gains file: every gain as an array, and where they came from under
     :data:`PROVENANCE` if given."""
@@ -246,6 +150,12 @@ def write_sweep(out: Path, result: dict):
     if "envelope" in result:
         write_npz(out / "envelope.npz", **result["envelope"])
     save_figures(plotting.sweep_figures(table, columns, result.get("envelope")), out)
+
+
+def tune_spec_dict(spec) -> dict:
+    """A :class:`~quadjax.tune.TuneSpec` as plain JSON."""
+    return {k: (v._asdict() if hasattr(v, "_asdict") else v)
+            for k, v in dataclasses.asdict(spec).items()}  # fmt: skip
 
 
 def tune_provenance(result, spec, sc, command: str | None = None) -> dict:
@@ -288,8 +198,7 @@ def write_tune(out: Path, result, spec, sc, command: str | None = None):
     write_csv(out / "history.csv", header, [[fmt(r[h]) for h in header] for r in result.history])
     write_json(out / "summary.json", {
         **provenance, "observer_xy": sc.config.observer_xy.value,
-        "spec": {k: (v._asdict() if hasattr(v, "_asdict") else v)
-                 for k, v in dataclasses.asdict(spec).items()},
+        "spec": tune_spec_dict(spec),
         "validation_paper_gains": result.history[0]["val_loss"],
         "validation_best": provenance["validation_score_best"],
         "compile_s": result.compile_s, "step_s": result.step_s,
@@ -309,3 +218,69 @@ def write_compare(out: Path, result: dict):
         out / "summary.json", {"spec": dataclasses.asdict(result["spec"]), "rows": result["rows"]}
     )
     save_figures(plotting.compare_figures(result), out)
+
+
+def flight_settings(sc) -> dict:
+    """Everything that sets one flight of ``sc`` apart from its paper scenario, as plain
+    JSON (a worst case's ``flight`` entry): :func:`quadjax.api.from_settings` builds it back."""
+    cfg, p = sc.config, sc.params
+    return {
+        "scenario": sc.number, "duration": cfg.duration, "dt": cfg.dt,
+        "controller": cfg.controller, "observer_xy": cfg.observer_xy.value,
+        "gains": gains_to_dict(p.gains),
+        "battery": {f: float(getattr(p.battery, f)) for f in battery.DATASHEET_FIELDS},
+        "battery_extraction": getattr(cfg.battery_extraction, "value", cfg.battery_extraction),
+        "voltage_sag": cfg.voltage_sag, "sensor_noise": cfg.sensor_noise,
+        "rotor_lag": cfg.rotor_lag,
+        "realism": {k: np.asarray(v, np.float64).tolist() for k, v in p.realism._asdict().items()},
+    }  # fmt: skip
+
+
+def build_kwargs_from_settings(d: dict, source: str = "flight settings") -> tuple:
+    """``(scenario number, api.build keywords)`` of :func:`flight_settings`' output, the
+    battery and realism checked like any input (``quadjax.api.from_settings`` builds it)."""
+    try:
+        base = get_scenario(d["scenario"]).params
+        realism = Realism(**{k: np.asarray(v, np.float64) for k, v in d["realism"].items()})
+        params = base._replace(battery=battery_from_dict(d["battery"], source), realism=realism)
+        return d["scenario"], dict(
+            duration=d["duration"], dt=d["dt"], gains=d["gains"], params=params,
+            controller=d["controller"], observer_xy=d["observer_xy"],
+            battery_extraction=d["battery_extraction"], voltage_sag=d["voltage_sag"],
+            sensor_noise=d["sensor_noise"], rotor_lag=d["rotor_lag"],
+        )  # fmt: skip
+    except (KeyError, TypeError) as e:
+        raise ValidationError(f"{source}: missing or malformed entry {e}") from None
+
+
+def write_worst_case(out: Path, found, spec, flight, baselines: list, command: str | None = None):
+    """A worst case's worst.npz (the disturbance), worst.json (margin, flags, budget, the
+    flight's settings, the baselines), comparison.csv, the figures of ``flight`` (the worst
+    case flown again with recording) and search.png."""
+    from quadjax import plotting  # deferred: matplotlib loads only when figures are written
+    from quadjax.worst_case import MARGINS, phi_minus
+
+    d = found.disturbance
+    write_npz(out / "worst.npz", **{k: v for k, v in d._asdict().items() if v is not None})
+    unit = MARGINS[spec.margin].unit
+    summary = {
+        "margin": found.margin, "margin_name": found.margin_name, "unit": unit,
+        "diverged": found.diverged, "flights": found.flights, "wall_s": found.wall_s,
+        "compile_s": found.compile_s, "beta": spec.beta, "phi_minus_beta": phi_minus(spec.beta),
+        "norm": found.norm, "factors": np.asarray(d.factors, np.float64).tolist(),
+        "spec": dataclasses.asdict(spec), "flight": flight_settings(flight.scenario),
+        "metrics": found.metrics, "random": baselines, "history": found.history,
+        "explore_worst": found.explore_worst, "command": command,
+        "quadjax_version": version("quadjax"), "jax_version": jax.__version__,
+    }  # fmt: skip
+    write_json(out / "worst.json", summary)
+    rows = [["search", found.flights, f"{found.wall_s:.3f}", f"{found.margin:.6g}",
+             int(found.diverged)]]  # fmt: skip
+    rows += [[f"random x{b['multiple']:g}", b["flights"], f"{b['wall_s']:.3f}", f"{b['worst']:.6g}",
+              b["diverged"]] for b in baselines]  # fmt: skip
+    write_csv(out / "comparison.csv",
+              ["method", "flights", "wall_s", f"worst_{spec.margin}", "diverged"], rows)  # fmt: skip
+    sc = flight.scenario
+    figs = plotting.flight_figures(flight.arrays(), sc.number, sc.config.wind)
+    figs["search"] = plotting.worst_case_figure(found.history, baselines, spec.margin, unit)
+    save_figures(figs, out)

@@ -43,6 +43,7 @@ class StepQuantities(NamedTuple):
     forces: jax.Array  # (4, *batch) realised rotor forces [N]
     att: jax.Array  # (3, *batch) true attitude [rad]
     hover: jax.Array  # batch or (): hover force per rotor, m g / 4 [N]
+    tilt_ratio: jax.Array  # batch: max(|roll|, |pitch|) / max_tilt (1: flipped)
     dt: float
 
 
@@ -51,7 +52,8 @@ def quantities(sample, params, config) -> StepQuantities:
     in_window = sample.t >= t_window(config) - 0.5 * config.dt
     return StepQuantities(
         err, jnp.sqrt(err[0] ** 2 + err[1] ** 2 + err[2] ** 2), in_window, in_window.astype(err.dtype),
-        sample.power, sample.forces, sample.att, params.plant.m * params.plant.g / 4, config.dt,
+        sample.power, sample.forces, sample.att, params.plant.m * params.plant.g / 4,
+        jnp.maximum(jnp.abs(sample.att[0]), jnp.abs(sample.att[1])) / config.max_tilt, config.dt,
     )  # fmt: skip
 
 
@@ -79,6 +81,32 @@ def _kahan(f):
         return jnp.stack([total, comp])
 
     return Acc(_zeros((2,)), update)
+
+
+#: Sharpness of :data:`FLIP_INDEX`'s smooth maximum over time (per unit of the tilt ratio).
+FLIP_SHARPNESS = 100.0
+
+
+def _soft_max_over_time(f, k=FLIP_SHARPNESS):
+    """Running (max m, sum of exp(k (f - m))) of f(q): a log-sum-exp over the flight that
+    never overflows."""
+
+    def update(a, q):
+        m, s = a[0], a[1]
+        v = f(q)
+        m_new = jnp.maximum(m, v)
+        return jnp.stack([m_new, s * jnp.exp(k * (m - m_new)) + jnp.exp(k * (v - m_new))])
+
+    return Acc(_zeros((2,)), update)
+
+
+def _flip_index(c: Final):
+    """(1/k) log(mean_t exp(k r_t)) of the tilt ratio r; a diverged flight counts 1 at least
+    (it is frozen at the start of the block in which it diverged)."""
+    m, s = c.acc["flip_index"][0], c.acc["flip_index"][1]
+    n = jnp.maximum(c.acc["n_all"], 1).astype(m.dtype)
+    soft = m + jnp.log(jnp.maximum(s, 1e-30) / n) / FLIP_SHARPNESS
+    return jnp.where(c.diverged, jnp.maximum(soft, 1.0), soft)
 
 
 def _windowed_max(f):
@@ -231,6 +259,12 @@ TABLE: tuple[Metric, ...] = (
         "endurance_min", "min",
         "minutes to the cut-off from a full pack at mean_power_w (battery alone; NaN if diverged)",
         _endurance,
+    ),
+    Metric(
+        "flip_index", "",
+        "smooth max over the flight of max(|roll|, |pitch|) / max_tilt: (1/k) log mean_t "
+        "exp(k r), k = 100; 1 or more: flipped or diverged (a smooth distance to divergence)",
+        _flip_index, _soft_max_over_time(lambda q: q.tilt_ratio),
     ),
     Metric(
         "diverged", "", "the flight turned non-finite, left the bound or flipped",

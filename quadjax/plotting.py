@@ -237,6 +237,8 @@ def compare_figures(result: dict) -> dict:
     ax.set_xticks(range(1, len(keys) + 1), [f"{c}\n{g}" for c, g in keys])
     title = f"Scenario 2, {len(data[0])} gusts x inertia draws (whiskers 5-95 %)"
     figs = {"errors": _finish(fig, ax, "", "position rms after 10 s [m]", title, legend=False)}
+    if not envs:  # no flights recorded (envelope 0)
+        return figs
     fig, ax = plt.subplots(figsize=(7, 4))
     for k in keys:
         e = envs[k]
@@ -245,3 +247,21 @@ def compare_figures(result: dict) -> dict:
     figs["envelope"] = _finish(fig, ax, "t [s]", "p95 |position error| [m]",
                                "p95 envelope over the first flights of the sweep")  # fmt: skip
     return figs
+
+
+def worst_case_figure(history, baselines, margin: str, unit: str):
+    """The search's worst margin so far against flights simulated, beside the worst of
+    random sampling at its own budget(s)."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    fl = [h["flights"] for h in history]
+    ax.plot(fl, [h["best_margin"] for h in history], "r.-", label="gradient search (worst so far)")
+    for b, c in zip(baselines, ("k", "0.5", "0.7"), strict=False):
+        ax.axhline(b["worst"], color=c, ls="--",
+                   label=f"worst of {b['flights']} random flights ({b['wall_s']:.0f} s)")  # fmt: skip
+    ax.set_xlabel("flights simulated")
+    ax.set_ylabel(f"{margin} [{unit}]" if unit else margin)
+    ax.set_title("Worst case: gradient search against random sampling", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig

@@ -22,6 +22,24 @@ import numpy as np
 from jax import lax
 from jax.extend.random import threefry2x32_p
 
+from quadjax.validation import fail
+
+
+def as_key(key, field: str = "key"):
+    """``key`` as typed keys: typed keys (``jax.random.key(seed)``) pass through, raw
+    ``uint32`` keys (``jax.random.PRNGKey(seed)``, shape ``(*batch, 2)``) are wrapped with
+    the default implementation, so both give the same numbers for the same seed. Anything
+    else raises :class:`~quadjax.validation.ValidationError` naming ``field``."""
+    dtype = getattr(key, "dtype", None)
+    if dtype is not None and jnp.issubdtype(dtype, jax.dtypes.prng_key):
+        return key
+    shape = jnp.shape(key) if dtype is not None else None
+    if dtype == jnp.uint32 and shape and shape[-1] == 2:
+        return jax.random.wrap_key_data(key)
+    fail(field, type(key).__name__ if dtype is None else f"an array of {dtype} {shape}",
+         "a typed key (jax.random.key(seed)) or a raw key (jax.random.PRNGKey(seed), uint32 "
+         "with a last axis of 2)")  # fmt: skip
+
 
 def fold_in(keys, data):
     """``jax.random.fold_in(key, d)`` for every key of ``keys`` and integer ``d`` of ``data``,

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax.params import Params
+from quadjax.disturbance import perturb  # noqa: F401 - the sweeps' and tuner's spelling
 
 TRAIN_STREAM = 0x5EED
 VALIDATION_STREAM = 0x7A11
@@ -40,14 +40,3 @@ def sample_factors(base_seed: int, indices, inertia_spread: float, mass_spread: 
     r = jax.vmap(lambda k: jax.random.uniform(k, (4,), jnp.float32))(fkeys)
     spread = jnp.asarray([inertia_spread] * 3 + [mass_spread], jnp.float32)
     return np.asarray(1.0 + spread * (2.0 * r - 1.0), dtype=np.float64)
-
-
-def perturb(params: Params, factors) -> Params:
-    """Plant parameters scaled by the factors (4, *batch) of :func:`sample_factors` (its rows
-    transposed; (4,) for one flight): the plant's inertia and mass get the batch shape, the
-    controller keeps the nominal."""
-    p = params.plant
-    plant = p._replace(
-        ix=p.ix * factors[0], iy=p.iy * factors[1], iz=p.iz * factors[2], m=p.m * factors[3]
-    )
-    return params._replace(plant=plant)

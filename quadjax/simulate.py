@@ -48,8 +48,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from quadjax import battery, layout, metrics, observer, plant, reference, sensors, wind
+from quadjax import battery, layout, metrics, observer, plant, reference, rng, sensors, wind
 from quadjax.controllers import ControlInputs, get_controller
+from quadjax.disturbance import Disturbance, perturb
 from quadjax.metrics import Metrics, t_window
 from quadjax.params import GustCoupling, Params, SimConfig
 
@@ -102,15 +103,13 @@ def derive_models(params: Params, config: SimConfig) -> Models:
     )
 
 
-def init_state(params: Params, models: Models, key, config: SimConfig) -> SimState:
-    """The state at t = 0 of the flights whose gust keys are ``key`` (batch shape
-    ``key.shape``); the initial conditions are shared."""
-    ic, batch = params.init, key.shape  # params conformed (conform_params)
+def init_state(params: Params, models: Models, w0, batch, config: SimConfig) -> SimState:
+    """The state at t = 0 of a batch of flights (batch shape ``batch``) whose gust filters
+    start at ``w0`` (5, *batch); the initial conditions are shared."""
+    ic = params.init  # params conformed (conform_params)
     dtype = jnp.asarray(ic.x1).dtype
     f = lambda x: layout.broadcast(jnp.asarray(x, dtype), batch)  # noqa: E731
-    if config.wind:
-        w0 = wind.init(models.wind, key)
-    else:
+    if w0 is None:
         w0 = layout.zeros((wind.N_STATES,), batch, dtype)
     return SimState(
         jnp.zeros((), jnp.int32),
@@ -273,8 +272,13 @@ def rollout(
     stop: Callable[[SimState], jax.Array] | None = None,
 ):
     """Run one flight, or a batch of them: ``key`` is a typed key (one flight) or an array of
-    them (a batch of that shape, see the module docstring). Returns ``(final_state, samples
-    or None, metrics)``, each leaf with the batch axes last.
+    them (a batch of that shape, see the module docstring); raw ``jax.random.PRNGKey`` keys
+    (``uint32``, a last axis of 2) are accepted and give the same numbers
+    (:func:`quadjax.rng.as_key`). Or ``key`` is a :class:`~quadjax.disturbance.Disturbance`
+    (batch shape that of its factors): the flights fly its normals and the plant its
+    factors, and gradients reach every leaf; ``disturbance.draw(keys, factors, ...)`` gives
+    exactly the numbers of ``rollout(perturb(params, factors), keys, ...)``. Returns
+    ``(final_state, samples or None, metrics)``, each leaf with the batch axes last.
 
     ``samples`` has a leading axis of ``n_steps // record_every + 1`` (the last one is the
     final state) when ``config.record_every > 0``. With ``stop`` (a function of the state
@@ -283,20 +287,48 @@ def rollout(
     flown by the longest and ``metrics`` count each flight's own. Pure and traceable: jit and
     grad it (grad without ``stop``).
     """
+    given = isinstance(key, Disturbance)
+    if given:
+        if stop is not None:
+            raise ValueError("a rollout with a stop condition draws its noise from keys")
+        d, batch = key, key.batch_shape
+        params = perturb(params, d.factors)
+    else:
+        key = rng.as_key(key)
+        batch = key.shape
     models = derive_models(params, config)
-    params = conform_params(params, key.shape)
-    state = init_state(params, models, key, config)
+    params = conform_params(params, batch)
+    dtype = jnp.asarray(params.init.x1).dtype
+    if not config.wind:
+        w0 = None
+    elif given:
+        w0 = wind.init_from_normals(models.wind, d.gust_init)
+    else:
+        w0 = wind.init(models.wind, key)
+    state = init_state(params, models, w0, batch, config)
     n = config.n_steps
     rec = config.record_every
     if stop is not None and rec > 0:
         raise ValueError("a rollout with a stop condition records nothing: record_every = 0")
     block = rec if rec > 0 else min(n, 100)
     n_blocks, rest = divmod(n, block)
-
-    gust_keys = wind.noise_keys(key) if config.wind else None
-    sensor_keys = sensors.noise_keys(key) if config.sensor_noise else None
     hold = sensors.hold_steps(params.realism.sensor_period, config.dt)
-    dtype = state.plant.x1.dtype
+
+    if given:  # the steps' normals, sliced per block (the scan's xs: no copy, no gather)
+
+        def steps_of(start, length):
+            gust = None if d.gust is None else d.gust[start : start + length]
+            sensor = None if d.sensor is None else d.sensor[(start + jnp.arange(length)) // hold]
+            return gust, sensor
+
+        def blocks_of(xs):
+            return jax.tree_util.tree_map(lambda x: x.reshape((n_blocks, block) + x.shape[1:]), xs)
+
+        block_xs = blocks_of(steps_of(0, n_blocks * block))
+        rest_xs = steps_of(n_blocks * block, rest)
+    else:
+        gust_keys = wind.noise_keys(key) if config.wind else None
+        sensor_keys = sensors.noise_keys(key) if config.sensor_noise else None
 
     def noise(s, n):  # the gust and sensor normals of the next n steps, drawn at once
         return (
@@ -307,15 +339,16 @@ def rollout(
     def one(s, n):
         return advance(s, params, models, n, ref_fn, config)
 
-    def run_block(s):
-        s_end, samples = jax.lax.scan(one, s, noise(s, block), length=block)
+    def run_block(s, xs=None):
+        s_end, samples = jax.lax.scan(one, s, noise(s, block) if xs is None else xs, length=block)
         s_end = guard(s, s_end, config.divergence_bound, config.max_tilt)
         return s_end, (jax.tree_util.tree_map(lambda x: x[0], samples) if rec > 0 else None)
 
     if remat:
         run_block = jax.checkpoint(run_block)
     if stop is None:
-        state, samples = jax.lax.scan(lambda s, _: run_block(s), state, None, length=n_blocks)
+        xs = block_xs if given else None
+        state, samples = jax.lax.scan(run_block, state, xs, length=n_blocks)
         stopped = jnp.zeros((), bool)
     else:
 
@@ -329,12 +362,20 @@ def rollout(
         )
         samples, stopped = None, stop(state)
     if rest:
-        s_end, _ = jax.lax.scan(one, state, noise(state, rest), length=rest)
+        xs = rest_xs if given else noise(state, rest)
+        s_end, _ = jax.lax.scan(one, state, xs, length=rest)
         s_end = guard(state, s_end, config.divergence_bound, config.max_tilt)
         held = jax.tree_util.tree_map(lambda old, new: jnp.where(stopped, old, new), state, s_end)
         state = held._replace(k=jnp.where(jnp.all(stopped), state.k, s_end.k))
     if rec > 0:
-        n_last = jax.tree_util.tree_map(lambda x: x[0], noise(state, 1))
+        # the final sample reads the state alone: the noise of a step past the end is not used
+        if given:
+            n_last = (
+                None if d.gust is None else layout.zeros((wind.N_STATES,), batch, dtype),
+                None if d.sensor is None else layout.zeros((sensors.N_CHANNELS,), batch, dtype),
+            )
+        else:
+            n_last = jax.tree_util.tree_map(lambda x: x[0], noise(state, 1))
         _, last = step(state, params, models, n_last, ref_fn, config)
         samples = jax.tree_util.tree_map(
             lambda xs, x: jnp.concatenate([xs, x[None]]), samples, last

@@ -12,8 +12,10 @@ Execution: each chunk is one jitted batch :func:`~quadjax.simulate.rollout` (bat
 device (``--xla_force_host_platform_device_count``) unless the user set ``XLA_FLAGS`` or
 ``JAX_PLATFORMS``. Metrics are computed in the graph, so memory is O(chunk), not
 O(chunk x steps). Finished chunks are saved under ``DIR/chunks/``, named by the hash of
-the spec and the scenario; ``resume=True`` reuses them, which gives exactly the results of
-an uninterrupted run.
+the spec and the scenario, each with a checksum and that hash inside
+(:func:`quadjax.files.write_checked_npz`); ``resume=True`` reuses those that verify, which
+gives exactly the results of an uninterrupted run, and sets aside (renames) and recomputes
+any that do not.
 
 Multi-host: start every process with ``jax.distributed.initialize(...)`` and call
 :func:`run_sweep` in each; process ``p`` of ``P`` takes the contiguous share
@@ -42,7 +44,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from quadjax import io, metrics
+from quadjax import files, metrics
 from quadjax.params import as_arrays
 from quadjax.progress import Progress
 from quadjax.sampling import perturb, sample_factors, trajectory_keys
@@ -157,17 +159,36 @@ def compile_lowered(lowered):
     return lowered.compile()
 
 
-def default_chunk(n_devices: int) -> int:
-    """Chunk size from memory: metrics-only chunks need O(chunk) memory."""
+def _free_bytes() -> int:
+    """Memory free to one device: its own report, or (CPU devices report nothing) the
+    machine's available memory."""
     try:
         stats = jax.local_devices()[0].memory_stats() or {}
         free = stats.get("bytes_limit", 0) - stats.get("bytes_in_use", 0)
     except Exception:  # noqa: BLE001 - CPU devices report nothing
         free = 0
     if free <= 0:
-        free = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES") // 4
-    size = max(n_devices, min(8192, free // _BYTES_PER_TRAJ))
+        free = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+    return int(free)
+
+
+def default_chunk(n_devices: int) -> int:
+    """Chunk size from memory: metrics-only chunks need O(chunk) memory (a quarter of what
+    is free)."""
+    size = max(n_devices, min(8192, _free_bytes() // 4 // _BYTES_PER_TRAJ))
     return int(size // n_devices * n_devices)
+
+
+def check_chunk(chunk: int, n_devices: int) -> int:
+    """A chunk size this machine can hold: at most the free memory over the conservative
+    per-trajectory estimate, on every device."""
+    chunk = check_count("chunk", chunk)
+    most = n_devices * max(1, _free_bytes() // _BYTES_PER_TRAJ)
+    if chunk > most:
+        fail("chunk", chunk, f"at most {most} trajectories per chunk on this machine "
+             f"({_free_bytes() / 2**30:.1f} GiB free, {_BYTES_PER_TRAJ // 1024} KiB per "
+             "trajectory)")  # fmt: skip
+    return chunk
 
 
 def run_sweep(
@@ -189,7 +210,7 @@ def run_sweep(
         fail("spec", spec, "a quadjax.sweep.SweepSpec")
     n_dev = len(jax.local_devices())
     if chunk is not None:
-        chunk = check_count("chunk", chunk)
+        chunk = check_chunk(chunk, n_dev)
     mine = partition(spec.count, jax.process_index(), jax.process_count())
     # never larger than this process's share (padding costs compute), always a whole number
     # of LANES per device (the batch is sharded evenly, and every flight is computed by the
@@ -211,9 +232,11 @@ def run_sweep(
         idx = np.arange(start, min(start + chunk, mine.stop))
         path = None if chunk_dir is None else chunk_dir / f"{key}_{start:09d}_{len(idx)}.npz"
         if resume and path is not None and path.exists():
-            tables.append(np.load(path)["table"])
-            bar.update(len(idx))
-            continue
+            table = _reuse_chunk(path, key, idx, bar.write)
+            if table is not None:
+                tables.append(table)
+                bar.update(len(idx))
+                continue
         # keep one compiled shape: pad a short last chunk by repeating its last trajectory
         idx_run = np.concatenate([idx, np.full(chunk - len(idx), idx[-1])])
         gkeys, _ = trajectory_keys(spec.base_seed, idx_run)
@@ -233,7 +256,7 @@ def run_sweep(
         m = jax.tree_util.tree_map(lambda x: np.asarray(x)[: len(idx)], m)
         table = metrics_table(idx, spec.base_seed, factors[: len(idx)], m)
         if path is not None:
-            io.write_npz(path, table=table)
+            files.write_checked_npz(path, key, table=table)
         tables.append(table)
         bar.update(len(idx), len(idx_run) / dt_run)
     bar.close()
@@ -275,6 +298,25 @@ def run_sweep(
     if spec.envelope:
         result["envelope"] = envelope_series(sc, params, spec)
     return result
+
+
+def _reuse_chunk(path: Path, key: str, idx: np.ndarray, note) -> np.ndarray | None:
+    """A finished chunk's table, verified (checksum, spec, rows); None if it cannot be
+    trusted, after setting the file aside and saying so in one line (``note``)."""
+    try:
+        table = files.read_checked_npz(path, key).get("table")
+        if table is None or table.shape != (len(idx), len(COLUMNS)):
+            raise files.DamagedFile(path, "its table has the wrong shape")
+        if not np.array_equal(table[:, 0], idx):
+            raise files.DamagedFile(path, "its rows are other trajectories")
+        return table
+    except files.DamagedFile as e:
+        aside = files.set_aside(path)
+        note(
+            f"quadjax: chunk {path} is damaged ({e.reason}); set aside as {aside.name} and "
+            "computed again"
+        )
+        return None
 
 
 def _gather(table: np.ndarray, count: int) -> np.ndarray:

@@ -72,6 +72,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import time
 from collections.abc import Callable, Sequence
@@ -83,7 +84,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from quadjax import layout
+from quadjax import files, layout
+from quadjax.checks import gains_to_dict
 from quadjax.controllers import get_controller
 from quadjax.params import SUBSYSTEMS, Saturation, as_arrays
 from quadjax.progress import Progress
@@ -439,29 +441,40 @@ def _fingerprint(spec, scenarios, names) -> str:
     return json.dumps(d, sort_keys=True)
 
 
-def _save_checkpoint(path: Path, method, meta: dict):
-    from quadjax import io  # deferred: io imports the whole package
+def _owner(fingerprint: str) -> str:
+    return hashlib.sha256(fingerprint.encode()).hexdigest()[:16]
 
+
+def _save_checkpoint(path: Path, method, meta: dict):
     leaves = jax.tree_util.tree_leaves(method.state)
     arrays = {f"leaf{i}": np.asarray(x) for i, x in enumerate(leaves)}
-    io.write_npz(path, meta=np.asarray(json.dumps(meta)), **arrays)
+    files.write_checked_npz(path, _owner(meta["fingerprint"]), meta=np.asarray(json.dumps(meta)),
+                            **arrays)  # fmt: skip
 
 
 def _load_checkpoint(path: Path, method, fingerprint: str) -> dict:
     if not path.exists():
         raise ValidationError(f"resume: no checkpoint {path} (was the run started with this "
                               "out folder?)", "resume")  # fmt: skip
-    with np.load(path) as z:
-        meta = json.loads(str(z["meta"]))
-        if meta["fingerprint"] != fingerprint:
+    try:
+        z = files.read_checked_npz(path, _owner(fingerprint))
+    except files.DamagedFile as e:
+        if e.reason.startswith("belongs to another spec"):
             raise ValidationError(
                 f"resume: the checkpoint {path} belongs to another run (scenario, gains, method "
                 "or settings differ); give the same command as the interrupted run",
                 "resume",
-            )
-        treedef = jax.tree_util.tree_structure(method.state)
-        old = jax.tree_util.tree_leaves(method.state)
-        leaves = [jnp.asarray(z[f"leaf{i}"], o.dtype) for i, o in enumerate(old)]
+            ) from None
+        raise ValidationError(f"resume: the checkpoint {path} is damaged ({e.reason}); start "
+                              "over: the same command without --resume, with --force",
+                              "resume") from None  # fmt: skip
+    meta = json.loads(str(z["meta"]))
+    treedef = jax.tree_util.tree_structure(method.state)
+    old = jax.tree_util.tree_leaves(method.state)
+    if len(z) - 1 != len(old):
+        raise ValidationError(f"resume: the checkpoint {path} holds another method's state; "
+                              "give the same command as the interrupted run", "resume")  # fmt: skip
+    leaves = [jnp.asarray(z[f"leaf{i}"], o.dtype) for i, o in enumerate(old)]
     method.state = jax.tree_util.tree_unflatten(treedef, leaves)
     return meta
 
@@ -546,8 +559,6 @@ def tune(
         return float(np.mean([validation_score(v, e) for v, e in zip(vals, energy_refs,
                                                                       strict=True)]))  # fmt: skip
 
-    from quadjax import io  # deferred: io imports the whole package
-
     fingerprint = _fingerprint(spec, scs, names)
     path = None if checkpoint is None else Path(checkpoint)
     if resume:
@@ -598,7 +609,7 @@ def tune(
         if path is not None:
             _save_checkpoint(path, method, {
                 "fingerprint": fingerprint, "step": step, "history": history,
-                "best": [best[0], best[1], io.gains_to_dict(best[2])],
+                "best": [best[0], best[1], gains_to_dict(best[2])],
                 "energy_refs": energy_refs, "compile_s": compile_s, "t_steps": t_steps,
                 "wall_s": row["wall_s"],
             })  # fmt: skip

@@ -137,7 +137,12 @@ def discretise(wp: WindParams, dt, intensity=math.pi) -> WindModel:
 def init(model: WindModel, key) -> jax.Array:
     """Initial filter state (5, *key.shape), drawn from the stationary distribution; ``key``
     is one trajectory's gust key or a batch of them."""
-    n = rng.normal(rng.fold_in(key, 0), N_STATES, model.a_d.dtype)
+    return init_from_normals(model, rng.normal(rng.fold_in(key, 0), N_STATES, model.a_d.dtype))
+
+
+def init_from_normals(model: WindModel, n) -> jax.Array:
+    """The initial filter state ``L n`` (5, *batch) of unit normals ``n`` (5, *batch), ``L``
+    the Cholesky factor of the stationary covariance."""
     return _matvec(model.stationary_chol, n, lower=True)
 
 
@@ -192,9 +197,11 @@ def _matvec(m, x, lower: bool = False):
 
 
 def dryden_gust(key, n_steps: int, dt: float, params: WindParams | None = None) -> jax.Array:
-    """Gust velocities (n_steps, 3) in (x, y, z) [m/s], the same sequence the simulator uses."""
+    """Gust velocities (n_steps, 3) in (x, y, z) [m/s], the same sequence the simulator uses.
+    ``key``: a typed key or a raw ``jax.random.PRNGKey`` (:func:`quadjax.rng.as_key`)."""
     n_steps = check_count("n_steps", n_steps)
     check_positive("dt", dt)
+    key = rng.as_key(key)
     params = WindParams() if params is None else params
     check_wind(params)
     return _dryden_gust(key, n_steps, float(dt), params)

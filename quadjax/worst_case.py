@@ -1,0 +1,319 @@
+r"""Worst cases by gradient: the disturbance that drives a failure margin highest.
+
+The search space is the sweep's, made explicit (:class:`~quadjax.disturbance.Disturbance`):
+
+- the factors of the inertia (x, y, z) and mass, inside the sweep's box
+  :math:`[1 - F, 1 + F]`;
+- every standard normal that drives the gust filters and the sensor noise, stacked in one
+  vector :math:`u`, inside the ball :math:`\lVert u \rVert \le \beta`.
+
+Why a ball: under the sweep's distribution :math:`u \sim N(0, I)`, and the probability that
+a standard-normal vector of any dimension crosses a hyperplane at distance :math:`\beta`
+from the origin is :math:`\Phi(-\beta)`. So "no failure inside the ball of radius
+:math:`\beta`" is the first-order reliability statement "failure probability below
+:math:`\Phi(-\beta)`" (:math:`\beta = 3, 4, 4.75` for :math:`1.3 \cdot 10^{-3}, 3.2 \cdot
+10^{-5}, 10^{-6}`). A random flight of 10 s has :math:`\lVert u \rVert \approx 224` (50,000
+normals), far outside the ball: inside it the worst gust is not an arbitrary force but a
+coherent gust of at most about :math:`\beta` standard deviations, shaped in time and
+direction to hurt this controller most.
+
+The margins (:data:`MARGINS`) are in the metrics table's units: ``max_tilt`` [deg],
+``max_pos_err`` [m] (after the transient), ``pos_rms`` [m], and ``divergence``, the smooth
+distance to divergence ``flip_index`` of :mod:`quadjax.metrics` (a log-sum-exp over the
+flight of the tilt over the flip limit; 1 or more: flipped or diverged).
+
+The method: multi-start, batch-parallel projected gradient ascent.
+
+1. A random batch (``explore`` of the budget) from the sweep's distribution; the starts
+   are the factors of its worst flights with their normals scaled into the ball, plus the
+   gradient's direction at the origin (no gust, nominal plant) taken to the ball's surface.
+2. Every start climbs at once (one batch-last rollout and its gradient per step): the
+   gradient of the normals and of the factors, each normalised per start, a step of
+   ``lr`` times the ball's radius (and of the box's half-width) decaying on a cosine
+   schedule (optax), then the projection back onto the ball and into the box.
+3. The worst point seen (diverged first, then the margin) is flown once more by the
+   replay path, :func:`replay`, whose numbers are the result.
+
+The budget counts flights simulated, the same way for the search and for random
+sampling: a flight whose gradient is taken counts once (the report gives the wall time
+beside it, and a gradient flight costs several forward ones).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from quadjax import disturbance as dist
+from quadjax.metrics import NAMES, Metrics
+from quadjax.params import as_arrays
+from quadjax.progress import Progress
+from quadjax.sampling import sample_factors, stream_seed, trajectory_keys
+from quadjax.scenarios import Scenario
+from quadjax.simulate import rollout
+from quadjax.sweep import COLUMNS, SweepSpec, run_sweep
+from quadjax.validation import check_count, check_range, check_seed, fail
+
+
+def _tilt(m: Metrics):
+    return jnp.maximum(m.max_roll_deg, m.max_pitch_deg)
+
+
+def _pos_rms(m: Metrics):
+    return jnp.sqrt(m.rms_x**2 + m.rms_y**2 + m.rms_z**2)
+
+
+class Margin(NamedTuple):
+    name: str
+    unit: str
+    doc: str
+    of: Callable  # of(metrics) -> per-flight value (batch shape)
+
+
+MARGINS = {
+    m.name: m
+    for m in (
+        Margin("max_tilt", "deg", "max(max_roll_deg, max_pitch_deg)", _tilt),
+        Margin("max_pos_err", "m", "max position error after the transient", lambda m: m.max_pos_err),
+        Margin("pos_rms", "m", "sqrt(rms_x^2 + rms_y^2 + rms_z^2)", _pos_rms),
+        Margin("divergence", "", "flip_index: smooth distance to divergence (1: flipped)",
+               lambda m: m.flip_index),
+    )
+}  # fmt: skip
+
+#: Random draws of the search's exploration batch use this stream of the seed, so they
+#: never repeat the sweep's flights with the same seed.
+EXPLORE_STREAM = 0xBAD
+
+
+def phi_minus(beta: float) -> float:
+    r""":math:`\Phi(-\beta)`: the first-order failure probability of a ball of radius beta."""
+    return 0.5 * math.erfc(beta / math.sqrt(2.0))
+
+
+@dataclasses.dataclass(frozen=True)
+class WorstCaseSpec:
+    """What a worst-case search does (validated on construction)."""
+
+    margin: str = "max_tilt"  # one of MARGINS
+    beta: float = 4.75  # radius of the ball of standard normals (Phi(-4.75) = 1e-6)
+    inertia_spread: float = 0.4  # inertia factors in [1 - F, 1 + F]
+    mass_spread: float = 0.0  # mass factor in [1 - F, 1 + F]
+    budget: int = 512  # flights simulated: the random batch, then starts x (steps + 1)
+    starts: int = 16  # ascents run in one batch
+    explore: float = 0.25  # share of the budget spent on the random batch
+    lr: float = 0.3  # first step, as a fraction of beta and of the box's half-width
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.margin not in MARGINS:
+            fail("margin", self.margin, f"one of {', '.join(MARGINS)}")
+        object.__setattr__(self, "beta", check_range("beta", self.beta, 0.0, 40.0))
+        for name in ("inertia_spread", "mass_spread"):
+            object.__setattr__(self, name, check_range(name, getattr(self, name), 0.0, 1.0))
+        for name in ("budget", "starts"):
+            object.__setattr__(self, name, check_count(name, getattr(self, name)))
+        object.__setattr__(self, "explore", check_range("explore", self.explore, 0.0, 1.0))
+        object.__setattr__(self, "lr", check_range("lr", self.lr, 0.0, 2.0, lo_open=True))
+        object.__setattr__(self, "seed", check_seed(self.seed))
+        if self.steps < 1:
+            fail("budget", self.budget, f"at least {self.explore_count + 2 * self.starts} "
+                 f"flights: the random batch ({self.explore_count}) and two evaluations of "
+                 f"{self.starts} starts (one step)")  # fmt: skip
+
+    @property
+    def explore_count(self) -> int:
+        return max(self.starts, int(round(self.explore * self.budget)))
+
+    @property
+    def steps(self) -> int:
+        """Ascent steps of every start: the starts are evaluated ``steps + 1`` times (with
+        their gradients) after the random batch, within the budget."""
+        return (self.budget - self.explore_count) // self.starts - 1
+
+    @property
+    def spreads(self) -> np.ndarray:
+        return np.asarray([self.inertia_spread] * 3 + [self.mass_spread])
+
+
+class WorstCase(NamedTuple):
+    """The worst point found and how it was found."""
+
+    disturbance: dist.Disturbance  # one flight (batch shape ())
+    margin: float  # the margin of its replay, in MARGINS[margin_name]'s unit
+    margin_name: str
+    diverged: bool
+    metrics: dict | None  # every metric of the replay (quadjax.metrics.to_python)
+    flights: int  # flights simulated by the search
+    wall_s: float  # the search's wall time, compilation included
+    compile_s: float
+    history: list  # per step: the best margin so far, the flights so far
+    explore_worst: float  # the worst margin of the exploration batch
+    norm: float  # ||u|| of the worst point (<= beta)
+
+
+def _margin_and_flag(metrics: Metrics, name: str):
+    return MARGINS[name].of(metrics), metrics.diverged
+
+
+def _rank(margin, diverged):
+    """Order of badness: a diverged flight beats any margin."""
+    return jnp.where(diverged, jnp.inf, margin)
+
+
+def _project(d: dist.Disturbance, s, beta, spreads):
+    """Normals onto the ball ||u|| <= beta (per flight), box coordinates into [-1, 1]; the
+    factors follow from the coordinates."""
+    scale = jnp.minimum(1.0, beta / jnp.maximum(dist.norm(d), 1e-30))
+    d = d._replace(
+        gust_init=None if d.gust_init is None else d.gust_init * scale,
+        gust=None if d.gust is None else d.gust * scale,
+        sensor=None if d.sensor is None else d.sensor * scale,
+    )
+    s = jnp.clip(s, -1.0, 1.0)
+    return d._replace(factors=1.0 + spreads[:, None] * s), s
+
+
+def _normalised(tree, batch_axis_last=True):
+    """Each flight's part of ``tree`` divided by its Euclidean norm over the tree's leaves."""
+    leaves = [x for x in jax.tree_util.tree_leaves(tree)]
+    b = leaves[0].shape[-1]
+    sq = sum(jnp.sum(x.reshape((-1, b)) ** 2, axis=0) for x in leaves)
+    inv = 1.0 / jnp.maximum(jnp.sqrt(sq), 1e-30)
+    return jax.tree_util.tree_map(lambda x: x * inv, tree)
+
+
+def _objective(normals, s, params, spreads, *, ref_fn, config, name, template):
+    d = template._replace(**normals, factors=1.0 + spreads[:, None] * s)
+    _, _, m = rollout(params, d, ref_fn, config, remat=True)
+    margin, diverged = _margin_and_flag(m, name)
+    return jnp.sum(margin), (margin, diverged)
+
+
+def _shard(tree):
+    """Every leaf's last (batch) axis split over the local devices where it divides evenly
+    (the sweep's layout: the cores of a CPU are its devices under the CLI)."""
+    devices = np.asarray(jax.local_devices())
+    mesh = Mesh(devices, ("batch",))
+
+    def put(x):
+        if x is None or x.ndim == 0 or x.shape[-1] % len(devices):
+            return x
+        return jax.device_put(x, NamedSharding(mesh, PartitionSpec(*([None] * (x.ndim - 1)),
+                                                                    "batch")))  # fmt: skip
+
+    return jax.tree_util.tree_map(put, tree)
+
+
+def _leaf_names(d: dist.Disturbance) -> tuple:
+    return tuple(n for n in ("gust_init", "gust", "sensor") if getattr(d, n) is not None)
+
+
+def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> WorstCase:
+    """Run the search of the module docstring on scenario ``sc``. The result's ``margin``,
+    ``diverged`` and ``metrics`` are the search's own evaluation of its worst point (in a
+    batch); :func:`quadjax.api.worst_case` flies it again alone, as a replay does."""
+    if not isinstance(spec, WorstCaseSpec):
+        fail("spec", spec, "a quadjax.worst_case.WorstCaseSpec")
+    t_start = time.perf_counter()
+    params = as_arrays(sc.params)
+    cfg = sc.config.replace(record_every=0)
+    dtype = jnp.result_type(float)
+    spreads = jnp.asarray(spec.spreads, dtype)
+    name, k = spec.margin, spec.starts
+    bar = Progress(spec.budget, progress, unit="flight")
+
+    # 1. the random batch: the sweep's distribution, on a stream of its own
+    seed = stream_seed(spec.seed, EXPLORE_STREAM)
+    idx = np.arange(spec.explore_count)
+    gkeys, _ = trajectory_keys(seed, idx)
+    fac = sample_factors(seed, idx, spec.inertia_spread, spec.mass_spread)
+    explore_d = _shard(dist.draw(gkeys, jnp.asarray(fac.T, dtype), params, cfg))
+    forward = jax.jit(lambda p, d: _margin_and_flag(rollout(p, d, sc.ref_fn, cfg)[2], name))
+    margins, div = jax.block_until_ready(forward(params, explore_d))
+    bar.update(len(idx))
+    explore_worst = float(np.max(np.asarray(margins)))
+    top = np.argsort(-np.asarray(_rank(margins, div)), kind="stable")[: k - 1]
+
+    # 2. the starts: the origin (its first step goes to the ball's surface along the
+    # gradient), and the worst flights' factors with their normals scaled into the ball
+    origin = dist.zeros(params, cfg, (k,))
+    leaves = _leaf_names(origin)
+    picked = dist.take(explore_d, jnp.asarray(top))
+    u = {n: jnp.concatenate([getattr(origin, n)[..., :1], getattr(picked, n)], axis=-1)
+         for n in leaves}  # fmt: skip
+    half = jnp.maximum(spreads[:, None], 1e-30)
+    box = jnp.where(spreads[:, None] > 0, (jnp.asarray(fac.T[:, top], dtype) - 1.0) / half, 0.0)
+    s = jnp.concatenate([jnp.zeros((4, 1), dtype), box], axis=-1)
+    d, s = _project(origin._replace(**u), s, spec.beta, spreads)
+    u, s = _shard(({n: getattr(d, n) for n in leaves}, s))
+    objective = functools.partial(_objective, ref_fn=sc.ref_fn, config=cfg, name=name,
+                                  template=origin)  # fmt: skip
+    grad_fn = jax.jit(jax.value_and_grad(objective, argnums=(0, 1), has_aux=True))
+
+    # 3. the ascent
+    opt = optax.sgd(optax.cosine_decay_schedule(spec.lr, max(spec.steps, 1), alpha=0.1))
+    state = opt.init((u, s))
+    best_rank, best, history = -np.inf, None, []
+    flights, compile_s = len(idx), None
+    for step in range(spec.steps + 1):
+        t0 = time.perf_counter()
+        (_, (margin, diverged)), (g_u, g_s) = grad_fn(u, s, params, spreads)
+        r = np.asarray(_rank(margin, diverged))
+        if compile_s is None:
+            compile_s = time.perf_counter() - t0
+        j = int(np.argmax(r))
+        if r[j] > best_rank:
+            best_rank = r[j]
+            best = ({n: u[n][..., j] for n in leaves}, s[:, j], float(margin[j]),
+                    bool(diverged[j]))  # fmt: skip
+        flights += k
+        history.append({"step": step, "flights": flights, "best_margin": max(
+            float(np.max(np.asarray(margin))), history[-1]["best_margin"] if history else -np.inf),
+            "diverged_found": bool(np.isinf(best_rank))})  # fmt: skip
+        bar.update(k, text=f"worst {name} {history[-1]['best_margin']:.4g}")
+        if step == spec.steps:
+            break
+        # each start's gradient, normalised, as a step of lr x the ball's radius (normals)
+        # and of lr x the box's half-width (factors); the origin jumps to the surface first
+        unit_u = _normalised(g_u)
+        unit_s = g_s / jnp.maximum(jnp.max(jnp.abs(g_s), axis=0, keepdims=True), 1e-30)
+        updates, state = opt.update(
+            (jax.tree_util.tree_map(lambda x: -spec.beta * x, unit_u), -2.0 * unit_s), state
+        )
+        u, s = optax.apply_updates((u, s), updates)
+        if step == 0:
+            u = {n: u[n].at[..., 0].set(spec.beta * unit_u[n][..., 0]) for n in leaves}
+            s = s.at[:, 0].set(jnp.sign(g_s[:, 0]))
+        d, s = _project(origin._replace(**u), s, spec.beta, spreads)
+        u = {n: getattr(d, n) for n in leaves}
+    bar.close()
+    best_u, best_s, margin, diverged = best
+    worst = dist.Disturbance(*(best_u.get(n) for n in ("gust_init", "gust", "sensor")),
+                             1.0 + spreads * best_s)  # fmt: skip
+    return WorstCase(
+        worst, margin, name, diverged, None, flights, time.perf_counter() - t_start, compile_s,
+        history, explore_worst, float(dist.norm(worst)),
+    )  # fmt: skip
+
+
+def random_worst(sc: Scenario, spec: WorstCaseSpec, count: int, seed: int) -> dict:
+    """The worst margin of ``count`` random flights of the sweep's distribution, flown by
+    :func:`quadjax.sweep.run_sweep` with base seed ``seed`` (the flights ``quadjax sweep
+    --seed SEED`` flies), and its wall time: the baseline at an equal budget."""
+    r = run_sweep(sc, SweepSpec(count, spec.inertia_spread, spec.mass_spread, base_seed=seed))
+    table = r["table"]
+    m = Metrics(*(table[:, COLUMNS.index(n)] for n in NAMES))
+    margin = np.asarray(MARGINS[spec.margin].of(m), np.float64)
+    return {"flights": count, "worst": float(np.max(margin)), "diverged": int(r["summary"]["diverged"]),
+            "wall_s": r["summary"]["performance"]["wall_s"], "seed": seed}  # fmt: skip

@@ -1,0 +1,130 @@
+"""The disturbance as an input (the key path bit for bit, gradients against central
+differences in float64), the worst-case search (inside the ball and the box, above the
+origin, reproduced by its replay) and its command."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import quadjax
+from quadjax import disturbance as dist
+from quadjax import sampling, worst_case
+from quadjax.cli import main
+from quadjax.params import as_arrays
+from quadjax.simulate import rollout
+
+
+def _keys_and_factors(batch, spread=0.4, mass=0.1):
+    idx = np.arange(batch)
+    gk, _ = sampling.trajectory_keys(7, idx)
+    f = sampling.sample_factors(7, idx, spread, mass)
+    return gk, jnp.asarray(f.T, jnp.result_type(float))
+
+
+@pytest.mark.parametrize(
+    "batch,realism,record_every", [(64, True, 0), (3, False, 10)], ids=["64-realism", "3-recorded"]
+)
+def test_the_key_path_and_the_drawn_disturbance_fly_the_same_bits(batch, realism, record_every):
+    sc = quadjax.build(2, duration=0.35, record_every=record_every, sensor_noise=realism,
+                       rotor_lag=realism)  # fmt: skip
+    p = as_arrays(sc.params)
+    gk, f = _keys_and_factors(batch)
+    by_keys = jax.jit(lambda p, k, f: rollout(sampling.perturb(p, f), k, sc.ref_fn, sc.config))
+    given = jax.jit(lambda p, d: rollout(p, d, sc.ref_fn, sc.config))
+    d = dist.draw(gk, f, p, sc.config)
+    _, s_keys, a = by_keys(p, gk, f)
+    _, s_given, b = given(p, d)
+    for name, x, y in zip(a._fields, a, b, strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=name)
+    if record_every:
+        for name, x, y in zip(s_keys._fields, s_keys, s_given, strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=name)
+    assert (d.sensor is not None) == realism
+    if realism:  # one normal per held sample (the sensor's period over the step)
+        hold = dist.sensor_hold(p, sc.config)
+        assert hold == 10 and d.sensor.shape == (-(-sc.config.n_steps // hold), 6, batch)
+
+
+def test_margin_gradients_match_central_differences_float64():
+    """d margin / d (gust normals, sensor normals, factors) along random directions, on a
+    short flight with gusts and sensor noise, for three margins at once."""
+    names = ("pos_rms", "max_tilt", "divergence")
+    with jax.enable_x64(True):
+        sc = quadjax.build(2, duration=0.3, record_every=0, sensor_noise=True)
+        p = as_arrays(sc.params)
+        gk, f = _keys_and_factors(1)
+        d = dist.take(dist.draw(gk, f, p, sc.config), 0)
+        d = d._replace(gust_init=3 * d.gust_init, gust=3 * d.gust)  # a gust that matters in 0.3 s
+
+        @jax.jit
+        def value(d):
+            _, _, m = rollout(p, d, sc.ref_fn, sc.config)
+            return jnp.stack([worst_case.MARGINS[n].of(m) for n in names])
+
+        jac = jax.jit(jax.jacrev(value))(d)
+        rng = np.random.default_rng(5)
+        for leaf in ("gust_init", "gust", "sensor", "factors"):
+            v = jnp.asarray(rng.normal(size=np.shape(getattr(d, leaf))))
+            h = 1e-6
+            shift = lambda t: d._replace(**{leaf: getattr(d, leaf) + t * v})  # noqa: E731, B023
+            fd = np.asarray(value(shift(h)) - value(shift(-h))) / (2 * h)
+            j = getattr(jac, leaf)
+            ad = np.asarray(jnp.tensordot(j, v, axes=v.ndim))
+            np.testing.assert_allclose(ad, fd, rtol=2e-4, atol=1e-9, err_msg=leaf)
+            assert np.all(np.abs(ad) > 0), leaf  # every leaf moves every margin
+
+
+def test_phi_minus_beta_is_the_normal_tail():
+    assert worst_case.phi_minus(4.75) == pytest.approx(1.017e-6, rel=1e-3)
+    assert worst_case.phi_minus(3.0) == pytest.approx(1.3499e-3, rel=1e-4)
+    assert worst_case.phi_minus(0.0) == 0.5
+
+
+def test_bad_worst_case_settings_name_the_field():
+    for kw, field in (({"margin": "loss"}, "margin"), ({"beta": -1.0}, "beta"),
+                      ({"budget": 10, "starts": 16}, "budget"), ({"starts": 0}, "starts"),
+                      ({"inertia_spread": 1.5}, "inertia_spread")):  # fmt: skip
+        with pytest.raises(quadjax.ValidationError, match=field):
+            worst_case.WorstCaseSpec(**kw)
+    sc = quadjax.build(2, duration=0.1)
+    bad = dist.zeros(as_arrays(sc.params), sc.config)._replace(gust=jnp.zeros((5, 5)))
+    with pytest.raises(quadjax.ValidationError, match="disturbance.gust"):
+        quadjax.simulate(sc, disturbance=bad)
+
+
+@pytest.fixture(scope="module")
+def small_worst_case(tmp_path_factory):
+    out = tmp_path_factory.mktemp("wc") / "w"
+    args = ["worst-case", "--scenario", "2", "--duration", "1", "--budget", "40", "--starts",
+            "8", "--beta", "3", "--random", "1", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    return out, json.loads((out / "worst.json").read_text())
+
+
+def test_the_search_stays_in_the_ball_and_box_and_beats_the_origin(small_worst_case):
+    out, w = small_worst_case
+    assert w["margin_name"] == "max_tilt" and w["unit"] == "deg" and w["flights"] <= 40
+    assert w["norm"] <= 3.0 * (1 + 1e-5)
+    f = np.asarray(w["factors"])
+    assert np.all(np.abs(f[:3] - 1) <= 0.4 + 1e-6) and f[3] == pytest.approx(1.0)
+    nominal = quadjax.simulate(2, duration=1.0, wind=False, record_every=0)
+    assert w["margin"] > float(worst_case.MARGINS["max_tilt"].of(nominal.metrics))
+    with np.load(out / "worst.npz") as z:
+        assert set(z.files) == {"gust_init", "gust", "factors"}
+        assert z["gust"].shape == (1000, 5)
+    rows = (out / "comparison.csv").read_text().splitlines()
+    assert rows[0].startswith("method,flights") and rows[1].startswith("search,") and len(rows) == 3
+    for name in ("search.png", "position.png", "attitude.png"):
+        assert (out / name).exists()
+
+
+def test_replay_reproduces_the_worst_case(small_worst_case, tmp_path, capsys):
+    out, w = small_worst_case
+    assert main(["simulate", "--replay", str(out / "worst.npz"), "--out", str(tmp_path)]) == 0
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["replay"]["margin"] == pytest.approx(w["margin"], rel=1e-6, abs=1e-9)
+    assert s["replay"]["diverged"] == w["diverged"]
+    assert "replay of" in capsys.readouterr().out
