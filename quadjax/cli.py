@@ -1,4 +1,5 @@
-"""Command line: ``quadjax simulate | sweep | tune | compare | worst-case | battery``.
+"""Command line: ``quadjax simulate | sweep | tune | compare | worst-case | sensitivity |
+battery``.
 
 Bad input is reported as one line on stderr with exit status 2, before anything is
 compiled: the library's :class:`~quadjax.validation.ValidationError` names a field, and
@@ -19,7 +20,18 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import api, battery, distributed, disturbance, files, io, metrics, sweep, worst_case
+from quadjax import (
+    api,
+    battery,
+    distributed,
+    disturbance,
+    files,
+    io,
+    metrics,
+    sensitivity,
+    sweep,
+    worst_case,
+)
 from quadjax import compare as comparison
 from quadjax import tune as tuning
 from quadjax.battery_flight import flight_time
@@ -132,7 +144,7 @@ def _build(a, number: int | None = None, **extra):
 
 
 def _parser():
-    top = _Parser(prog="quadjax", description=__doc__.splitlines()[0])
+    top = _Parser(prog="quadjax", description=" ".join(__doc__.split("\n\n")[0].split()))
     sub = top.add_subparsers(dest="command", required=True, parser_class=_Parser)
     kw = {"formatter_class": argparse.ArgumentDefaultsHelpFormatter}
 
@@ -217,6 +229,20 @@ def _parser():
     wc.add_argument("--random", default="1", metavar="MULTIPLES",
                     help="also fly random sweeps of these multiples of the budget (seed "
                     "--seed, as quadjax sweep flies them), comma-separated; 0: none")  # fmt: skip
+
+    se = sub.add_parser(
+        "sensitivity", help="elasticities of a metric to every plant parameter, gain and "
+        "disturbance scale over a batch of flights: sensitivity.csv, summary.json, tornado.png",
+        **kw,
+    )  # fmt: skip
+    _common(se, 2)
+    se.add_argument("--metric", choices=sensitivity.METRICS, default="pos_rms",
+                    help="the metric (a column of metrics.csv, or pos_rms / max_tilt)")  # fmt: skip
+    se.add_argument("--seeds", type=int, default=32, help="flights (the sweep's draws)")
+    se.add_argument("--inertia-spread", type=float, default=0.4,
+                    help="inertia factors in [1-F, 1+F]")  # fmt: skip
+    se.add_argument("--mass-spread", type=float, default=0.0, help="mass factor in [1-F, 1+F]")
+    se.add_argument("--seed", type=int, default=0, help="base seed")
 
     c = sub.add_parser(
         "compare", help="every controller on the same sweep of scenario 2 and on scenario 3: "
@@ -515,6 +541,24 @@ def cmd_worst_case(a) -> int:
     return 0
 
 
+def cmd_sensitivity(a) -> int:
+    spec = sensitivity.SensitivitySpec(a.metric, a.seeds, a.inertia_spread, a.mass_spread,
+                                       a.seed)  # fmt: skip
+    sc = _build(a)
+    out = io.prepare_out(a.out, f"runs/sensitivity{a.scenario}", a.force)
+    _hold(a, out, {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc)})
+    print(f"quadjax sensitivity: scenario {sc.number}, {sc.config.controller}, d log {a.metric} "
+          f"/ d log parameter over {spec.count} flights of {sc.config.duration:g} s -> {out}")  # fmt: skip
+    r = sensitivity.sensitivity(sc, spec)
+    io.write_sensitivity(out, r, sc, command=" ".join(["quadjax", *a.argv]))
+    print(f"  {r['used']} of {r['flights']} flights used (healthy, nonzero metric), "
+          f"{r['wall_s']:.1f} s; the largest elasticities (mean, spread):")  # fmt: skip
+    for row in r["rows"][:10]:
+        print(f"  {row['parameter']:>22}: {row['mean']:+.3f} +- {row['std']:.3f}")
+    print(f"  wrote {out}/sensitivity.csv, summary.json and tornado.png")
+    return 0
+
+
 def cmd_compare(a) -> int:
     names = tuple(n.strip() for n in a.controllers.split(",") if n.strip())
     gains = {"default": {}}
@@ -594,7 +638,7 @@ def cmd_battery(a) -> int:
 
 COMMANDS = {
     "simulate": cmd_simulate, "sweep": cmd_sweep, "tune": cmd_tune, "compare": cmd_compare,
-    "battery": cmd_battery, "worst-case": cmd_worst_case,
+    "battery": cmd_battery, "worst-case": cmd_worst_case, "sensitivity": cmd_sensitivity,
 }  # fmt: skip
 
 
@@ -613,7 +657,7 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     a = parser.parse_args(argv)
     a.argv = argv
-    if a.command in ("sweep", "tune", "compare", "worst-case"):
+    if a.command in ("sweep", "tune", "compare", "worst-case", "sensitivity"):
         _expose_cpu_cores()
     os.environ.setdefault("MPLBACKEND", "Agg")  # headless figures
     sub = parser._subparsers._group_actions[0].choices[a.command]

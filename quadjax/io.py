@@ -284,3 +284,23 @@ def write_worst_case(out: Path, found, spec, flight, baselines: list, command: s
     figs = plotting.flight_figures(flight.arrays(), sc.number, sc.config.wind)
     figs["search"] = plotting.worst_case_figure(found.history, baselines, spec.margin, unit)
     save_figures(figs, out)
+
+
+def write_sensitivity(out: Path, result: dict, sc, command: str | None = None):
+    """A sensitivity's sensitivity.csv (ranked), summary.json and tornado.png."""
+    from quadjax import plotting  # deferred: matplotlib loads only when figures are written
+
+    write_csv(out / "sensitivity.csv", ["rank", "parameter", "value", "elasticity_mean",
+                                        "elasticity_std"],
+              [[i + 1, r["parameter"], f"{r['value']:.6g}", f"{r['mean']:.6g}", f"{r['std']:.6g}"]
+               for i, r in enumerate(result["rows"])])  # fmt: skip
+    finite = lambda x: x if np.isfinite(x) else None  # noqa: E731
+    write_json(out / "summary.json", {
+        "metric": result["metric"], "unit": result["unit"], "flights": result["flights"],
+        "used": result["used"], "spec": dataclasses.asdict(result["spec"]),
+        "flight": flight_settings(sc), "wall_s": result["wall_s"], "command": command,
+        "metric_mean": finite(float(np.mean(result["values"]))),
+        "rows": [{**r, "mean": finite(r["mean"]), "std": finite(r["std"])} for r in result["rows"]],
+        "quadjax_version": version("quadjax"), "jax_version": jax.__version__,
+    })  # fmt: skip
+    save_figures({"tornado": plotting.tornado_figure(result)}, out)

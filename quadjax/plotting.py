@@ -265,3 +265,21 @@ def worst_case_figure(history, baselines, margin: str, unit: str):
     ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def tornado_figure(result: dict, top: int = 20):
+    """The ``top`` largest elasticities (mean over the flights, bars; spread, whiskers)."""
+    rows = [r for r in result["rows"] if np.isfinite(r["mean"])][:top][::-1]
+    fig, ax = plt.subplots(figsize=(7, 0.28 * len(rows) + 1.4))
+    y = np.arange(len(rows))
+    means = np.asarray([r["mean"] for r in rows])
+    ax.barh(y, means, xerr=[r["std"] for r in rows], color=np.where(means > 0, "tab:red", "tab:blue"),
+            alpha=0.8, error_kw={"lw": 0.8, "capsize": 2})  # fmt: skip
+    ax.set_yticks(y, [r["parameter"] for r in rows], fontsize=8)
+    ax.axvline(0, color="k", lw=0.8)
+    ax.set_xlabel(f"elasticity d log {result['metric']} / d log parameter")
+    ax.set_title(f"Sensitivity of {result['metric']} over {result['used']} flights "
+                 "(mean, whiskers: spread)", fontsize=9)  # fmt: skip
+    ax.grid(alpha=0.3, axis="x")
+    fig.tight_layout()
+    return fig

@@ -128,3 +128,53 @@ def test_replay_reproduces_the_worst_case(small_worst_case, tmp_path, capsys):
     assert s["replay"]["margin"] == pytest.approx(w["margin"], rel=1e-6, abs=1e-9)
     assert s["replay"]["diverged"] == w["diverged"]
     assert "replay of" in capsys.readouterr().out
+
+
+def test_elasticities_match_finite_differences_float64():
+    """d log M / d log theta of the sensitivity against central differences of log M in
+    log theta, for a plant parameter, a gain channel and the gust scale, flight by flight."""
+    from quadjax import sensitivity as S
+
+    with jax.enable_x64(True):
+        sc = quadjax.build(2, duration=0.4)
+        spec = S.SensitivitySpec(metric="pos_rms", count=2, seed=3)
+        r = S.sensitivity(sc, spec)
+        n_gains = 6 * len(quadjax.Gains._fields)
+        assert r["used"] == 2 and len(r["rows"]) == len(quadjax.PhysParams._fields) + n_gains + 1
+        p = as_arrays(sc.params)
+        cfg = sc.config.replace(record_every=0)
+        gk, _ = sampling.trajectory_keys(3, np.arange(2))
+        fac = jnp.asarray(sampling.sample_factors(3, np.arange(2), 0.4).T)
+        d = dist.draw(gk, fac, p, cfg)
+
+        def log_metric(p, d):
+            _, _, m = rollout(p, d, sc.ref_fn, cfg)
+            return np.log(np.asarray(worst_case.MARGINS["pos_rms"].of(m)))
+
+        h = 1e-5
+        cases = {
+            "plant.m": lambda t: (p._replace(plant=p.plant._replace(m=p.plant.m * np.exp(t))), d),
+            "gains.c1[x]": lambda t: (p._replace(gains=p.gains._replace(
+                c1=p.gains.c1 * np.exp(t * (np.arange(6) == 4)))), d),
+            "gust scale": lambda t: (p, d._replace(gust_init=d.gust_init * np.exp(t),
+                                                   gust=d.gust * np.exp(t))),
+        }  # fmt: skip
+        for name, at in cases.items():
+            fd = (log_metric(*at(h)) - log_metric(*at(-h))) / (2 * h)
+            np.testing.assert_allclose(r["per_flight"][name], fd, rtol=1e-4, atol=1e-8,
+                                       err_msg=name)  # fmt: skip
+        assert next(row for row in r["rows"] if row["parameter"] == "gust scale")["mean"] > 0
+
+
+def test_cli_sensitivity_writes_a_ranked_table_and_a_tornado(tmp_path, capsys):
+    out = tmp_path / "s"
+    args = ["sensitivity", "--scenario", "2", "--duration", "0.5", "--seeds", "4", "--out",
+            str(out)]  # fmt: skip
+    assert main(args) == 0
+    rows = (out / "sensitivity.csv").read_text().splitlines()
+    n = len(quadjax.PhysParams._fields) + 6 * len(quadjax.Gains._fields) + 1  # + the gust scale
+    assert rows[0] == "rank,parameter,value,elasticity_mean,elasticity_std" and len(rows) == n + 1
+    means = [abs(float(r.split(",")[3])) for r in rows[1:]]
+    assert means == sorted(means, reverse=True)
+    assert (out / "tornado.png").exists()
+    assert json.loads((out / "summary.json").read_text())["metric"] == "pos_rms"
