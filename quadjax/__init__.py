@@ -7,6 +7,7 @@ Curated API::
     flight = quadjax.simulate(1)                 # scenario 1, paper's gains
     quadjax.plot_flight(flight, "figs/")         # the paper's figures
     gust = quadjax.dryden_gust(key, 1000, 1e-3)  # (1000, 3) gust velocities [m/s]
+    worst = quadjax.worst_case(2, quadjax.WorstCaseSpec(beta=4.75))  # the worst gust, by gradient
 
 ``import quadjax`` does not import matplotlib: :mod:`quadjax.plotting` loads when a figure
 is asked for (``quadjax.plotting`` as an attribute imports it too). The module map is in
@@ -15,11 +16,14 @@ is asked for (``quadjax.plotting`` as an attribute imports it too). The module m
 
 import importlib
 
-from quadjax.api import Flight, build, plot_flight, simulate
+from quadjax.api import Flight, build, plot_flight, simulate, worst_case
 from quadjax.battery import PRESETS as BATTERY_PRESETS
 from quadjax.battery import discharge_to_cutoff
 from quadjax.battery_flight import flight_time
 from quadjax.controllers import CONTROLLERS, get_controller
+from quadjax.disturbance import Disturbance
+from quadjax.elasticities import SensitivitySpec, sensitivity
+from quadjax.falsification import WorstCaseSpec
 from quadjax.io import load_battery, load_gains, save_gains
 from quadjax.metrics import Metrics
 from quadjax.params import (
@@ -47,7 +51,8 @@ from quadjax.wind import dryden_gust, wind_params_from_altitude
 __version__ = "0.1.0"
 
 __all__ = [
-    "BATTERY_PRESETS", "BatteryExtraction", "BatteryParams", "CONTROLLERS", "Flight", "Gains",
+    "BATTERY_PRESETS", "BatteryExtraction", "BatteryParams", "CONTROLLERS", "Disturbance",
+    "Flight", "Gains", "SensitivitySpec", "WorstCaseSpec", "sensitivity", "worst_case",
     "GustCoupling", "InitialConditions", "Integrator", "Metrics", "ObserverXY", "Params",
     "PhysParams", "RefDerivative", "Sample", "Saturation", "Scenario", "SimConfig",
     "SweepSpec", "TuneSpec", "ValidationError", "WindParams", "build", "discharge_to_cutoff",

@@ -14,11 +14,11 @@ from quadjax import io, metrics
 from quadjax.checks import check_params, gains_from_mapping
 from quadjax.controllers import get_controller
 from quadjax.disturbance import Disturbance
+from quadjax.falsification import MARGINS, WorstCase, WorstCaseSpec, search
 from quadjax.params import Gains, Params, SimConfig, as_arrays
 from quadjax.scenarios import Scenario, get_scenario
 from quadjax.simulate import Metrics, Sample, rollout_jit
 from quadjax.validation import check_seed, fail
-from quadjax.worst_case import MARGINS, WorstCase, WorstCaseSpec, search
 
 RECORD_DT = 0.01  # default recording interval [s]
 
@@ -127,7 +127,7 @@ def from_settings(settings: dict, source: str = "flight settings") -> Scenario:
 def worst_case(scenario: int | Scenario, spec: WorstCaseSpec | None = None, *,
                progress: bool = False) -> WorstCase:  # fmt: skip
     """The disturbance inside the sweep's box and the ball ``||u|| <= spec.beta`` that
-    drives ``spec.margin`` highest (:mod:`quadjax.worst_case`). The returned margin,
+    drives ``spec.margin`` highest (:mod:`quadjax.falsification`). The returned margin,
     flag and metrics are those of flying it alone (:func:`simulate` with ``disturbance``),
     so a replay reproduces them exactly."""
     sc = scenario if isinstance(scenario, Scenario) else build(scenario)

@@ -25,12 +25,12 @@ from quadjax import (
     battery,
     distributed,
     disturbance,
+    elasticities,
+    falsification,
     files,
     io,
     metrics,
-    sensitivity,
     sweep,
-    worst_case,
 )
 from quadjax import compare as comparison
 from quadjax import tune as tuning
@@ -212,9 +212,9 @@ def _parser():
         "comparison.csv, figures", **kw,
     )  # fmt: skip
     _common(wc, 2)
-    wc.add_argument("--margin", choices=tuple(worst_case.MARGINS), default="max_tilt",
+    wc.add_argument("--margin", choices=tuple(falsification.MARGINS), default="max_tilt",
                     help="what to maximise: " + "; ".join(
-                        f"{m.name} ({m.doc})" for m in worst_case.MARGINS.values()))  # fmt: skip
+                        f"{m.name} ({m.doc})" for m in falsification.MARGINS.values()))  # fmt: skip
     wc.add_argument("--beta", type=float, default=4.75,
                     help="radius of the ball of the driving standard normals: no failure "
                     "inside it means a first-order failure probability below Phi(-beta) "
@@ -236,7 +236,7 @@ def _parser():
         **kw,
     )  # fmt: skip
     _common(se, 2)
-    se.add_argument("--metric", choices=sensitivity.METRICS, default="pos_rms",
+    se.add_argument("--metric", choices=elasticities.METRICS, default="pos_rms",
                     help="the metric (a column of metrics.csv, or pos_rms / max_tilt)")  # fmt: skip
     se.add_argument("--seeds", type=int, default=32, help="flights (the sweep's draws)")
     se.add_argument("--inertia-spread", type=float, default=0.4,
@@ -330,7 +330,7 @@ def cmd_simulate(a) -> int:
     print("\n".join(metrics.format_lines(summary["metrics"])))
     if replayed is not None:
         name = replayed["margin_name"]
-        again = float(worst_case.MARGINS[name].of(flight.metrics))
+        again = float(falsification.MARGINS[name].of(flight.metrics))
         summary["replay"] = {"file": str(a.replay), "margin_name": name, "margin": again,
                              "recorded_margin": replayed["margin"],
                              "diverged": bool(flight.metrics.diverged)}  # fmt: skip
@@ -509,7 +509,7 @@ def _multiples(text: str) -> list:
 
 def cmd_worst_case(a) -> int:
     multiples = _multiples(a.random)
-    spec = worst_case.WorstCaseSpec(
+    spec = falsification.WorstCaseSpec(
         margin=a.margin, beta=a.beta, inertia_spread=a.inertia_spread,
         mass_spread=a.mass_spread, budget=a.budget, starts=a.starts, seed=a.seed,
     )  # fmt: skip
@@ -517,15 +517,15 @@ def cmd_worst_case(a) -> int:
     out = io.prepare_out(a.out, f"runs/worst{a.scenario}", a.force)
     _hold(a, out, {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc),
                    "random": multiples})  # fmt: skip
-    unit = worst_case.MARGINS[a.margin].unit
+    unit = falsification.MARGINS[a.margin].unit
     print(f"quadjax worst-case: scenario {sc.number}, {sc.config.controller}, "
           f"{sc.config.duration:g} s flights, max {a.margin} inside the box (spread "
           f"{spec.inertia_spread:g}) and the ball ||u|| <= {spec.beta:g} (Phi(-beta) = "
-          f"{worst_case.phi_minus(spec.beta):.2g}), {spec.budget} flights -> {out}")  # fmt: skip
+          f"{falsification.phi_minus(spec.beta):.2g}), {spec.budget} flights -> {out}")  # fmt: skip
     found = api.worst_case(sc, spec, progress=True)
     baselines = []
     for m in multiples:
-        b = worst_case.random_worst(sc, spec, max(1, int(round(m * spec.budget))), spec.seed)
+        b = falsification.random_worst(sc, spec, max(1, int(round(m * spec.budget))), spec.seed)
         baselines.append({**b, "multiple": m})
     flight = api.simulate(sc, disturbance=found.disturbance)  # recorded, for the figures
     io.write_worst_case(out, found, spec, flight, baselines, command=" ".join(["quadjax", *a.argv]))
@@ -542,14 +542,14 @@ def cmd_worst_case(a) -> int:
 
 
 def cmd_sensitivity(a) -> int:
-    spec = sensitivity.SensitivitySpec(a.metric, a.seeds, a.inertia_spread, a.mass_spread,
+    spec = elasticities.SensitivitySpec(a.metric, a.seeds, a.inertia_spread, a.mass_spread,
                                        a.seed)  # fmt: skip
     sc = _build(a)
     out = io.prepare_out(a.out, f"runs/sensitivity{a.scenario}", a.force)
     _hold(a, out, {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc)})
     print(f"quadjax sensitivity: scenario {sc.number}, {sc.config.controller}, d log {a.metric} "
           f"/ d log parameter over {spec.count} flights of {sc.config.duration:g} s -> {out}")  # fmt: skip
-    r = sensitivity.sensitivity(sc, spec)
+    r = elasticities.sensitivity(sc, spec)
     io.write_sensitivity(out, r, sc, command=" ".join(["quadjax", *a.argv]))
     print(f"  {r['used']} of {r['flights']} flights used (healthy, nonzero metric), "
           f"{r['wall_s']:.1f} s; the largest elasticities (mean, spread):")  # fmt: skip

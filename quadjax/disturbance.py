@@ -12,7 +12,7 @@ Every random thing a flight meets is a standard-normal vector or a perturbation 
 
 :class:`Disturbance` holds them, batch last like every array of the loop, and
 :func:`~quadjax.simulate.rollout` flies one given in place of keys, so gradients reach
-every leaf (a worst-case search, :mod:`quadjax.worst_case`). :func:`draw` is the one map
+every leaf (a worst-case search, :mod:`quadjax.falsification`). :func:`draw` is the one map
 from keys to it: ``rollout(params, draw(keys, factors, ...))`` flies exactly the numbers of
 ``rollout(perturb(params, factors), keys)``.
 """

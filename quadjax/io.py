@@ -258,7 +258,7 @@ def write_worst_case(out: Path, found, spec, flight, baselines: list, command: s
     flight's settings, the baselines), comparison.csv, the figures of ``flight`` (the worst
     case flown again with recording) and search.png."""
     from quadjax import plotting  # deferred: matplotlib loads only when figures are written
-    from quadjax.worst_case import MARGINS, phi_minus
+    from quadjax.falsification import MARGINS, phi_minus
 
     d = found.disturbance
     write_npz(out / "worst.npz", **{k: v for k, v in d._asdict().items() if v is not None})

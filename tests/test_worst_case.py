@@ -11,7 +11,7 @@ import pytest
 
 import quadjax
 from quadjax import disturbance as dist
-from quadjax import sampling, worst_case
+from quadjax import falsification, sampling
 from quadjax.cli import main
 from quadjax.params import as_arrays
 from quadjax.simulate import rollout
@@ -62,7 +62,7 @@ def test_margin_gradients_match_central_differences_float64():
         @jax.jit
         def value(d):
             _, _, m = rollout(p, d, sc.ref_fn, sc.config)
-            return jnp.stack([worst_case.MARGINS[n].of(m) for n in names])
+            return jnp.stack([falsification.MARGINS[n].of(m) for n in names])
 
         jac = jax.jit(jax.jacrev(value))(d)
         rng = np.random.default_rng(5)
@@ -78,9 +78,9 @@ def test_margin_gradients_match_central_differences_float64():
 
 
 def test_phi_minus_beta_is_the_normal_tail():
-    assert worst_case.phi_minus(4.75) == pytest.approx(1.017e-6, rel=1e-3)
-    assert worst_case.phi_minus(3.0) == pytest.approx(1.3499e-3, rel=1e-4)
-    assert worst_case.phi_minus(0.0) == 0.5
+    assert falsification.phi_minus(4.75) == pytest.approx(1.017e-6, rel=1e-3)
+    assert falsification.phi_minus(3.0) == pytest.approx(1.3499e-3, rel=1e-4)
+    assert falsification.phi_minus(0.0) == 0.5
 
 
 def test_bad_worst_case_settings_name_the_field():
@@ -88,7 +88,7 @@ def test_bad_worst_case_settings_name_the_field():
                       ({"budget": 10, "starts": 16}, "budget"), ({"starts": 0}, "starts"),
                       ({"inertia_spread": 1.5}, "inertia_spread")):  # fmt: skip
         with pytest.raises(quadjax.ValidationError, match=field):
-            worst_case.WorstCaseSpec(**kw)
+            falsification.WorstCaseSpec(**kw)
     sc = quadjax.build(2, duration=0.1)
     bad = dist.zeros(as_arrays(sc.params), sc.config)._replace(gust=jnp.zeros((5, 5)))
     with pytest.raises(quadjax.ValidationError, match="disturbance.gust"):
@@ -111,7 +111,7 @@ def test_the_search_stays_in_the_ball_and_box_and_beats_the_origin(small_worst_c
     f = np.asarray(w["factors"])
     assert np.all(np.abs(f[:3] - 1) <= 0.4 + 1e-6) and f[3] == pytest.approx(1.0)
     nominal = quadjax.simulate(2, duration=1.0, wind=False, record_every=0)
-    assert w["margin"] > float(worst_case.MARGINS["max_tilt"].of(nominal.metrics))
+    assert w["margin"] > float(falsification.MARGINS["max_tilt"].of(nominal.metrics))
     with np.load(out / "worst.npz") as z:
         assert set(z.files) == {"gust_init", "gust", "factors"}
         assert z["gust"].shape == (1000, 5)
@@ -133,7 +133,7 @@ def test_replay_reproduces_the_worst_case(small_worst_case, tmp_path, capsys):
 def test_elasticities_match_finite_differences_float64():
     """d log M / d log theta of the sensitivity against central differences of log M in
     log theta, for a plant parameter, a gain channel and the gust scale, flight by flight."""
-    from quadjax import sensitivity as S
+    from quadjax import elasticities as S
 
     with jax.enable_x64(True):
         sc = quadjax.build(2, duration=0.4)
@@ -149,7 +149,7 @@ def test_elasticities_match_finite_differences_float64():
 
         def log_metric(p, d):
             _, _, m = rollout(p, d, sc.ref_fn, cfg)
-            return np.log(np.asarray(worst_case.MARGINS["pos_rms"].of(m)))
+            return np.log(np.asarray(falsification.MARGINS["pos_rms"].of(m)))
 
         h = 1e-5
         cases = {
@@ -178,3 +178,17 @@ def test_cli_sensitivity_writes_a_ranked_table_and_a_tornado(tmp_path, capsys):
     assert means == sorted(means, reverse=True)
     assert (out / "tornado.png").exists()
     assert json.loads((out / "summary.json").read_text())["metric"] == "pos_rms"
+
+
+def test_a_new_beta_gain_or_seed_does_not_recompile_the_search():
+    from .conftest import jit_cache_size
+
+    sc = quadjax.build(2, duration=0.3)
+    before = jit_cache_size(falsification._margin_and_grad)
+    for beta, c2x, seed in ((3.0, 10.0, 0), (4.0, 12.0, 1)):
+        gains = sc.params.gains._replace(c2=sc.params.gains.c2.copy())
+        gains.c2[4] = c2x
+        spec = falsification.WorstCaseSpec(beta=beta, budget=16, starts=4, seed=seed)
+        found = quadjax.worst_case(quadjax.build(sc, gains=gains), spec)
+        assert found.norm <= beta * (1 + 1e-5) and found.flights <= 16
+    assert jit_cache_size(falsification._margin_and_grad) == before + 1

@@ -193,11 +193,24 @@ def _normalised(tree, batch_axis_last=True):
     return jax.tree_util.tree_map(lambda x: x * inv, tree)
 
 
-def _objective(normals, s, params, spreads, *, ref_fn, config, name, template):
+def _objective(normals, s, params, spreads, template, *, ref_fn, config, name):
     d = template._replace(**normals, factors=1.0 + spreads[:, None] * s)
     _, _, m = rollout(params, d, ref_fn, config, remat=True)
     margin, diverged = _margin_and_flag(m, name)
     return jnp.sum(margin), (margin, diverged)
+
+
+#: The margins and their gradients in the normals and the box coordinates: compiled once
+#: per (reference, config, margin); gains, factors, beta and seeds are traced.
+_margin_and_grad = jax.jit(
+    jax.value_and_grad(_objective, argnums=(0, 1), has_aux=True),
+    static_argnames=("ref_fn", "config", "name"),
+)
+
+
+@functools.partial(jax.jit, static_argnames=("ref_fn", "config", "name"))
+def _margins(params, d, *, ref_fn, config, name):
+    return _margin_and_flag(rollout(params, d, ref_fn, config)[2], name)
 
 
 def _shard(tree):
@@ -224,7 +237,7 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     ``diverged`` and ``metrics`` are the search's own evaluation of its worst point (in a
     batch); :func:`quadjax.api.worst_case` flies it again alone, as a replay does."""
     if not isinstance(spec, WorstCaseSpec):
-        fail("spec", spec, "a quadjax.worst_case.WorstCaseSpec")
+        fail("spec", spec, "a quadjax.falsification.WorstCaseSpec")
     t_start = time.perf_counter()
     params = as_arrays(sc.params)
     cfg = sc.config.replace(record_every=0)
@@ -239,8 +252,8 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     gkeys, _ = trajectory_keys(seed, idx)
     fac = sample_factors(seed, idx, spec.inertia_spread, spec.mass_spread)
     explore_d = _shard(dist.draw(gkeys, jnp.asarray(fac.T, dtype), params, cfg))
-    forward = jax.jit(lambda p, d: _margin_and_flag(rollout(p, d, sc.ref_fn, cfg)[2], name))
-    margins, div = jax.block_until_ready(forward(params, explore_d))
+    static = {"ref_fn": sc.ref_fn, "config": cfg, "name": name}
+    margins, div = jax.block_until_ready(_margins(params, explore_d, **static))
     bar.update(len(idx))
     explore_worst = float(np.max(np.asarray(margins)))
     top = np.argsort(-np.asarray(_rank(margins, div)), kind="stable")[: k - 1]
@@ -257,9 +270,9 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     s = jnp.concatenate([jnp.zeros((4, 1), dtype), box], axis=-1)
     d, s = _project(origin._replace(**u), s, spec.beta, spreads)
     u, s = _shard(({n: getattr(d, n) for n in leaves}, s))
-    objective = functools.partial(_objective, ref_fn=sc.ref_fn, config=cfg, name=name,
-                                  template=origin)  # fmt: skip
-    grad_fn = jax.jit(jax.value_and_grad(objective, argnums=(0, 1), has_aux=True))
+
+    def grad_fn(u, s):
+        return _margin_and_grad(u, s, params, spreads, origin, **static)
 
     # 3. the ascent
     opt = optax.sgd(optax.cosine_decay_schedule(spec.lr, max(spec.steps, 1), alpha=0.1))
@@ -268,7 +281,7 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     flights, compile_s = len(idx), None
     for step in range(spec.steps + 1):
         t0 = time.perf_counter()
-        (_, (margin, diverged)), (g_u, g_s) = grad_fn(u, s, params, spreads)
+        (_, (margin, diverged)), (g_u, g_s) = grad_fn(u, s)
         r = np.asarray(_rank(margin, diverged))
         if compile_s is None:
             compile_s = time.perf_counter() - t0

@@ -31,13 +31,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax import disturbance as dist
+from quadjax.falsification import MARGINS
 from quadjax.metrics import NAMES, TABLE
 from quadjax.params import SUBSYSTEMS, as_arrays
 from quadjax.sampling import sample_factors, trajectory_keys
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
 from quadjax.validation import check_count, check_range, check_seed, fail
-from quadjax.worst_case import MARGINS
 
 #: Metrics a sensitivity can be taken of: the float metrics of the table, and the margins
 #: that combine them.
@@ -89,7 +89,7 @@ def sensitivity(sc: Scenario, spec: SensitivitySpec | None = None) -> dict:
     (count,)}, "metric": per-flight values, ...}``."""
     spec = SensitivitySpec() if spec is None else spec
     if not isinstance(spec, SensitivitySpec):
-        fail("spec", spec, "a quadjax.sensitivity.SensitivitySpec")
+        fail("spec", spec, "a quadjax.elasticities.SensitivitySpec")
     t0 = time.perf_counter()
     params = as_arrays(sc.params)
     cfg = sc.config.replace(record_every=0)
