@@ -41,6 +41,7 @@ from quadjax.params import (
     SimConfig,
     WindParams,
 )
+from quadjax.reliability import FailureSpec, failure_probability
 from quadjax.scenarios import Scenario, get_scenario
 from quadjax.simulate import Sample, rollout, rollout_jit
 from quadjax.sweep import SweepSpec, run_sweep
@@ -52,7 +53,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BATTERY_PRESETS", "BatteryExtraction", "BatteryParams", "CONTROLLERS", "Disturbance",
-    "Flight", "Gains", "SensitivitySpec", "WorstCaseSpec", "sensitivity", "worst_case",
+    "FailureSpec", "Flight", "Gains", "SensitivitySpec", "failure_probability", "WorstCaseSpec", "sensitivity", "worst_case",
     "GustCoupling", "InitialConditions", "Integrator", "Metrics", "ObserverXY", "Params",
     "PhysParams", "RefDerivative", "Sample", "Saturation", "Scenario", "SimConfig",
     "SweepSpec", "TuneSpec", "ValidationError", "WindParams", "build", "discharge_to_cutoff",

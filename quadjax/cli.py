@@ -1,5 +1,5 @@
 """Command line: ``quadjax simulate | sweep | tune | compare | worst-case | sensitivity |
-battery``.
+failure-prob | battery``.
 
 Bad input is reported as one line on stderr with exit status 2, before anything is
 compiled: the library's :class:`~quadjax.validation.ValidationError` names a field, and
@@ -30,6 +30,7 @@ from quadjax import (
     files,
     io,
     metrics,
+    reliability,
     sweep,
 )
 from quadjax import compare as comparison
@@ -243,6 +244,27 @@ def _parser():
                     help="inertia factors in [1-F, 1+F]")  # fmt: skip
     se.add_argument("--mass-spread", type=float, default=0.0, help="mass factor in [1-F, 1+F]")
     se.add_argument("--seed", type=int, default=0, help="base seed")
+
+    fp = sub.add_parser(
+        "failure-prob", help="the probability of a failure event under the sweep's "
+        "distribution, with a 95 % interval: plain Monte Carlo, FORM or importance sampling "
+        "around the design point: summary.json, estimate.png", **kw,
+    )  # fmt: skip
+    _common(fp, 2)
+    fp.add_argument("--event", default="diverged",
+                    help="diverged, tilt:DEG (max tilt above DEG) or error:M (max position "
+                    "error after the transient above M)")  # fmt: skip
+    fp.add_argument("--method", choices=reliability.METHODS, default="is",
+                    help="mc (plain Monte Carlo), form (Phi(-beta) at the design point) or is "
+                    "(importance sampling around it)")  # fmt: skip
+    fp.add_argument("--flights", type=int, default=2000,
+                    help="flights of the estimate (FORM's search is counted on top)")  # fmt: skip
+    fp.add_argument("--inertia-spread", type=float, default=0.4,
+                    help="inertia factors in [1-F, 1+F]")  # fmt: skip
+    fp.add_argument("--mass-spread", type=float, default=0.0, help="mass factor in [1-F, 1+F]")
+    fp.add_argument("--seed", type=int, default=0, help="base seed")
+    fp.add_argument("--resume", action="store_true",
+                    help="mc: reuse the finished sweep chunks in --out")  # fmt: skip
 
     c = sub.add_parser(
         "compare", help="every controller on the same sweep of scenario 2 and on scenario 3: "
@@ -559,6 +581,27 @@ def cmd_sensitivity(a) -> int:
     return 0
 
 
+def cmd_failure_prob(a) -> int:
+    spec = reliability.FailureSpec(a.event, a.method, a.flights, a.inertia_spread,
+                                   a.mass_spread, a.seed)  # fmt: skip
+    if a.resume and a.out is None:
+        raise ValidationError("resume needs out (the folder of the interrupted run)", "out")
+    sc = _build(a)
+    out = io.prepare_out(a.out, f"runs/failure{a.scenario}", a.force or a.resume)
+    _hold(a, out, {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc)})
+    print(f"quadjax failure-prob: scenario {sc.number}, {sc.config.controller}, P({a.event}) by "
+          f"{a.method} over {spec.flights} flights of {sc.config.duration:g} s -> {out}")  # fmt: skip
+    r = reliability.failure_probability(sc, spec, progress=True, out=out, resume=a.resume)
+    io.write_failure_prob(out, r, sc, command=" ".join(["quadjax", *a.argv]))
+    ci = ("no interval" if r["ci_high"] is None
+          else f"95 % interval [{r['ci_low']:.3g}, {r['ci_high']:.3g}]")  # fmt: skip
+    extra = f", beta {r['beta']:.3f}" if "beta" in r else ""
+    extra += f", effective sample size {r['ess']:.0f}" if "ess" in r else ""
+    print(f"  p = {r['p']:.4g}, {ci}; {r['flights']} flights{extra}, {r['wall_s']:.1f} s")
+    print(f"  wrote {out}/summary.json and estimate.png")
+    return 0
+
+
 def cmd_compare(a) -> int:
     names = tuple(n.strip() for n in a.controllers.split(",") if n.strip())
     gains = {"default": {}}
@@ -639,6 +682,7 @@ def cmd_battery(a) -> int:
 COMMANDS = {
     "simulate": cmd_simulate, "sweep": cmd_sweep, "tune": cmd_tune, "compare": cmd_compare,
     "battery": cmd_battery, "worst-case": cmd_worst_case, "sensitivity": cmd_sensitivity,
+    "failure-prob": cmd_failure_prob,
 }  # fmt: skip
 
 
@@ -657,7 +701,7 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     a = parser.parse_args(argv)
     a.argv = argv
-    if a.command in ("sweep", "tune", "compare", "worst-case", "sensitivity"):
+    if a.command in ("sweep", "tune", "compare", "worst-case", "sensitivity", "failure-prob"):
         _expose_cpu_cores()
     os.environ.setdefault("MPLBACKEND", "Agg")  # headless figures
     sub = parser._subparsers._group_actions[0].choices[a.command]

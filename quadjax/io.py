@@ -304,3 +304,22 @@ def write_sensitivity(out: Path, result: dict, sc, command: str | None = None):
         "quadjax_version": version("quadjax"), "jax_version": jax.__version__,
     })  # fmt: skip
     save_figures({"tornado": plotting.tornado_figure(result)}, out)
+
+
+def write_failure_prob(out: Path, result: dict, sc, command: str | None = None):
+    """A failure-probability estimate's summary.json (p, ci_low, ci_high, flights, method,
+    and what it rests on) and estimate.png (the estimate against flights simulated)."""
+    from quadjax import plotting  # deferred: matplotlib loads only when figures are written
+    from quadjax.reliability import running
+
+    keep = {k: v for k, v in result.items() if k not in ("trace", "design_point", "spec")}
+    dp = result.get("design_point")
+    if dp is not None:
+        keep["design_point"] = {"beta": dp["beta"], "g": dp["g"], "flights": dp["flights"]}
+        write_npz(out / "design_point.npz", z=dp["z"])
+    write_json(out / "summary.json", {
+        **keep, "flight": flight_settings(sc), "command": command,
+        "quadjax_version": version("quadjax"), "jax_version": jax.__version__,
+    })  # fmt: skip
+    fig = plotting.estimate_figure({result["method"]: running(result)}, result["event"])
+    save_figures({"estimate": fig}, out)

@@ -283,3 +283,26 @@ def tornado_figure(result: dict, top: int = 20):
     ax.grid(alpha=0.3, axis="x")
     fig.tight_layout()
     return fig
+
+
+def estimate_figure(curves: dict, event: str, truth: float | None = None):
+    """Failure-probability estimates and their 95 % intervals against flights simulated,
+    one curve per method (``{label: [(flights, p, lo, hi)]}``)."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for (label, rows), c in zip(curves.items(), ("tab:red", "tab:blue", "tab:green"), strict=False):
+        n, p, lo, hi = (np.asarray(x, float) for x in zip(*rows, strict=True))
+        if len(n) == 1:
+            ax.plot(n, p, "o", color=c, label=label)
+            continue
+        ax.plot(n, p, "-", color=c, label=label)
+        ax.fill_between(n, lo, hi, color=c, alpha=0.2)
+    if truth is not None:
+        ax.axhline(truth, color="k", ls="--", label="reference")
+    ax.set_yscale("log")
+    ax.set_xlabel("flights simulated")
+    ax.set_ylabel(f"P({event})")
+    ax.set_title("Failure probability and 95 % interval", fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
