@@ -51,10 +51,10 @@ def _scenario(gains, realism, duration):
 def _first_failure(sc, count, seed) -> dict:
     """Random sampling's first diverged flight (1-based), in a sweep of ``count``."""
     r = sweep.run_sweep(sc, sweep.SweepSpec(count, 0.4, base_seed=seed))
-    div = np.flatnonzero(r["table"][:, sweep.COLUMNS.index("diverged")] > 0.5)
+    div = np.flatnonzero(r.table[:, sweep.COLUMNS.index("diverged")] > 0.5)
     return {"flights": count, "diverged": int(len(div)),
             "first_failure_at": int(div[0]) + 1 if len(div) else None,
-            "wall_s": r["summary"]["performance"]["wall_s"]}  # fmt: skip
+            "wall_s": r.summary["performance"]["wall_s"]}  # fmt: skip
 
 
 def _search(label, sc, spec, multiples=(1, 4)):

@@ -35,7 +35,7 @@ def _goal_rows(goal_batch, goal_duration):
     for scenario in (1, 2):
         r = run_sweep(quadjax.build(scenario, duration=goal_duration), SweepSpec(goal_batch, 0.4),
                       chunk=goal_batch)  # fmt: skip
-        p = r["summary"]["performance"]
+        p = r.summary["performance"]
         rows.append({"scenario": scenario, "batch": goal_batch, "duration": goal_duration,
                      "traj_steps_per_s": p["traj_steps_per_s"], "compile_s": p["compile_s"]})  # fmt: skip
         print(f"  goal row, scenario {scenario}, {goal_batch} x {goal_duration:g} s: "
@@ -55,10 +55,10 @@ def _measure(dtype_name, batches, scenarios, duration, end_to_end):
         sc = quadjax.build(scenario, duration=duration)
         for b in batches:
             r = run_sweep(sc, SweepSpec(2 * b, 0.4), chunk=b)
-            p = r["summary"]["performance"]
+            p = r.summary["performance"]
             rows.append({"scenario": scenario, "dtype": dtype_name, "batch": b,
                          "traj_steps_per_s": p["traj_steps_per_s"], "compile_s": p["compile_s"],
-                         "diverged": r["summary"]["diverged"]})  # fmt: skip
+                         "diverged": r.summary["diverged"]})  # fmt: skip
             print(f"  scenario {scenario} {dtype_name} batch {b:5d}: "
                   f"{p['traj_steps_per_s'] / 1e6:6.2f} M traj-steps/s, compile {p['compile_s']:.1f} s",
                   flush=True)  # fmt: skip
@@ -68,9 +68,9 @@ def _measure(dtype_name, batches, scenarios, duration, end_to_end):
         t0 = time.perf_counter()
         r = run_sweep(sc, SweepSpec(1000, 0.4), chunk=1000)
         wall = time.perf_counter() - t0
-        p = r["summary"]["performance"]
+        p = r.summary["performance"]
         e2e = {"wall_s": wall, "compile_s": p["compile_s"], "traj_steps_per_s": p["traj_steps_per_s"],
-               "diverged": r["summary"]["diverged"]}  # fmt: skip
+               "diverged": r.summary["diverged"]}  # fmt: skip
         print(f"  1000 seeds x 60 s, scenario 2, {dtype_name}: {wall:.1f} s wall incl. compile "
               f"({p['compile_s']:.1f} s), {p['traj_steps_per_s'] / 1e6:.2f} M traj-steps/s", flush=True)  # fmt: skip
     return {"rows": rows, "end_to_end": e2e, "devices": [str(d) for d in jax.local_devices()],

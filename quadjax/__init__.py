@@ -23,8 +23,9 @@ from quadjax.battery_flight import flight_time
 from quadjax.controllers import CONTROLLERS, get_controller
 from quadjax.disturbance import Disturbance
 from quadjax.elasticities import SensitivitySpec, sensitivity
+from quadjax.explore import animate, explore
 from quadjax.falsification import WorstCaseSpec
-from quadjax.io import load_battery, load_gains, save_gains
+from quadjax.io import load_battery, load_gains, load_sweep, save_gains
 from quadjax.metrics import Metrics
 from quadjax.params import (
     BatteryExtraction,
@@ -44,7 +45,7 @@ from quadjax.params import (
 from quadjax.reliability import FailureSpec, failure_probability
 from quadjax.scenarios import Scenario, get_scenario
 from quadjax.simulate import Sample, rollout, rollout_jit
-from quadjax.sweep import SweepSpec, run_sweep
+from quadjax.sweep import SweepResult, SweepSpec, run_sweep
 from quadjax.tune import TuneSpec
 from quadjax.validation import ValidationError
 from quadjax.wind import dryden_gust, wind_params_from_altitude
@@ -53,7 +54,8 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BATTERY_PRESETS", "BatteryExtraction", "BatteryParams", "CONTROLLERS", "Disturbance",
-    "FailureSpec", "Flight", "Gains", "SensitivitySpec", "failure_probability", "WorstCaseSpec", "sensitivity", "worst_case",
+    "FailureSpec", "Flight", "Gains", "SensitivitySpec", "SweepResult", "animate", "explore",
+    "failure_probability", "load_sweep", "plot_sweep", "WorstCaseSpec", "sensitivity", "worst_case",
     "GustCoupling", "InitialConditions", "Integrator", "Metrics", "ObserverXY", "Params",
     "PhysParams", "RefDerivative", "Sample", "Saturation", "Scenario", "SimConfig",
     "SweepSpec", "TuneSpec", "ValidationError", "WindParams", "build", "discharge_to_cutoff",
@@ -66,4 +68,6 @@ __all__ = [
 def __getattr__(name):  # quadjax.plotting without importing matplotlib up front
     if name == "plotting":
         return importlib.import_module("quadjax.plotting")
+    if name == "plot_sweep":
+        return importlib.import_module("quadjax.plotting").plot_sweep
     raise AttributeError(f"module 'quadjax' has no attribute {name!r}")

@@ -156,6 +156,8 @@ def _parser():
     s.add_argument("--integrator", choices=("euler", "rk4"), default="euler")
     s.add_argument("--until-empty", action="store_true",
                    help="also fly the reference repeatedly until the battery cut-off")  # fmt: skip
+    s.add_argument("--animate", action="store_true",
+                   help="also write animation.gif, a 3-D animation of the flight")  # fmt: skip
     s.add_argument("--replay", default=None, metavar="WORST.NPZ",
                    help="fly a worst case again (quadjax worst-case): its disturbance and, "
                    "from the worst.json beside it, its flight settings")  # fmt: skip
@@ -344,6 +346,10 @@ def cmd_simulate(a) -> int:
         summary.update(flight_time(sc, seed=a.seed))  # flight_time_s, ... beside the metrics
     io.write_npz(out / "trajectory.npz", **flight.arrays())
     api.plot_flight(flight, out)
+    if a.animate:
+        from quadjax.explore import animate  # deferred: the animation loads matplotlib
+
+        animate(flight, out / "animation.gif")
     io.write_json(out / "summary.json", summary)
     cfg = sc.config
     what = f"replay of {a.replay}" if a.replay else f"seed {a.seed}"
@@ -362,7 +368,8 @@ def cmd_simulate(a) -> int:
     if a.until_empty:
         print(f"  flight time to cut-off: {summary['flight_time_s'] / 60:.1f} min simulated, "
               f"{summary['flight_time_estimate_s'] / 60:.1f} min estimated from the SOC slope")  # fmt: skip
-    print(f"  wrote {out}/trajectory.npz, summary.json and figures")
+    print(f"  wrote {out}/trajectory.npz, summary.json and figures"
+          f"{' and animation.gif' if a.animate else ''}")  # fmt: skip
     return 0
 
 
@@ -458,7 +465,7 @@ def _sweep_run(a, sc, spec, out: Path, writer: bool) -> int:
     if not writer:
         return 0
     io.write_sweep(out, result)
-    s = result["summary"]
+    s = result.summary
     print(f"  {s['count']} trajectories, {s['diverged']} diverged; over the healthy ones:")
     for spec_m in metrics.TABLE:
         st = s["metrics"].get(spec_m.name)

@@ -70,10 +70,10 @@ def compare(
             g = per_controller.get(c)
             sc2 = api.build(2, duration=duration, controller=c, gains=g)
             r = run_sweep(sc2, spec, progress=progress)
-            tables[c, label] = r["table"]
+            tables[c, label] = r.table
             if envelope:
-                envelopes[c, label] = r["envelope"]
-            rows.append(_row(c, label, 2, r["table"]))
+                envelopes[c, label] = r.envelope
+            rows.append(_row(c, label, 2, r.table))
             f3 = api.simulate(3, controller=c, gains=g, record_every=0, duration=scenario3_duration)
             one = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], f3.metrics)
             rows.append(_row(c, label, 3, metrics_table([0], 0, [[1.4, 1.4, 1.4, 1.0]], one)))

@@ -325,8 +325,8 @@ def random_worst(sc: Scenario, spec: WorstCaseSpec, count: int, seed: int) -> di
     :func:`quadjax.sweep.run_sweep` with base seed ``seed`` (the flights ``quadjax sweep
     --seed SEED`` flies), and its wall time: the baseline at an equal budget."""
     r = run_sweep(sc, SweepSpec(count, spec.inertia_spread, spec.mass_spread, base_seed=seed))
-    table = r["table"]
+    table = r.table
     m = Metrics(*(table[:, COLUMNS.index(n)] for n in NAMES))
     margin = np.asarray(MARGINS[spec.margin].of(m), np.float64)
-    return {"flights": count, "worst": float(np.max(margin)), "diverged": int(r["summary"]["diverged"]),
-            "wall_s": r["summary"]["performance"]["wall_s"], "seed": seed}  # fmt: skip
+    return {"flights": count, "worst": float(np.max(margin)), "diverged": int(r.summary["diverged"]),
+            "wall_s": r.summary["performance"]["wall_s"], "seed": seed}  # fmt: skip

@@ -66,13 +66,16 @@ class DamagedFile(Exception):
 
 
 @contextlib.contextmanager
-def atomic_path(path):
-    """Yield a temporary path beside ``path``; on success rename it onto ``path``. Any
-    failure removes the temporary file; an OS error becomes :class:`WriteError`."""
+def atomic_path(path, keep_suffix: bool = False):
+    """Yield a temporary path beside ``path`` (ending in ``.tmp``, or ``.tmp`` and
+    ``path``'s suffix with ``keep_suffix``, for writers that read the format from the
+    name); on success rename it onto ``path``. Any failure removes the temporary file; an
+    OS error becomes :class:`WriteError`."""
     path = Path(path)
+    suffix = ".tmp" + (path.suffix if keep_suffix else "")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
         os.fchmod(fd, 0o666 & ~_umask())  # a result is as readable as any file the user makes
         os.close(fd)
     except OSError as e:
@@ -284,7 +287,7 @@ def lock_folder(out):
                                   "out") from None  # fmt: skip
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        for tmp in Path(out).rglob(".*.tmp"):  # a killed holder's unfinished writes
+        for tmp in Path(out).rglob(".*.tmp*"):  # a killed holder's unfinished writes
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
         yield

@@ -132,24 +132,56 @@ def save_gains(path, gains, provenance: dict | None = None):
     write_json(path, d)
 
 
-def write_sweep(out: Path, result: dict):
-    """A sweep's metrics.csv, summary.json, envelope.npz and figures, each written
-    atomically."""
+def write_sweep(out: Path, result):
+    """A sweep's metrics.csv, summary.json, table.npz (the exact table), envelope.npz and
+    figures, each written atomically."""
     from quadjax import plotting  # deferred: matplotlib loads only when figures are written
 
-    table, columns = result["table"], result["columns"]
+    table, columns = result.table, result.columns
     ints = {"index", "seed", *(m.name for m in metrics.TABLE if m.kind is bool)}
     n_draw = len(columns) - len(metrics.NAMES)  # the draw columns come first, then the metrics
     header = [*columns[:n_draw], *metrics.LABELS, *columns[n_draw:]]
     rows = []
     for r in table:
         vals = [int(x) if c in ints else f"{x:.9g}" for c, x in zip(columns, r, strict=True)]
-        rows.append([*vals[:n_draw], result["controller"], *vals[n_draw:]])
+        rows.append([*vals[:n_draw], result.controller, *vals[n_draw:]])
     write_csv(out / "metrics.csv", header, rows)
-    write_json(out / "summary.json", result["summary"])
-    if "envelope" in result:
-        write_npz(out / "envelope.npz", **result["envelope"])
-    save_figures(plotting.sweep_figures(table, columns, result.get("envelope")), out)
+    write_json(out / "summary.json", result.summary)
+    write_npz(out / "table.npz", table=table)  # the exact table, for load_sweep
+    if result.envelope is not None:
+        write_npz(out / "envelope.npz", **result.envelope)
+    save_figures(plotting.sweep_figures(table, columns, result.envelope), out)
+
+
+def load_sweep(folder):
+    """The :class:`~quadjax.sweep.SweepResult` of a sweep's output folder (``quadjax
+    sweep --out DIR``): its exact table (table.npz; metrics.csv where that is missing),
+    summary and envelope."""
+    from quadjax.sweep import COLUMNS, SweepResult, SweepSpec
+
+    folder = Path(folder)
+    summary = read_json(folder / "summary.json", "sweep summary")
+    try:
+        if (folder / "table.npz").exists():
+            with np.load(folder / "table.npz") as z:
+                table = np.asarray(z["table"], np.float64)
+        else:
+            import csv
+
+            with open(folder / "metrics.csv", newline="") as f:
+                rows = list(csv.DictReader(f))
+            table = np.asarray([[float(r[c]) for c in COLUMNS] for r in rows], np.float64)
+        cfg = summary["config"]
+        spec = SweepSpec(cfg["count"], cfg["inertia_spread"], cfg["mass_spread"],
+                         cfg["base_seed"], cfg.get("envelope", 0))  # fmt: skip
+        controller = cfg["controller"]
+    except (OSError, KeyError, ValueError) as e:
+        raise ValidationError(f"sweep folder {folder}: not a sweep's output ({e})") from None
+    envelope = None
+    if (folder / "envelope.npz").exists():
+        with np.load(folder / "envelope.npz") as z:
+            envelope = {k: z[k] for k in z.files}
+    return SweepResult(table, summary, spec, controller, envelope)
 
 
 def tune_spec_dict(spec) -> dict:

@@ -306,3 +306,38 @@ def estimate_figure(curves: dict, event: str, truth: float | None = None):
     ax.legend(fontsize=8)
     fig.tight_layout()
     return fig
+
+
+def plot_sweep(result, bins: int = 6) -> dict:
+    """A sweep as data (:meth:`quadjax.sweep.SweepResult.to_pandas`, pandas needed): the
+    position rms against each inertia factor coloured by divergence, its quantiles (p5,
+    p50, p95) over groups of the pitch inertia factor, and the error envelope over time
+    (when recorded)."""
+    import pandas as pd
+
+    df = result.to_pandas()
+    df["pos_rms"] = np.sqrt(df.rms_x**2 + df.rms_y**2 + df.rms_z**2)
+    figs = {}
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.5), sharey=True)
+    for ax, a in zip(axes, "xyz", strict=True):
+        for flag, c, label in ((False, "tab:blue", "healthy"), (True, "tab:red", "diverged")):
+            d = df[df.diverged == flag]
+            ax.scatter(d[f"inertia_{a}"], d.pos_rms, s=8, color=c, alpha=0.6, label=label)
+        ax.set_xlabel(f"inertia factor {a}")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("position rms [m]")
+    axes[0].legend(fontsize=8)
+    axes[1].set_title(f"{len(df)} flights", fontsize=10)
+    fig.tight_layout()
+    figs["rms_vs_inertia"] = fig
+    groups = df[~df.diverged].groupby(pd.cut(df.inertia_y, bins), observed=True).pos_rms
+    q = groups.quantile([0.05, 0.5, 0.95]).unstack()
+    mid = [iv.mid for iv in q.index]
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.fill_between(mid, q[0.05], q[0.95], alpha=0.3, label="p5-p95")
+    ax.plot(mid, q[0.5], "o-", label="median")
+    figs["quantiles_by_iy"] = _finish(fig, ax, "inertia factor y (group centre)",
+                                      "position rms [m]", "Healthy flights by pitch inertia")  # fmt: skip
+    if result.envelope is not None and len(result.envelope["pos_err"]):
+        figs["envelope"] = sweep_figures(result.table, result.columns, result.envelope)["envelope"]
+    return figs

@@ -299,7 +299,7 @@ def failure_probability(sc: Scenario, spec: FailureSpec | None = None, *,
         r = run_sweep(sc, SweepSpec(spec.flights, spec.inertia_spread, spec.mass_spread,
                                     base_seed=spec.seed), progress=progress, out=out,
                       resume=resume)  # fmt: skip
-        m = Metrics(*(jnp.asarray(r["table"][:, COLUMNS.index(n)]) for n in NAMES))
+        m = Metrics(*(jnp.asarray(r.table[:, COLUMNS.index(n)]) for n in NAMES))
         m = m._replace(diverged=m.diverged > 0.5)
         failed = np.asarray(limit_state(m, event)[1])
         k = int(failed.sum())

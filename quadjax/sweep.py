@@ -54,6 +54,7 @@ from quadjax.validation import check_count, check_range, check_seed, fail
 
 DRAW_COLUMNS = ("index", "seed", "inertia_x", "inertia_y", "inertia_z", "mass")
 COLUMNS = DRAW_COLUMNS + metrics.NAMES
+_BOOL_COLUMNS = frozenset(m.name for m in metrics.TABLE if m.kind is bool)
 _BYTES_PER_TRAJ = 64 * 1024  # conservative device memory per trajectory in a chunk
 
 
@@ -87,6 +88,49 @@ class SweepSpec:
         d = {"spreads": [self.inertia_spread, self.mass_spread], "seed": self.base_seed,
              "scenario": describe(sc), "dtype": dtype}  # fmt: skip
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepResult:
+    """A sweep's table and summary: one row per flight, columns by name (:data:`COLUMNS`:
+    the draws, then every metric of :data:`quadjax.metrics.TABLE`)."""
+
+    table: np.ndarray  # (count, len(COLUMNS)) float64; booleans as 0 / 1
+    summary: dict  # what summary.json holds
+    spec: SweepSpec
+    controller: str
+    envelope: dict | None = None  # {"t": (T,), "pos_err": (K, T)} of the first K flights
+    columns: tuple = COLUMNS
+
+    def __len__(self) -> int:
+        return len(self.table)
+
+    def column(self, name: str) -> np.ndarray:
+        """One column by name (booleans as bool)."""
+        if name not in self.columns:
+            fail("column", name, f"one of {', '.join(self.columns)}")
+        x = self.table[:, self.columns.index(name)]
+        return x > 0.5 if name in _BOOL_COLUMNS else x
+
+    @property
+    def diverged(self) -> np.ndarray:
+        return self.column("diverged")
+
+    def to_pandas(self):
+        """The table as a pandas DataFrame (index and seed as integers, flags as bools, the
+        controller as a column). Needs pandas: ``pip install 'quadjax[jupyter]'``."""
+        try:
+            import pandas as pd
+        except ImportError:  # pragma: no cover - depends on the environment
+            raise ImportError("SweepResult.to_pandas needs pandas: pip install "
+                              "'quadjax[jupyter]' (or pip install pandas)") from None  # fmt: skip
+        data = {}
+        for name in self.columns:
+            x = self.column(name)
+            data[name] = x.astype(np.int64) if name in ("index", "seed") else x
+        df = pd.DataFrame(data)
+        df.insert(len(DRAW_COLUMNS), "controller", self.controller)
+        return df
 
 
 def describe(sc: Scenario) -> dict:
@@ -199,9 +243,9 @@ def run_sweep(
     out: Path | None = None,
     resume: bool = False,
     progress: bool = False,
-) -> dict:
-    """Run ``spec`` on ``sc``; returns ``{"table": (count, len(COLUMNS)), "summary": dict,
-    "spec": spec}`` (and ``"envelope"`` with ``spec.envelope``).
+) -> SweepResult:
+    """Run ``spec`` on ``sc``; returns a :class:`SweepResult` (with the envelope's time
+    series if ``spec.envelope``).
 
     With ``out``, finished chunks are saved under ``out/chunks`` as they complete (and reused
     with ``resume``).
@@ -293,11 +337,8 @@ def run_sweep(
         "seeds": {"base_seed": spec.base_seed, "indices": [0, spec.count - 1]},
         "performance": {k: (_finite(v) if isinstance(v, float) else v) for k, v in perf.items()},
     }
-    result = {"table": table, "columns": COLUMNS, "summary": summary, "spec": spec,
-              "controller": cfg.controller}  # fmt: skip
-    if spec.envelope:
-        result["envelope"] = envelope_series(sc, params, spec)
-    return result
+    envelope = envelope_series(sc, params, spec) if spec.envelope else None
+    return SweepResult(table, summary, spec, cfg.controller, envelope)
 
 
 def _reuse_chunk(path: Path, key: str, idx: np.ndarray, note) -> np.ndarray | None:

@@ -552,7 +552,7 @@ def tune(
             val = SweepSpec(spec.val_count, spec.inertia_spread, base_seed=seed)
             r = run_sweep(s.replace(params=s.params._replace(gains=gains)), val,
                           chunk=spec.val_count)  # fmt: skip
-            out.append((r["table"], r["summary"]))
+            out.append((r.table, r.summary))
         return out
 
     def score(vals, energy_refs) -> float:

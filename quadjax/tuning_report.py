@@ -58,7 +58,7 @@ def held_out(sc, gains, count: int, inertia_spread: float = 0.4, seed: int = HEL
     """``gains`` on ``count`` held-out flights of ``sc``: a dict of the report's numbers
     and the per-flight position rms (a diverged flight at the rms it flew)."""
     s = sc.replace(params=sc.params._replace(gains=gains))
-    table = run_sweep(s, SweepSpec(count, inertia_spread, base_seed=seed))["table"]
+    table = run_sweep(s, SweepSpec(count, inertia_spread, base_seed=seed)).table
     pos = position_rms(table)
     col = {c: i for i, c in enumerate(COLUMNS)}
     return {

@@ -96,7 +96,7 @@ def test_gradient_matches_central_differences_float64(name):
 def test_batched_sweep_row_equals_the_single_flight(name):
     sc = quadjax.build(2, duration=0.6, controller=name)
     spec = SweepSpec(6, 0.4, base_seed=5)
-    table = quadjax.run_sweep(sc, spec, chunk=6)["table"]
+    table = quadjax.run_sweep(sc, spec, chunk=6).table
     i = 4
     gk, _ = sampling.trajectory_keys(5, [i])
     f = sampling.sample_factors(5, [i], 0.4)[0]

@@ -27,13 +27,13 @@ def sc2():
 
 @pytest.fixture(scope="module")
 def base(sc2):
-    return sweep.run_sweep(sc2, SweepSpec(12, 0.4, base_seed=3), chunk=4)["table"]
+    return sweep.run_sweep(sc2, SweepSpec(12, 0.4, base_seed=3), chunk=4).table
 
 
 def test_prefix_and_chunk_invariance(sc2, base):
-    prefix = sweep.run_sweep(sc2, SweepSpec(5, 0.4, base_seed=3), chunk=4)["table"]
+    prefix = sweep.run_sweep(sc2, SweepSpec(5, 0.4, base_seed=3), chunk=4).table
     np.testing.assert_allclose(prefix, base[:5], rtol=1e-6)
-    other_chunk = sweep.run_sweep(sc2, SweepSpec(12, 0.4, base_seed=3), chunk=6)["table"]
+    other_chunk = sweep.run_sweep(sc2, SweepSpec(12, 0.4, base_seed=3), chunk=6).table
     np.testing.assert_allclose(other_chunk, base, rtol=1e-6)
 
 
@@ -41,8 +41,8 @@ def test_chunk_size_does_not_change_a_single_bit():
     """Every flight is computed by the vectorised body of XLA's loops (sweep.LANES), so two
     chunkings of the same sweep agree exactly."""
     sc = quadjax.build(2, duration=0.1)
-    one = sweep.run_sweep(sc, SweepSpec(160, 0.4, base_seed=9), chunk=256)["table"]
-    two = sweep.run_sweep(sc, SweepSpec(160, 0.4, base_seed=9), chunk=128)["table"]
+    one = sweep.run_sweep(sc, SweepSpec(160, 0.4, base_seed=9), chunk=256).table
+    two = sweep.run_sweep(sc, SweepSpec(160, 0.4, base_seed=9), chunk=128).table
     np.testing.assert_array_equal(one, two)
 
 
@@ -74,7 +74,7 @@ import json, sys, numpy as np, jax, quadjax
 from quadjax import sampling, sweep
 from quadjax.sweep import SweepSpec
 assert len(jax.devices()) == 2, jax.devices()
-t = sweep.run_sweep(quadjax.build(2, duration={DURATION}), SweepSpec(12, 0.4, base_seed=3), chunk=4)["table"]
+t = sweep.run_sweep(quadjax.build(2, duration={DURATION}), SweepSpec(12, 0.4, base_seed=3), chunk=4).table
 np.save(sys.argv[1], t)
 """
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
@@ -87,7 +87,7 @@ np.save(sys.argv[1], t)
 def test_divergence_is_isolated_and_the_summary_stays_finite():
     sc = quadjax.build(1, duration=1.5)
     r = sweep.run_sweep(sc, SweepSpec(16, 0.99, base_seed=0), chunk=8)
-    t, s = r["table"], r["summary"]
+    t, s = r.table, r.summary
     div = t[:, -1] > 0.5
     assert 0 < div.sum() < len(t), div.sum()
     # every entry finite, except the endurance of a diverged flight, which is undefined
@@ -113,13 +113,13 @@ def test_divergence_is_isolated_and_the_summary_stays_finite():
 
 def test_resume_gives_the_uninterrupted_result(sc2, base, tmp_path, monkeypatch):
     monkeypatch.setattr(sweep, "LANES", 1)  # chunks of 4 flights (2 per device), three files
-    full = sweep.run_sweep(sc2, SweepSpec(12, 0.4, base_seed=3), chunk=4, out=tmp_path)["table"]
+    full = sweep.run_sweep(sc2, SweepSpec(12, 0.4, base_seed=3), chunk=4, out=tmp_path).table
     chunks = sorted((tmp_path / "chunks").glob("*.npz"))
     assert len(chunks) == 3
     chunks[1].unlink()  # as if interrupted after chunks 0 and 2
     resumed = sweep.run_sweep(
         sc2, SweepSpec(12, 0.4, base_seed=3), chunk=4, out=tmp_path, resume=True
-    )["table"]
+    ).table
     np.testing.assert_array_equal(resumed, full)
     # without the padding to LANES a flight's position in its chunk rounds differently
     np.testing.assert_allclose(full, base, rtol=1e-5)
@@ -194,12 +194,12 @@ def test_inertia_sweep_of_scenario2_keeps_every_flight_with_the_paper_observer()
     (that option really is the old form)."""
     sc = quadjax.build(2, duration=10.0)
     col = sweep.COLUMNS.index("diverged")
-    paper = sweep.run_sweep(sc, SweepSpec(32, 0.4, base_seed=11))["table"]
+    paper = sweep.run_sweep(sc, SweepSpec(32, 0.4, base_seed=11)).table
     assert paper[:, col].sum() == 0, paper[paper[:, col] > 0.5, 2:5]
     # upright: far from the flip (the 1000-flight sweep's worst gust draws reach 35 deg)
     assert paper[:, sweep.COLUMNS.index("max_pitch_deg")].max() < 45
     thrust_sc = sc.replace(config=sc.config.replace(observer_xy="thrust"))
-    thrust = sweep.run_sweep(thrust_sc, SweepSpec(32, 0.4, base_seed=11))["table"]
+    thrust = sweep.run_sweep(thrust_sc, SweepSpec(32, 0.4, base_seed=11)).table
     assert thrust[:, col].sum() >= 1
     np.testing.assert_array_equal(paper[:, 2:6], thrust[:, 2:6])  # the same draws
 

@@ -1,0 +1,79 @@
+"""Jupyter exploration: the explorer panel answers a slider without recompiling, saves a
+gains file --gains reads; animations; sweeps as data frames (to_pandas, load_sweep,
+plot_sweep)."""
+
+import json
+
+import numpy as np
+import pytest
+
+import quadjax
+from quadjax.cli import main
+from quadjax.simulate import rollout_jit
+
+from .conftest import jit_cache_size
+
+pytest.importorskip("ipywidgets")
+pd = pytest.importorskip("pandas")
+
+
+def test_a_slider_reflies_and_redraws_without_recompiling(tmp_path):
+    w = quadjax.explore(1, duration=1.0)
+    ex = w.explorer
+    assert {"c1.x", "c2.x", "gamma.z", "k1.phi", "k2.y", "inertia_x", "gust_scale", "seed"} <= set(
+        ex.sliders
+    )
+    before_line = ex.lines["error_x"].get_ydata().copy()
+    before_flight = ex.flight.metrics.rms_x
+    compiled = jit_cache_size(rollout_jit)
+    ex.sliders["c2.x"].value = 3 * ex.sliders["c2.x"].value
+    ex.sliders["inertia_y"].value = 1.3
+    ex.sliders["seed"].value = 5
+    assert jit_cache_size(rollout_jit) == compiled  # the same compiled rollout
+    assert not np.array_equal(ex.lines["error_x"].get_ydata(), before_line)
+    assert ex.flight.metrics.rms_x != before_flight
+    assert ex.flight.scenario.params.gains.c2[4] != ex.sliders["c2.x"].value  # the scenario's
+    np.testing.assert_allclose(ex.params().gains.c2[4], ex.sliders["c2.x"].value, rtol=1e-6)
+    path = ex.save_gains(tmp_path / "g.json")
+    back = quadjax.load_gains(path)
+    np.testing.assert_allclose(back.c2[4], ex.sliders["c2.x"].value, rtol=1e-6)
+    assert json.loads(path.read_text())["provenance"]["source"] == "quadjax.explore"
+
+
+def test_animate_writes_a_gif_of_the_flight(tmp_path):
+    from PIL import Image
+
+    path = quadjax.animate(quadjax.simulate(1, duration=3), tmp_path / "a.gif")
+    with Image.open(path) as im:
+        assert im.format == "GIF" and im.n_frames > 10
+    with pytest.raises(quadjax.ValidationError, match="path"):
+        quadjax.animate(quadjax.simulate(1, duration=0.5), tmp_path / "a.png")
+
+
+def test_a_sweep_is_a_frame_and_its_folder_loads_back(tmp_path, capsys):
+    r = quadjax.run_sweep(
+        quadjax.build(2, duration=2), quadjax.SweepSpec(count=8, inertia_spread=0.4)
+    )
+    df = r.to_pandas()
+    assert len(df) == 8 and {"rms_x", "diverged", "inertia_y", "controller"} <= set(df.columns)
+    assert df.diverged.dtype == bool and df["index"].tolist() == list(range(8))
+    np.testing.assert_array_equal(df.rms_x.to_numpy(), r.column("rms_x"))
+    out = tmp_path / "sw"
+    args = ["sweep", "--scenario", "2", "--seeds", "8", "--duration", "2", "--envelope", "4",
+            "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    loaded = quadjax.load_sweep(out)
+    np.testing.assert_array_equal(loaded.table, r.table)  # the same draws, the same numbers
+    assert loaded.spec.count == 8 and loaded.envelope["pos_err"].shape[0] == 4
+    pd.testing.assert_frame_equal(loaded.to_pandas(), df)
+    figs = quadjax.plot_sweep(loaded)
+    assert set(figs) == {"rms_vs_inertia", "quantiles_by_iy", "envelope"}
+    with pytest.raises(quadjax.ValidationError, match="not a sweep"):
+        (tmp_path / "empty").mkdir()
+        (tmp_path / "empty" / "summary.json").write_text("{}")
+        quadjax.load_sweep(tmp_path / "empty")
+
+
+def test_cli_simulate_animate(tmp_path):
+    assert main(["simulate", "--duration", "1", "--animate", "--out", str(tmp_path / "o")]) == 0
+    assert (tmp_path / "o" / "animation.gif").stat().st_size > 1000
