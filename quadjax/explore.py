@@ -244,10 +244,13 @@ class Explorer:
 
 
 def explore(scenario=1, *, duration=20.0, controller="afbc", realism="off"):
-    """The explorer panel (an ipywidgets widget) for ``scenario``; its :class:`Explorer`
-    is the widget's ``explorer`` attribute. See the module docstring."""
+    """The explorer panel (an ipywidgets widget) for ``scenario``. Its ``explorer``
+    attribute is the :class:`Explorer` behind it, and ``sliders`` its sliders by name:
+    ``w.sliders["c2.x"].value = 8.0`` sets the x channel's c2, reflies and redraws. See
+    the module docstring."""
     ex = Explorer(scenario, duration=duration, controller=controller, realism=realism)
     ex.widget.explorer = ex
+    ex.widget.sliders = ex.sliders
     return ex.widget
 
 

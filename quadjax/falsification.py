@@ -184,9 +184,9 @@ def _project(d: dist.Disturbance, s, beta, spreads):
     return d._replace(factors=1.0 + spreads[:, None] * s), s
 
 
-def _normalised(tree, batch_axis_last=True):
+def _normalised(tree):
     """Each flight's part of ``tree`` divided by its Euclidean norm over the tree's leaves."""
-    leaves = [x for x in jax.tree_util.tree_leaves(tree)]
+    leaves = jax.tree_util.tree_leaves(tree)
     b = leaves[0].shape[-1]
     sq = sum(jnp.sum(x.reshape((-1, b)) ** 2, axis=0) for x in leaves)
     inv = 1.0 / jnp.maximum(jnp.sqrt(sq), 1e-30)

@@ -314,7 +314,7 @@ def rollout(
     n_blocks, rest = divmod(n, block)
     hold = sensors.hold_steps(params.realism.sensor_period, config.dt)
 
-    if given:  # the steps' normals, sliced per block (the scan's xs: no copy, no gather)
+    if given:  # the steps' normals as the block scan's xs (held sensor samples repeated per step)
 
         def steps_of(start, length):
             gust = None if d.gust is None else d.gust[start : start + length]

@@ -26,7 +26,7 @@ def test_a_slider_reflies_and_redraws_without_recompiling(tmp_path):
     before_line = ex.lines["error_x"].get_ydata().copy()
     before_flight = ex.flight.metrics.rms_x
     compiled = jit_cache_size(rollout_jit)
-    ex.sliders["c2.x"].value = 3 * ex.sliders["c2.x"].value
+    w.sliders["c2.x"].value = 3 * w.sliders["c2.x"].value  # the widget's documented attribute
     ex.sliders["inertia_y"].value = 1.3
     ex.sliders["seed"].value = 5
     assert jit_cache_size(rollout_jit) == compiled  # the same compiled rollout
