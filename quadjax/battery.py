@@ -1,4 +1,4 @@
-r"""Li-ion battery (paper Sec. 2.2, SPEC 5): the generic model of Tremblay and Dessaint.
+r"""Li-ion battery (paper Sec. 2.2, docs/modelling.md §5): the generic model of Tremblay and Dessaint.
 
 With :math:`it = \int I\,dt` [Ah], :math:`i^*` the current through a first-order lag of time
 constant :math:`\tau`, and :math:`\mathrm{SOC} = 100\,(1 - it/Q)`:
@@ -34,12 +34,12 @@ K x s/p, B / p).
   passes the nominal point (Q_nom, V_nom) exactly once i* has settled to I_typ. The
   exponential point is matched to the model's documented accuracy only (the exponential
   term has decayed by e^-3 there, and the polarisation adds K Q/(Q - Q_exp) (Q_exp + I_typ)).
-- ``zero_current`` (round 1's): the *rest* curve (I = i* = 0) passes through the points,
+- ``zero_current``: the *rest* curve (I = i* = 0) passes through the points,
   :math:`E_0 = V_{full} - A`, :math:`K = (E_0 - V_{nom} + A e^{-B Q_{nom}})(Q - Q_{nom})/(Q
   Q_{nom})`. It ignores the typical current the datasheet curve was taken at, so a pack
   discharged at I_typ crosses V_nom early by about R I_typ plus the polarisation K I_typ.
 
-SPEC 5 writes :math:`E_0 = V_{full} + K + R I_{nom} - A`, the 2007 form of the model
+docs/modelling.md §5 writes :math:`E_0 = V_{full} + K + R I_{nom} - A`, the 2007 form of the model
 (polarisation :math:`K Q/(Q - it)` without the current factor); MATLAB documents the form
 above for the 2009 model that this module implements. Either way a 21.6 V pack sits near
 25 V when full: the paper's plotted 22.6 -> 21.8 V cannot come from standard parameters,
@@ -72,7 +72,7 @@ DATASHEET_FIELDS = (
 
 #: Named packs. Each cites where its numbers come from.
 PRESETS = {
-    # The paper's pack (Sec. 2.2, SPEC 5): 6 cells of 3.6 V, 1.55 Ah in series. The paper
+    # The paper's pack (Sec. 2.2, docs/modelling.md §5): 6 cells of 3.6 V, 1.55 Ah in series. The paper
     # gives only V_nom and Q; the other points are MATLAB's Li-ion defaults (the battery
     # block's "Li-ion" preset: V_full = 1.164 V_nom, V_exp = 1.080 V_nom, Q_nom = 0.904 Q,
     # Q_exp = 0.049 Q, R = 0.01 V_nom / Q, nominal discharge current Q / 2.3 = 0.674 A);

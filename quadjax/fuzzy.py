@@ -1,4 +1,4 @@
-r"""Fuzzy basis functions (paper Eqs 30-32, SPEC 2), in the separable softmax form.
+r"""Fuzzy basis functions (paper Eqs 30-32, docs/modelling.md §2), in the separable softmax form.
 
 Each subsystem has two inputs, each with three Gaussian sets
 :math:`\mu(v) = \exp(-((v - c)/s)^2/2)`, and nine product rules normalised by their sum:

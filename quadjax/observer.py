@@ -1,10 +1,10 @@
-r"""High-gain observer (paper Eq 37, SPEC 3).
+r"""High-gain observer (paper Eq 37, docs/modelling.md §3).
 
 .. math::
     \dot{\hat x}_{1i} = \hat x_{2i} + k_{1i}(y_i - \hat x_{1i}),\qquad
     \dot{\hat x}_{2i} = f_i(\hat X) + g_i(\hat X) u_i + k_{2i}(y_i - \hat x_{1i})
 
-Resolution (SPEC 3): :math:`f_i, g_i` are evaluated with the *nominal* parameters (the
+Decision (docs/modelling.md §3): :math:`f_i, g_i` are evaluated with the *nominal* parameters (the
 observer does not know a perturbed inertia), at the estimated state and with no gust (it
 is unknown). Channel by channel:
 
@@ -16,7 +16,7 @@ is unknown). Channel by channel:
   :math:`g_5 = g_6 = 1` right under Eq 19, so the input is the virtual control exactly as
   the position loops computed it, :math:`\dot{\hat x}_{2,5} = u_5 + k_{2,5}(y_5 - \hat
   x_{1,5})`.
-- :attr:`~quadjax.params.ObserverXY.THRUST` (an option, round 1's reading): the plant's
+- :attr:`~quadjax.params.ObserverXY.THRUST` (an option, the alternative reading): the plant's
   full expression :math:`(u_4/m)(C_\phi S_\theta C_\psi + S_\phi S_\psi)` (and its y twin)
   at the *estimated* attitude. It exists to reproduce and study that reading: it couples
   the position estimate to the attitude estimate, and with a nominal-model observer a

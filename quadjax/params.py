@@ -26,7 +26,7 @@ SUBSYSTEMS = ("phi", "theta", "psi", "z", "x", "y")
 
 
 class PhysParams(NamedTuple):
-    """Quadrotor physical constants (SPEC 1). Scalars, SI units."""
+    """Quadrotor physical constants (docs/modelling.md §1). Scalars, SI units."""
 
     m: float = 0.486  # mass [kg]
     l: float = 0.25  # arm length [m]
@@ -56,8 +56,8 @@ def readonly(*values) -> np.ndarray:
 
 
 class Gains(NamedTuple):
-    """The AFBC's gains (SPEC 2, :mod:`quadjax.controllers.afbc`) and the shared observer's
-    (SPEC 3, k1 and k2), each an array of 6, one per subsystem."""
+    """The AFBC's gains (docs/modelling.md §2, :mod:`quadjax.controllers.afbc`) and the shared observer's
+    (docs/modelling.md §3, k1 and k2), each an array of 6, one per subsystem."""
 
     c1: np.ndarray = readonly(0.3, 0.4, 1.0, 3.0, 5.0, 3.0)  # (6,) backstepping, position error
     c2: np.ndarray = readonly(0.6, 0.8, 2.0, 6.0, 10.0, 6.0)  # (6,) backstepping, velocity error
@@ -74,7 +74,7 @@ GAIN_NAMES = Gains._fields
 
 
 class WindParams(NamedTuple):
-    """Dryden gust (SPEC 4). Lengths [m], intensities [m/s], airspeed [m/s].
+    """Dryden gust (docs/modelling.md §4). Lengths [m], intensities [m/s], airspeed [m/s].
 
     Defaults are the paper's numbers (h = 3 put straight into the feet formulas); use
     :func:`quadjax.wind.wind_params_from_altitude` for the formulas with units handled.
@@ -98,7 +98,7 @@ _CELL_V, _CELL_Q = 3.6, 1.55
 
 class BatteryParams(NamedTuple):
     """Li-ion pack from datasheet values **per cell**, in volts, amp-hours, ohms and amps,
-    plus the cells in series and in parallel (SPEC 5; :mod:`quadjax.battery`).
+    plus the cells in series and in parallel (docs/modelling.md §5; :mod:`quadjax.battery`).
 
     Defaults: the paper's 6S1P 21.6 V 1.55 Ah pack, with the datasheet points of MATLAB's
     Li-ion defaults (V_full = 1.164 V_nom, V_exp = 1.080 V_nom, Q_nom = 0.904 Q,
@@ -189,17 +189,17 @@ class RefDerivative(str, enum.Enum):
 
 
 class ObserverXY(str, enum.Enum):
-    """What drives the observer's x and y velocity estimates (static, SPEC 3)."""
+    """What drives the observer's x and y velocity estimates (static, docs/modelling.md §3)."""
 
     VIRTUAL = "virtual"  # the paper's Eq 37 (f5 = f6 = 0, g5 = g6 = 1): x2hat' = u5 + k2 e
-    THRUST = "thrust"  # the plant's thrust expression at the estimated attitude (round 1)
+    THRUST = "thrust"  # the plant's thrust expression at the estimated attitude
 
 
 class BatteryExtraction(str, enum.Enum):
     """How the battery model's E0 and K come from the datasheet points (static)."""
 
     MATLAB = "matlab"  # Tremblay & Dessaint 2009, as MATLAB's battery block documents it
-    ZERO_CURRENT = "zero_current"  # round 1's: the rest curve passes through the points
+    ZERO_CURRENT = "zero_current"  # the rest curve passes through the points
 
 
 class GustCoupling(str, enum.Enum):
@@ -235,7 +235,7 @@ class SimConfig:
     filter_zeta: float = 1.0
     wind: bool = False  # run the Dryden gust
     coupling: GustCoupling = GustCoupling.ACCELERATION
-    observer_xy: ObserverXY = ObserverXY.VIRTUAL  # the paper's form; "thrust": round 1's
+    observer_xy: ObserverXY = ObserverXY.VIRTUAL  # the paper's form; "thrust": the alternative
     battery_extraction: BatteryExtraction = BatteryExtraction.MATLAB
     voltage_sag: bool = False  # rotor-force limit scales with (V / V_full)^2
     sensor_noise: bool = False  # the observer measures the pose with Params.realism.sensor_std

@@ -1,4 +1,4 @@
-r"""Quadrotor plant (paper Eqs 5-7, SPEC 1): mixing, rotor saturation, six channels, integrators.
+r"""Quadrotor plant (paper Eqs 5-7, docs/modelling.md §1): mixing, rotor saturation, six channels, integrators.
 
 Inputs from rotor forces :math:`F_j = b\,\omega_j^2`:
 
@@ -16,7 +16,7 @@ Dynamics, with :math:`W = \omega_1 - \omega_2 + \omega_3 - \omega_4` and gust :m
     \ddot x = (u_4/m)(C_\phi S_\theta C_\psi + S_\phi S_\psi) + w_5 \\
     \ddot y = (u_4/m)(C_\phi S_\theta S_\psi - S_\phi C_\psi) + w_6
 
-Resolution (SPEC 1): the commanded forces are saturated to :math:`[0, F_{max}]` and the
+Decision (docs/modelling.md §1): the commanded forces are saturated to :math:`[0, F_{max}]` and the
 realised :math:`u_1..u_4` are recomputed from them; plant and observer both see them.
 
 Layout (:mod:`quadjax.layout`): components first, batch last; a pose is ``(6, *batch)``, a
@@ -72,7 +72,7 @@ def rotor_speeds(forces, b):
     """Rotor speeds |w_j| = sqrt(F_j / b) [rad/s], with a gradient that is finite at F_j = 0.
 
     Double-where idiom: below ``_SPEED_EPS`` the speed is 0 and so is its derivative, instead
-    of the infinite derivative of sqrt at 0 (SPEC 1, gradient trap).
+    of the infinite derivative of sqrt at 0 (docs/modelling.md §1).
     """
     on = forces > _SPEED_EPS
     safe = jnp.where(on, forces, 1.0)
@@ -80,7 +80,7 @@ def rotor_speeds(forces, b):
 
 
 def rotor_power(speeds, d):
-    """Rotor power P = sum_j tau_j w_j = d sum_j w_j^3 [W] (SPEC 5)."""
+    """Rotor power P = sum_j tau_j w_j = d sum_j w_j^3 [W] (docs/modelling.md §5)."""
     return d * sum0(speeds**3)
 
 

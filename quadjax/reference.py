@@ -43,7 +43,7 @@ def circle(t, p: CircleParams):
 class SpiralParams(NamedTuple):
     """Scenario 3: x = r cos(w t), y = r sin(w t), z = z0 + climb t, psi = psi0.
 
-    Resolution (SPEC 6): the extracted text shows sin for both x and y (a line); we use cos
+    Decision (docs/modelling.md §6): the extracted text shows sin for both x and y (a line); we use cos
     for x, which is the spiral the paper's Fig. 18 shows.
     """
 

@@ -1,4 +1,4 @@
-"""The paper's scenarios (Sec. 5, SPEC 6) as named configurations.
+"""The paper's scenarios (Sec. 5, docs/modelling.md §6) as named configurations.
 
 1. Circle, no disturbance, 60 s.
 2. Scenario 1 under the Dryden gust.

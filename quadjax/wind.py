@@ -1,4 +1,4 @@
-r"""Dryden wind gust (paper Eqs 8-12, SPEC 4): MIL-F-8785C forming filters, exact discretisation.
+r"""Dryden wind gust (paper Eqs 8-12, docs/modelling.md §4): MIL-F-8785C forming filters, exact discretisation.
 
 Forming filters, airspeed :math:`V`, :math:`T = L/V`:
 
@@ -6,7 +6,7 @@ Forming filters, airspeed :math:`V`, :math:`T = L/V`:
     H_u(s) = \sigma_u\sqrt{\tfrac{2L_u}{\pi V}}\frac{1}{1 + T_u s},\qquad
     H_{v,w}(s) = \sigma\sqrt{\tfrac{L}{\pi V}}\frac{1 + \sqrt3\,T s}{(1 + T s)^2}
 
-Variance trap (SPEC 4): driven by unit-intensity white noise these give variance
+Variance trap (docs/modelling.md §4): driven by unit-intensity white noise these give variance
 :math:`\sigma^2/\pi`. We drive them with two-sided intensity :math:`q = \pi`, so that the
 one-sided spectrum is exactly :math:`\Phi(\omega) = |H(j\omega)|^2` of the standard and the
 variance is :math:`\sigma^2`.
@@ -223,7 +223,7 @@ def wind_params_from_altitude(h_m: float, w20: float, **kw) -> WindParams:
     """MIL-F-8785C low-altitude lengths and intensities from altitude ``h_m`` [m] and the wind
     speed at 20 ft ``w20`` [m/s], with the feet formulas applied in feet (h < 1000 ft).
 
-    Airspeed defaults to ``w20`` (SPEC 4 resolution); extra keywords override fields.
+    Airspeed defaults to ``w20`` (docs/modelling.md §4); extra keywords override fields.
     """
     check_range("h_m", h_m, 0.0, 1000 * FEET, lo_open=True)
     h = h_m / FEET

@@ -35,7 +35,7 @@ def test_observer_form_flag_reaches_the_flight_and_its_summary(tmp_path):
     paper = tmp_path / "paper"
     assert main([*args[:-2], "--out", str(paper)]) == 0
     pitch = lambda d: np.abs(np.load(d / "trajectory.npz")["att"][:, 1]).max()  # noqa: E731
-    assert pitch(out) > 2 * pitch(paper)  # round 1's reading pitches far more in scenario 3
+    assert pitch(out) > 2 * pitch(paper)  # the thrust reading pitches far more in scenario 3
 
 
 def test_gains_file_changes_the_flight(tmp_path):

@@ -42,7 +42,7 @@ def test_scenario1_records_the_whole_run(scenario1_flight):
 
 def test_scenario3_attitude_and_accuracy_over_the_whole_flight():
     """The paper's Fig. 16 keeps pitch within about +-10 deg and roll within -20..+10 deg
-    over the spiral; with the paper's observer form (SPEC 3) the transient stays there, and
+    over the spiral; with the paper's observer form (docs/modelling.md §3) the transient stays there, and
     after 10 s each axis tracks within 5 cm despite the +40 % inertia."""
     f = quadjax.simulate(3)
     s = f.arrays()
@@ -59,7 +59,7 @@ def test_scenario3_attitude_and_accuracy_over_the_whole_flight():
 
 
 def test_scenario3_thrust_reading_of_the_observer_pitches_far_more():
-    """The round-1 reading (thrust expression at the estimated attitude) is still there as an
+    """The alternative reading (thrust expression at the estimated attitude) is still there as an
     option and shows the large transient the paper's figure does not have."""
     paper = quadjax.simulate(3, duration=4.0)
     thrust = quadjax.simulate(3, duration=4.0, observer_xy="thrust")

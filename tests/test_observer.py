@@ -68,7 +68,7 @@ def test_observer_converges_in_a_tumbling_flight(form):
 
 
 def test_observer_xy_channels_integrate_the_virtual_controls():
-    """SPEC 3, paper Eq 37 with f5 = f6 = 0, g5 = g6 = 1: one step moves x2hat_x, x2hat_y by
+    """docs/modelling.md §3, paper Eq 37 with f5 = f6 = 0, g5 = g6 = 1: one step moves x2hat_x, x2hat_y by
     dt (u5 + k2 e) and u6 likewise, whatever the estimated attitude and thrust; the
     "thrust" option uses (u4/m)(C S C + S S) at the estimated attitude instead."""
     with jax.enable_x64(True):

@@ -43,7 +43,7 @@ def test_hover_is_an_equilibrium():
 
 
 def test_hover_power_matches_paper():
-    # paper Fig. 9 / SPEC 5: hover power about 10.3 W at rotor speeds about 200 rad/s
+    # paper Fig. 9 / docs/modelling.md §5: hover power about 10.3 W at rotor speeds about 200 rad/s
     p = as_arrays(PhysParams())
     w = plant.rotor_speeds(plant.hover_forces(p), p.b)
     assert np.allclose(w, 200.0, rtol=0.01)

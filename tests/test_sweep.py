@@ -189,8 +189,8 @@ def test_cli_sweep_writes_the_contract(tmp_path):
 
 
 def test_inertia_sweep_of_scenario2_keeps_every_flight_with_the_paper_observer():
-    """+-40 % inertia, 32 flights of 10 s under gusts: the paper's observer form (SPEC 3)
-    loses none; round 1's thrust reading of the x, y channels flips some of the same draws
+    """+-40 % inertia, 32 flights of 10 s under gusts: the paper's observer form (docs/modelling.md §3)
+    loses none; the thrust reading of the x, y channels flips some of the same draws
     (that option really is the old form)."""
     sc = quadjax.build(2, duration=10.0)
     col = sweep.COLUMNS.index("diverged")

@@ -1,4 +1,4 @@
-r"""Observer-based adaptive fuzzy backstepping controller, AFBC (paper Eqs 18, 21, 41-46, SPEC 2).
+r"""Observer-based adaptive fuzzy backstepping controller, AFBC (paper Eqs 18, 21, 41-46, docs/modelling.md §2).
 
 Per subsystem :math:`i`, with desired :math:`x_{1d,i}` and its rate, and the observer's
 estimates :math:`\hat x_{1i}, \hat x_{2i}` (velocities are not measured):
@@ -21,7 +21,7 @@ Order inside one step: the position loops (z, x, y) give :math:`u_4, u_5, u_6`; 
 virtual control (Eq 18, with :math:`\hat\psi`) turns :math:`u_5, u_6` into
 :math:`(\phi_d, \theta_d)`; the attitude loops give :math:`u_1, u_2, u_3`.
 
-Resolution (SPEC 2): the attitude loops need the rate of :math:`(\phi_d, \theta_d)`, which
+Decision (docs/modelling.md §2): the attitude loops need the rate of :math:`(\phi_d, \theta_d)`, which
 the paper never defines. Default: a second-order command filter per angle,
 :math:`\ddot r = \omega_n^2(r_d - r) - 2\zeta\omega_n\dot r`, whose :math:`(r, \dot r)` are the
 attitude loops' reference and rate; option: a backward difference of :math:`r_d` (zero at

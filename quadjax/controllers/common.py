@@ -1,5 +1,5 @@
 r"""Pieces every controller of this plant shares: the virtual control (paper Eq 18) and the
-command filter that gives the attitude loops the rate of (phi_d, theta_d) (SPEC 2).
+command filter that gives the attitude loops the rate of (phi_d, theta_d) (docs/modelling.md §2).
 
 Eq 18 turns the x and y loops' virtual accelerations into a desired roll and pitch, with
 the yaw estimate :math:`\hat\psi`:
@@ -8,7 +8,7 @@ the yaw estimate :math:`\hat\psi`:
     \theta_d = \arctan\frac{u_5\cos\psi + u_6\sin\psi}{g},\qquad
     \phi_d = \arctan\Big(\cos\theta_d\,\frac{u_5\sin\psi - u_6\cos\psi}{g}\Big).
 
-Command filter (resolution, SPEC 2): :math:`\ddot r = \omega_n^2(r_d - r) - 2\zeta\omega_n\dot r`
+Command filter (decision, docs/modelling.md §2): :math:`\ddot r = \omega_n^2(r_d - r) - 2\zeta\omega_n\dot r`
 per angle, from rest (:math:`r(0) = \dot r(0) = 0`), Euler at dt; its :math:`(r, \dot r,
 \ddot r)` are the attitude loops' reference, rate and acceleration. Option
 (``RefDerivative.BACKWARD``): :math:`r = r_d`, :math:`\dot r` its backward difference (zero at

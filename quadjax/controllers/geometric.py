@@ -17,7 +17,7 @@ desired attitude :math:`b_{3d} = F_d/\lVert F_d\rVert`, :math:`b_{1c} = (\cos\ps
     e_R = \tfrac12 (R_d^\top R - R^\top R_d)^\vee,\quad e_\Omega = \Omega - R^\top R_d\Omega_d,
     \quad M = -k_R e_R - k_\Omega e_\Omega + \Omega\times J\Omega.
 
-**Mapping onto this plant's Euler-angle model** (SPEC 1): :math:`R = R_z(\hat\psi)
+**Mapping onto this plant's Euler-angle model** (docs/modelling.md §1): :math:`R = R_z(\hat\psi)
 R_y(\hat\theta) R_x(\hat\phi)` of the estimated angles, the rotation whose third column is
 the plant's thrust direction in its x and y equations. The paper's model takes the Euler
 rates as body rates (its :math:`\ddot\phi = \dot\theta\dot\psi a_1 + b_1 u_1` is Euler's
@@ -28,7 +28,7 @@ the moments map to the inputs as :math:`u_{1,2} = M_{1,2}/l`, :math:`u_3 = M_3 b
 :math:`u_4 = f`. The desired angular velocity is the yaw rate alone, :math:`\Omega_d = (0,
 0, \dot\psi_d)` (differentiating :math:`R_d` needs the jerk, which the observer does not
 give; :math:`\dot\Omega_d` is taken as 0), the usual simplification. The commanded
-horizontal acceleration :math:`F_{d,xy}/m` is the observer's x, y input (SPEC 3), and
+horizontal acceleration :math:`F_{d,xy}/m` is the observer's x, y input (docs/modelling.md §3), and
 :math:`R_d`'s roll and pitch are reported as the desired attitude. The gyroscopic rotor
 term :math:`a_2 W` is not cancelled (no rotor-speed measurement).
 
