@@ -39,9 +39,9 @@ K x s/p, B / p).
   Q_{nom})`. It ignores the typical current the datasheet curve was taken at, so a pack
   discharged at I_typ crosses V_nom early by about R I_typ plus the polarisation K I_typ.
 
-docs/modelling.md §5 writes :math:`E_0 = V_{full} + K + R I_{nom} - A`, the 2007 form of the model
-(polarisation :math:`K Q/(Q - it)` without the current factor); MATLAB documents the form
-above for the 2009 model that this module implements. Either way a 21.6 V pack sits near
+The 2007 form of the model extracts :math:`E_0 = V_{full} + K + R I_{nom} - A` (its
+polarisation :math:`K Q/(Q - it)` has no current factor); MATLAB documents the form above
+for the 2009 model that this module implements (docs/modelling.md §5). Either way a 21.6 V pack sits near
 25 V when full: the paper's plotted 22.6 -> 21.8 V cannot come from standard parameters,
 and we match the physics, not the plot.
 
