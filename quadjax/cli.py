@@ -249,7 +249,7 @@ def _parser():
 
     fp = sub.add_parser(
         "failure-prob", help="the probability of a failure event under the sweep's "
-        "distribution, with a 95 % interval: plain Monte Carlo, FORM or importance sampling "
+        "distribution, with a 95 %% interval: plain Monte Carlo, FORM or importance sampling "
         "around the design point: summary.json, estimate.png", **kw,
     )  # fmt: skip
     _common(fp, 2)

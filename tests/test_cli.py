@@ -5,7 +5,7 @@ import sys
 import numpy as np
 import pytest
 
-from quadjax.cli import main
+from quadjax.cli import COMMANDS, main
 
 KEYS = ("t", "pos", "pos_ref", "att", "att_ref", "pos_hat", "att_hat", "forces", "power")
 
@@ -85,3 +85,10 @@ def test_distributed_flags_fail_in_one_line(tmp_path):
                            capture_output=True, text=True, timeout=120)  # fmt: skip
         assert r.returncode == 2 and "Traceback" not in r.stderr
         assert r.stderr.strip().splitlines()[-1].startswith(f"quadjax sweep: error: {flag}")
+
+
+@pytest.mark.parametrize("command", [None, *COMMANDS])
+def test_every_help_prints(command, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([command, "--help"] if command else ["--help"])
+    assert e.value.code == 0 and "usage: quadjax" in capsys.readouterr().out
