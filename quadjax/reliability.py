@@ -317,14 +317,13 @@ def failure_probability(sc: Scenario, spec: FailureSpec | None = None, *,
     # importance sampling around the design point, on the sweep's own draws
     params = as_arrays(sc.params)
     cfg = sc.config.replace(record_every=0)
-    spreads = None
+    spreads = jnp.asarray(spec.spreads, jnp.result_type(float))
     shift = jnp.asarray(dp["z"])
     failed_all, log_w_all = [], []
     bar = Progress(spec.flights, progress, unit="flight")
     for start in range(0, spec.flights, chunk):
         n = min(chunk, spec.flights - start)
         d, z = _draws(sc, spec, start, chunk, params, cfg)
-        spreads = jnp.asarray(spec.spreads, d.factors.dtype)
         x = _shard(z + shift[:, None])
         _, failed = _g(params, _unflatten(x, d, spreads), ref_fn=sc.ref_fn, config=cfg,
                        event=event)  # fmt: skip
