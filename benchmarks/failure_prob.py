@@ -28,20 +28,11 @@ os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.
 import jax  # noqa: E402
 
 import quadjax  # noqa: E402
-from quadjax import api, io  # noqa: E402
+from quadjax import io  # noqa: E402
 from quadjax import reliability as R  # noqa: E402
-from quadjax.tuning_report import HELD_OUT_SEED, REALISM  # noqa: E402
+from quadjax.tuning_report import HELD_OUT_SEED, scenario_at  # noqa: E402
 
 HERE = Path(__file__).parent / "results"
-
-
-def _scenario(gains, realism, duration):
-    r = REALISM[realism]
-    if r is None:
-        return api.build(2, duration=duration, gains=gains)
-    params = api.build(2).params._replace(realism=r)
-    return api.build(2, duration=duration, gains=gains, params=params, sensor_noise=True,
-                     rotor_lag=True)  # fmt: skip
 
 
 def _run(label, sc, **kw):
@@ -77,7 +68,7 @@ def main(argv=None) -> int:
                        "quadjax": quadjax.__version__, "dtype": "float32"},
            "validation": [], "levels": [], "rare": []}  # fmt: skip
     print(f"scenario 2, spread 0.4, {a.duration:g} s flights, seed {HELD_OUT_SEED}")
-    harsh = _scenario(adam, "harsh", a.duration)
+    harsh = scenario_at(2, a.duration, "harsh", adam)
     out["validation"].append(_run("adam mean, harsh (truth)", harsh, event="diverged",
                                   method="mc", flights=a.truth))  # fmt: skip
     for method in ("mc", "form", "is"):
@@ -85,10 +76,10 @@ def main(argv=None) -> int:
                                       method=method, flights=a.flights))  # fmt: skip
     for label, gains in (("paper", None), ("adam mean", adam)):
         for level in ("off", "cited", "harsh"):
-            sc = _scenario(gains, level, a.duration)
+            sc = scenario_at(2, a.duration, level, gains)
             out["levels"].append(_run(f"{label}, {level}", sc, event="diverged", method="is",
                                       flights=a.flights))  # fmt: skip
-    paper = _scenario(None, "off", a.duration)
+    paper = scenario_at(2, a.duration, "off", None)
     for method in ("mc", "form", "is"):
         out["rare"].append(_run("paper, off", paper, event=f"tilt:{a.tilt:g}", method=method,
                                 flights=a.flights))  # fmt: skip

@@ -34,18 +34,9 @@ import numpy as np  # noqa: E402
 import quadjax  # noqa: E402
 from quadjax import api, io, sweep  # noqa: E402
 from quadjax import falsification as W  # noqa: E402
-from quadjax.tuning_report import HELD_OUT_SEED, REALISM  # noqa: E402
+from quadjax.tuning_report import HELD_OUT_SEED, scenario_at  # noqa: E402
 
 HERE = Path(__file__).parent / "results"
-
-
-def _scenario(gains, realism, duration):
-    r = REALISM[realism]
-    if r is None:
-        return api.build(2, duration=duration, gains=gains)
-    params = api.build(2).params._replace(realism=r)
-    return api.build(2, duration=duration, gains=gains, params=params, sensor_noise=True,
-                     rotor_lag=True)  # fmt: skip
 
 
 def _first_failure(sc, count, seed) -> dict:
@@ -101,7 +92,7 @@ def main(argv=None) -> int:
                        "quadjax": quadjax.__version__, "dtype": "float32",
                        "python": sys.version.split()[0]},
            "searches": [], "random_reference": {}}  # fmt: skip
-    paper_off = _scenario(None, "off", a.duration)
+    paper_off = scenario_at(2, a.duration, "off", None)
     print(f"scenario 2, spread 0.4, {a.duration:g} s flights, budget {a.budget} flights "
           f"({a.starts} starts), random flights from seed {HELD_OUT_SEED}")  # fmt: skip
     for n in (1000, 4000):
@@ -112,11 +103,11 @@ def main(argv=None) -> int:
     for beta in (3.0, 4.0, 4.75):
         out["searches"].append(_search("paper, off", paper_off, spec(beta=beta)))
     out["searches"].append(_search("paper, off", paper_off, spec(beta=4.75, margin="divergence")))
-    tuned_off = _scenario(adam_mean, "off", a.duration)
+    tuned_off = scenario_at(2, a.duration, "off", adam_mean)
     out["searches"].append(_search("adam mean (tuned/afbc), off", tuned_off, spec(beta=4.75)))
     out["searches"].append(_search("adam mean (tuned/afbc), off", tuned_off,
                                    spec(beta=4.75, margin="divergence")))  # fmt: skip
-    harsh = _scenario(adam_mean, "harsh", a.duration)
+    harsh = scenario_at(2, a.duration, "harsh", adam_mean)
     out["searches"].append(_search("adam mean, harsh", harsh, spec(beta=3.0, margin="divergence")))
     out["harsh_random_first_failure"] = _first_failure(harsh, 1000, HELD_OUT_SEED)
     print(f"  adam mean, harsh: random sampling's first failure at flight "

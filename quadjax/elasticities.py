@@ -30,11 +30,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import disturbance as dist
 from quadjax.falsification import MARGINS
 from quadjax.metrics import NAMES, TABLE
 from quadjax.params import SUBSYSTEMS, as_arrays
-from quadjax.sampling import sample_factors, trajectory_keys
+from quadjax.sampling import draw_disturbance
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
 from quadjax.validation import check_count, check_range, check_seed, fail
@@ -96,9 +95,7 @@ def sensitivity(sc: Scenario, spec: SensitivitySpec | None = None) -> dict:
     dtype = jnp.result_type(float)
     b = spec.count
     idx = np.arange(b)
-    gk, _ = trajectory_keys(spec.seed, idx)
-    fac = sample_factors(spec.seed, idx, spec.inertia_spread, spec.mass_spread)
-    d = dist.draw(gk, jnp.asarray(fac.T, dtype), params, cfg)
+    d = draw_disturbance(spec.seed, idx, spec.inertia_spread, spec.mass_spread, params, cfg)
     zeros = lambda *core: jnp.zeros(core + (b,), dtype)  # noqa: E731
     lam = {
         "plant": {k: zeros() for k in params.plant._fields},

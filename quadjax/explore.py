@@ -30,7 +30,7 @@ from quadjax.disturbance import perturb
 from quadjax.params import SUBSYSTEMS, as_arrays
 from quadjax.scenarios import SCENARIOS
 from quadjax.simulate import rollout_jit
-from quadjax.tuning_report import REALISM
+from quadjax.tuning_report import REALISM, scenario_at
 from quadjax.validation import ValidationError, fail
 
 #: Interval between plotted samples [s]: coarse enough that a redraw stays well under a
@@ -106,16 +106,10 @@ class Explorer:
     # -- building ---------------------------------------------------------------------
 
     def _build_scenario(self):
-        level = REALISM[self.pickers["realism"].value]
-        number = self.pickers["scenario"].value
-        ctrl = self.pickers["controller"].value
-        params = api.build(number, controller=ctrl).params
-        extra = {}
-        if level is not None:
-            params = params._replace(realism=level)
-            extra = {"sensor_noise": True, "rotor_lag": True}
-        self.scenario = api.build(number, duration=self.duration, controller=ctrl, params=params,
-                                  record_every=max(1, round(PLOT_DT / 1e-3)), **extra)  # fmt: skip
+        self.scenario = scenario_at(
+            self.pickers["scenario"].value, self.duration, self.pickers["realism"].value,
+            controller=self.pickers["controller"].value, record_every=max(1, round(PLOT_DT / 1e-3)),
+        )  # fmt: skip
 
     def _make_gain_sliders(self):
         w = self._w

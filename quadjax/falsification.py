@@ -52,16 +52,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from quadjax import disturbance as dist
 from quadjax.metrics import NAMES, Metrics
 from quadjax.params import as_arrays
 from quadjax.progress import Progress
-from quadjax.sampling import sample_factors, stream_seed, trajectory_keys
+from quadjax.sampling import draw_disturbance, stream_seed
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
-from quadjax.sweep import COLUMNS, SweepSpec, run_sweep
+from quadjax.sweep import COLUMNS, SweepSpec, run_sweep, shard_last
 from quadjax.validation import check_count, check_range, check_seed, fail
 
 
@@ -213,21 +212,6 @@ def _margins(params, d, *, ref_fn, config, name):
     return _margin_and_flag(rollout(params, d, ref_fn, config)[2], name)
 
 
-def _shard(tree):
-    """Every leaf's last (batch) axis split over the local devices where it divides evenly
-    (the sweep's layout: the cores of a CPU are its devices under the CLI)."""
-    devices = np.asarray(jax.local_devices())
-    mesh = Mesh(devices, ("batch",))
-
-    def put(x):
-        if x is None or x.ndim == 0 or x.shape[-1] % len(devices):
-            return x
-        return jax.device_put(x, NamedSharding(mesh, PartitionSpec(*([None] * (x.ndim - 1)),
-                                                                    "batch")))  # fmt: skip
-
-    return jax.tree_util.tree_map(put, tree)
-
-
 def _leaf_names(d: dist.Disturbance) -> tuple:
     return tuple(n for n in ("gust_init", "gust", "sensor") if getattr(d, n) is not None)
 
@@ -249,9 +233,9 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     # 1. the random batch: the sweep's distribution, on a stream of its own
     seed = stream_seed(spec.seed, EXPLORE_STREAM)
     idx = np.arange(spec.explore_count)
-    gkeys, _ = trajectory_keys(seed, idx)
-    fac = sample_factors(seed, idx, spec.inertia_spread, spec.mass_spread)
-    explore_d = _shard(dist.draw(gkeys, jnp.asarray(fac.T, dtype), params, cfg))
+    explore_d = shard_last(
+        draw_disturbance(seed, idx, spec.inertia_spread, spec.mass_spread, params, cfg)
+    )
     static = {"ref_fn": sc.ref_fn, "config": cfg, "name": name}
     margins, div = jax.block_until_ready(_margins(params, explore_d, **static))
     bar.update(len(idx))
@@ -266,10 +250,10 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     u = {n: jnp.concatenate([getattr(origin, n)[..., :1], getattr(picked, n)], axis=-1)
          for n in leaves}  # fmt: skip
     half = jnp.maximum(spreads[:, None], 1e-30)
-    box = jnp.where(spreads[:, None] > 0, (jnp.asarray(fac.T[:, top], dtype) - 1.0) / half, 0.0)
+    box = jnp.where(spreads[:, None] > 0, (picked.factors - 1.0) / half, 0.0)
     s = jnp.concatenate([jnp.zeros((4, 1), dtype), box], axis=-1)
     d, s = _project(origin._replace(**u), s, spec.beta, spreads)
-    u, s = _shard(({n: getattr(d, n) for n in leaves}, s))
+    u, s = shard_last(({n: getattr(d, n) for n in leaves}, s))
 
     def grad_fn(u, s):
         return _margin_and_grad(u, s, params, spreads, origin, **static)

@@ -89,13 +89,14 @@ FLIP_SHARPNESS = 100.0
 
 def _soft_max_over_time(f, k=FLIP_SHARPNESS):
     """Running (max m, sum of exp(k (f - m))) of f(q): a log-sum-exp over the flight that
-    never overflows."""
+    never overflows. Either the new value or the old maximum is the new maximum, so one
+    exponential, of -k |f - m|, updates the sum."""
 
     def update(a, q):
         m, s = a[0], a[1]
         v = f(q)
-        m_new = jnp.maximum(m, v)
-        return jnp.stack([m_new, s * jnp.exp(k * (m - m_new)) + jnp.exp(k * (v - m_new))])
+        e = jnp.exp(-k * jnp.abs(v - m))
+        return jnp.stack([jnp.maximum(m, v), jnp.where(v > m, s * e + 1.0, s + e)])
 
     return Acc(_zeros((2,)), update)
 

@@ -55,14 +55,13 @@ import numpy as np
 from jax.scipy.special import ndtr, ndtri
 
 from quadjax import disturbance as dist
-from quadjax.falsification import _shard
 from quadjax.metrics import NAMES, Metrics
 from quadjax.params import as_arrays
 from quadjax.progress import Progress
-from quadjax.sampling import sample_factors, trajectory_keys
+from quadjax.sampling import draw_disturbance
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
-from quadjax.sweep import COLUMNS, SweepSpec, run_sweep
+from quadjax.sweep import COLUMNS, SweepSpec, run_sweep, shard_last
 from quadjax.validation import check_count, check_range, check_seed, fail
 
 METHODS = ("mc", "form", "is")
@@ -239,9 +238,7 @@ def _draws(sc, spec, start, count, params, cfg):
     """Flights ``start .. start + count`` of the sweep's distribution: their disturbance
     (batch last) and standard-normal points."""
     idx = np.arange(start, start + count)
-    gk, _ = trajectory_keys(spec.seed, idx)
-    fac = sample_factors(spec.seed, idx, spec.inertia_spread, spec.mass_spread)
-    d = dist.draw(gk, jnp.asarray(fac.T, jnp.result_type(float)), params, cfg)
+    d = draw_disturbance(spec.seed, idx, spec.inertia_spread, spec.mass_spread, params, cfg)
     spreads = jnp.asarray(spec.spreads, d.factors.dtype)
     return d, _flatten(d, _unit_factors(d.factors, spreads))
 
@@ -258,7 +255,7 @@ def design_point(sc: Scenario, spec: FailureSpec, progress: bool = False) -> dic
     _, z_rand = _draws(sc, spec, 0, k, params, cfg)
     z = z_rand * (3.0 / jnp.linalg.norm(z_rand, axis=0))
     z = z.at[:, 0].set(0.0)
-    z = _shard(z)
+    z = shard_last(z)
     static = {"ref_fn": sc.ref_fn, "config": cfg, "event": event}
     best, history = None, []
     bar = Progress(spec.form_iterations, progress, unit="iteration")
@@ -324,7 +321,7 @@ def failure_probability(sc: Scenario, spec: FailureSpec | None = None, *,
     for start in range(0, spec.flights, chunk):
         n = min(chunk, spec.flights - start)
         d, z = _draws(sc, spec, start, chunk, params, cfg)
-        x = _shard(z + shift[:, None])
+        x = shard_last(z + shift[:, None])
         _, failed = _g(params, _unflatten(x, d, spreads), ref_fn=sc.ref_fn, config=cfg,
                        event=event)  # fmt: skip
         log_w = -(shift @ z) - 0.5 * jnp.sum(shift**2)

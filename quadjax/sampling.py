@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from quadjax import disturbance
 from quadjax.disturbance import perturb  # noqa: F401 - the sweeps' and tuner's spelling
 
 TRAIN_STREAM = 0x5EED
@@ -40,3 +41,12 @@ def sample_factors(base_seed: int, indices, inertia_spread: float, mass_spread: 
     r = jax.vmap(lambda k: jax.random.uniform(k, (4,), jnp.float32))(fkeys)
     spread = jnp.asarray([inertia_spread] * 3 + [mass_spread], jnp.float32)
     return np.asarray(1.0 + spread * (2.0 * r - 1.0), dtype=np.float64)
+
+
+def draw_disturbance(base_seed: int, indices, inertia_spread: float, mass_spread: float,
+                     params, config) -> disturbance.Disturbance:  # fmt: skip
+    """The :class:`~quadjax.disturbance.Disturbance` (batch last) of trajectories
+    ``indices``: what a sweep with this base seed and these spreads flies for them."""
+    gkeys, _ = trajectory_keys(base_seed, indices)
+    fac = sample_factors(base_seed, indices, inertia_spread, mass_spread)
+    return disturbance.draw(gkeys, jnp.asarray(fac.T, jnp.result_type(float)), params, config)

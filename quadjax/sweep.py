@@ -160,6 +160,20 @@ def _mesh():
     return Mesh(np.asarray(jax.local_devices()), ("batch",))
 
 
+def shard_last(tree):
+    """Every leaf's last (batch) axis split over the local devices where it divides evenly
+    (the sweep's layout; the CLI makes a CPU's cores its devices)."""
+    mesh, n = _mesh(), len(jax.local_devices())
+
+    def put(x):
+        if x is None or x.ndim == 0 or x.shape[-1] % n:
+            return x
+        return jax.device_put(x, NamedSharding(mesh, PartitionSpec(*([None] * (x.ndim - 1)),
+                                                                    "batch")))  # fmt: skip
+
+    return jax.tree_util.tree_map(put, tree)
+
+
 @functools.partial(jax.jit, static_argnames=("ref_fn", "config", "record"))
 def batch_rollout(params, gust_keys, factors, ref_fn, config, record=False):
     """The batch of flights with gust keys ``gust_keys`` (B,) and perturbation ``factors``

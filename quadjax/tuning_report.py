@@ -87,12 +87,15 @@ def across_scenarios(gains, held_out_flights: int = 256) -> dict:
     return out
 
 
-def _scenario(number, duration, realism: str):
+def scenario_at(number, duration, realism: str, gains=None, **config):
+    """Scenario ``number`` at a realism level of :data:`REALISM` (noise and lag on unless
+    ``off``), with ``gains`` (a mapping or pytree; default: the controller's)."""
     r = REALISM[realism]
     if r is None:
-        return api.build(number, duration=duration)
-    params = api.build(number).params._replace(realism=r)
-    return api.build(number, duration=duration, params=params, sensor_noise=True, rotor_lag=True)
+        return api.build(number, duration=duration, gains=gains, **config)
+    params = api.build(number, **config).params._replace(realism=r)
+    return api.build(number, duration=duration, gains=gains, params=params, sensor_noise=True,
+                     rotor_lag=True, **config)  # fmt: skip
 
 
 def run_report(runs, *, steps=30, batch=16, duration=10.0, val_every=5, val_count=64, val_duration=None,
@@ -103,7 +106,7 @@ def run_report(runs, *, steps=30, batch=16, duration=10.0, val_every=5, val_coun
     ``history`` (validation score against flights simulated), ``gains`` and ``held_out``
     (``{level: ...}``); with ``across_count``, also :func:`across_scenarios` (``across``,
     and ``across_paper`` for the paper's gains)."""
-    evaluation = {k: _scenario(2, duration, k) for k in REALISM}
+    evaluation = {k: scenario_at(2, duration, k) for k in REALISM}
     paper_gains = evaluation["off"].params.gains
     out = {
         "settings": {"steps": steps, "batch": batch, "duration": duration,
@@ -115,7 +118,7 @@ def run_report(runs, *, steps=30, batch=16, duration=10.0, val_every=5, val_coun
         "across_paper": across_scenarios(paper_gains, across_count) if across_count else None,
     }  # fmt: skip
     for run in runs:
-        scs = [_scenario(n, duration, run.realism) for n in run.scenarios]
+        scs = [scenario_at(n, duration, run.realism) for n in run.scenarios]
         spec = tuning.TuneSpec(steps, batch, seed, run.names, cvar=run.cvar, val_every=val_every,
                                val_count=val_count, method=run.method, val_duration=val_duration)  # fmt: skip
         t0 = time.perf_counter()
