@@ -28,7 +28,7 @@ os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.
 import jax  # noqa: E402
 
 import quadjax  # noqa: E402
-from quadjax import io  # noqa: E402
+from quadjax import files  # noqa: E402
 from quadjax import reliability as R  # noqa: E402
 from quadjax.tuning_report import HELD_OUT_SEED, scenario_at  # noqa: E402
 
@@ -83,7 +83,7 @@ def main(argv=None) -> int:
     for method in ("mc", "form", "is"):
         out["rare"].append(_run("paper, off", paper, event=f"tilt:{a.tilt:g}", method=method,
                                 flights=a.flights))  # fmt: skip
-    io.write_json(a.out, out)
+    files.write_json(a.out, out)
     print(f"wrote {a.out}")
     return 0
 

@@ -32,7 +32,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import quadjax  # noqa: E402
-from quadjax import api, io, sweep  # noqa: E402
+from quadjax import api, checks, files, inputs, sweep  # noqa: E402
 from quadjax import falsification as W  # noqa: E402
 from quadjax.tuning_report import HELD_OUT_SEED, scenario_at  # noqa: E402
 
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
         a.duration, a.budget, a.starts = 1.0, 48, 8
     report = json.loads((HERE / "tuning_report.json").read_text())
     adam_mean = next(r for r in report["runs"] if r["label"] == "adam mean")["gains"]
-    tuned = io.gains_to_dict(io.load_gains(HERE / "tuned" / "afbc" / "gains.json"))
+    tuned = checks.gains_to_dict(inputs.load_gains(HERE / "tuned" / "afbc" / "gains.json"))
     assert all(np.allclose(tuned[k], adam_mean[k]) for k in adam_mean)  # one set, two homes
     spec = lambda **kw: W.WorstCaseSpec(budget=a.budget, starts=a.starts, seed=1, **kw)  # noqa: E731
     out = {"settings": {"scenario": 2, "inertia_spread": 0.4, "duration": a.duration,
@@ -113,7 +113,7 @@ def main(argv=None) -> int:
     print(f"  adam mean, harsh: random sampling's first failure at flight "
           f"{out['harsh_random_first_failure']['first_failure_at']} "
           f"({out['harsh_random_first_failure']['diverged']} of 1000 diverged)")  # fmt: skip
-    io.write_json(a.out, out)
+    files.write_json(a.out, out)
     print(f"wrote {a.out}")
     return 0
 

@@ -23,7 +23,7 @@ import numpy as np
 import optax
 
 import quadjax
-from quadjax import tune
+from quadjax import tuning as tune
 from quadjax.params import Saturation, as_arrays
 from quadjax.sampling import perturb, sample_factors, trajectory_keys
 from quadjax.simulate import rollout

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import jax
 
-from quadjax import io, plotting
+from quadjax import files, plotting
 from quadjax.tuning_report import Run, run_report
 
 C_ONLY = ("c1", "c2", "gamma")
@@ -61,7 +61,7 @@ def main(argv=None) -> int:
     out = Path(a.out)
     if a.plot_only:
         rep = json.loads(out.with_suffix(".json").read_text())
-        io.save_figure(plotting.tuning_report_figure(rep), out.with_suffix(".png"))
+        files.save_figure(plotting.tuning_report_figure(rep), out.with_suffix(".png"))
         print(f"wrote {out.with_suffix('.png')}")
         return 0
     runs = [r for r in RUNS if a.only is None or r.label in a.only.split(",")]
@@ -73,8 +73,8 @@ def main(argv=None) -> int:
                       "devices": [str(d) for d in jax.devices()],
                       "wall_s": time.perf_counter() - t0}  # fmt: skip
     out.parent.mkdir(parents=True, exist_ok=True)
-    io.write_json(out.with_suffix(".json"), rep)
-    io.save_figure(plotting.tuning_report_figure(rep), out.with_suffix(".png"))
+    files.write_json(out.with_suffix(".json"), rep)
+    files.save_figure(plotting.tuning_report_figure(rep), out.with_suffix(".png"))
     levels = list(rep["paper"])
     print(f"{'run':>20} " + " ".join(f"{'mean / worst decile ' + k + ' [m]':>30}" for k in levels)
           + f" {'diverged':>10} {'energy off [J]':>15} {'wall [s]':>9}")  # fmt: skip

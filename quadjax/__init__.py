@@ -17,15 +17,16 @@ is asked for (``quadjax.plotting`` as an attribute imports it too). The module m
 import importlib
 
 from quadjax.api import Flight, build, plot_flight, simulate, worst_case
-from quadjax.battery import PRESETS as BATTERY_PRESETS
-from quadjax.battery import discharge_to_cutoff
 from quadjax.battery_flight import flight_time
+from quadjax.battery_presets import PRESETS as BATTERY_PRESETS
+from quadjax.comparison import CompareResult, compare
 from quadjax.controllers import CONTROLLERS, get_controller
+from quadjax.discharge import discharge_to_cutoff
 from quadjax.disturbance import Disturbance
 from quadjax.elasticities import SensitivitySpec, sensitivity
 from quadjax.explore import animate, explore
 from quadjax.falsification import WorstCaseSpec
-from quadjax.io import load_battery, load_gains, load_sweep, save_gains
+from quadjax.inputs import load_battery, load_gains, save_gains
 from quadjax.metrics import Metrics
 from quadjax.params import (
     BatteryExtraction,
@@ -43,10 +44,11 @@ from quadjax.params import (
     WindParams,
 )
 from quadjax.reliability import FailureSpec, failure_probability
+from quadjax.reports import load_sweep
 from quadjax.scenarios import Scenario, get_scenario
 from quadjax.simulate import Sample, rollout, rollout_jit
 from quadjax.sweep import SweepResult, SweepSpec, run_sweep
-from quadjax.tune import TuneSpec
+from quadjax.tuning import TuneResult, TuneSpec, tune
 from quadjax.validation import ValidationError
 from quadjax.wind import dryden_gust, wind_params_from_altitude
 
@@ -58,7 +60,7 @@ __all__ = [
     "failure_probability", "load_sweep", "plot_sweep", "WorstCaseSpec", "sensitivity", "worst_case",
     "GustCoupling", "InitialConditions", "Integrator", "Metrics", "ObserverXY", "Params",
     "PhysParams", "RefDerivative", "Sample", "Saturation", "Scenario", "SimConfig",
-    "SweepSpec", "TuneSpec", "ValidationError", "WindParams", "build", "discharge_to_cutoff",
+    "SweepSpec", "CompareResult", "compare", "TuneResult", "TuneSpec", "ValidationError", "tune", "WindParams", "build", "discharge_to_cutoff",
     "dryden_gust", "flight_time", "get_controller", "get_scenario", "load_battery",
     "load_gains", "plot_flight", "rollout", "rollout_jit", "run_sweep", "save_gains",
     "simulate", "wind_params_from_altitude",

@@ -2,25 +2,19 @@
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Mapping
 from typing import NamedTuple
 
 import jax
 import numpy as np
 
 from quadjax import disturbance as dist
-from quadjax import io, metrics
-from quadjax.checks import check_params, gains_from_mapping
-from quadjax.controllers import get_controller
+from quadjax import inputs, reports, statistics
 from quadjax.disturbance import Disturbance
 from quadjax.falsification import MARGINS, WorstCase, WorstCaseSpec, search
-from quadjax.params import Gains, Params, SimConfig, as_arrays
-from quadjax.scenarios import Scenario, get_scenario
+from quadjax.params import as_arrays
+from quadjax.scenarios import RECORD_DT, Scenario, build  # noqa: F401 - build is the API's
 from quadjax.simulate import Metrics, Sample, rollout_jit
 from quadjax.validation import check_seed, fail
-
-RECORD_DT = 0.01  # default recording interval [s]
 
 
 class Flight(NamedTuple):
@@ -39,53 +33,7 @@ class Flight(NamedTuple):
     def summary(self) -> dict:
         """The metrics as plain Python values, named and ordered as :data:`quadjax.metrics.TABLE`
         (the columns of a sweep's metrics.csv), with the controller; a non-finite value is None."""
-        return metrics.to_python(self.metrics, self.scenario.config.controller)
-
-
-def build(
-    scenario: int | Scenario = 1,
-    *,
-    duration: float | None = None,
-    dt: float | None = None,
-    gains: Gains | Mapping | None = None,
-    params: Params | None = None,
-    record_every: int | None = None,
-    **config_changes,
-) -> Scenario:
-    """A validated scenario with the given overrides (nothing is compiled here).
-
-    ``gains`` is the controller's gains pytree or a mapping of gain names to arrays (any
-    subset, as in a gains file); other keywords are :class:`~quadjax.params.SimConfig`
-    fields. Switching ``controller`` without ``gains`` takes that controller's defaults.
-    Bad input raises :class:`~quadjax.validation.ValidationError` naming the field.
-    """
-    sc = scenario if isinstance(scenario, Scenario) else get_scenario(scenario)
-    if not isinstance(sc, Scenario):
-        fail("scenario", scenario, "1, 2, 3 or a Scenario")
-    changes = dict(config_changes)
-    unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(SimConfig)})
-    if unknown:
-        fail(unknown[0], changes[unknown[0]], "a SimConfig field (or duration, dt, gains, "
-             "params, record_every)")  # fmt: skip
-    if duration is not None:
-        changes["duration"] = duration
-    if dt is not None:
-        changes["dt"] = dt
-    cfg = sc.config.replace(**changes) if changes else sc.config
-    if record_every is None and "record_every" not in changes:
-        record_every = max(1, int(round(RECORD_DT / cfg.dt)))
-    if record_every is not None:
-        cfg = cfg.replace(record_every=record_every)
-    controller = get_controller(cfg.controller)
-    p = sc.params if params is None else params
-    if not isinstance(p, Params):
-        fail("params", type(p).__name__, "a quadjax.Params")
-    if not isinstance(p.gains, controller.gains):
-        p = p._replace(gains=controller.gains())
-    if gains is not None:
-        p = p._replace(gains=gains_from_mapping(gains, controller, base=p.gains))
-    check_params(p, cfg)
-    return sc.replace(params=p, config=cfg)
+        return statistics.to_python(self.metrics, self.scenario.config.controller)
 
 
 def simulate(
@@ -120,7 +68,7 @@ def simulate(
 def from_settings(settings: dict, source: str = "flight settings") -> Scenario:
     """The scenario that :func:`quadjax.io.flight_settings` describes (a worst case's
     ``flight``), built and validated like any other."""
-    number, kwargs = io.build_kwargs_from_settings(settings, source)
+    number, kwargs = inputs.build_kwargs_from_settings(settings, source)
     return build(number, **kwargs)
 
 
@@ -148,5 +96,5 @@ def plot_flight(flight: Flight, out_dir=None) -> dict:
     sc = flight.scenario
     figs = plotting.flight_figures(flight.arrays(), sc.number, sc.config.wind)
     if out_dir is not None:
-        io.save_figures(figs, out_dir)
+        reports.save_figures(figs, out_dir)
     return figs

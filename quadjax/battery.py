@@ -57,66 +57,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from quadjax import numerics
 from quadjax.params import BatteryExtraction, BatteryParams, SimConfig
 from quadjax.validation import check_choice, check_positive, check_range, fail
 
 _IT_MAX = 0.999  # fraction of Q the formulas see at most
-
-#: The datasheet fields of a cell, exactly the keys of a ``--params`` JSON file.
-DATASHEET_FIELDS = (
-    "v_full", "v_exp", "q_exp", "v_nom", "q_nom", "q", "r", "i_typ", "v_cutoff", "series",
-    "parallel",
-)  # fmt: skip
-
-#: Named packs. Each cites where its numbers come from.
-PRESETS = {
-    # The paper's pack (Sec. 2.2, docs/modelling.md §5): 6 cells of 3.6 V, 1.55 Ah in series. The paper
-    # gives only V_nom and Q; the other points are MATLAB's Li-ion defaults (the battery
-    # block's "Li-ion" preset: V_full = 1.164 V_nom, V_exp = 1.080 V_nom, Q_nom = 0.904 Q,
-    # Q_exp = 0.049 Q, R = 0.01 V_nom / Q, nominal discharge current Q / 2.3 = 0.674 A);
-    # cut-off 3.0 V per cell.
-    "paper": BatteryParams(),
-    # A common 4S 5000 mAh LiPo flight pack: 3.7 V nominal and 4.2 V full charge per cell,
-    # the LiPo convention of every hobby pack's label, 3.3 V per cell as the cut-off a
-    # flight controller's low-voltage alarm uses; the curve points are MATLAB's Li-ion
-    # default ratios applied to 3.7 V / 5.0 Ah (V_exp = 1.080 V_nom, Q_nom = 0.904 Q,
-    # Q_exp = 0.049 Q, I_typ = Q / 2.3), and R = 3 mOhm per cell, the order of the
-    # internal resistance that pack checkers report for new 5000 mAh cells. Illustrative,
-    # not one manufacturer's datasheet.
-    "lipo_4s_5000": BatteryParams(
-        v_full=4.2,
-        v_exp=1.080 * 3.7,
-        q_exp=0.049 * 5.0,
-        v_nom=3.7,
-        q_nom=0.904 * 5.0,
-        q=5.0,
-        r=0.003,
-        i_typ=5.0 / 2.3,
-        v_cutoff=3.3,
-        series=4.0,
-        parallel=1.0,
-    ),  # fmt: skip
-    # One Panasonic CGR18650DA cell (3.6 V, 2.45 Ah nominal, 2.33 Ah rated), the points
-    # read off Panasonic's datasheet discharge curve at 0.2C as ns-3's generic battery
-    # model ships them (src/energy/model/generic-battery-model.h, preset
-    # PANASONIC_CGR18650DA_LION; ns-3's own test reaches the 3.0 V cut-off at 1C in a
-    # little under 3459 s).
-    "panasonic_cgr18650da": BatteryParams(
-        v_full=4.17,
-        v_exp=3.714,
-        q_exp=1.74,
-        v_nom=3.57,
-        q_nom=2.14,
-        q=2.33,
-        r=0.083,
-        i_typ=0.466,
-        v_cutoff=3.0,
-        series=1.0,
-        parallel=1.0,
-    ),  # fmt: skip
-}
 
 
 class BatteryModel(NamedTuple):
@@ -219,20 +165,9 @@ def init(m: BatteryModel, batch_shape=()) -> BatteryState:
     return BatteryState(it, zero, zero, voltage(m, it, zero, zero), jnp.zeros(batch_shape, bool))
 
 
-def kahan_add(total, comp, x):
-    """``total + x`` with the rounding error carried in ``comp`` (Kahan summation).
-
-    A step's charge (I dt / 3600, about 1e-7 Ah at 1 ms) is about one float32 ulp of a
-    drained charge near 1 Ah: plain float32 sums lose a sixth of it, and a 2.7 h flight to
-    the cut-off came out 6 % long. Compensated, the float32 sum matches float64 to 1e-6."""
-    y = x - comp
-    t = total + y
-    return t, (t - total) - y
-
-
 def advance(s: BatteryState, current, m: BatteryModel, dt) -> BatteryState:
     """One Euler step of ``dt`` [s] drawing ``current`` [A]."""
-    it, it_c = kahan_add(s.it, s.it_c, current * dt / 3600.0)
+    it, it_c = numerics.kahan_add(s.it, s.it_c, current * dt / 3600.0)
     i_filt = s.i_filt + dt / m.tau * (current - s.i_filt)
     v = voltage(m, it, i_filt, current)
     empty = s.empty | (v <= m.v_cutoff) | (it >= _IT_MAX * m.q)
@@ -248,34 +183,6 @@ def step(s: BatteryState, power, m: BatteryModel, config: SimConfig):
     """One closed-loop step from rotor ``power`` [W]: ``(next_state, current [A])``."""
     current = power_current(s, power, m)
     return advance(s, current, m, config.dt), current
-
-
-def discharge(m: BatteryModel, n_steps: int, dt, *, current=None, power=None):
-    """Constant-current or constant-power discharge from :func:`init` for ``n_steps``.
-
-    Returns arrays ``(t, voltage, soc, current, empty)`` of ``n_steps + 1`` instants, the
-    first at t = 0 (terminal voltage under the load, before any charge is drawn; at
-    I_typ this is V_full for the ``matlab`` extraction); the first instant at which
-    ``empty`` is set is the cut-off. Exactly one of ``current`` [A] or ``power`` [W] (at
-    the rotors, so the pack delivers ``power / kappa``) is given.
-    """
-    if (current is None) == (power is None):
-        raise TypeError("give exactly one of current= or power=")
-
-    def body(s, k):
-        i = current if power is None else power_current(s, power, m)
-        i = jnp.where(s.empty, 0.0, i)  # an empty pack delivers nothing more
-        s2 = advance(s, jnp.asarray(i, m.q.dtype), m, dt)
-        s2 = jax.tree_util.tree_map(lambda new, old: jnp.where(s.empty, old, new), s2, s)
-        t = (k + 1).astype(m.q.dtype) * dt
-        return s2, (t, s2.voltage, soc(m, s2.it), jnp.asarray(i, m.q.dtype), s2.empty)
-
-    s0 = init(m)
-    i0 = jnp.asarray(current if power is None else power_current(s0, power, m), m.q.dtype)
-    v0 = voltage(m, s0.it, jnp.zeros_like(i0), i0)
-    first = (jnp.zeros((), m.q.dtype), v0, soc(m, s0.it), i0, s0.empty)
-    _, out = jax.lax.scan(body, s0, jnp.arange(n_steps))
-    return tuple(jnp.concatenate([x0[None], xs]) for x0, xs in zip(first, out, strict=True))
 
 
 def endurance(m: BatteryModel, power, valid=True, dt=2.0, max_hours=48.0):
@@ -308,61 +215,6 @@ def endurance(m: BatteryModel, power, valid=True, dt=2.0, max_hours=48.0):
     zero = jnp.zeros(jnp.shape(power), jnp.int32)
     _, k, _ = jax.lax.while_loop(cond, body, (s0, zero, jnp.zeros((), jnp.int32)))
     return jnp.where(ok, k.astype(m.q.dtype) * dt, jnp.nan)
-
-
-_discharge_jit = jax.jit(discharge, static_argnames=("n_steps",))
-
-
-def discharge_to_cutoff(
-    bp: BatteryParams,
-    *,
-    current=None,
-    power=None,
-    extraction=BatteryExtraction.MATLAB,
-    dt: float = 1.0,
-    max_hours: float = 48.0,
-) -> dict:
-    """Discharge a fresh pack at constant ``current`` [A] or rotor ``power`` [W] to its
-    cut-off (the battery alone, no flight). Returns numpy arrays ``t, voltage, soc,
-    current`` up to the cut-off, ``time_to_cutoff_s`` (interpolated between the two steps
-    around the crossing; None if ``max_hours`` ran out first) and the electric energy the
-    pack delivered, ``energy_wh`` = integral of V I dt. Bad input raises
-    :class:`~quadjax.validation.ValidationError` naming the field."""
-    if (current is None) == (power is None):
-        fail("current", current, "exactly one of current or power")
-    if current is not None:
-        check_range("current", current, 0.0, 1e4, lo_open=True)
-    else:
-        check_range("power", power, 0.0, 1e6, lo_open=True)
-    dt = check_range("dt", dt, 1e-3, 60.0, hi_open=False)
-    max_hours = check_range("max_hours", max_hours, 0.0, 1000.0, lo_open=True, hi_open=False)
-    check_battery(bp, extraction)
-    dtype = jnp.result_type(float)
-    bpa = BatteryParams(*(jnp.asarray(x, dtype) for x in bp))
-    m = derive(bpa, extraction)
-    n = int(np.ceil(max_hours * 3600.0 / dt))
-    kw = {"current": None if current is None else jnp.asarray(current, dtype),
-          "power": None if power is None else jnp.asarray(power, dtype)}  # fmt: skip
-    t, v, s, i, empty = (np.asarray(x, np.float64) for x in _discharge_jit(m, n, dt, **kw))
-    empty = empty > 0.5
-    reached = bool(empty.any())
-    k = int(np.argmax(empty)) if reached else len(t) - 1
-    t_cut = None
-    if reached and k > 0:
-        vc = float(m.v_cutoff)
-        if v[k] <= vc < v[k - 1]:  # the voltage crossed the cut-off within step k
-            t_cut = float(t[k - 1] + (v[k - 1] - vc) / (v[k - 1] - v[k]) * (t[k] - t[k - 1]))
-        else:  # the charge ran out first
-            t_cut = float(t[k])
-    elif reached:
-        t_cut = 0.0
-    sl = slice(0, k + 1)
-    energy_wh = float(np.sum(v[sl][1:] * i[sl][1:]) * dt / 3600.0)
-    return {
-        "t": t[sl], "voltage": v[sl], "soc": s[sl], "current": i[sl],
-        "time_to_cutoff_s": t_cut, "reached_cutoff": reached, "energy_wh": energy_wh,
-        "v_cutoff": float(m.v_cutoff), "model": {f: float(x) for f, x in m._asdict().items()},
-    }  # fmt: skip
 
 
 def check_battery(bp: BatteryParams, extraction="matlab", source="battery"):

@@ -22,34 +22,60 @@ import numpy as np
 
 from quadjax import (
     api,
-    battery,
+    battery_presets,
+    comparison,
+    discharge,
     distributed,
     disturbance,
     elasticities,
     falsification,
     files,
-    io,
+    inputs,
     metrics,
     reliability,
+    reports,
     sweep,
+    tuning,
 )
-from quadjax import compare as comparison
-from quadjax import tune as tuning
 from quadjax.battery_flight import flight_time
 from quadjax.controllers import CONTROLLERS
 from quadjax.metrics import t_window
 from quadjax.params import ROTOR_TAU_TYPICAL, SENSOR_PERIOD_TYPICAL, SENSOR_STD_TYPICAL, Realism
+from quadjax.sampling import HELD_OUT_SEED
 from quadjax.scenarios import get_scenario
 from quadjax.validation import ValidationError
 
 # library field -> the flag that sets it, where the names differ
-FLAG_OF_FIELD = {"names": "--tune", "base_seed": "--seed", "count": "--seeds"}
+FLAG_OF_FIELD = {
+    "names": "--tune",
+    "base_seed": "--seed",
+    "count": "--seeds",
+    "adversary.count": "--adversary-count",
+    "adversary.steps": "--adversary-steps",
+    "adversary.radius": "--adversary-radius",
+    "adversarial": "--adversarial",
+}
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, exit 2, no usage dump
         sys.stderr.write(f"{self.prog}: error: {message}\n")
         raise SystemExit(2)
+
+
+def format_lines(values: dict, per_line: int = 4) -> list[str]:
+    """The CLI printout: ``name value unit`` for every metric, a few per line."""
+    items = [f"controller {values['controller']}"]
+    for spec in metrics.TABLE:
+        v = values[spec.name]
+        if v is None:
+            text = "n/a"
+        elif spec.kind is bool:
+            text = str(v)
+        else:
+            text = f"{v:.4g} {spec.unit}".rstrip()
+        items.append(f"{spec.name} {text}")
+    return ["  " + ", ".join(items[i : i + per_line]) for i in range(0, len(items), per_line)]
 
 
 def _expose_cpu_cores():
@@ -84,7 +110,7 @@ def _common(p, scenario_default: int, scenario_list: bool = False):
         "(the thrust expression at the estimated attitude)",
     )  # fmt: skip
     p.add_argument("--battery", default="paper", metavar="PRESET|FILE",
-                   help=f"pack: a preset ({', '.join(battery.PRESETS)}) or a datasheet JSON file")  # fmt: skip
+                   help=f"pack: a preset ({', '.join(battery_presets.PRESETS)}) or a datasheet JSON file")  # fmt: skip
     _extraction(p)
     p.add_argument("--voltage-sag", action="store_true",
                    help="rotor-force limit scales with (V / V_full)^2")  # fmt: skip
@@ -124,7 +150,7 @@ def _realism(a) -> Realism:
     """The sensor noise and rotor lag of ``--sensor-noise`` and ``--rotor-tau``."""
     r = Realism()
     if a.sensor_noise not in (None, "typical"):
-        r = io.load_sensor_noise(a.sensor_noise)
+        r = inputs.load_sensor_noise(a.sensor_noise)
     if a.rotor_tau is not None:
         r = r._replace(rotor_tau=a.rotor_tau)
     return r
@@ -134,8 +160,8 @@ def _build(a, number: int | None = None, **extra):
     """Scenario ``number`` (default ``--scenario``) with the common flags."""
     number = a.scenario if number is None else number
     base = get_scenario(number).params  # validates the scenario number
-    params = base._replace(battery=io.battery_preset_or_file(a.battery), realism=_realism(a))
-    gains = io.load_gains(a.gains, a.controller) if a.gains else None
+    params = base._replace(battery=inputs.battery_preset_or_file(a.battery), realism=_realism(a))
+    gains = inputs.load_gains(a.gains, a.controller) if a.gains else None
     return api.build(
         number, duration=a.duration, gains=gains, params=params, controller=a.controller,
         observer_xy=a.observer_xy, battery_extraction=a.battery_extraction,
@@ -208,6 +234,19 @@ def _parser():
     t.add_argument("--val-count", type=int, default=64, help="validation trajectories")
     t.add_argument("--val-duration", type=float, default=None,
                    help="validation flight length [s] (default: the scenario's, at least --duration)")  # fmt: skip
+    adv = tuning.Adversary()
+    t.add_argument("--adversarial", action="store_true",
+                   help="train on hardened flights too: the batch's worst flights climbed by "
+                   "gradient toward a flip (adam only; docs/robustness.md)")  # fmt: skip
+    t.add_argument("--adversary-count", type=int, default=adv.count,
+                   help="hardened flights per scenario and step")  # fmt: skip
+    t.add_argument("--adversary-steps", type=int, default=adv.steps,
+                   help="gradient-ascent steps per hardened flight")  # fmt: skip
+    t.add_argument("--adversary-radius", type=float, default=adv.radius,
+                   help="ball of the hardened normals' shift, in standard deviations")  # fmt: skip
+    t.add_argument("--tail-count", type=int, default=None,
+                   help="tail screen: a better point is returned only if it loses none of "
+                   f"N more held-out flights (default: {tuning.TAIL_COUNT} with --adversarial, else 0)")  # fmt: skip
 
     wc = sub.add_parser(
         "worst-case", help="the disturbance (gusts, sensor noise, inertia and mass factors) "
@@ -278,7 +317,9 @@ def _parser():
     c.add_argument(
         "--inertia-spread", type=float, default=0.4, help="inertia factors in [1-F, 1+F]"
     )
-    c.add_argument("--seed", type=int, default=4242, help="base seed (held out from tuning)")
+    c.add_argument(
+        "--seed", type=int, default=HELD_OUT_SEED, help="base seed (held out from tuning)"
+    )
     c.add_argument("--tuned-dir", default=None, metavar="DIR",
                    help="also compare the gains in DIR/<controller>/gains.json (from quadjax tune)")  # fmt: skip
     c.add_argument("--envelope", type=int, default=64, help="flights in the p95 envelope")
@@ -289,7 +330,7 @@ def _parser():
         "battery", help="discharge the pack alone at constant current or power to its cut-off", **kw
     )
     src = b.add_mutually_exclusive_group()
-    src.add_argument("--preset", choices=tuple(battery.PRESETS), default=None,
+    src.add_argument("--preset", choices=tuple(battery_presets.PRESETS), default=None,
                      help="a named pack (default: paper)")  # fmt: skip
     src.add_argument("--params", default=None, metavar="FILE", help="a datasheet JSON file")
     load = b.add_mutually_exclusive_group(required=True)
@@ -315,7 +356,7 @@ def _replay(path) -> tuple:
     """A worst case's scenario, disturbance and recorded margin (worst.npz and the
     worst.json beside it)."""
     path = Path(path)
-    info = io.read_json(path.with_suffix(".json"), "worst case")
+    info = inputs.read_json(path.with_suffix(".json"), "worst case")
     try:
         with np.load(path) as z:
             leaves = {k: jnp.asarray(z[k]) for k in z.files}
@@ -335,7 +376,7 @@ def cmd_simulate(a) -> int:
         sc = api.build(sc, record_every=None)
     else:
         sc, d = _build(a, dt=a.dt, integrator=a.integrator), None
-    out = io.prepare_out(a.out, f"runs/scenario{sc.number}", a.force)
+    out = files.prepare_out(a.out, f"runs/scenario{sc.number}", a.force)
     _hold(a, out, {"scenario": sweep.describe(sc), "seed": a.seed, "replay": a.replay})
     flight = api.simulate(sc, seed=a.seed, disturbance=d)
     summary = {"scenario": sc.number, "seed": flight.seed, "controller": sc.config.controller,
@@ -344,25 +385,25 @@ def cmd_simulate(a) -> int:
                "metrics": flight.summary()}  # fmt: skip
     if a.until_empty:
         summary.update(flight_time(sc, seed=a.seed))  # flight_time_s, ... beside the metrics
-    io.write_npz(out / "trajectory.npz", **flight.arrays())
+    files.write_npz(out / "trajectory.npz", **flight.arrays())
     api.plot_flight(flight, out)
     if a.animate:
         from quadjax.explore import animate  # deferred: the animation loads matplotlib
 
         animate(flight, out / "animation.gif")
-    io.write_json(out / "summary.json", summary)
+    files.write_json(out / "summary.json", summary)
     cfg = sc.config
     what = f"replay of {a.replay}" if a.replay else f"seed {a.seed}"
     print(f"quadjax: scenario {sc.number} ({sc.title}), {cfg.controller}, {cfg.duration:g} s at "
           f"dt = {cfg.dt:g} s, {what}; errors and means for t >= {t_window(cfg):g} s")  # fmt: skip
-    print("\n".join(metrics.format_lines(summary["metrics"])))
+    print("\n".join(format_lines(summary["metrics"])))
     if replayed is not None:
         name = replayed["margin_name"]
         again = float(falsification.MARGINS[name].of(flight.metrics))
         summary["replay"] = {"file": str(a.replay), "margin_name": name, "margin": again,
                              "recorded_margin": replayed["margin"],
                              "diverged": bool(flight.metrics.diverged)}  # fmt: skip
-        io.write_json(out / "summary.json", summary)
+        files.write_json(out / "summary.json", summary)
         print(f"  replay of {a.replay}: {name} {again:.6g} (recorded {replayed['margin']:.6g}), "
               f"diverged {bool(flight.metrics.diverged)}")  # fmt: skip
     if a.until_empty:
@@ -464,7 +505,7 @@ def _sweep_run(a, sc, spec, out: Path, writer: bool) -> int:
         return 130
     if not writer:
         return 0
-    io.write_sweep(out, result)
+    reports.write_sweep(out, result)
     s = result.summary
     print(f"  {s['count']} trajectories, {s['diverged']} diverged; over the healthy ones:")
     for spec_m in metrics.TABLE:
@@ -486,13 +527,22 @@ def cmd_tune(a) -> int:
     names = tuple(n.strip() for n in a.tune.split(",") if n.strip()) if a.tune else None
     spec = tuning.TuneSpec(a.steps, a.batch, a.seed, names, a.lr, a.inertia_spread, a.cvar,
                            a.val_every, a.val_count, method=a.method, population=a.population,
-                           sigma=a.sigma, val_duration=a.val_duration)  # fmt: skip
+                           sigma=a.sigma, val_duration=a.val_duration,
+                           adversary=tuning.Adversary(a.adversary_count, a.adversary_steps,
+                                                      a.adversary_radius)
+                           if a.adversarial else None,
+                           tail_count=(tuning.TAIL_COUNT if a.adversarial else 0)
+                           if a.tail_count is None else a.tail_count)  # fmt: skip
     if a.resume and a.out is None:
         raise ValidationError("resume needs out (the folder of the interrupted run)", "out")
     label = ",".join(map(str, a.scenario))
-    out = io.prepare_out(a.out, f"runs/tune{label.replace(',', '_')}", a.force or a.resume)
+    out = files.prepare_out(a.out, f"runs/tune{label.replace(',', '_')}", a.force or a.resume)
     started = (out / files.MANIFEST).exists()
-    _hold(a, out, {"spec": io.tune_spec_dict(spec), "scenarios": [sweep.describe(s) for s in scs]})
+    _hold(
+        a,
+        out,
+        {"spec": reports.tune_spec_dict(spec), "scenarios": [sweep.describe(s) for s in scs]},
+    )
     # a run of these options killed before its first step left no checkpoint: start over
     resume = a.resume and not (started and not (out / tuning.CHECKPOINT).exists())
     extra = [n for n, on in (("sensor noise", scs[0].config.sensor_noise),
@@ -509,7 +559,7 @@ def cmd_tune(a) -> int:
             f"{out}/{tuning.CHECKPOINT}. Resume with the same command plus --resume --out {out}\n"
         )
         return 130
-    io.write_tune(out, result, spec, scs[0], command=" ".join(["quadjax", *a.argv]))
+    reports.write_tune(out, result, spec, scs[0], command=" ".join(["quadjax", *a.argv]))
     first = result.history[0]["val_loss"]
     best = min(r["val_loss"] for r in result.history if r["val_loss"] is not None)
     print(f"  validation score (mean position rms [m]): starting gains {first:.4f}, best "
@@ -543,7 +593,7 @@ def cmd_worst_case(a) -> int:
         mass_spread=a.mass_spread, budget=a.budget, starts=a.starts, seed=a.seed,
     )  # fmt: skip
     sc = _build(a)
-    out = io.prepare_out(a.out, f"runs/worst{a.scenario}", a.force)
+    out = files.prepare_out(a.out, f"runs/worst{a.scenario}", a.force)
     _hold(a, out, {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc),
                    "random": multiples})  # fmt: skip
     unit = falsification.MARGINS[a.margin].unit
@@ -557,7 +607,9 @@ def cmd_worst_case(a) -> int:
         b = falsification.random_worst(sc, spec, max(1, int(round(m * spec.budget))), spec.seed)
         baselines.append({**b, "multiple": m})
     flight = api.simulate(sc, disturbance=found.disturbance)  # recorded, for the figures
-    io.write_worst_case(out, found, spec, flight, baselines, command=" ".join(["quadjax", *a.argv]))
+    reports.write_worst_case(
+        out, found, spec, flight, baselines, command=" ".join(["quadjax", *a.argv])
+    )
     print(f"  worst {a.margin}: {found.margin:.5g} {unit}{' (diverged)' if found.diverged else ''}"
           f" at ||u|| = {found.norm:.3g}, factors "
           f"{np.round(np.asarray(found.disturbance.factors), 3).tolist()}; {found.flights} flights "
@@ -574,12 +626,12 @@ def cmd_sensitivity(a) -> int:
     spec = elasticities.SensitivitySpec(a.metric, a.seeds, a.inertia_spread, a.mass_spread,
                                        a.seed)  # fmt: skip
     sc = _build(a)
-    out = io.prepare_out(a.out, f"runs/sensitivity{a.scenario}", a.force)
+    out = files.prepare_out(a.out, f"runs/sensitivity{a.scenario}", a.force)
     _hold(a, out, {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc)})
     print(f"quadjax sensitivity: scenario {sc.number}, {sc.config.controller}, d log {a.metric} "
           f"/ d log parameter over {spec.count} flights of {sc.config.duration:g} s -> {out}")  # fmt: skip
     r = elasticities.sensitivity(sc, spec)
-    io.write_sensitivity(out, r, sc, command=" ".join(["quadjax", *a.argv]))
+    reports.write_sensitivity(out, r, sc, command=" ".join(["quadjax", *a.argv]))
     print(f"  {r['used']} of {r['flights']} flights used (healthy, nonzero metric), "
           f"{r['wall_s']:.1f} s; the largest elasticities (mean, spread):")  # fmt: skip
     for row in r["rows"][:10]:
@@ -594,12 +646,12 @@ def cmd_failure_prob(a) -> int:
     if a.resume and a.out is None:
         raise ValidationError("resume needs out (the folder of the interrupted run)", "out")
     sc = _build(a)
-    out = io.prepare_out(a.out, f"runs/failure{a.scenario}", a.force or a.resume)
+    out = files.prepare_out(a.out, f"runs/failure{a.scenario}", a.force or a.resume)
     _hold(a, out, {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc)})
     print(f"quadjax failure-prob: scenario {sc.number}, {sc.config.controller}, P({a.event}) by "
           f"{a.method} over {spec.flights} flights of {sc.config.duration:g} s -> {out}")  # fmt: skip
     r = reliability.failure_probability(sc, spec, progress=True, out=out, resume=a.resume)
-    io.write_failure_prob(out, r, sc, command=" ".join(["quadjax", *a.argv]))
+    reports.write_failure_prob(out, r, sc, command=" ".join(["quadjax", *a.argv]))
     ci = ("no interval" if r["ci_high"] is None
           else f"95 % interval [{r['ci_low']:.3g}, {r['ci_high']:.3g}]")  # fmt: skip
     extra = f", beta {r['beta']:.3f}" if "beta" in r else ""
@@ -613,8 +665,10 @@ def cmd_compare(a) -> int:
     names = tuple(n.strip() for n in a.controllers.split(",") if n.strip())
     gains = {"default": {}}
     if a.tuned_dir:
-        gains["tuned"] = {n: io.load_gains(Path(a.tuned_dir) / n / "gains.json", n) for n in names}
-    out = io.prepare_out(a.out, "runs/compare", a.force)
+        gains["tuned"] = {
+            n: inputs.load_gains(Path(a.tuned_dir) / n / "gains.json", n) for n in names
+        }
+    out = files.prepare_out(a.out, "runs/compare", a.force)
     _hold(
         a,
         out,
@@ -637,12 +691,12 @@ def cmd_compare(a) -> int:
         names, gains, count=a.seeds, duration=a.duration, inertia_spread=a.inertia_spread,
         base_seed=a.seed, envelope=a.envelope, progress=True,
     )  # fmt: skip
-    io.write_compare(out, result)
+    reports.write_compare(out, result)
     print(
         f"  {'controller':>12} {'gains':>7} sc  diverged  pos rms p50/p95/max [m]   "
         "max err p95 [m]  max tilt [deg]  energy [J]"
     )
-    for r in result["rows"]:
+    for r in result.rows:
         print(f"  {r['controller']:>12} {r['gains']:>7} {r['scenario']:>2}  {r['diverged']:>4}/"
               f"{r['flights']:<4} {r['pos_rms_p50']:.3f} / {r['pos_rms_p95']:.3f} / "
               f"{r['pos_rms_max']:.3f}      {r['max_pos_err_p95']:.3f}        "
@@ -652,10 +706,10 @@ def cmd_compare(a) -> int:
 
 
 def cmd_battery(a) -> int:
-    bp = io.load_battery(a.params) if a.params else battery.PRESETS[a.preset or "paper"]
+    bp = inputs.load_battery(a.params) if a.params else battery_presets.PRESETS[a.preset or "paper"]
     name = a.params or a.preset or "paper"
-    out = io.prepare_out(a.out, "", a.force) if a.out else None
-    r = battery.discharge_to_cutoff(  # checks its inputs before it compiles
+    out = files.prepare_out(a.out, "", a.force) if a.out else None
+    r = discharge.discharge_to_cutoff(  # checks its inputs before it compiles
         bp, current=a.current, power=a.power, extraction=a.battery_extraction, dt=a.dt,
         max_hours=a.max_hours,
     )  # fmt: skip
@@ -669,19 +723,9 @@ def cmd_battery(a) -> int:
         print(f"  time to cut-off ({r['v_cutoff']:g} V): {t_cut:.1f} s ({t_cut / 60:.2f} min), "
               f"energy delivered {r['energy_wh']:.3f} Wh")  # fmt: skip
     if out is not None:
-        from quadjax import plotting  # deferred: matplotlib loads only when figures are drawn
-
-        rows = [[f"{x:.6f}" for x in row] for row in
-                zip(r["t"], r["voltage"], r["soc"], r["current"], strict=True)]  # fmt: skip
-        io.write_csv(out / "discharge.csv", ["t", "voltage", "soc", "current"], rows)
-        io.save_figures({"discharge": plotting.discharge_figure(r, f"{name}, {load}:")}, out)
-        datasheet = {f: float(getattr(bp, f)) for f in battery.DATASHEET_FIELDS}
-        io.write_json(out / "summary.json", {
-            "battery": name, "datasheet": datasheet, "extraction": a.battery_extraction,
-            "current_a": a.current, "power_w": a.power, "dt_s": a.dt,
-            "time_to_cutoff_s": t_cut, "reached_cutoff": r["reached_cutoff"],
-            "energy_wh": r["energy_wh"], "model": r["model"],
-        })  # fmt: skip
+        settings = {"battery": name, "extraction": a.battery_extraction, "current_a": a.current,
+                    "power_w": a.power, "dt_s": a.dt}  # fmt: skip
+        reports.write_battery(out, r, bp, settings, f"{name}, {load}:")
         print(f"  wrote {out}/discharge.csv, summary.json and discharge.png")
     return 0
 

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import api, io
+from quadjax import api, files, inputs
 from quadjax.controllers import CONTROLLERS, get_controller
 from quadjax.disturbance import perturb
 from quadjax.params import SUBSYSTEMS, as_arrays
@@ -230,7 +230,7 @@ class Explorer:
         """Write the sliders' gains as a gains file (``--gains`` reads it)."""
         path = Path(path or self.gains_path)
         try:
-            io.save_gains(path, self.params().gains, provenance={"source": "quadjax.explore"})
+            inputs.save_gains(path, self.params().gains, provenance={"source": "quadjax.explore"})
         except OSError as e:
             raise ValidationError(f"gains file {path}: cannot write ({e})") from None
         self.status.value = f"saved {path}"
@@ -316,7 +316,7 @@ def animate(flight, path, *, fps: int = 15, seconds: float | None = None, dpi: i
     anim = animation.FuncAnimation(fig, draw, frames=frames, blit=False)
     writer = (animation.PillowWriter(fps=fps) if path.suffix == ".gif"
               else animation.FFMpegWriter(fps=fps))  # fmt: skip
-    with io.atomic_path(path, keep_suffix=True) as tmp:
+    with files.atomic_path(path, keep_suffix=True) as tmp:
         anim.save(str(tmp), writer=writer)
     plt.close(fig)
     return path

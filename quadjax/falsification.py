@@ -152,7 +152,7 @@ class WorstCase(NamedTuple):
     margin: float  # the margin of its replay, in MARGINS[margin_name]'s unit
     margin_name: str
     diverged: bool
-    metrics: dict | None  # every metric of the replay (quadjax.metrics.to_python)
+    metrics: dict | None  # every metric of the replay (quadjax.statistics.to_python)
     flights: int  # flights simulated by the search
     wall_s: float  # the search's wall time, compilation included
     compile_s: float
@@ -170,7 +170,7 @@ def _rank(margin, diverged):
     return jnp.where(diverged, jnp.inf, margin)
 
 
-def _project(d: dist.Disturbance, s, beta, spreads):
+def project(d: dist.Disturbance, s, beta, spreads):
     """Normals onto the ball ||u|| <= beta (per flight), box coordinates into [-1, 1]; the
     factors follow from the coordinates."""
     scale = jnp.minimum(1.0, beta / jnp.maximum(dist.norm(d), 1e-30))
@@ -183,7 +183,7 @@ def _project(d: dist.Disturbance, s, beta, spreads):
     return d._replace(factors=1.0 + spreads[:, None] * s), s
 
 
-def _normalised(tree):
+def normalised(tree):
     """Each flight's part of ``tree`` divided by its Euclidean norm over the tree's leaves."""
     leaves = jax.tree_util.tree_leaves(tree)
     b = leaves[0].shape[-1]
@@ -201,7 +201,7 @@ def _objective(normals, s, params, spreads, template, *, ref_fn, config, name):
 
 #: The margins and their gradients in the normals and the box coordinates: compiled once
 #: per (reference, config, margin); gains, factors, beta and seeds are traced.
-_margin_and_grad = jax.jit(
+margin_and_grad = jax.jit(
     jax.value_and_grad(_objective, argnums=(0, 1), has_aux=True),
     static_argnames=("ref_fn", "config", "name"),
 )
@@ -212,7 +212,7 @@ def _margins(params, d, *, ref_fn, config, name):
     return _margin_and_flag(rollout(params, d, ref_fn, config)[2], name)
 
 
-def _leaf_names(d: dist.Disturbance) -> tuple:
+def leaf_names(d: dist.Disturbance) -> tuple:
     return tuple(n for n in ("gust_init", "gust", "sensor") if getattr(d, n) is not None)
 
 
@@ -245,18 +245,18 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     # 2. the starts: the origin (its first step goes to the ball's surface along the
     # gradient), and the worst flights' factors with their normals scaled into the ball
     origin = dist.zeros(params, cfg, (k,))
-    leaves = _leaf_names(origin)
+    leaves = leaf_names(origin)
     picked = dist.take(explore_d, jnp.asarray(top))
     u = {n: jnp.concatenate([getattr(origin, n)[..., :1], getattr(picked, n)], axis=-1)
          for n in leaves}  # fmt: skip
     half = jnp.maximum(spreads[:, None], 1e-30)
     box = jnp.where(spreads[:, None] > 0, (picked.factors - 1.0) / half, 0.0)
     s = jnp.concatenate([jnp.zeros((4, 1), dtype), box], axis=-1)
-    d, s = _project(origin._replace(**u), s, spec.beta, spreads)
+    d, s = project(origin._replace(**u), s, spec.beta, spreads)
     u, s = shard_last(({n: getattr(d, n) for n in leaves}, s))
 
     def grad_fn(u, s):
-        return _margin_and_grad(u, s, params, spreads, origin, **static)
+        return margin_and_grad(u, s, params, spreads, origin, **static)
 
     # 3. the ascent
     opt = optax.sgd(optax.cosine_decay_schedule(spec.lr, max(spec.steps, 1), alpha=0.1))
@@ -283,7 +283,7 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
             break
         # each start's gradient, normalised, as a step of lr x the ball's radius (normals)
         # and of lr x the box's half-width (factors); the origin jumps to the surface first
-        unit_u = _normalised(g_u)
+        unit_u = normalised(g_u)
         unit_s = g_s / jnp.maximum(jnp.max(jnp.abs(g_s), axis=0, keepdims=True), 1e-30)
         updates, state = opt.update(
             (jax.tree_util.tree_map(lambda x: -spec.beta * x, unit_u), -2.0 * unit_s), state
@@ -292,7 +292,7 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
         if step == 0:
             u = {n: u[n].at[..., 0].set(spec.beta * unit_u[n][..., 0]) for n in leaves}
             s = s.at[:, 0].set(jnp.sign(g_s[:, 0]))
-        d, s = _project(origin._replace(**u), s, spec.beta, spreads)
+        d, s = project(origin._replace(**u), s, spec.beta, spreads)
         u = {n: getattr(d, n) for n in leaves}
     bar.close()
     best_u, best_s, margin, diverged = best

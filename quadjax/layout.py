@@ -62,11 +62,3 @@ def conform(tree, core_ndim: int, batch_shape: tuple, name: str):
         )
 
     return jax.tree_util.tree_map_with_path(one, tree)
-
-
-def sum0(x):
-    """Sum over the leading (component) axis, written as adds (no reduction kernel)."""
-    out = x[0]
-    for i in range(1, x.shape[0]):
-        out = out + x[i]
-    return out

@@ -21,10 +21,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from quadjax import battery
-from quadjax.layout import sum0
+from quadjax import battery, numerics
+from quadjax.numerics import sum0
 
 
 def t_window(config) -> float:
@@ -74,10 +73,10 @@ def _const(v):
 
 def _kahan(f):
     """A compensated running sum of f(q): the value is (sum, compensation), see
-    :func:`quadjax.battery.kahan_add` (energies over hours of flight in float32)."""
+    :func:`quadjax.numerics.kahan_add` (energies over hours of flight in float32)."""
 
     def update(a, q):
-        total, comp = battery.kahan_add(a[0], a[1], f(q))
+        total, comp = numerics.kahan_add(a[0], a[1], f(q))
         return jnp.stack([total, comp])
 
     return Acc(_zeros((2,)), update)
@@ -314,59 +313,3 @@ def accumulate(acc: dict, sample, params, config) -> dict:
 def finalise(acc: dict, battery_state, battery_model, diverged, config) -> Metrics:
     c = Final(acc, battery_state, battery_model, diverged, config.dt)
     return Metrics(*(m.finalise(c) for m in TABLE))
-
-
-def to_python(m: Metrics, controller: str) -> dict:
-    """Plain Python values of one flight's metrics (None for a non-finite float), and its
-    labels."""
-    out = {"controller": controller}
-    for spec in TABLE:
-        v = np.asarray(getattr(m, spec.name))
-        if spec.kind is bool:
-            out[spec.name] = bool(v)
-        else:
-            x = float(v)
-            out[spec.name] = x if np.isfinite(x) else None
-    return out
-
-
-def format_lines(values: dict, per_line: int = 4) -> list[str]:
-    """The CLI printout: ``name value unit`` for every metric, a few per line."""
-    items = [f"controller {values['controller']}"]
-    for spec in TABLE:
-        v = values[spec.name]
-        if v is None:
-            text = "n/a"
-        elif spec.kind is bool:
-            text = str(v)
-        else:
-            text = f"{v:.4g} {spec.unit}".rstrip()
-        items.append(f"{spec.name} {text}")
-    return ["  " + ", ".join(items[i : i + per_line]) for i in range(0, len(items), per_line)]
-
-
-def statistics(values: np.ndarray, controller: str) -> dict:
-    """Statistics over flights of a table whose columns are :data:`NAMES` (one row per
-    flight): ``count``, ``diverged`` and, per metric, mean / std / p5 / p50 / p95 / max
-    over the healthy flights (the finite values), or for a boolean metric its count and
-    fraction over every flight; the labels as they are."""
-    values = np.asarray(values, np.float64).reshape(-1, len(NAMES))
-    col = {n: i for i, n in enumerate(NAMES)}
-    diverged = values[:, col["diverged"]] > 0.5
-    ok = values[~diverged]
-    stats = {"controller": controller}
-    for spec in TABLE:
-        if spec.kind is bool:
-            flag = values[:, col[spec.name]] > 0.5
-            stats[spec.name] = {"count": int(flag.sum()),
-                                "fraction": float(flag.mean()) if len(flag) else None}  # fmt: skip
-            continue
-        v = ok[:, col[spec.name]]
-        v = v[np.isfinite(v)]
-        if len(v) == 0:
-            stats[spec.name] = None
-            continue
-        p5, p50, p95 = np.percentile(v, [5, 50, 95])
-        stats[spec.name] = {"mean": float(v.mean()), "std": float(v.std()), "p5": float(p5),
-                            "p50": float(p50), "p95": float(p95), "max": float(v.max())}  # fmt: skip
-    return {"count": int(len(values)), "diverged": int(diverged.sum()), "metrics": stats}

@@ -55,6 +55,12 @@ def readonly(*values) -> np.ndarray:
     return a
 
 
+#: The high-gain observer's gains (docs/modelling.md §3), the paper's values: every
+#: controller's gains carry them (the observer is shared), with these defaults.
+OBSERVER_K1 = readonly(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)
+OBSERVER_K2 = readonly(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)
+
+
 class Gains(NamedTuple):
     """The AFBC's gains (docs/modelling.md §2, :mod:`quadjax.controllers.afbc`) and the shared observer's
     (docs/modelling.md §3, k1 and k2), each an array of 6, one per subsystem."""
@@ -66,8 +72,8 @@ class Gains(NamedTuple):
     iota: np.ndarray = readonly(*[0.001] * 6)  # (6,) robust-term boundary layer
     eta: np.ndarray = readonly(*[0.03] * 6)  # (6,) robust-term adaptation rate
     sigma2: np.ndarray = readonly(*[0.01] * 6)  # (6,) sigma-modification of epsilon_hat
-    k1: np.ndarray = readonly(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)  # (6,) observer gain
-    k2: np.ndarray = readonly(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)  # (6,) observer gain
+    k1: np.ndarray = OBSERVER_K1  # (6,) observer gain
+    k2: np.ndarray = OBSERVER_K2  # (6,) observer gain
 
 
 GAIN_NAMES = Gains._fields
@@ -92,7 +98,7 @@ class WindParams(NamedTuple):
 
 
 # the paper's pack, from MATLAB's Li-ion default ratios on a 3.6 V, 1.55 Ah cell (see
-# quadjax.battery.PRESETS, which cites every preset)
+# quadjax.battery_presets.PRESETS, which cites every preset)
 _CELL_V, _CELL_Q = 3.6, 1.55
 
 

@@ -30,7 +30,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from quadjax.layout import sum0
+from quadjax.numerics import sum0
 from quadjax.params import Integrator, PhysParams, Saturation, SimConfig
 
 _SPEED_EPS = 1e-9  # [N]: below this a rotor counts as stopped (safe sqrt)

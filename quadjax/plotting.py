@@ -145,7 +145,7 @@ def sweep_figures(table, columns, envelope=None) -> dict:
 
 
 def discharge_figure(result: dict, title: str = ""):
-    """Voltage, SOC and current of a stand-alone discharge (:func:`quadjax.battery.discharge_to_cutoff`)."""
+    """Voltage, SOC and current of a stand-alone discharge (:func:`quadjax.discharge.discharge_to_cutoff`)."""
     t = result["t"] / 60.0
     fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
     axes[0].plot(t, result["voltage"], "b")
@@ -226,13 +226,13 @@ def tuning_report_figure(report: dict):
     return fig
 
 
-def compare_figures(result: dict) -> dict:
+def compare_figures(result) -> dict:
     """Position-rms distributions per controller and gains (scenario 2), and the p95
     envelope of the position error over time."""
-    envs = result["envelopes"]
-    keys = list(result["pos_rms"])
+    envs, pos_rms = result.envelopes, result.pos_rms
+    keys = list(pos_rms)
     fig, ax = plt.subplots(figsize=(max(6, 1.3 * len(keys)), 4))
-    data = [result["pos_rms"][k] for k in keys]
+    data = [pos_rms[k] for k in keys]
     ax.boxplot(data, whis=(5, 95), showfliers=True)
     ax.set_xticks(range(1, len(keys) + 1), [f"{c}\n{g}" for c, g in keys])
     title = f"Scenario 2, {len(data[0])} gusts x inertia draws (whiskers 5-95 %)"

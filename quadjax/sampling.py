@@ -19,6 +19,9 @@ from quadjax.disturbance import perturb  # noqa: F401 - the sweeps' and tuner's 
 
 TRAIN_STREAM = 0x5EED
 VALIDATION_STREAM = 0x7A11
+TAIL_STREAM = 0x7A1E  # tuning's tail screen (quadjax.tuning.validation)
+#: The base seed of held-out sweeps: ``quadjax compare`` and the tuning report judge on it.
+HELD_OUT_SEED = 4242
 
 
 def stream_seed(base_seed: int, stream: int) -> int:

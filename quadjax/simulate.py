@@ -47,12 +47,13 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from quadjax import battery, layout, metrics, observer, plant, reference, rng, sensors, wind
 from quadjax.controllers import ControlInputs, get_controller
 from quadjax.disturbance import Disturbance, perturb
 from quadjax.metrics import Metrics, t_window
-from quadjax.params import GustCoupling, Params, SimConfig
+from quadjax.params import GustCoupling, Params, SimConfig, as_arrays
 
 __all__ = ["Metrics", "Models", "Sample", "SimState", "rollout", "rollout_jit", "step", "t_window"]
 
@@ -387,3 +388,11 @@ def rollout(
 def rollout_jit(params: Params, key, ref_fn, config: SimConfig):
     """Jitted :func:`rollout`: compiles once per (reference function, config)."""
     return rollout(params, key, ref_fn, config)
+
+
+def flight_metrics(sc, seed: int = 0) -> Metrics:
+    """The metrics (numpy scalars) of one flight of scenario ``sc`` with gust seed ``seed``,
+    recording nothing: what :func:`quadjax.simulate` reports, for the batch layer."""
+    _, _, m = rollout_jit(as_arrays(sc.params), jax.random.key(seed), sc.ref_fn,
+                          sc.config.replace(record_every=0))  # fmt: skip
+    return jax.tree_util.tree_map(np.asarray, m)

@@ -44,7 +44,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from quadjax import files, metrics
+from quadjax import files, metrics, statistics
 from quadjax.params import as_arrays
 from quadjax.progress import Progress
 from quadjax.sampling import perturb, sample_factors, trajectory_keys
@@ -115,6 +115,11 @@ class SweepResult:
     @property
     def diverged(self) -> np.ndarray:
         return self.column("diverged")
+
+    @property
+    def position_rms(self) -> np.ndarray:
+        """Per flight, sqrt(rms_x^2 + rms_y^2 + rms_z^2) [m]."""
+        return position_rms(self.table)
 
     def to_pandas(self):
         """The table as a pandas DataFrame (index and seed as integers, flags as bools, the
@@ -347,7 +352,7 @@ def run_sweep(
             "duration": cfg.duration,
         },  # fmt: skip
         "scenario": describe(sc),
-        **metrics.statistics(table[:, len(DRAW_COLUMNS) :], cfg.controller),
+        **statistics.statistics(table[:, len(DRAW_COLUMNS) :], cfg.controller),
         "seeds": {"base_seed": spec.base_seed, "indices": [0, spec.count - 1]},
         "performance": {k: (_finite(v) if isinstance(v, float) else v) for k, v in perf.items()},
     }

@@ -17,12 +17,14 @@ import time
 
 import numpy as np
 
-from quadjax import api
-from quadjax import tune as tuning
+from quadjax import tuning
 from quadjax.params import ROTOR_TAU_TYPICAL, SENSOR_STD_TYPICAL, Realism
+from quadjax.sampling import HELD_OUT_SEED
+from quadjax.scenarios import build
+from quadjax.simulate import flight_metrics
+from quadjax.statistics import to_python
 from quadjax.sweep import COLUMNS, SweepSpec, position_rms, run_sweep
 
-HELD_OUT_SEED = 4242  # the base seed of held-out sweeps (quadjax compare's too)
 # The realism levels a run trains at and every set is judged at: the paper's model, the cited
 # sensor noise and rotor lag (quadjax.params.SENSOR_STD_TYPICAL, ROTOR_TAU_TYPICAL), and a
 # stress level: three times the cited noise and twice the rotor time constant (50 ms).
@@ -75,13 +77,14 @@ def across_scenarios(gains, held_out_flights: int = 256) -> dict:
     one flight): position rms [m], max tilt [deg], energy [J], diverged."""
     out = {}
     for number in (1, 3):
-        m = api.simulate(number, gains=gains, record_every=0).summary()
+        sc = build(number, gains=gains)
+        m = to_python(flight_metrics(sc), sc.config.controller)
         pos = float(np.sqrt(m["rms_x"] ** 2 + m["rms_y"] ** 2 + m["rms_z"] ** 2))
         out[f"scenario{number}"] = {
             "pos_rms": pos, "max_tilt_deg": max(m["max_roll_deg"], m["max_pitch_deg"]),
             "energy_j": m["energy_j"], "diverged": bool(m["diverged"]),
         }  # fmt: skip
-    sc2 = api.build(2, gains=gains)
+    sc2 = build(2, gains=gains)
     h = held_out(sc2, sc2.params.gains, held_out_flights)
     out["scenario2"] = {k: h[k] for k in ("mean", "worst_decile", "diverged", "energy_j")}
     return out
@@ -92,9 +95,9 @@ def scenario_at(number, duration, realism: str, gains=None, **config):
     ``off``), with ``gains`` (a mapping or pytree; default: the controller's)."""
     r = REALISM[realism]
     if r is None:
-        return api.build(number, duration=duration, gains=gains, **config)
-    params = api.build(number, **config).params._replace(realism=r)
-    return api.build(number, duration=duration, gains=gains, params=params, sensor_noise=True,
+        return build(number, duration=duration, gains=gains, **config)
+    params = build(number, **config).params._replace(realism=r)
+    return build(number, duration=duration, gains=gains, params=params, sensor_noise=True,
                      rotor_lag=True, **config)  # fmt: skip
 
 

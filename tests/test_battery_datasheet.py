@@ -10,7 +10,7 @@ import pytest
 from scipy.optimize import brentq
 
 import quadjax
-from quadjax import battery, io
+from quadjax import battery, battery_presets, discharge, inputs
 from quadjax.cli import main
 from quadjax.params import BatteryParams
 from quadjax.validation import ValidationError
@@ -39,11 +39,11 @@ def _matlab_cutoff_time(bp: BatteryParams, current: float) -> float:
     return brentq(v, 1e-9, 0.999 * q) / current * 3600
 
 
-@pytest.mark.parametrize("name", list(battery.PRESETS))
+@pytest.mark.parametrize("name", list(battery_presets.PRESETS))
 def test_preset_reaches_the_datasheet_points_at_its_typical_current(name):
-    bp = battery.PRESETS[name]
+    bp = battery_presets.PRESETS[name]
     pk = battery.pack(bp)
-    r = battery.discharge_to_cutoff(bp, current=pk.i_typ, dt=1.0)
+    r = discharge.discharge_to_cutoff(bp, current=pk.i_typ, dt=1.0)
     assert r["voltage"][0] == pytest.approx(pk.v_full, rel=1e-5)  # V_full at t = 0
     it = r["t"] * pk.i_typ / 3600
     assert np.interp(pk.q_nom, it, r["voltage"]) == pytest.approx(pk.v_nom, rel=1e-4)
@@ -55,9 +55,9 @@ def test_preset_reaches_the_datasheet_points_at_its_typical_current(name):
 @pytest.mark.parametrize("name,c_rate", [("panasonic_cgr18650da", 1.0), ("paper", 1.0),
                                          ("lipo_4s_5000", 2.0)])  # fmt: skip
 def test_constant_current_cutoff_time_is_the_one_matlabs_extraction_predicts(name, c_rate):
-    bp = battery.PRESETS[name]
+    bp = battery_presets.PRESETS[name]
     current = c_rate * bp.q * bp.parallel
-    r = battery.discharge_to_cutoff(bp, current=current, dt=1.0)
+    r = discharge.discharge_to_cutoff(bp, current=current, dt=1.0)
     expected = _matlab_cutoff_time(bp, current)
     assert r["time_to_cutoff_s"] == pytest.approx(expected, rel=0.005)
 
@@ -65,17 +65,17 @@ def test_constant_current_cutoff_time_is_the_one_matlabs_extraction_predicts(nam
 def test_cgr18650da_at_1c_matches_ns3():
     """ns-3's generic battery model test discharges the same preset at 2.33 A (1C) and
     checks the 3.0 V cut-off at 3459 s."""
-    r = battery.discharge_to_cutoff(battery.PRESETS["panasonic_cgr18650da"], current=2.33)
+    r = discharge.discharge_to_cutoff(battery_presets.PRESETS["panasonic_cgr18650da"], current=2.33)
     assert r["time_to_cutoff_s"] == pytest.approx(3459.0, rel=0.01)
 
 
 def test_pack_of_cells_scales_voltage_capacity_and_resistance():
     """4S3P at three times the cell current: the same discharge, four times the voltage (in
     float64, so that only the physics and not the rounding is compared)."""
-    cell = battery.PRESETS["panasonic_cgr18650da"]
+    cell = battery_presets.PRESETS["panasonic_cgr18650da"]
     with jax.enable_x64(True):
-        one = battery.discharge_to_cutoff(cell, current=1.0)
-        pack = battery.discharge_to_cutoff(cell._replace(series=4.0, parallel=3.0), current=3.0)
+        one = discharge.discharge_to_cutoff(cell, current=1.0)
+        pack = discharge.discharge_to_cutoff(cell._replace(series=4.0, parallel=3.0), current=3.0)
     assert pack["time_to_cutoff_s"] == pytest.approx(one["time_to_cutoff_s"], rel=1e-9)
     np.testing.assert_allclose(pack["voltage"], 4 * one["voltage"], rtol=1e-9)
     assert pack["energy_wh"] == pytest.approx(12 * one["energy_wh"], rel=1e-9)
@@ -86,11 +86,11 @@ def test_constant_power_and_constant_current_agree_where_they_should():
     discharge at that final current reaches the cut-off at the same extracted charge (with
     a fast current filter, so that i* = I at both ends). And the recorded current of the
     constant-power run is P / (kappa V) at every step."""
-    bp = battery.PRESETS["paper"]._replace(tau=0.2)
+    bp = battery_presets.PRESETS["paper"]._replace(tau=0.2)
     power = 20.0
-    cp = battery.discharge_to_cutoff(bp, power=power, dt=0.1)
+    cp = discharge.discharge_to_cutoff(bp, power=power, dt=0.1)
     i_end = power / (bp.kappa * cp["v_cutoff"])
-    cc = battery.discharge_to_cutoff(bp, current=i_end, dt=0.1)
+    cc = discharge.discharge_to_cutoff(bp, current=i_end, dt=0.1)
     q_cp = np.sum(cp["current"][1:]) * 0.1 / 3600
     q_cc = i_end * cc["time_to_cutoff_s"] / 3600
     assert q_cp == pytest.approx(q_cc, rel=0.01)
@@ -103,11 +103,11 @@ def test_constant_power_and_constant_current_agree_where_they_should():
 
 
 def test_battery_json_is_validated_field_by_field(tmp_path):
-    d = dict(zip(battery.DATASHEET_FIELDS, [4.2, 3.9, 0.2, 3.7, 4.5, 5.0, 0.003, 2.0, 3.3, 4, 1],
+    d = dict(zip(battery_presets.DATASHEET_FIELDS, [4.2, 3.9, 0.2, 3.7, 4.5, 5.0, 0.003, 2.0, 3.3, 4, 1],
                  strict=True))  # fmt: skip
     path = tmp_path / "cell.json"
     path.write_text(json.dumps(d))
-    bp = io.load_battery(path)
+    bp = inputs.load_battery(path)
     assert bp.v_full == 4.2 and bp.series == 4.0
     for bad, needle in [
         ({**d, "capacity": 5.0}, "unknown key 'capacity'"),
@@ -120,7 +120,7 @@ def test_battery_json_is_validated_field_by_field(tmp_path):
     ]:
         path.write_text(json.dumps(bad))
         with pytest.raises(ValidationError, match="battery file") as e:
-            io.load_battery(path)
+            inputs.load_battery(path)
         assert needle in str(e.value) and "--" not in str(e.value), str(e.value)
 
 

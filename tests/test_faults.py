@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 import quadjax
-from quadjax import files, tune
+from quadjax import files
+from quadjax import tuning as tune
 from quadjax.cli import main
 
 # 4 chunks of 128 flights of 4 s: long enough (about a second each on 2 cores) that a kill
@@ -304,10 +305,10 @@ def test_raw_and_typed_keys_give_the_same_numbers():
 
 
 def test_compare_without_an_envelope_writes_its_table(tmp_path):
-    from quadjax import compare, io
+    from quadjax import comparison, reports
 
-    r = compare.compare(["afbc"], count=8, duration=0.5, envelope=0, scenario3_duration=0.5)
+    r = comparison.compare(["afbc"], count=8, duration=0.5, envelope=0, scenario3_duration=0.5)
     assert r["envelopes"] == {} and len(r["rows"]) == 2
-    io.write_compare(tmp_path, r)
+    reports.write_compare(tmp_path, r)
     assert (tmp_path / "compare.csv").read_text().count("\n") == 3
     assert (tmp_path / "errors.png").exists() and not (tmp_path / "envelope.png").exists()

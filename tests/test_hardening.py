@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import quadjax
-from quadjax import io, plant
+from quadjax import inputs, plant
 from quadjax.checks import gains_from_mapping
 from quadjax.validation import ValidationError
 
@@ -41,7 +41,7 @@ def test_bad_gains_files_name_the_key(tmp_path, content, key):
     f = tmp_path / "g.json"
     f.write_text(content)
     with pytest.raises(ValidationError, match=key):
-        io.load_gains(f)
+        inputs.load_gains(f)
     r = _cli(
         "simulate",
         "--scenario",

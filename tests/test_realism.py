@@ -126,9 +126,9 @@ def test_cli_noise_file_errors_exit_2_in_one_line(tmp_path, capsys):
     f = tmp_path / "noise.json"
     g = tmp_path / "ok.json"
     g.write_text('{"x": 0.02, "period": 0.005}')
-    from quadjax import io
+    from quadjax import inputs
 
-    r = io.load_sensor_noise(g)
+    r = inputs.load_sensor_noise(g)
     assert r.sensor_std[4] == 0.02 and r.sensor_std[0] == 0.017 and r.sensor_period == 0.005
     f.write_text('{"x": 0.02, "q": 1}')
     assert main(["simulate", "--sensor-noise", str(f), "--out", str(tmp_path / "o")]) == 2

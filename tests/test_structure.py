@@ -1,11 +1,15 @@
-"""Structure: the import graph has no cycle, import quadjax leaves matplotlib alone, every
-part of the loop has the one step shape, validation errors name fields."""
+"""Structure: the import graph has no cycle and follows the layer table of
+docs/architecture.md, import quadjax leaves matplotlib alone, a controller defined outside
+the package flies every job once registered, validation errors name fields."""
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
+import numpy as np
 import pytest
 
 import quadjax
@@ -55,6 +59,121 @@ def test_the_import_graph_has_no_cycle():
     for n in sorted(graph):
         if n not in state and n != "quadjax":
             visit(n, [])
+
+
+def _layer_table() -> tuple:
+    """(layer names, {top-level module or package: layer index}) from the table."""
+    text = (PKG.parent / "docs" / "architecture.md").read_text()
+    names, layer = [], {}
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) < 3 or cells[0] in ("layer", "") or set(cells[0]) <= set("-"):
+            continue
+        names.append(cells[0])
+        for mod in re.findall(r"`([a-z_]+)/?`", cells[1]):
+            layer.setdefault(mod, len(names) - 1)
+    return names, layer
+
+
+def _imports(path: Path):
+    """Every quadjax module ``path`` imports (function-level ones too), with its line."""
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            if node.module == "quadjax":
+                yield from ((f"quadjax.{a.name}", node.lineno) for a in node.names)
+            elif node.module.startswith("quadjax."):
+                yield node.module, node.lineno
+        elif isinstance(node, ast.Import):
+            yield from ((a.name, node.lineno) for a in node.names if a.name.startswith("quadjax."))
+
+
+def test_every_import_follows_the_layer_table_of_the_architecture_doc():
+    names, layer = _layer_table()
+    assert len(names) == 6 and {"validation", "params", "simulate", "sweep", "cli"} <= set(layer)
+    wrong = []
+    for path in PKG.rglob("*.py"):
+        src = _module_name(path)
+        if src == "quadjax":
+            continue  # the facade re-exports the API
+        top = src.split(".")[1]
+        if top not in layer:
+            wrong.append(f"{src} is not in the table of docs/architecture.md")
+            continue
+        for target, line in _imports(path):
+            t = target.split(".")[1]
+            if t == top:
+                continue
+            if t not in layer:
+                wrong.append(f"{src}:{line} imports {target}, which the table does not list")
+            elif layer[t] > layer[top]:
+                wrong.append(f"{src}:{line} ({names[layer[top]]}) imports {target} "
+                             f"({names[layer[t]]})")  # fmt: skip
+    assert not wrong, "\n".join(wrong)
+
+
+def test_the_layer_check_catches_an_upward_import(tmp_path):
+    names, layer = _layer_table()
+    bad = tmp_path / "bad.py"
+    bad.write_text("def f():\n    from quadjax.cli import main\n")
+    targets = [t for t, _ in _imports(bad)]
+    assert targets == ["quadjax.cli"] and layer["cli"] > layer["plant"]
+
+
+class ToyGains(NamedTuple):
+    """A PD controller's gains, defined outside the package (with the observer's k1, k2)."""
+
+    kp: np.ndarray = quadjax.get_controller("pid").gains().kp
+    kd: np.ndarray = quadjax.get_controller("pid").gains().kd
+    k1: np.ndarray = quadjax.params.OBSERVER_K1
+    k2: np.ndarray = quadjax.params.OBSERVER_K2
+
+
+def _toy_controller():
+    from quadjax.controllers import Controller, pid
+
+    def step(state, inputs, params, config):  # the PID's step with no integral action
+        g = params.gains
+        full = pid.PIDGains(kp=g.kp, ki=0.0 * g.kp, kd=g.kd, i_max=0.0 * g.kp + 1.0, k1=g.k1,
+                            k2=g.k2)  # fmt: skip
+        return pid.step(state, inputs, params._replace(gains=full), config)
+
+    return Controller(name="toy_pd", gains=ToyGains, init=pid.init, step=step,
+                      positive=("kp", "kd", "k1", "k2"), tunable=("kp", "kd"),
+                      doc="a PD controller defined in a test", loop_polynomial=pid.loop_polynomial)  # fmt: skip
+
+
+def test_a_registered_controller_flies_simulate_sweep_and_tune_unchanged():
+    from quadjax.controllers import CONTROLLERS, register
+
+    toy = register(_toy_controller(), replace=True)
+    try:
+        flight = quadjax.simulate(1, duration=1.0, controller="toy_pd")
+        assert flight.summary()["controller"] == "toy_pd" and not flight.metrics.diverged
+        sc = quadjax.build(2, duration=0.5, controller="toy_pd")
+        r = quadjax.run_sweep(sc, quadjax.SweepSpec(2, 0.2))
+        assert len(r) == 2 and not r.diverged.any()
+        res = quadjax.tune(sc, quadjax.TuneSpec(steps=1, batch=2, val_count=2, val_duration=0.5))
+        assert type(res.gains) is ToyGains and res.names == ("kp", "kd")
+        assert res.order is not None  # its declared loop polynomial gives the ordering
+    finally:
+        CONTROLLERS.pop(toy.name, None)
+
+
+def test_register_refuses_a_controller_without_observer_gains_or_declarations():
+    from quadjax.controllers import register
+
+    toy = _toy_controller()
+
+    class NoObserver(NamedTuple):
+        kp: np.ndarray = ToyGains().kp
+        kd: np.ndarray = ToyGains().kd
+
+    with pytest.raises(ValidationError, match="k1 and k2"):
+        register(toy._replace(name="no_obs", gains=NoObserver, positive=(), tunable=()))
+    with pytest.raises(ValidationError, match="loop_polynomial"):
+        register(toy._replace(name="undeclared", loop_polynomial="undeclared"))
+    with pytest.raises(ValidationError, match="not yet registered"):
+        register(toy._replace(name="afbc"))
 
 
 def test_import_quadjax_does_not_import_matplotlib():

@@ -10,7 +10,8 @@ import optax
 import pytest
 
 import quadjax
-from quadjax import io, tune
+from quadjax import inputs, reports
+from quadjax import tuning as tune
 from quadjax.params import Saturation, as_arrays
 from quadjax.sampling import sample_factors, trajectory_keys
 
@@ -74,8 +75,8 @@ def test_tune_end_to_end_small(tmp_path):
         v = np.asarray(getattr(res.gains, n))
         assert v.shape == (6,) and np.all(np.isfinite(v)) and np.all(v > 0)
     assert [r["step"] for r in res.history] == [0, 1, 2, 3]
-    assert jit_cache_size(tune._train_step) == 1  # no recompilation across steps
-    io.write_tune(tmp_path, res, spec, sc)
+    assert jit_cache_size(tune.methods._adam_step) == 1  # no recompilation across steps
+    reports.write_tune(tmp_path, res, spec, sc)
     back = quadjax.load_gains(tmp_path / "gains.json")
     for n in quadjax.params.GAIN_NAMES:
         np.testing.assert_array_equal(
@@ -115,13 +116,15 @@ def test_per_flight_gradient_columns_are_each_flights_own():
 
 def test_gains_json_keeps_its_provenance_apart(tmp_path):
     """gains.json carries where it came from; --gains reads the arrays and ignores it."""
-    from quadjax import io
+    from quadjax import reports
 
     sc = quadjax.build(2, duration=0.2)
     res = tune.TuneResult(quadjax.Gains(c1=np.array([1.0, 1, 1, 2, 2, 2])), ("c1",),
                           [{"val_loss": 0.3}, {"val_loss": 0.2}], 1, 0.0, 0.0)  # fmt: skip
     spec = tune.TuneSpec(steps=1, batch=2, base_seed=5)
-    io.save_gains(tmp_path / "g.json", res.gains, io.tune_provenance(res, spec, sc, "quadjax tune"))
+    inputs.save_gains(
+        tmp_path / "g.json", res.gains, reports.tune_provenance(res, spec, sc, "quadjax tune")
+    )
     d = json.loads((tmp_path / "g.json").read_text())
     p = d["provenance"]
     assert p["method"] == "adam" and p["loss"] == "mean" and p["base_seed"] == 5

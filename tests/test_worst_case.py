@@ -186,11 +186,11 @@ def test_a_new_beta_gain_or_seed_does_not_recompile_the_search(small_worst_case)
     from .conftest import jit_cache_size
 
     sc = quadjax.build(2, duration=1.0)
-    before = jit_cache_size(falsification._margin_and_grad)
+    before = jit_cache_size(falsification.margin_and_grad)
     for beta, c2x, seed in ((2.0, 10.0, 0), (4.0, 12.0, 1)):
         gains = sc.params.gains._replace(c2=sc.params.gains.c2.copy())
         gains.c2[4] = c2x
         spec = falsification.WorstCaseSpec(beta=beta, budget=24, starts=8, seed=seed)
         found = quadjax.worst_case(quadjax.build(sc, gains=gains), spec)
         assert found.norm <= beta * (1 + 1e-5) and found.flights <= 24
-    assert before >= 1 and jit_cache_size(falsification._margin_and_grad) == before
+    assert before >= 1 and jit_cache_size(falsification.margin_and_grad) == before

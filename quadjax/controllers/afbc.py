@@ -40,7 +40,13 @@ import jax.numpy as jnp
 
 from quadjax import fuzzy
 from quadjax.controllers.base import ControlInputs, Controller
-from quadjax.controllers.common import FilterState, attitude_reference, eq18_outputs, filter_init
+from quadjax.controllers.common import (
+    FilterState,
+    attitude_reference,
+    backstepping_polynomial,
+    eq18_outputs,
+    filter_init,
+)
 from quadjax.layout import zeros
 from quadjax.params import Gains, Params, SimConfig
 
@@ -121,4 +127,5 @@ CONTROLLER = Controller(
         "k2",
     ),  # the loop with the observer it must stay slower than
     doc="the paper's observer-based adaptive fuzzy backstepping controller",
+    loop_polynomial=backstepping_polynomial,
 )

@@ -42,10 +42,11 @@ from quadjax.controllers.base import ControlInputs, Controller
 from quadjax.controllers.common import (
     FilterState,
     attitude_reference,
+    backstepping_polynomial,
     eq18_outputs,
     filter_init,
 )
-from quadjax.params import Params, SimConfig, readonly
+from quadjax.params import OBSERVER_K1, OBSERVER_K2, Params, SimConfig, readonly
 
 
 class BacksteppingGains(NamedTuple):
@@ -53,8 +54,8 @@ class BacksteppingGains(NamedTuple):
 
     c1: np.ndarray = readonly(10.0, 10.0, 5.0, 3.0, 5.0, 3.0)  # position-error gain [1/s]
     c2: np.ndarray = readonly(10.0, 10.0, 8.0, 6.0, 10.0, 6.0)  # velocity-error gain [1/s]
-    k1: np.ndarray = readonly(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)  # observer gain (the paper's)
-    k2: np.ndarray = readonly(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)  # observer gain (the paper's)
+    k1: np.ndarray = OBSERVER_K1  # observer gain
+    k2: np.ndarray = OBSERVER_K2  # observer gain
 
 
 class State(NamedTuple):
@@ -97,4 +98,5 @@ CONTROLLER = Controller(
     positive=("c1", "c2", "k1", "k2"),
     tunable=("c1", "c2", "k1", "k2"),  # the loop with the observer it must stay slower than
     doc="model-based backstepping with the nominal model inverted (no fuzzy, no robust term)",
+    loop_polynomial=backstepping_polynomial,
 )

@@ -7,7 +7,14 @@ shape, ``step(state, ControlInputs, params, config) -> (state, ControlOutputs)``
 ``config`` the :class:`~quadjax.params.SimConfig`. Every controller reads the same high-gain
 observer's estimates (velocities are not measured) and the same references, and its
 commands go through the same mixing and rotor saturation. Every gains pytree carries the
-observer's gains ``k1, k2`` (the observer is shared, its gains are tuned with the rest).
+observer's gains ``k1, k2`` (the observer is shared, its gains are tuned with the rest;
+defaults :data:`~quadjax.params.OBSERVER_K1`, :data:`~quadjax.params.OBSERVER_K2`), and
+:func:`quadjax.controllers.register` checks it.
+
+Every controller declares its ``loop_polynomial``: ``f(gains) -> (a1, a0)``, per channel, the
+coefficients of the error polynomial :math:`s^2 + a_1 s + a_0` of the loop the observer
+feeds, which the tuner keeps slower than the observer (:mod:`quadjax.tuning.ordering`); or
+``None``, declaring that it has none (no ordering penalty).
 
 Layout (:mod:`quadjax.layout`): every array is components first, batch last; the shapes
 below are written for one flight, and a batch appends its axes (``(6, *batch)``). The gains
@@ -52,3 +59,9 @@ class Controller(NamedTuple):
     nonnegative: tuple = ()  # gains that must be >= 0
     tunable: tuple = ()  # the gains `quadjax tune` tunes by default
     doc: str = ""  # one line for --help and errors
+    # f(gains) -> (a1, a0) of the loop's error polynomial per channel, or None: no such loop.
+    # Must be declared (register refuses UNDECLARED).
+    loop_polynomial: Callable | None | str = "undeclared"
+
+
+UNDECLARED = "undeclared"

@@ -88,3 +88,10 @@ def attitude_reference(filt: FilterState, u5, u6, inputs, params, config: SimCon
         jnp.stack([phi_d, theta_d, inputs.psi_d]),
     )
     return filt, ref
+
+
+def backstepping_polynomial(g):
+    """The backstepping error system z1' = -c1 z1 + z2, z2' = -z1 - c2 z2 per channel: the
+    coefficients (a1, a0) of s^2 + (c1 + c2) s + c1 c2 + 1 (the AFBC's and the plain
+    backstepping's ``loop_polynomial``)."""
+    return g.c1 + g.c2, g.c1 * g.c2 + 1.0

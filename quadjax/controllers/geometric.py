@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
-from quadjax.params import Params, SimConfig, readonly
+from quadjax.params import OBSERVER_K1, OBSERVER_K2, Params, SimConfig, readonly
 
 _M, _IX, _IZ = 0.486, 0.0038, 0.0076  # the paper's mass and inertia, for the default gains
 
@@ -58,8 +58,8 @@ class GeometricGains(NamedTuple):
     kv: np.ndarray = readonly(8 * _M, 8 * _M, 8 * _M)  # (x, y, z) velocity gain [N s/m]
     kR: np.ndarray = readonly(400 * _IX, 400 * _IX, 64 * _IZ)  # (roll, pitch, yaw) [N m/rad]
     kOmega: np.ndarray = readonly(40 * _IX, 40 * _IX, 16 * _IZ)  # [N m s/rad]
-    k1: np.ndarray = readonly(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)  # observer gain (the paper's)
-    k2: np.ndarray = readonly(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)  # observer gain (the paper's)
+    k1: np.ndarray = OBSERVER_K1  # observer gain
+    k2: np.ndarray = OBSERVER_K2  # observer gain
 
 
 class State(NamedTuple):
@@ -153,4 +153,5 @@ CONTROLLER = Controller(
     positive=("kx", "kv", "kR", "kOmega", "k1", "k2"),
     tunable=("kx", "kv", "kR", "kOmega"),
     doc="geometric SE(3) tracking control (Lee, Leok and McClamroch 2010)",
+    loop_polynomial=None,  # no per-channel loop pair: no ordering
 )

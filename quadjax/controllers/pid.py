@@ -40,7 +40,7 @@ from quadjax.controllers.common import (
     filter_init,
 )
 from quadjax.layout import zeros
-from quadjax.params import Params, SimConfig, readonly
+from quadjax.params import OBSERVER_K1, OBSERVER_K2, Params, SimConfig, readonly
 
 
 class PIDGains(NamedTuple):
@@ -50,8 +50,8 @@ class PIDGains(NamedTuple):
     ki: np.ndarray = readonly(0.0, 0.0, 0.0, 4.0, 4.0, 4.0)  # [1/s^3]
     kd: np.ndarray = readonly(30.0, 30.0, 16.0, 8.0, 8.0, 8.0)  # [1/s]
     i_max: np.ndarray = readonly(0.1, 0.1, 0.1, 1.0, 1.0, 1.0)  # integrator clamp [rad s, m s]
-    k1: np.ndarray = readonly(8.0, 8.0, 5.0, 8.0, 8.0, 8.0)  # observer gain (the paper's)
-    k2: np.ndarray = readonly(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)  # observer gain (the paper's)
+    k1: np.ndarray = OBSERVER_K1  # observer gain
+    k2: np.ndarray = OBSERVER_K2  # observer gain
 
 
 class State(NamedTuple):
@@ -86,6 +86,11 @@ def step(state: State, inputs: ControlInputs, params: Params, config: SimConfig)
     return State(integral, filt), eq18_outputs(u_att, u4, u5, u6, ref)
 
 
+def loop_polynomial(g):
+    """The PD loop e'' + kd e' + kp e = 0 per channel: (a1, a0) = (kd, kp)."""
+    return g.kd, g.kp
+
+
 CONTROLLER = Controller(
     name="pid",
     gains=PIDGains,
@@ -95,4 +100,5 @@ CONTROLLER = Controller(
     nonnegative=("ki", "i_max"),
     tunable=("kp", "ki", "kd", "k1", "k2"),  # the loop with the observer it must stay slower than
     doc="cascaded PID (position to attitude plus thrust) with a clamped integrator",
+    loop_polynomial=loop_polynomial,
 )

@@ -10,12 +10,16 @@ every flight; a diverged flight counts at the errors it flew until it diverged.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 
-from quadjax import api
 from quadjax.controllers import get_controller
-from quadjax.sweep import COLUMNS, SweepSpec, metrics_table, position_rms, run_sweep
+from quadjax.sampling import HELD_OUT_SEED
+from quadjax.scenarios import build
+from quadjax.simulate import flight_metrics
+from quadjax.sweep import COLUMNS, SweepResult, SweepSpec, metrics_table, position_rms, run_sweep
 from quadjax.validation import fail
 
 ROW_FIELDS = (
@@ -41,6 +45,43 @@ def _row(controller, gains_label, scenario, table) -> dict:
     }  # fmt: skip
 
 
+@dataclasses.dataclass
+class CompareResult:
+    """A comparison: one row per controller, gains set and scenario (:data:`ROW_FIELDS`),
+    and every scenario-2 sweep by controller and gains label."""
+
+    rows: list  # dicts of ROW_FIELDS
+    spec: SweepSpec  # the scenario-2 draws every controller flew
+    sweeps: dict = dataclasses.field(default_factory=dict)  # {(controller, label): SweepResult}
+    fields: tuple = ROW_FIELDS
+
+    def sweep(self, controller: str, gains: str = "default") -> SweepResult:
+        """The scenario-2 sweep of ``controller`` with the gains set labelled ``gains``."""
+        if (controller, gains) not in self.sweeps:
+            fail("controller, gains", (controller, gains),
+                 f"one of {', '.join(f'{c}/{g}' for c, g in self.sweeps)}")  # fmt: skip
+        return self.sweeps[controller, gains]
+
+    @property
+    def pos_rms(self) -> dict:
+        """Per-flight position rms [m] of every scenario-2 sweep, by (controller, label)."""
+        return {k: r.position_rms for k, r in self.sweeps.items()}
+
+    @property
+    def envelopes(self) -> dict:
+        """The recorded error envelopes by (controller, label) (empty with envelope 0)."""
+        return {k: r.envelope for k, r in self.sweeps.items() if r.envelope is not None}
+
+    def to_pandas(self):
+        """The rows as a pandas DataFrame (needs pandas: the ``jupyter`` extra)."""
+        try:
+            import pandas as pd
+        except ImportError:  # pragma: no cover - depends on the environment
+            raise ImportError("CompareResult.to_pandas needs pandas: pip install "
+                              "'quadjax[jupyter]' (or pip install pandas)") from None  # fmt: skip
+        return pd.DataFrame(self.rows, columns=list(self.fields))
+
+
 def compare(
     controllers,
     gains: dict | None = None,
@@ -48,35 +89,30 @@ def compare(
     count: int = 1000,
     duration: float | None = None,
     inertia_spread: float = 0.4,
-    base_seed: int = 4242,
+    base_seed: int = HELD_OUT_SEED,
     envelope: int = 64,
     scenario3_duration: float | None = None,
     progress: bool = False,
-) -> dict:
+) -> CompareResult:
     """Run every controller in ``controllers`` with each gains set of ``gains`` (``{label:
     {controller: gains or None}}``; None: its defaults; default ``{"default": {}}``) on
-    scenario 2 and scenario 3. Returns ``{"rows": [...]`` (of :data:`ROW_FIELDS`)``, "tables":
-    {(c, label): table}, "pos_rms": {(c, label): per-flight position rms}, "envelopes": {(c, label): {"t", "pos_err"}} (empty with envelope=0), ...}``. ``duration``
-    and ``scenario3_duration`` default to the scenarios' own (60 s and 40 s)."""
+    scenario 2 and scenario 3. ``duration`` and ``scenario3_duration`` default to the
+    scenarios' own (60 s and 40 s)."""
     gains = {"default": {}} if gains is None else gains
     if not controllers:
         fail("controllers", controllers, "at least one controller name")
     for c in controllers:
         get_controller(c)
     spec = SweepSpec(count, inertia_spread, base_seed=base_seed, envelope=envelope)
-    rows, tables, envelopes = [], {}, {}
+    rows, sweeps = [], {}
     for label, per_controller in gains.items():
         for c in controllers:
             g = per_controller.get(c)
-            sc2 = api.build(2, duration=duration, controller=c, gains=g)
+            sc2 = build(2, duration=duration, controller=c, gains=g)
             r = run_sweep(sc2, spec, progress=progress)
-            tables[c, label] = r.table
-            if envelope:
-                envelopes[c, label] = r.envelope
+            sweeps[c, label] = r
             rows.append(_row(c, label, 2, r.table))
-            f3 = api.simulate(3, controller=c, gains=g, record_every=0, duration=scenario3_duration)
-            one = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], f3.metrics)
+            m3 = flight_metrics(build(3, controller=c, gains=g, duration=scenario3_duration))
+            one = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], m3)
             rows.append(_row(c, label, 3, metrics_table([0], 0, [[1.4, 1.4, 1.4, 1.0]], one)))
-    pos_rms = {k: position_rms(t) for k, t in tables.items()}
-    return {"rows": rows, "fields": ROW_FIELDS, "tables": tables, "pos_rms": pos_rms,
-            "envelopes": envelopes, "spec": spec}  # fmt: skip
+    return CompareResult(rows, spec, sweeps)

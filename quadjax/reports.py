@@ -1,36 +1,26 @@
-"""Files of the application: gains, battery and sensor-noise JSON, and each command's
-report writer. The file primitives (atomic writes, checked npz files, output folders, the
-folder lock) are :mod:`quadjax.files`, re-exported here."""
+"""Each command's report writer (metrics.csv, summary.json, figures, gains files, worst
+cases, ...) and :func:`load_sweep`, which reads a sweep's folder back. Every file is written
+atomically (:mod:`quadjax.files`)."""
 
 from __future__ import annotations
 
 import dataclasses
-import json
 from importlib.metadata import version
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from quadjax import battery, metrics, sampling
-from quadjax.battery import check_battery
-from quadjax.checks import gains_from_mapping, gains_to_dict, realism_from_dict
-from quadjax.controllers import Controller, get_controller
-from quadjax.files import (  # noqa: F401 - re-exported: the primitives of every writer
-    RESULT_SUFFIXES,
-    atomic_path,
-    holds_results,
-    prepare_out,
+from quadjax import metrics, sampling
+from quadjax.battery_presets import DATASHEET_FIELDS
+from quadjax.files import (
     save_figure,
-    write_bytes,
     write_csv,
     write_json,
     write_npz,
-    write_text,
 )
-from quadjax.params import BatteryParams, Realism
-from quadjax.scenarios import get_scenario
-from quadjax.validation import ValidationError, fail
+from quadjax.inputs import flight_settings, read_json, save_gains
+from quadjax.validation import ValidationError
 
 
 def save_figures(figs: dict, out_dir):
@@ -40,96 +30,6 @@ def save_figures(figs: dict, out_dir):
     for name, fig in figs.items():
         save_figure(fig, Path(out_dir) / f"{name}.png")
         plt.close(fig)
-
-
-def read_json(path, what: str):
-    """A JSON file's content; errors name ``what`` and the file, never a CLI flag."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise ValidationError(f"{what} file {path}: cannot read ({e.strerror})") from None
-    try:
-        return json.loads(text)  # NaN / Infinity parse, then the checks name their key
-    except json.JSONDecodeError as e:
-        raise ValidationError(
-            f"{what} file {path}: not valid JSON ({e.msg}, line {e.lineno})"
-        ) from None
-
-
-#: The key of a gains file that holds where the gains came from (``quadjax tune`` writes it);
-#: it is kept apart from the gain arrays and never read as a gain.
-PROVENANCE = "provenance"
-
-
-def load_gains(path, controller: str | Controller = "afbc", base=None):
-    """Read a gains JSON file (the format :func:`save_gains` writes): any subset of
-    ``controller``'s gain names, each an array; the rest from ``base`` (its defaults). A
-    :data:`PROVENANCE` entry is ignored."""
-    ctrl = get_controller(controller) if isinstance(controller, str) else controller
-    d = read_json(path, "gains")
-    if not isinstance(d, dict):
-        fail(f"gains file {path}", type(d).__name__, "a JSON object of gain arrays")
-    d = {k: v for k, v in d.items() if k != PROVENANCE}
-    return gains_from_mapping(d, ctrl, base, source=f"gains file {path}")
-
-
-def load_sensor_noise(path):
-    """Sensor noise (a :class:`~quadjax.params.Realism`) from a JSON object: any subset of
-    phi, theta, psi [rad], z, x, y [m] and period [s] (:func:`quadjax.checks.realism_from_dict`)."""
-    return realism_from_dict(read_json(path, "sensor noise"), source=f"sensor noise file {path}")
-
-
-def battery_from_dict(d: dict, source: str = "battery") -> BatteryParams:
-    """A cell's datasheet and pack layout from a mapping with exactly the keys of
-    :data:`quadjax.battery.DATASHEET_FIELDS` (volts, amp-hours, ohms, amps per cell)."""
-    if not isinstance(d, dict):
-        raise ValidationError(f"{source}: expected a JSON object, got {type(d).__name__}")
-    fields = battery.DATASHEET_FIELDS
-    unknown = sorted(set(d) - set(fields))
-    if unknown:
-        raise ValidationError(
-            f"{source}: unknown key {unknown[0]!r}: expected exactly {', '.join(fields)}"
-        )
-    missing = [f for f in fields if f not in d]
-    if missing:
-        raise ValidationError(f"{source}: missing {', '.join(missing)}: expected all of "
-                              f"{', '.join(fields)}")  # fmt: skip
-    values = {}
-    for key in fields:
-        v = d[key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ValidationError(f"{source}: {key} = {v!r}: expected a number")
-        values[key] = float(v)
-    bp = BatteryParams(**values)
-    check_battery(bp, source=source)
-    return bp
-
-
-def load_battery(path) -> BatteryParams:
-    """Read a battery datasheet JSON file (see :func:`battery_from_dict`)."""
-    return battery_from_dict(read_json(path, "battery"), source=f"battery file {path}")
-
-
-def battery_preset_or_file(name_or_path) -> BatteryParams:
-    """A preset of :data:`quadjax.battery.PRESETS` by name, or a datasheet JSON file."""
-    if name_or_path in battery.PRESETS:
-        return battery.PRESETS[name_or_path]
-    if not str(name_or_path).endswith(".json") and not Path(name_or_path).exists():
-        raise ValidationError(
-            f"battery = {name_or_path!r} is invalid: expected a preset "
-            f"({', '.join(battery.PRESETS)}) or a JSON file"
-        )
-    return load_battery(name_or_path)
-
-
-def save_gains(path, gains, provenance: dict | None = None):
-    """A gains file: every gain as an array, and where they came from under
-    :data:`PROVENANCE` if given."""
-    d = gains_to_dict(gains)
-    if provenance is not None:
-        d[PROVENANCE] = provenance
-    write_json(path, d)
 
 
 def write_sweep(out: Path, result):
@@ -238,51 +138,16 @@ def write_tune(out: Path, result, spec, sc, command: str | None = None):
     save_figures({"loss": plotting.loss_figure(result.history)}, out)
 
 
-def write_compare(out: Path, result: dict):
+def write_compare(out: Path, result):
     """A comparison's compare.csv (one row per controller, gains and scenario),
     summary.json and figures."""
     from quadjax import plotting  # deferred: matplotlib loads only when figures are written
 
-    fields = result["fields"]
+    fields = result.fields
     fmt = lambda v: f"{v:.6g}" if isinstance(v, float) else v  # noqa: E731
-    write_csv(out / "compare.csv", fields, [[fmt(r[f]) for f in fields] for r in result["rows"]])
-    write_json(
-        out / "summary.json", {"spec": dataclasses.asdict(result["spec"]), "rows": result["rows"]}
-    )
+    write_csv(out / "compare.csv", fields, [[fmt(r[f]) for f in fields] for r in result.rows])
+    write_json(out / "summary.json", {"spec": dataclasses.asdict(result.spec), "rows": result.rows})
     save_figures(plotting.compare_figures(result), out)
-
-
-def flight_settings(sc) -> dict:
-    """Everything that sets one flight of ``sc`` apart from its paper scenario, as plain
-    JSON (a worst case's ``flight`` entry): :func:`quadjax.api.from_settings` builds it back."""
-    cfg, p = sc.config, sc.params
-    return {
-        "scenario": sc.number, "duration": cfg.duration, "dt": cfg.dt,
-        "controller": cfg.controller, "observer_xy": cfg.observer_xy.value,
-        "gains": gains_to_dict(p.gains),
-        "battery": {f: float(getattr(p.battery, f)) for f in battery.DATASHEET_FIELDS},
-        "battery_extraction": getattr(cfg.battery_extraction, "value", cfg.battery_extraction),
-        "voltage_sag": cfg.voltage_sag, "sensor_noise": cfg.sensor_noise,
-        "rotor_lag": cfg.rotor_lag,
-        "realism": {k: np.asarray(v, np.float64).tolist() for k, v in p.realism._asdict().items()},
-    }  # fmt: skip
-
-
-def build_kwargs_from_settings(d: dict, source: str = "flight settings") -> tuple:
-    """``(scenario number, api.build keywords)`` of :func:`flight_settings`' output, the
-    battery and realism checked like any input (``quadjax.api.from_settings`` builds it)."""
-    try:
-        base = get_scenario(d["scenario"]).params
-        realism = Realism(**{k: np.asarray(v, np.float64) for k, v in d["realism"].items()})
-        params = base._replace(battery=battery_from_dict(d["battery"], source), realism=realism)
-        return d["scenario"], dict(
-            duration=d["duration"], dt=d["dt"], gains=d["gains"], params=params,
-            controller=d["controller"], observer_xy=d["observer_xy"],
-            battery_extraction=d["battery_extraction"], voltage_sag=d["voltage_sag"],
-            sensor_noise=d["sensor_noise"], rotor_lag=d["rotor_lag"],
-        )  # fmt: skip
-    except (KeyError, TypeError) as e:
-        raise ValidationError(f"{source}: missing or malformed entry {e}") from None
 
 
 def write_worst_case(out: Path, found, spec, flight, baselines: list, command: str | None = None):
@@ -355,3 +220,20 @@ def write_failure_prob(out: Path, result: dict, sc, command: str | None = None):
     })  # fmt: skip
     fig = plotting.estimate_figure({result["method"]: running(result)}, result["event"])
     save_figures({"estimate": fig}, out)
+
+
+def write_battery(out: Path, r: dict, bp, settings: dict, title: str):
+    """A stand-alone discharge's discharge.csv, summary.json and discharge.png (``quadjax
+    battery --out``); ``r`` is :func:`quadjax.discharge.discharge_to_cutoff`'s result."""
+    from quadjax import plotting  # deferred: matplotlib loads only when figures are written
+
+    rows = [[f"{x:.6f}" for x in row] for row in
+            zip(r["t"], r["voltage"], r["soc"], r["current"], strict=True)]  # fmt: skip
+    write_csv(out / "discharge.csv", ["t", "voltage", "soc", "current"], rows)
+    save_figures({"discharge": plotting.discharge_figure(r, title)}, out)
+    datasheet = {f: float(getattr(bp, f)) for f in DATASHEET_FIELDS}
+    write_json(out / "summary.json", {
+        "battery": settings["battery"], "datasheet": datasheet, **{k: v for k, v in
+        settings.items() if k != "battery"}, "time_to_cutoff_s": r["time_to_cutoff_s"],
+        "reached_cutoff": r["reached_cutoff"], "energy_wh": r["energy_wh"], "model": r["model"],
+    })  # fmt: skip

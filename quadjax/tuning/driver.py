@@ -1,0 +1,319 @@
+"""The tuning driver: :class:`TuneSpec`, :func:`tune` and its typed :class:`TuneResult`."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from quadjax.controllers import get_controller
+from quadjax.params import SUBSYSTEMS, Saturation, as_arrays
+from quadjax.progress import Progress
+from quadjax.sampling import TRAIN_STREAM, draw_disturbance, stream_seed
+from quadjax.scenarios import Scenario
+from quadjax.tuning import checkpoint as ckpt
+from quadjax.tuning import methods
+from quadjax.tuning.adversarial import Adversary, concat, harden, worst_starts
+from quadjax.tuning.loss import LossWeights
+from quadjax.tuning.ordering import order_bound, order_ok, order_ratios
+from quadjax.tuning.validation import Validator, energy_refs, validation_score
+from quadjax.validation import check_count, check_range, check_seed, fail
+
+METHODS = ("adam", "cmaes", "random")
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSpec:
+    """What a tuning run does (validated on construction)."""
+
+    steps: int = 30  # optimisation steps
+    batch: int = 16  # flights simulated per step (all methods)
+    base_seed: int = 0
+    names: tuple | None = None  # the gains tuned (default: the controller's tunable ones)
+    lr: float = 0.05  # adam learning rate on the log-gains
+    inertia_spread: float = 0.4
+    cvar: float | None = None  # minimise the mean of the worst fraction instead of the mean
+    val_every: int = 5
+    val_count: int = 64  # validation flights per scenario
+    val_duration: float | None = None  # validation flight length [s] (default: see tuning)
+    weights: LossWeights = LossWeights()
+    method: str = "adam"  # adam, cmaes or random
+    population: int | None = None  # cmaes / random candidates per step (default batch // 2)
+    sigma: float = 0.3  # cmaes initial step / random search spread, in the log-gains
+    adversary: Adversary | None = None  # adversarial training flights (adam only)
+    tail_count: int = 0  # tail-screen flights per scenario (0: off)
+
+    def __post_init__(self):
+        for name in ("steps", "batch", "val_every", "val_count"):
+            object.__setattr__(self, name, check_count(name, getattr(self, name)))
+        object.__setattr__(self, "base_seed", check_seed(self.base_seed))
+        object.__setattr__(self, "lr", check_range("lr", self.lr, 0.0, 10.0, lo_open=True))
+        object.__setattr__(self, "inertia_spread",
+                           check_range("inertia_spread", self.inertia_spread, 0.0, 1.0))  # fmt: skip
+        object.__setattr__(self, "sigma", check_range("sigma", self.sigma, 0.0, 3.0, lo_open=True))
+        if self.cvar is not None:
+            object.__setattr__(self, "cvar", check_range("cvar", self.cvar, 0.0, 1.0,
+                                                         lo_open=True, hi_open=False))  # fmt: skip
+        if self.method not in METHODS:
+            fail("method", self.method, f"one of {', '.join(METHODS)}")
+        if self.val_duration is not None:
+            object.__setattr__(self, "val_duration", check_range(
+                "val_duration", self.val_duration, 0.0, 1e5, lo_open=True))  # fmt: skip
+        if self.population is not None:
+            object.__setattr__(self, "population", check_count("population", self.population))
+        if self.method != "adam":
+            if self.population_size < 2 or self.batch % self.population_size:
+                fail("population", self.population_size,
+                     f"an integer >= 2 that divides batch = {self.batch} (each candidate flies "
+                     "batch / population draws)")  # fmt: skip
+        if self.adversary is not None:
+            if not isinstance(self.adversary, Adversary):
+                fail("adversary", self.adversary, "a quadjax.tuning.Adversary or None")
+            if self.method != "adam":
+                fail("adversarial", self.method, "method adam (the hardened flights need the "
+                     "gradient's per-flight costs)")  # fmt: skip
+        if self.tail_count:
+            object.__setattr__(self, "tail_count", check_count("tail_count", self.tail_count))
+        if self.adversary is not None and self.adversary.count > self.batch:
+            fail("adversary.count", self.adversary.count, f"at most batch = {self.batch}")
+        if self.names is not None:
+            names = (self.names,) if isinstance(self.names, str) else tuple(self.names)
+            if not names:
+                fail("names", self.names, "at least one gain name")
+            object.__setattr__(self, "names", names)
+
+    @property
+    def population_size(self) -> int:
+        return self.population or max(2, self.batch // 2)
+
+    @property
+    def draws_per_step(self) -> int:
+        """Flights of distinct draws per step: the batch (adam), or the draws that every
+        candidate flies (cmaes, random)."""
+        return self.batch if self.method == "adam" else self.batch // self.population_size
+
+    def make_method(self, template: dict) -> methods.Method:
+        if self.method == "adam":
+            return methods.adam(self.lr)
+        if self.method == "cmaes":
+            return methods.cmaes(template, self.population_size, self.sigma)
+        return methods.random_search(self.population_size, self.sigma)
+
+
+@dataclasses.dataclass
+class TuneResult:
+    """A tuning run: the returned gains and how it got there."""
+
+    gains: NamedTuple  # best gains by validation (the controller's gains pytree)
+    names: tuple  # the gains tuned
+    history: list  # one dict per optimisation step (see history_frame)
+    best_step: int  # the step whose gains were returned (0: the start)
+    compile_s: float  # the first step's seconds (compilation included)
+    step_s: float  # mean seconds per optimisation step after the first
+    method: str = "adam"
+    scenarios: tuple = ()  # the scenario numbers tuned on
+    order: dict | None = None  # ordering ratios and bounds of the returned gains
+    flights: int = 0  # training flights simulated (hardened ones included)
+    wall_s: float = 0.0
+
+    @property
+    def val_loss(self) -> np.ndarray:
+        """(steps + 1,) validation score per step (NaN where not validated)."""
+        return np.asarray([np.nan if r["val_loss"] is None else r["val_loss"]
+                           for r in self.history])  # fmt: skip
+
+    def to_pandas(self):
+        """The history as a pandas DataFrame (needs pandas: the ``jupyter`` extra)."""
+        try:
+            import pandas as pd
+        except ImportError:  # pragma: no cover - depends on the environment
+            raise ImportError("TuneResult.to_pandas needs pandas: pip install "
+                              "'quadjax[jupyter]' (or pip install pandas)") from None  # fmt: skip
+        return pd.DataFrame(self.history)
+
+
+class Best(NamedTuple):
+    score: float
+    step: int
+    gains: NamedTuple
+
+
+def _split(total: int, parts: int) -> list:
+    """``total`` as ``parts`` near-equal counts (the first ones larger), each at least 1."""
+    return [max(1, total // parts + (i < total % parts)) for i in range(parts)]
+
+
+def _row(step, info, val, gains, names) -> dict:
+    row = {"step": step, "train_loss": None if info is None else info.loss, "val_loss": val,
+           "grad_norm": None if info is None else info.grad_norm}  # fmt: skip
+    for n in names:
+        values = np.asarray(getattr(gains, n)).reshape(-1)
+        labels = SUBSYSTEMS if len(values) == 6 else range(len(values))
+        for sub, v in zip(labels, values, strict=True):
+            row[f"{n}_{sub}"] = float(v)
+    return row
+
+
+def _gains_dict(gains) -> dict:
+    return {k: np.asarray(v, np.float64).tolist() for k, v in gains._asdict().items()}
+
+
+def tune(
+    scenarios: Scenario | Sequence[Scenario],
+    spec: TuneSpec = TuneSpec(),
+    *,
+    progress: bool = False,
+    checkpoint: Path | str | None = None,
+    resume: bool = False,
+    on_step: Callable[[int], None] | None = None,
+) -> TuneResult:
+    """Tune ``spec.names`` of the controller's gains on ``scenarios`` (one, or a mixture
+    whose every step draws from each; they share the controller and the gains); see
+    :mod:`quadjax.tuning`. With ``checkpoint`` (a file path) the run is saved after every
+    step and ``resume`` continues it to the same result. ``on_step(step)`` runs after each
+    step's checkpoint."""
+    if not isinstance(spec, TuneSpec):
+        fail("spec", spec, "a quadjax.TuneSpec")
+    scs = (scenarios,) if isinstance(scenarios, Scenario) else tuple(scenarios)
+    if not scs or not all(isinstance(s, Scenario) for s in scs):
+        fail("scenarios", scenarios, "a Scenario or a list of them")
+    sc = scs[0]
+    if any(s.config.controller != sc.config.controller for s in scs):
+        fail("scenarios", [s.config.controller for s in scs], "scenarios with one controller")
+    controller = get_controller(sc.config.controller)
+    names = spec.names or controller.tunable
+    for n in names:
+        if n not in controller.gains._fields:
+            fail("names", n, f"gain names of the {controller.name} controller among "
+                 f"{', '.join(controller.gains._fields)}")  # fmt: skip
+    if resume and checkpoint is None:
+        fail("resume", resume, "a checkpoint path to resume from")
+
+    user_gains = sc.params.gains
+    legs_params = [as_arrays(s.params._replace(gains=user_gains)) for s in scs]
+    configs = tuple(s.config.replace(record_every=0, saturation=Saturation.SMOOTH) for s in scs)
+    ref_fns = tuple(s.ref_fn for s in scs)
+    log_gains0 = {n: jnp.log(getattr(legs_params[0].gains, n)) for n in names}
+    method = spec.make_method(log_gains0)
+    state = method.init(log_gains0, jax.random.key(spec.base_seed))
+    bound = order_bound(as_arrays(user_gains))
+    dtype = jnp.result_type(float)
+    draws = _split(spec.draws_per_step, len(scs))
+    train_seeds = [stream_seed(spec.base_seed, TRAIN_STREAM + j) for j in range(len(scs))]
+    validator = Validator.of(scs, spec.base_seed, spec.val_count, spec.tail_count,
+                             spec.inertia_spread, spec.val_duration)  # fmt: skip
+    adv = spec.adversary
+    spreads = jnp.asarray([spec.inertia_spread] * 3 + [0.0], dtype)
+
+    def current_gains(lg):
+        # untuned gains keep the user's values exactly (not their float32 round trip)
+        exact = {
+            k: np.asarray(getattr(user_gains, k), np.float64) for k in controller.gains._fields
+        }
+        tuned = {k: np.exp(np.asarray(v, np.float64)) for k, v in lg.items()}
+        return controller.gains(**{**exact, **tuned})
+
+    def step_draws(step):
+        return [
+            draw_disturbance(seed, np.arange((step - 1) * d, step * d), spec.inertia_spread,
+                             0.0, legs_params[j], configs[j])
+            for j, (d, seed) in enumerate(zip(draws, train_seeds, strict=True))
+        ]  # fmt: skip
+
+    def first_starts():
+        return [dist_take_first(d, adv.count) for d in step_draws(1)]
+
+    fp = ckpt.fingerprint(spec, scs, names)
+    path = None if checkpoint is None else Path(checkpoint)
+    starts = first_starts() if adv is not None else None
+    if resume:
+        state, meta, starts = ckpt.load(path, state, fp, starts)
+        refs, history = meta["energy_refs"], meta["history"]
+        best = Best(meta["best"][0], meta["best"][1], controller.gains(
+            **{k: np.asarray(v, np.float64) for k, v in meta["best"][2].items()}))  # fmt: skip
+        compile_s, t_steps, wall0 = meta["compile_s"], meta["t_steps"], meta["wall_s"]
+        first, flights = meta["step"] + 1, meta["flights"]
+    else:
+        g0 = current_gains(log_gains0)
+        start_vals = validator.sweeps(g0)
+        refs = energy_refs(start_vals)
+        best = Best(float(np.mean([validation_score(r, e) for r, e in zip(start_vals, refs,
+                                                                           strict=True)])),
+                    0, g0)  # fmt: skip
+        history = [_row(0, None, best.score, g0, names)]
+        history[0].update(train_diverged=None, flights=0, step_s=None, wall_s=0.0)
+        compile_s, t_steps, wall0, first, flights = 0.0, [], 0.0, 1, 0
+    bar = Progress(spec.steps, progress, unit="step")
+    bar.update(first - 1)
+    t_run = time.perf_counter()
+    for step in range(first, spec.steps + 1):
+        fresh = step_draws(step)
+        t0 = time.perf_counter()
+        if adv is not None:
+            p_now = [lp._replace(gains=lp.gains._replace(**{k: jnp.exp(v) for k, v in
+                     method.current(state).items()})) for lp in legs_params]  # fmt: skip
+            hard = [harden(p, st, spreads, adv, ref_fn=r, config=c)[0]
+                    for p, st, r, c in zip(p_now, starts, ref_fns, configs, strict=True)]  # fmt: skip
+            fresh = [concat(f, h) for f, h in zip(fresh, hard, strict=True)]
+        legs = tuple(methods.Leg(p, f) for p, f in zip(legs_params, fresh, strict=True))
+        problem = methods.Problem(legs, bound, ref_fns, configs, spec.weights, spec.cvar)
+        state, info = method.step(state, jax.random.fold_in(jax.random.key(spec.base_seed),
+                                                            step), problem)  # fmt: skip
+        dt_step = time.perf_counter() - t0
+        flights += spec.batch
+        if adv is not None:  # the hardened flights, and the ascent's gradient flights
+            flights += (1 + adv.steps) * adv.count * len(scs)
+            edges = np.cumsum([0] + [f.batch_shape[0] for f in fresh])
+            starts = [worst_starts(f, info.costs[a:b], adv.count)
+                      for f, a, b in zip(fresh, edges[:-1], edges[1:], strict=True)]  # fmt: skip
+        if step == 1:
+            compile_s = dt_step
+        else:
+            t_steps.append(dt_step)
+        gains = current_gains(method.current(state))
+        val, tail = None, None
+        if step % spec.val_every == 0 or step == spec.steps:
+            val = validator.score(gains, refs)
+            if val < best.score and order_ok(as_arrays(gains), bound):
+                tail = validator.tail_losses(gains)
+                if tail == 0:
+                    best = Best(val, step, gains)
+        row = _row(step, info, val, gains, names)
+        row.update(train_diverged=info.diverged, flights=flights, step_s=dt_step,
+                   wall_s=wall0 + time.perf_counter() - t_run, tail_diverged=tail)  # fmt: skip
+        history.append(row)
+        if path is not None:
+            ckpt.save(path, state, {
+                "fingerprint": fp, "step": step, "history": history, "flights": flights,
+                "best": [best.score, best.step, _gains_dict(best.gains)],
+                "energy_refs": refs, "compile_s": compile_s, "t_steps": t_steps,
+                "wall_s": row["wall_s"],
+            }, starts)  # fmt: skip
+        text = f", val {val:.4f}" if val is not None else ""
+        text += f", tail {tail} lost" if tail is not None else ""
+        bar.update(1, text=f": train loss {info.loss:.4f}{text}" +
+                   (f", |grad| {info.grad_norm:.3g}" if info.grad_norm is not None else ""))  # fmt: skip
+        if on_step is not None:
+            on_step(step)
+    bar.close()
+    r = order_ratios(as_arrays(best.gains))
+    order = None if r is None else {
+        "ratio": np.asarray(r, np.float64).tolist(), "bound": np.asarray(bound).tolist()
+    }  # fmt: skip
+    return TuneResult(
+        best.gains, names, history, best.step, compile_s,
+        float(np.mean(t_steps)) if t_steps else float("nan"), spec.method,
+        tuple(s.number for s in scs), order, flights,
+        wall0 + time.perf_counter() - t_run,
+    )  # fmt: skip
+
+
+def dist_take_first(d, k: int):
+    """The first ``k`` flights of a batch (an adversarial run's first starts)."""
+    return jax.tree_util.tree_map(lambda x: x[..., :k], d)
