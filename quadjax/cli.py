@@ -40,9 +40,17 @@ from quadjax import (
 from quadjax.battery_flight import flight_time
 from quadjax.controllers import CONTROLLERS
 from quadjax.metrics import t_window
-from quadjax.params import ROTOR_TAU_TYPICAL, SENSOR_PERIOD_TYPICAL, SENSOR_STD_TYPICAL, Realism
+from quadjax.params import (
+    ROTOR_TAU_TYPICAL,
+    SENSOR_PERIOD_TYPICAL,
+    SENSOR_STD_TYPICAL,
+    BatteryExtraction,
+    Integrator,
+    ObserverXY,
+    Realism,
+)  # fmt: skip
 from quadjax.sampling import HELD_OUT_SEED
-from quadjax.scenarios import get_scenario
+from quadjax.scenarios import SCENARIOS, get_scenario
 from quadjax.validation import ValidationError
 
 # library field -> the flag that sets it, where the names differ
@@ -55,6 +63,35 @@ FLAG_OF_FIELD = {
     "adversary.radius": "--adversary-radius",
     "adversarial": "--adversarial",
 }
+_NUMBERS = ", ".join(map(str, SCENARIOS))
+
+
+def _values(enum_type) -> tuple:
+    return tuple(e.value for e in enum_type)
+
+
+# the spec fields each command takes from its flags
+SWEEP_FIELDS = ("count", "inertia_spread", "mass_spread", "base_seed", "envelope")
+ADVERSARY_FIELDS = ("count", "steps", "radius", "margin")
+WORST_CASE_FIELDS = ("margin", "beta", "inertia_spread", "mass_spread", "budget", "starts", "seed")
+SENSITIVITY_FIELDS = ("metric", "count", "inertia_spread", "mass_spread", "seed")
+FAILURE_FIELDS = ("event", "method", "flights", "inertia_spread", "mass_spread", "seed")
+TUNE_FIELDS = (
+    "steps",
+    "batch",
+    "base_seed",
+    "names",
+    "lr",
+    "inertia_spread",
+    "cvar",
+    "val_every",
+    "val_count",
+    "val_duration",
+    "method",
+    "population",
+    "sigma",
+    "tail_count",
+)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -78,6 +115,33 @@ def format_lines(values: dict, per_line: int = 4) -> list[str]:
     return ["  " + ", ".join(items[i : i + per_line]) for i in range(0, len(items), per_line)]
 
 
+def _flag_of(field: dataclasses.Field) -> str:
+    return field.metadata.get("flag") or "--" + field.name.replace("_", "-")
+
+
+def _flags(p, spec_type, *names, prefix: str = "", **defaults):
+    """Flags for the fields ``names`` of the spec dataclass ``spec_type``, their defaults,
+    types, choices and help taken from the fields (:func:`quadjax.validation.spec_field`);
+    ``defaults`` overrides a default for this command; the parsed value is ``prefix +
+    name``."""
+    fields = {f.name: f for f in dataclasses.fields(spec_type)}
+    for name in names:
+        f = fields[name]
+        meta = f.metadata
+        default = defaults.get(name, f.default)
+        kind = meta.get("type") or type(default)
+        if kind is bool:
+            p.add_argument(_flag_of(f), action="store_true", help=meta["help"])
+            continue
+        p.add_argument(_flag_of(f), dest=prefix + name, type=kind, default=default,
+                       choices=meta.get("choices"), help=meta["help"])  # fmt: skip
+
+
+def _spec_kwargs(a, *names, prefix: str = "") -> dict:
+    """The parsed values of the flags :func:`_flags` made for ``names``."""
+    return {n: getattr(a, prefix + n) for n in names}
+
+
 def _expose_cpu_cores():
     """On CPU, expose every core as a JAX device unless the user configured XLA already.
 
@@ -91,11 +155,11 @@ def _expose_cpu_cores():
 def _common(p, scenario_default: int, scenario_list: bool = False):
     if scenario_list:
         p.add_argument("--scenario", type=_scenario_list, default=(scenario_default,),
-                       help="paper scenario(s): 1, 2 or 3, or a list (2,3: their mixture)")  # fmt: skip
+                       help=f"paper scenario(s): one of {_NUMBERS}, or a list (2,3: their "
+                       "mixture)")  # fmt: skip
     else:
-        p.add_argument(
-            "--scenario", type=int, default=scenario_default, help="paper scenario: 1, 2 or 3"
-        )
+        p.add_argument("--scenario", type=int, choices=SCENARIOS, default=scenario_default,
+                       help="paper scenario")  # fmt: skip
     p.add_argument(
         "--duration", type=float, default=None, help="flight length [s] (the scenario's)"
     )
@@ -105,7 +169,7 @@ def _common(p, scenario_default: int, scenario_list: bool = False):
         "--gains", default=None, help="JSON file with any subset of the controller's gains"
     )
     p.add_argument(
-        "--observer-xy", choices=("virtual", "thrust"), default="virtual",
+        "--observer-xy", choices=_values(ObserverXY), default=ObserverXY.VIRTUAL.value,
         help="observer x/y channels: virtual (the paper's Eq 37, u5/u6) or thrust "
         "(the thrust expression at the estimated attitude)",
     )  # fmt: skip
@@ -134,14 +198,16 @@ def _scenario_list(text: str) -> tuple:
         numbers = tuple(int(x) for x in text.split(",") if x.strip())
     except ValueError:
         numbers = ()
-    if not numbers or len(set(numbers)) != len(numbers) or not set(numbers) <= {1, 2, 3}:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected 1, 2 or 3, or a list like 2,3")
+    if not numbers or len(set(numbers)) != len(numbers) or not set(numbers) <= set(SCENARIOS):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected one of {_NUMBERS}, or a list like "
+                                         "2,3")  # fmt: skip
     return numbers
 
 
 def _extraction(p):
     p.add_argument(
-        "--battery-extraction", choices=("matlab", "zero_current"), default="matlab",
+        "--battery-extraction", choices=_values(BatteryExtraction),
+        default=BatteryExtraction.MATLAB.value,
         help="E0, K from the datasheet: matlab (Tremblay-Dessaint 2009) or zero_current",
     )  # fmt: skip
 
@@ -179,7 +245,7 @@ def _parser():
     _common(s, 1)
     s.add_argument("--dt", type=float, default=None, help="step [s] (the scenario's, 1e-3)")
     s.add_argument("--seed", type=int, default=0, help="gust seed (scenario 2)")
-    s.add_argument("--integrator", choices=("euler", "rk4"), default="euler")
+    s.add_argument("--integrator", choices=_values(Integrator), default=Integrator.EULER.value)
     s.add_argument("--until-empty", action="store_true",
                    help="also fly the reference repeatedly until the battery cut-off")  # fmt: skip
     s.add_argument("--animate", action="store_true",
@@ -190,16 +256,10 @@ def _parser():
 
     w = sub.add_parser("sweep", help="Monte-Carlo sweep: metrics.csv, summary.json, figures", **kw)
     _common(w, 2)
-    w.add_argument("--seeds", type=int, default=256, help="number of trajectories")
-    w.add_argument(
-        "--inertia-spread", type=float, default=0.4, help="inertia factors in [1-F, 1+F]"
-    )
-    w.add_argument("--mass-spread", type=float, default=0.0, help="mass factors in [1-F, 1+F]")
-    w.add_argument("--seed", type=int, default=0, help="base seed")
+    _flags(w, sweep.SweepSpec, *SWEEP_FIELDS[:-1])
     w.add_argument("--chunk", type=int, default=None,
                    help="trajectories per compiled batch (default: from memory)")  # fmt: skip
-    w.add_argument("--envelope", type=int, default=32,
-                   help="record the first K trajectories for the envelope plot")  # fmt: skip
+    _flags(w, sweep.SweepSpec, "envelope", envelope=32)
     w.add_argument("--resume", action="store_true", help="reuse the finished chunks in --out")
     w.add_argument("--processes", default="1",
                    help="local processes joined by jax.distributed, each with cores / N "
@@ -210,43 +270,16 @@ def _parser():
     t = sub.add_parser("tune", help="tune gains (adam, CMA-ES or random search): gains.json, "
                        "history.csv, summary.json, loss.png", **kw)  # fmt: skip
     _common(t, 2, scenario_list=True)
-    t.add_argument("--method", choices=tuning.METHODS, default="adam",
-                   help="adam (gradients), cmaes (evosax, the cmaes extra) or random search")  # fmt: skip
-    t.add_argument("--steps", type=int, default=30, help="optimisation steps")
-    t.add_argument("--batch", type=int, default=16, help="flights simulated per step")
-    t.add_argument("--population", type=int, default=None,
-                   help="cmaes / random: candidates per step, each flying batch / population "
-                   "draws (default: batch / 2)")  # fmt: skip
-    t.add_argument("--sigma", type=float, default=0.3,
-                   help="cmaes initial step / random spread in the log-gains")  # fmt: skip
+    _flags(t, tuning.TuneSpec, "method", "steps", "batch", "population", "sigma")
     t.add_argument("--resume", action="store_true",
                    help="continue the interrupted run in --out from its checkpoint")  # fmt: skip
-    t.add_argument("--seed", type=int, default=0, help="base seed")
-    t.add_argument("--tune", default=None,
-                   help="comma-separated gain names (default: the controller's, afbc: c1,c2,gamma,k1,k2)")  # fmt: skip
-    t.add_argument("--lr", type=float, default=0.05, help="adam learning rate on the log-gains")
-    t.add_argument(
-        "--inertia-spread", type=float, default=0.4, help="inertia factors in [1-F, 1+F]"
-    )
-    t.add_argument("--cvar", type=float, default=None,
-                   help="minimise the mean of the worst fraction instead of the mean")  # fmt: skip
-    t.add_argument("--val-every", type=int, default=5, help="validate every K steps")
-    t.add_argument("--val-count", type=int, default=64, help="validation trajectories")
-    t.add_argument("--val-duration", type=float, default=None,
-                   help="validation flight length [s] (default: the scenario's, at least --duration)")  # fmt: skip
-    adv = tuning.Adversary()
+    _flags(t, tuning.TuneSpec, "base_seed", "names", "lr", "inertia_spread", "cvar", "val_every",
+           "val_count", "val_duration")  # fmt: skip
     t.add_argument("--adversarial", action="store_true",
                    help="train on hardened flights too: the batch's worst flights climbed by "
                    "gradient toward a flip (adam only; docs/robustness.md)")  # fmt: skip
-    t.add_argument("--adversary-count", type=int, default=adv.count,
-                   help="hardened flights per scenario and step")  # fmt: skip
-    t.add_argument("--adversary-steps", type=int, default=adv.steps,
-                   help="gradient-ascent steps per hardened flight")  # fmt: skip
-    t.add_argument("--adversary-radius", type=float, default=adv.radius,
-                   help="ball of the hardened normals' shift, in standard deviations")  # fmt: skip
-    t.add_argument("--tail-count", type=int, default=None,
-                   help="tail screen: a better point is returned only if it loses none of "
-                   f"N more held-out flights (default: {tuning.TAIL_COUNT} with --adversarial, else 0)")  # fmt: skip
+    _flags(t, tuning.Adversary, *ADVERSARY_FIELDS, prefix="adversary_")
+    _flags(t, tuning.TuneSpec, "tail_count", tail_count=None)
 
     wc = sub.add_parser(
         "worst-case", help="the disturbance (gusts, sensor noise, inertia and mass factors) "
@@ -254,20 +287,7 @@ def _parser():
         "comparison.csv, figures", **kw,
     )  # fmt: skip
     _common(wc, 2)
-    wc.add_argument("--margin", choices=tuple(falsification.MARGINS), default="max_tilt",
-                    help="what to maximise: " + "; ".join(
-                        f"{m.name} ({m.doc})" for m in falsification.MARGINS.values()))  # fmt: skip
-    wc.add_argument("--beta", type=float, default=4.75,
-                    help="radius of the ball of the driving standard normals: no failure "
-                    "inside it means a first-order failure probability below Phi(-beta) "
-                    "(4.75: 1e-6)")  # fmt: skip
-    wc.add_argument("--inertia-spread", type=float, default=0.4,
-                    help="inertia factors in [1-F, 1+F]")  # fmt: skip
-    wc.add_argument("--mass-spread", type=float, default=0.0, help="mass factor in [1-F, 1+F]")
-    wc.add_argument("--budget", type=int, default=512,
-                    help="flights simulated (a flight whose gradient is taken counts once)")  # fmt: skip
-    wc.add_argument("--starts", type=int, default=16, help="ascents run in one batch")
-    wc.add_argument("--seed", type=int, default=0, help="base seed")
+    _flags(wc, falsification.WorstCaseSpec, *WORST_CASE_FIELDS)
     wc.add_argument("--random", default="1", metavar="MULTIPLES",
                     help="also fly random sweeps of these multiples of the budget (seed "
                     "--seed, as quadjax sweep flies them), comma-separated; 0: none")  # fmt: skip
@@ -278,13 +298,7 @@ def _parser():
         **kw,
     )  # fmt: skip
     _common(se, 2)
-    se.add_argument("--metric", choices=elasticities.METRICS, default="pos_rms",
-                    help="the metric (a column of metrics.csv, or pos_rms / max_tilt)")  # fmt: skip
-    se.add_argument("--seeds", type=int, default=32, help="flights (the sweep's draws)")
-    se.add_argument("--inertia-spread", type=float, default=0.4,
-                    help="inertia factors in [1-F, 1+F]")  # fmt: skip
-    se.add_argument("--mass-spread", type=float, default=0.0, help="mass factor in [1-F, 1+F]")
-    se.add_argument("--seed", type=int, default=0, help="base seed")
+    _flags(se, elasticities.SensitivitySpec, *SENSITIVITY_FIELDS)
 
     fp = sub.add_parser(
         "failure-prob", help="the probability of a failure event under the sweep's "
@@ -292,18 +306,7 @@ def _parser():
         "around the design point: summary.json, estimate.png", **kw,
     )  # fmt: skip
     _common(fp, 2)
-    fp.add_argument("--event", default="diverged",
-                    help="diverged, tilt:DEG (max tilt above DEG) or error:M (max position "
-                    "error after the transient above M)")  # fmt: skip
-    fp.add_argument("--method", choices=reliability.METHODS, default="is",
-                    help="mc (plain Monte Carlo), form (Phi(-beta) at the design point) or is "
-                    "(importance sampling around it)")  # fmt: skip
-    fp.add_argument("--flights", type=int, default=2000,
-                    help="flights of the estimate (FORM's search is counted on top)")  # fmt: skip
-    fp.add_argument("--inertia-spread", type=float, default=0.4,
-                    help="inertia factors in [1-F, 1+F]")  # fmt: skip
-    fp.add_argument("--mass-spread", type=float, default=0.0, help="mass factor in [1-F, 1+F]")
-    fp.add_argument("--seed", type=int, default=0, help="base seed")
+    _flags(fp, reliability.FailureSpec, *FAILURE_FIELDS)
     fp.add_argument("--resume", action="store_true",
                     help="mc: reuse the finished sweep chunks in --out")  # fmt: skip
 
@@ -312,14 +315,9 @@ def _parser():
         "compare.csv, summary.json, figures", **kw,
     )  # fmt: skip
     c.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated names")
-    c.add_argument("--seeds", type=int, default=1000, help="gust seeds x inertia draws")
+    _flags(c, sweep.SweepSpec, "count", count=1000)
     c.add_argument("--duration", type=float, default=None, help="scenario 2 flight length [s] (60)")
-    c.add_argument(
-        "--inertia-spread", type=float, default=0.4, help="inertia factors in [1-F, 1+F]"
-    )
-    c.add_argument(
-        "--seed", type=int, default=HELD_OUT_SEED, help="base seed (held out from tuning)"
-    )
+    _flags(c, sweep.SweepSpec, "inertia_spread", "base_seed", base_seed=HELD_OUT_SEED)
     c.add_argument("--tuned-dir", default=None, metavar="DIR",
                    help="also compare the gains in DIR/<controller>/gains.json (from quadjax tune)")  # fmt: skip
     c.add_argument("--envelope", type=int, default=64, help="flights in the p95 envelope")
@@ -461,7 +459,7 @@ def _sweep_fields(sc, spec) -> dict:
 def cmd_sweep(a) -> int:
     n_proc = _processes(a.processes)  # before anything is built: a machine-bound range
     sc = _build(a)
-    spec = sweep.SweepSpec(a.seeds, a.inertia_spread, a.mass_spread, a.seed, a.envelope)
+    spec = sweep.SweepSpec(**_spec_kwargs(a, *SWEEP_FIELDS))
     if a.resume and a.out is None:
         raise ValidationError("resume needs out (the folder of the interrupted sweep)", "out")
     if a.cluster and n_proc > 1:
@@ -524,15 +522,14 @@ def _sweep_run(a, sc, spec, out: Path, writer: bool) -> int:
 
 def cmd_tune(a) -> int:
     scs = [_build(a, n) for n in a.scenario]
-    names = tuple(n.strip() for n in a.tune.split(",") if n.strip()) if a.tune else None
-    spec = tuning.TuneSpec(a.steps, a.batch, a.seed, names, a.lr, a.inertia_spread, a.cvar,
-                           a.val_every, a.val_count, method=a.method, population=a.population,
-                           sigma=a.sigma, val_duration=a.val_duration,
-                           adversary=tuning.Adversary(a.adversary_count, a.adversary_steps,
-                                                      a.adversary_radius)
-                           if a.adversarial else None,
-                           tail_count=(tuning.TAIL_COUNT if a.adversarial else 0)
-                           if a.tail_count is None else a.tail_count)  # fmt: skip
+    kw = _spec_kwargs(a, *TUNE_FIELDS)
+    kw["names"] = tuple(n.strip() for n in a.names.split(",") if n.strip()) if a.names else None
+    if a.adversarial:
+        kw["adversary"] = tuning.Adversary(**_spec_kwargs(a, *ADVERSARY_FIELDS,
+                                                           prefix="adversary_"))  # fmt: skip
+    if kw["tail_count"] is None:
+        kw["tail_count"] = tuning.TAIL_COUNT if a.adversarial else 0
+    spec = tuning.TuneSpec(**kw)
     if a.resume and a.out is None:
         raise ValidationError("resume needs out (the folder of the interrupted run)", "out")
     label = ",".join(map(str, a.scenario))
@@ -588,10 +585,7 @@ def _multiples(text: str) -> list:
 
 def cmd_worst_case(a) -> int:
     multiples = _multiples(a.random)
-    spec = falsification.WorstCaseSpec(
-        margin=a.margin, beta=a.beta, inertia_spread=a.inertia_spread,
-        mass_spread=a.mass_spread, budget=a.budget, starts=a.starts, seed=a.seed,
-    )  # fmt: skip
+    spec = falsification.WorstCaseSpec(**_spec_kwargs(a, *WORST_CASE_FIELDS))
     sc = _build(a)
     out = files.prepare_out(a.out, f"runs/worst{a.scenario}", a.force)
     _hold(a, out, {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc),
@@ -623,8 +617,7 @@ def cmd_worst_case(a) -> int:
 
 
 def cmd_sensitivity(a) -> int:
-    spec = elasticities.SensitivitySpec(a.metric, a.seeds, a.inertia_spread, a.mass_spread,
-                                       a.seed)  # fmt: skip
+    spec = elasticities.SensitivitySpec(**_spec_kwargs(a, *SENSITIVITY_FIELDS))
     sc = _build(a)
     out = files.prepare_out(a.out, f"runs/sensitivity{a.scenario}", a.force)
     _hold(a, out, {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc)})
@@ -641,8 +634,7 @@ def cmd_sensitivity(a) -> int:
 
 
 def cmd_failure_prob(a) -> int:
-    spec = reliability.FailureSpec(a.event, a.method, a.flights, a.inertia_spread,
-                                   a.mass_spread, a.seed)  # fmt: skip
+    spec = reliability.FailureSpec(**_spec_kwargs(a, *FAILURE_FIELDS))
     if a.resume and a.out is None:
         raise ValidationError("resume needs out (the folder of the interrupted run)", "out")
     sc = _build(a)
@@ -685,11 +677,11 @@ def cmd_compare(a) -> int:
             )
         },
     )
-    print(f"quadjax compare: {', '.join(names)} ({', '.join(gains)} gains) on {a.seeds} draws of "
+    print(f"quadjax compare: {', '.join(names)} ({', '.join(gains)} gains) on {a.count} draws of "
           f"scenario 2 and on scenario 3 -> {out}")  # fmt: skip
     result = comparison.compare(
-        names, gains, count=a.seeds, duration=a.duration, inertia_spread=a.inertia_spread,
-        base_seed=a.seed, envelope=a.envelope, progress=True,
+        names, gains, count=a.count, duration=a.duration, inertia_spread=a.inertia_spread,
+        base_seed=a.base_seed, envelope=a.envelope, progress=True,
     )  # fmt: skip
     reports.write_compare(out, result)
     print(

@@ -36,7 +36,16 @@ from quadjax.params import SUBSYSTEMS, as_arrays
 from quadjax.sampling import draw_disturbance
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
-from quadjax.validation import check_count, check_range, check_seed, fail
+from quadjax.validation import (
+    check_count,
+    check_range,
+    check_seed,
+    fail,
+    inertia_spread_field,
+    mass_spread_field,
+    seed_field,
+    spec_field,
+)
 
 #: Metrics a sensitivity can be taken of: the float metrics of the table, and the margins
 #: that combine them.
@@ -51,11 +60,13 @@ def _metric(m, name: str):
 class SensitivitySpec:
     """Which metric, over how many flights of which distribution."""
 
-    metric: str = "pos_rms"
-    count: int = 32  # flights
-    inertia_spread: float = 0.4
-    mass_spread: float = 0.0
-    seed: int = 0
+    metric: str = spec_field(
+        "pos_rms", "the metric (a column of metrics.csv, or pos_rms / max_tilt)", choices=METRICS
+    )
+    count: int = spec_field(32, "flights (the sweep's draws)", flag="--seeds")
+    inertia_spread: float = inertia_spread_field()
+    mass_spread: float = mass_spread_field()
+    seed: int = seed_field()
 
     def __post_init__(self):
         if self.metric not in METRICS:

@@ -61,7 +61,16 @@ from quadjax.sampling import draw_disturbance, stream_seed
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
 from quadjax.sweep import COLUMNS, SweepSpec, run_sweep, shard_last
-from quadjax.validation import check_count, check_range, check_seed, fail
+from quadjax.validation import (
+    check_count,
+    check_range,
+    check_seed,
+    fail,
+    inertia_spread_field,
+    mass_spread_field,
+    seed_field,
+    spec_field,
+)
 
 
 def _tilt(m: Metrics):
@@ -104,15 +113,26 @@ def phi_minus(beta: float) -> float:
 class WorstCaseSpec:
     """What a worst-case search does (validated on construction)."""
 
-    margin: str = "max_tilt"  # one of MARGINS
-    beta: float = 4.75  # radius of the ball of standard normals (Phi(-4.75) = 1e-6)
-    inertia_spread: float = 0.4  # inertia factors in [1 - F, 1 + F]
-    mass_spread: float = 0.0  # mass factor in [1 - F, 1 + F]
-    budget: int = 512  # flights simulated: the random batch, then starts x (steps + 1)
-    starts: int = 16  # ascents run in one batch
+    margin: str = spec_field(
+        "max_tilt",
+        "what to maximise: " + "; ".join(f"{m.name} ({m.doc})" for m in MARGINS.values()),
+        choices=tuple(MARGINS),
+    )
+    beta: float = spec_field(
+        4.75,
+        "radius of the ball of the driving standard normals: no failure "
+        "inside it means a first-order failure probability below "
+        "Phi(-beta) (4.75: 1e-6)",
+    )
+    inertia_spread: float = inertia_spread_field()
+    mass_spread: float = mass_spread_field()
+    budget: int = spec_field(
+        512, "flights simulated (a flight whose gradient is taken counts once)"
+    )
+    starts: int = spec_field(16, "ascents run in one batch")
     explore: float = 0.25  # share of the budget spent on the random batch
     lr: float = 0.3  # first step, as a fraction of beta and of the box's half-width
-    seed: int = 0
+    seed: int = seed_field()
 
     def __post_init__(self):
         if self.margin not in MARGINS:

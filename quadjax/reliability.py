@@ -62,7 +62,16 @@ from quadjax.sampling import draw_disturbance
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
 from quadjax.sweep import COLUMNS, SweepSpec, run_sweep, shard_last
-from quadjax.validation import check_count, check_range, check_seed, fail
+from quadjax.validation import (
+    check_count,
+    check_range,
+    check_seed,
+    fail,
+    inertia_spread_field,
+    mass_spread_field,
+    seed_field,
+    spec_field,
+)
 
 METHODS = ("mc", "form", "is")
 Z95 = 1.959963984540054
@@ -98,12 +107,21 @@ def limit_state(m: Metrics, event: tuple):
 class FailureSpec:
     """What to estimate, how, and with how many flights (validated on construction)."""
 
-    event: str = "diverged"
-    method: str = "is"
-    flights: int = 2000  # flights of the estimate (FORM's search is counted on top)
-    inertia_spread: float = 0.4
-    mass_spread: float = 0.0
-    seed: int = 0
+    event: str = spec_field(
+        "diverged",
+        "diverged, tilt:DEG (max tilt above DEG) or error:M (max "
+        "position error after the transient above M)",
+    )
+    method: str = spec_field(
+        "is",
+        "mc (plain Monte Carlo), form (Phi(-beta) at the design point) "
+        "or is (importance sampling around it)",
+        choices=METHODS,
+    )
+    flights: int = spec_field(2000, "flights of the estimate (FORM's search is counted on top)")
+    inertia_spread: float = inertia_spread_field()
+    mass_spread: float = mass_spread_field()
+    seed: int = seed_field()
     form_starts: int = 8  # HL-RF iterations run in one batch from this many starts
     form_iterations: int = 8
 

@@ -50,7 +50,16 @@ from quadjax.progress import Progress
 from quadjax.sampling import perturb, sample_factors, trajectory_keys
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
-from quadjax.validation import check_count, check_range, check_seed, fail
+from quadjax.validation import (
+    check_count,
+    check_range,
+    check_seed,
+    fail,
+    inertia_spread_field,
+    mass_spread_field,
+    seed_field,
+    spec_field,
+)
 
 DRAW_COLUMNS = ("index", "seed", "inertia_x", "inertia_y", "inertia_z", "mass")
 COLUMNS = DRAW_COLUMNS + metrics.NAMES
@@ -62,11 +71,11 @@ _BYTES_PER_TRAJ = 64 * 1024  # conservative device memory per trajectory in a ch
 class SweepSpec:
     """What a sweep computes on a scenario (validated on construction)."""
 
-    count: int  # trajectories
-    inertia_spread: float = 0.4  # inertia factors uniform in [1 - F, 1 + F]
-    mass_spread: float = 0.0  # mass factors uniform in [1 - F, 1 + F]
-    base_seed: int = 0
-    envelope: int = 0  # also record the time series of the first K trajectories
+    count: int = spec_field(256, "number of trajectories", flag="--seeds")
+    inertia_spread: float = inertia_spread_field()
+    mass_spread: float = mass_spread_field()
+    base_seed: int = seed_field()
+    envelope: int = spec_field(0, "also record the time series of the first K trajectories")
 
     def __post_init__(self):
         object.__setattr__(self, "count", check_count("seeds", self.count))

@@ -9,6 +9,7 @@ its constructor.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 
@@ -73,3 +74,25 @@ def check_bool(field, value):
     if not isinstance(value, (bool, np.bool_)):
         fail(field, value, "True or False")
     return bool(value)
+
+
+def spec_field(default, help: str, *, flag: str | None = None, type=None, choices=None):
+    """A field of a spec dataclass that carries its default and its help: the one source
+    the command line builds its flags from (``quadjax.cli``). ``flag`` names the flag where
+    it differs from the field (``--seeds`` for ``count``), ``type`` where the default is
+    None, ``choices`` the accepted values."""
+    meta = {"help": help, "flag": flag, "type": type, "choices": choices}
+    return dataclasses.field(default=default, metadata=meta)
+
+
+#: The draw options every batch job shares, one home for their defaults and help.
+def inertia_spread_field():
+    return spec_field(0.4, "inertia factors uniform in [1-F, 1+F]")
+
+
+def mass_spread_field():
+    return spec_field(0.0, "mass factor uniform in [1-F, 1+F]")
+
+
+def seed_field(help: str = "base seed"):
+    return spec_field(0, help, flag="--seed")

@@ -308,7 +308,7 @@ def test_compare_without_an_envelope_writes_its_table(tmp_path):
     from quadjax import comparison, reports
 
     r = comparison.compare(["afbc"], count=8, duration=0.5, envelope=0, scenario3_duration=0.5)
-    assert r["envelopes"] == {} and len(r["rows"]) == 2
+    assert r.envelopes == {} and len(r.rows) == 2 and r.to_pandas().shape[0] == 2
     reports.write_compare(tmp_path, r)
     assert (tmp_path / "compare.csv").read_text().count("\n") == 3
     assert (tmp_path / "errors.png").exists() and not (tmp_path / "envelope.png").exists()

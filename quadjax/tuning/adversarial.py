@@ -31,17 +31,28 @@ import numpy as np
 
 from quadjax import disturbance as dist
 from quadjax.falsification import MARGINS, leaf_names, margin_and_grad, normalised
-from quadjax.validation import check_count, check_range, fail
+from quadjax.validation import check_count, check_range, fail, spec_field
 
 
 @dataclasses.dataclass(frozen=True)
 class Adversary:
     """How the hardened flights of an adversarial tuning step are made (validated)."""
 
-    count: int = 4  # hardened flights per scenario and step
-    steps: int = 3  # ascent steps per flight
-    radius: float = 3.0  # ball of the normals' shift (standard deviations)
-    margin: str = "divergence"  # the failure margin climbed (quadjax.falsification.MARGINS)
+    count: int = spec_field(4, "hardened flights per scenario and step", flag="--adversary-count")
+    steps: int = spec_field(
+        3, "gradient-ascent steps per hardened flight", flag="--adversary-steps"
+    )
+    radius: float = spec_field(
+        3.0,
+        "ball of the hardened normals' shift, in standard deviations",
+        flag="--adversary-radius",
+    )
+    margin: str = spec_field(
+        "divergence",
+        "the failure margin the hardened flights climb",
+        flag="--adversary-margin",
+        choices=tuple(MARGINS),
+    )
 
     def __post_init__(self):
         object.__setattr__(self, "count", check_count("adversary.count", self.count))

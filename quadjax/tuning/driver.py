@@ -22,8 +22,16 @@ from quadjax.tuning import methods
 from quadjax.tuning.adversarial import Adversary, concat, harden, worst_starts
 from quadjax.tuning.loss import LossWeights
 from quadjax.tuning.ordering import order_bound, order_ok, order_ratios
-from quadjax.tuning.validation import Validator, energy_refs, validation_score
-from quadjax.validation import check_count, check_range, check_seed, fail
+from quadjax.tuning.validation import TAIL_COUNT, Validator, energy_refs, validation_score
+from quadjax.validation import (
+    check_count,
+    check_range,
+    check_seed,
+    fail,
+    inertia_spread_field,
+    seed_field,
+    spec_field,
+)
 
 METHODS = ("adam", "cmaes", "random")
 
@@ -32,22 +40,47 @@ METHODS = ("adam", "cmaes", "random")
 class TuneSpec:
     """What a tuning run does (validated on construction)."""
 
-    steps: int = 30  # optimisation steps
-    batch: int = 16  # flights simulated per step (all methods)
-    base_seed: int = 0
-    names: tuple | None = None  # the gains tuned (default: the controller's tunable ones)
-    lr: float = 0.05  # adam learning rate on the log-gains
-    inertia_spread: float = 0.4
-    cvar: float | None = None  # minimise the mean of the worst fraction instead of the mean
-    val_every: int = 5
-    val_count: int = 64  # validation flights per scenario
-    val_duration: float | None = None  # validation flight length [s] (default: see tuning)
+    steps: int = spec_field(30, "optimisation steps")
+    batch: int = spec_field(16, "flights simulated per step")
+    base_seed: int = seed_field()
+    names: tuple | None = spec_field(
+        None,
+        "comma-separated gain names (default: the controller's "
+        "tunable ones, afbc: c1,c2,gamma,k1,k2)",
+        flag="--tune",
+        type=str,
+    )
+    lr: float = spec_field(0.05, "adam learning rate on the log-gains")
+    inertia_spread: float = inertia_spread_field()
+    cvar: float | None = spec_field(
+        None, "minimise the mean of the worst fraction instead of the mean", type=float
+    )
+    val_every: int = spec_field(5, "validate every K steps")
+    val_count: int = spec_field(64, "validation flights per scenario")
+    val_duration: float | None = spec_field(
+        None,
+        "validation flight length [s] (default: the scenario's, at least the training flights'",
+        type=float,
+    )
     weights: LossWeights = LossWeights()
-    method: str = "adam"  # adam, cmaes or random
-    population: int | None = None  # cmaes / random candidates per step (default batch // 2)
-    sigma: float = 0.3  # cmaes initial step / random search spread, in the log-gains
+    method: str = spec_field(
+        "adam",
+        "adam (gradients), cmaes (evosax, the cmaes extra) or random search",
+        choices=METHODS,
+    )
+    population: int | None = spec_field(
+        None,
+        "cmaes / random: candidates per step, each flying "
+        "batch / population draws (default: batch / 2)",
+        type=int,
+    )
+    sigma: float = spec_field(0.3, "cmaes initial step / random spread in the log-gains")
     adversary: Adversary | None = None  # adversarial training flights (adam only)
-    tail_count: int = 0  # tail-screen flights per scenario (0: off)
+    tail_count: int = spec_field(
+        0,
+        "tail screen: a better point is returned only if it loses none "
+        f"of N more held-out flights ({TAIL_COUNT} with --adversarial)",
+    )
 
     def __post_init__(self):
         for name in ("steps", "batch", "val_every", "val_count"):
