@@ -1,11 +1,11 @@
 """The notebooks run top to bottom at a small size."""
 
-import os
 from pathlib import Path
 
 import nbformat
 import pytest
 from nbclient import NotebookClient
+from nbclient.exceptions import CellExecutionError
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 
@@ -28,4 +28,9 @@ def test_notebook_runs(path, monkeypatch, tmp_path):
         if o.output_type == "error"
     ]
     assert not errors
-    assert os.environ["QUADJAX_NOTEBOOK_DURATION"] == "3"
+
+
+def test_a_notebook_that_raises_fails_the_test(tmp_path):
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell("raise ValueError('boom')")])
+    with pytest.raises(CellExecutionError, match="boom"):
+        NotebookClient(nb, timeout=120, kernel_name="python3").execute()

@@ -67,14 +67,17 @@ def test_loss_falls_on_a_small_problem():
     assert float(loss(lg)) < 0.9 * first
 
 
-def test_tune_end_to_end_small(tmp_path):
+def test_tune_end_to_end_small_lowers_the_validation_loss(tmp_path):
     sc = quadjax.build(2, duration=1.0)
-    spec = tune.TuneSpec(steps=3, batch=2, val_every=2, val_count=4, val_duration=1.0)
-    res = tune.tune(sc, spec)
+    spec = tune.TuneSpec(steps=4, batch=4, val_every=2, val_count=8, val_duration=1.0)
+    res = quadjax.tune(sc, spec)
+    start, best = res.history[0]["val_loss"], min(v for v in res.val_loss if np.isfinite(v))
+    assert res.best_step > 0 and best < 0.97 * start  # adam's steps beat the paper's gains
+    assert res.flights == 4 * 4 and res.to_pandas().shape[0] == 5
     for n in ("c1", "c2", "gamma"):
         v = np.asarray(getattr(res.gains, n))
         assert v.shape == (6,) and np.all(np.isfinite(v)) and np.all(v > 0)
-    assert [r["step"] for r in res.history] == [0, 1, 2, 3]
+    assert [r["step"] for r in res.history] == [0, 1, 2, 3, 4]
     assert jit_cache_size(tune.methods._adam_step) == 1  # no recompilation across steps
     reports.write_tune(tmp_path, res, spec, sc)
     back = quadjax.load_gains(tmp_path / "gains.json")
@@ -84,12 +87,12 @@ def test_tune_end_to_end_small(tmp_path):
         )
     written = json.loads((tmp_path / "gains.json").read_text())
     assert set(written) == {*quadjax.params.GAIN_NAMES, "provenance"}
-    assert written["provenance"]["steps"] == 3 and written["provenance"]["method"] == "adam"
+    assert written["provenance"]["steps"] == 4 and written["provenance"]["method"] == "adam"
     header = (tmp_path / "history.csv").read_text().splitlines()[0].split(",")
     assert header[:4] == ["step", "train_loss", "val_loss", "grad_norm"] and "c1_z" in header
     assert (tmp_path / "loss.png").exists()
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["observer_xy"] == "virtual" and summary["steps"] == 3
+    assert summary["observer_xy"] == "virtual" and summary["steps"] == 4
 
 
 def test_per_flight_gradient_columns_are_each_flights_own():
@@ -219,3 +222,40 @@ def test_cli_tune_bad_settings_exit_2_in_one_line(args, flag, tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and flag in err[0], err
+
+
+def test_the_adversary_raises_the_margin_within_its_ball():
+    from quadjax import disturbance as dist
+    from quadjax.falsification import MARGINS
+    from quadjax.params import Saturation, as_arrays
+    from quadjax.sampling import draw_disturbance
+    from quadjax.simulate import rollout
+
+    sc = quadjax.build(2, duration=1.0)
+    cfg = sc.config.replace(record_every=0, saturation=Saturation.SMOOTH)
+    params = as_arrays(sc.params)
+    starts = draw_disturbance(3, np.arange(3), 0.4, 0.0, params, cfg)
+    spreads = jnp.asarray([0.4, 0.4, 0.4, 0.0])
+    adv = tune.Adversary(count=3, steps=3, radius=2.0)
+    hard, _ = tune.adversarial.harden(params, starts, spreads, adv, ref_fn=sc.ref_fn, config=cfg)
+
+    def margin(d):
+        return np.asarray(MARGINS["divergence"].of(rollout(params, d, sc.ref_fn, cfg)[2]))
+
+    shift = dist.norm(jax.tree_util.tree_map(jnp.subtract, hard, starts))
+    assert np.all(np.asarray(shift) <= 2.0 * (1 + 1e-5))  # inside the ball around each start
+    assert np.all(margin(hard) > margin(starts))  # and closer to a flip than it started
+    f = np.asarray(hard.factors)
+    assert np.all(np.abs(f[:3] - 1) <= 0.4 + 1e-6) and np.all(f[3] == 1)  # inside the box
+
+
+def test_an_adversarial_run_trains_on_hardened_flights_and_screens_its_tail():
+    sc = quadjax.build(2, duration=0.5)
+    spec = tune.TuneSpec(steps=2, batch=4, val_every=1, val_count=4, val_duration=0.5,
+                         adversary=tune.Adversary(count=2, steps=1), tail_count=6)  # fmt: skip
+    res = quadjax.tune(sc, spec)
+    assert res.flights == 2 * (4 + 2 * (1 + 1))  # fresh, hardened, and the ascent's flights
+    screened = [r["tail_diverged"] for r in res.history[1:] if r["tail_diverged"] is not None]
+    assert all(n == 0 for n in screened)  # these gains lose none of the 6 tail flights
+    with pytest.raises(quadjax.ValidationError, match="adversarial"):
+        tune.TuneSpec(method="cmaes", adversary=tune.Adversary())
