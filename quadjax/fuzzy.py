@@ -9,6 +9,19 @@ Each subsystem has two inputs, each with three Gaussian sets
 
 The softmax form is exact and never gives 0/0: the naive ratio underflows for inputs far
 from every centre (for example :math:`\psi_d = \pi/3` with centres at +-0.26).
+
+**One exponential per input.** The sets are symmetric, centres :math:`(-c, 0, c)` with one
+width :math:`s`, so the log-memberships differ from the middle one by :math:`\mp t -
+\kappa` with :math:`t = v c / s^2` and :math:`\kappa = c^2 / 2s^2`. With :math:`k =
+e^{-\kappa}` (a constant) and :math:`u = e^{-|t|}`, the normalised memberships, from the
+set nearest :math:`v` to the farthest, are
+
+.. math::
+    (k,\ u,\ k u^2) / (u + k (1 + u^2)),
+
+the softmax multiplied through by :math:`u`: exact, finite for any input (:math:`u \to 0`
+gives the nearest set 1), and one exponential instead of three. The branch on the sign of
+:math:`t` is written so that its derivative at :math:`t = 0` is the softmax's.
 """
 
 from __future__ import annotations
@@ -21,7 +34,6 @@ ANGLE_CENTRES = (-0.26, 0.0, 0.26)
 ANGLE_WIDTH = 0.1
 POSITION_CENTRES = (-10.0, 0.0, 10.0)
 POSITION_WIDTH = 4.0
-_D_MAX = 1e4
 
 
 def centres_and_widths(dtype=None):
@@ -33,19 +45,17 @@ def centres_and_widths(dtype=None):
 
 def normalised_sets(v, centres, width):
     """Normalised memberships (n, 3, *batch), summing to 1 over the sets, of the inputs ``v``
-    (n, *batch) of ``n`` subsystems with centres (n, 3) and widths (n,)."""
+    (n, *batch) of ``n`` subsystems with symmetric centres (n, 3), ``(-c, 0, c)``, and
+    widths (n,): the one-exponential form of the module docstring."""
     nb = v.ndim - 1
-    w = lift(width, nb)
-    # Beyond |d| = 1e4 the result is one-hot in any float precision; clipping there keeps
-    # d**2 finite for any finite input (1e30, 3e38 in float32) without changing the value.
-    d = [jnp.clip((v - lift(centres[:, k], nb)) / w, -_D_MAX, _D_MAX) for k in range(3)]
-    # The 3-way softmax written out element by element: the same numbers as
-    # jax.nn.softmax, but no reduction over the sets, so it fuses into the step's loop.
-    l0, l1, l2 = (-0.5 * dk**2 for dk in d)
-    top = jnp.maximum(jnp.maximum(l0, l1), l2)
-    e0, e1, e2 = jnp.exp(l0 - top), jnp.exp(l1 - top), jnp.exp(l2 - top)
-    total = e0 + e1 + e2
-    return jnp.stack([e0 / total, e1 / total, e2 / total], axis=1)
+    c, w2 = centres[:, 2], width**2
+    t = v * lift(c / w2, nb)
+    k = lift(jnp.exp(-0.5 * c**2 / w2), nb)
+    ahead = t >= 0  # v is nearer the +c set than the -c one
+    u = jnp.exp(-jnp.where(ahead, t, -t))
+    inv = 1.0 / (u + k * (1.0 + u * u))
+    near, far = k * inv, k * (u * u) * inv
+    return jnp.stack([jnp.where(ahead, far, near), u * inv, jnp.where(ahead, near, far)], axis=1)
 
 
 def rules(v1, v2, centres, width):

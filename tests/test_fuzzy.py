@@ -52,3 +52,25 @@ def test_batch_last_basis_matches_each_flight_alone():
     for b in range(5):
         one = fuzzy.basis(jnp.asarray(v1[:, b]), jnp.asarray(v2[:, b]), c, s)
         np.testing.assert_allclose(batched[..., b], one, rtol=1e-5, atol=1e-9)
+
+
+def test_one_exponential_form_equals_the_softmax_and_its_gradient_float64():
+    import jax
+
+    with jax.enable_x64(True):
+        c, s = fuzzy.centres_and_widths(jnp.float64)
+
+        def softmax_sets(v, row):
+            logmu = -0.5 * ((v - c[row]) / s[row]) ** 2
+            return jax.nn.softmax(logmu)
+
+        for row in (0, 4):
+            grid = jnp.concatenate([jnp.linspace(-3, 3, 61) * c[row, 2], jnp.asarray([0.0])])
+            got = fuzzy.normalised_sets(grid[None], c[row : row + 1], s[row : row + 1])[0]
+            want = jax.vmap(lambda v, r=row: softmax_sets(v, r))(grid).T
+            np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-15)
+            for v in (0.0, 0.3 * float(c[row, 2]), -1.7 * float(c[row, 2])):  # 0: the branch point
+                jac = jax.jacfwd(lambda x, r=row: fuzzy.normalised_sets(
+                    x[None, None], c[r : r + 1], s[r : r + 1])[0, :, 0])(jnp.float64(v))  # fmt: skip
+                ref = jax.jacfwd(lambda x, r=row: softmax_sets(x, r))(jnp.float64(v))
+                np.testing.assert_allclose(jac, ref, rtol=1e-12, atol=1e-14)
