@@ -13,11 +13,9 @@ import numpy as np
 
 from quadjax.battery import check_battery
 from quadjax.controllers import Controller, get_controller
-from quadjax.params import SUBSYSTEMS, Params, Realism, SimConfig
+from quadjax.params import SUBSYSTEMS, Params, PhysParams, Realism, SimConfig
 from quadjax.validation import ValidationError, check_positive, check_range, fail
 from quadjax.wind import check_wind
-
-_PHYS_FIELDS = ("m", "l", "ix", "iy", "iz", "ir", "b", "d", "g", "f_max")
 
 
 def check_gains(gains, controller: Controller, source="gains"):
@@ -71,7 +69,7 @@ def gains_from_mapping(d, controller: Controller, base=None, source="gains"):
 
 
 def check_phys(p, source="plant"):
-    for name in _PHYS_FIELDS:
+    for name in PhysParams._fields:  # every plant constant is positive
         check_positive(f"{source}.{name}", getattr(p, name))
 
 

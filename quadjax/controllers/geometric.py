@@ -48,9 +48,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
-from quadjax.params import OBSERVER_K1, OBSERVER_K2, Params, SimConfig, readonly
+from quadjax.params import OBSERVER_K1, OBSERVER_K2, Params, PhysParams, SimConfig, readonly
 
-_M, _IX, _IZ = 0.486, 0.0038, 0.0076  # the paper's mass and inertia, for the default gains
+_NOMINAL = PhysParams()  # the paper's mass and inertia set the default gains
+_M, _IX, _IZ = _NOMINAL.m, _NOMINAL.ix, _NOMINAL.iz
 
 
 class GeometricGains(NamedTuple):
