@@ -66,7 +66,8 @@ def main(argv=None) -> int:
         h = held_out(judge, res.gains, a.judge)
         row = {"gains": name, "mean": h["mean"], "diverged": h["diverged"],
                "worst_decile": h["worst_decile"], "cut_vs_paper": 1 - h["mean"] / paper["mean"],
-               "train_flights": res.flights, "tune_wall_s": wall, "best_step": res.best_step,
+               "train_flights": res.flights, "val_flights": res.val_flights, "tune_wall_s": wall,
+               "best_step": res.best_step,
                "gains_values": {k: np.asarray(v).tolist() for k, v in res.gains._asdict().items()}}  # fmt: skip
         out["rows"].append(row)
         print(f"{name}: mean {h['mean']:.4f} m ({100 * row['cut_vs_paper']:.0f} % below the "

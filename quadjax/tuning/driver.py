@@ -152,8 +152,9 @@ class TuneResult:
     method: str = "adam"
     scenarios: tuple = ()  # the scenario numbers tuned on
     order: dict | None = None  # ordering ratios and bounds of the returned gains
-    flights: int = 0  # training flights simulated (hardened ones included)
+    flights: int = 0  # training flights simulated (hardened ones and the ascent's included)
     wall_s: float = 0.0
+    val_flights: int = 0  # validation and tail-screen flights (at the validation length)
 
     @property
     def val_loss(self) -> np.ndarray:
@@ -271,7 +272,7 @@ def tune(
         best = Best(meta["best"][0], meta["best"][1], controller.gains(
             **{k: np.asarray(v, np.float64) for k, v in meta["best"][2].items()}))  # fmt: skip
         compile_s, t_steps, wall0 = meta["compile_s"], meta["t_steps"], meta["wall_s"]
-        first, flights = meta["step"] + 1, meta["flights"]
+        first, flights, val_flights = meta["step"] + 1, meta["flights"], meta["val_flights"]
     else:
         g0 = current_gains(log_gains0)
         start_vals = validator.sweeps(g0)
@@ -282,6 +283,7 @@ def tune(
         history = [_row(0, None, best.score, g0, names)]
         history[0].update(train_diverged=None, flights=0, step_s=None, wall_s=0.0)
         compile_s, t_steps, wall0, first, flights = 0.0, [], 0.0, 1, 0
+        val_flights = spec.val_count * len(scs)
     bar = Progress(spec.steps, progress, unit="step")
     bar.update(first - 1)
     t_run = time.perf_counter()
@@ -313,8 +315,10 @@ def tune(
         val, tail = None, None
         if step % spec.val_every == 0 or step == spec.steps:
             val = validator.score(gains, refs)
+            val_flights += spec.val_count * len(scs)
             if val < best.score and order_ok(as_arrays(gains), bound):
                 tail = validator.tail_losses(gains)
+                val_flights += spec.tail_count * len(scs)
                 if tail == 0:
                     best = Best(val, step, gains)
         row = _row(step, info, val, gains, names)
@@ -324,6 +328,7 @@ def tune(
         if path is not None:
             ckpt.save(path, state, {
                 "fingerprint": fp, "step": step, "history": history, "flights": flights,
+                "val_flights": val_flights,
                 "best": [best.score, best.step, _gains_dict(best.gains)],
                 "energy_refs": refs, "compile_s": compile_s, "t_steps": t_steps,
                 "wall_s": row["wall_s"],
@@ -343,7 +348,7 @@ def tune(
         best.gains, names, history, best.step, compile_s,
         float(np.mean(t_steps)) if t_steps else float("nan"), spec.method,
         tuple(s.number for s in scs), order, flights,
-        wall0 + time.perf_counter() - t_run,
+        wall0 + time.perf_counter() - t_run, val_flights,
     )  # fmt: skip
 
 
