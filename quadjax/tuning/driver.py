@@ -281,7 +281,9 @@ def tune(
                                                                            strict=True)])),
                     0, g0)  # fmt: skip
         history = [_row(0, None, best.score, g0, names)]
-        history[0].update(train_diverged=None, flights=0, step_s=None, wall_s=0.0)
+        history[0].update(
+            train_diverged=None, flights=0, step_s=None, wall_s=0.0, tail_diverged=None
+        )
         compile_s, t_steps, wall0, first, flights = 0.0, [], 0.0, 1, 0
         val_flights = spec.val_count * len(scs)
     bar = Progress(spec.steps, progress, unit="step")
