@@ -18,6 +18,7 @@ results/tail_safe/summary.json (about 30 min on 2 cores at the defaults).
 from __future__ import annotations
 
 import argparse
+import json
 import platform
 import sys
 import time
@@ -55,9 +56,16 @@ def main(argv=None) -> int:
                         "judged_at": "harsh", "judge_flights": a.judge, "judge_seed": HELD_OUT_SEED,
                         "judge_duration": 60.0},
            "rows": []}  # fmt: skip
+    path = Path(a.out)
+    kept = []  # rows of the tuners not rerun, kept from an earlier run of the same settings
+    if path.exists() and set(a.only.split(",")) != set(TUNERS):
+        old = json.loads(path.read_text())
+        if old.get("settings") == out["settings"]:
+            kept = [r for r in old["rows"] if r["gains"] not in a.only.split(",") + ["paper"]]
     paper = held_out(judge, judge.params.gains, a.judge)
     out["rows"].append({"gains": "paper", "mean": paper["mean"], "diverged": paper["diverged"],
                         "worst_decile": paper["worst_decile"]})  # fmt: skip
+    out["rows"] += kept
     print(f"paper at harsh: mean {paper['mean']:.4f} m, {paper['diverged']} of {a.judge} lost")
     for name in a.only.split(","):
         t0 = time.perf_counter()
@@ -73,7 +81,7 @@ def main(argv=None) -> int:
         print(f"{name}: mean {h['mean']:.4f} m ({100 * row['cut_vs_paper']:.0f} % below the "
               f"paper's), {h['diverged']} of {a.judge} lost; tuned in {wall:.0f} s, "
               f"{res.flights} training flights, best step {res.best_step}")  # fmt: skip
-        files.write_json(Path(a.out), out)
+        files.write_json(path, out)
     print(f"wrote {a.out}")
     return 0
 

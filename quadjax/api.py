@@ -66,7 +66,7 @@ def simulate(
 
 
 def from_settings(settings: dict, source: str = "flight settings") -> Scenario:
-    """The scenario that :func:`quadjax.io.flight_settings` describes (a worst case's
+    """The scenario that :func:`quadjax.inputs.flight_settings` describes (a worst case's
     ``flight``), built and validated like any other."""
     number, kwargs = inputs.build_kwargs_from_settings(settings, source)
     return build(number, **kwargs)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from quadjax.cli import COMMANDS, main
+from tests.helpers import run_cli
 
 KEYS = ("t", "pos", "pos_ref", "att", "att_ref", "pos_hat", "att_hat", "forces", "power")
 
@@ -59,10 +60,7 @@ def test_gains_file_changes_the_flight(tmp_path):
     ],
 )
 def test_bad_input_exits_2_with_one_line_naming_the_field(tmp_path, args, field):
-    r = subprocess.run(
-        [sys.executable, "-m", "quadjax.cli", "simulate", *args, "--out", str(tmp_path / "x")],
-        capture_output=True, text=True,
-    )  # fmt: skip
+    r = run_cli("simulate", *args, "--out", tmp_path / "x")
     assert r.returncode == 2
     assert "Traceback" not in r.stderr
     assert field in r.stderr and len(r.stderr.strip().splitlines()) == 1

@@ -58,7 +58,9 @@ def test_a_gain_change_does_not_recompile(name):
     assert jit_cache_size(rollout_jit) == n
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize(  # the AFBC by default; the baselines' float64 gradients with -m slow
+    "name", [n if n == "afbc" else pytest.param(n, marks=pytest.mark.slow) for n in NAMES]
+)
 def test_gradient_matches_central_differences_float64(name):
     """d(cost)/d(log gains) of a 0.25 s flight (smooth saturation) against central
     differences along random directions, in float64."""

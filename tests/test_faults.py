@@ -192,6 +192,7 @@ def _wait_for(cond, proc, limit=300):
         time.sleep(0.02)
 
 
+@pytest.mark.slow  # subprocesses; test_sweep's resume test is the default check
 def test_kill_9_at_several_moments_then_resume_gives_the_uninterrupted_sweep(
     finished_sweep, tmp_path, capsys
 ):
@@ -217,6 +218,7 @@ def test_kill_9_at_several_moments_then_resume_gives_the_uninterrupted_sweep(
     assert not list(out.rglob(".*.tmp"))  # a killed write's temporary is cleared on resume
 
 
+@pytest.mark.slow  # a subprocess tune killed and resumed; test_tune's in-process interrupt is the default check
 def test_kill_9_of_a_tuning_run_then_resume_gives_the_uninterrupted_gains(tmp_path):
     """Killed before its first step (compiling or validating the starting gains), then
     after its second step plus a random delay; resumed each time."""

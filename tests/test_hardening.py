@@ -17,11 +17,11 @@ import quadjax
 from quadjax import inputs, plant
 from quadjax.checks import gains_from_mapping
 from quadjax.validation import ValidationError
+from tests.helpers import run_cli
 
 
-def _cli(*args, cwd=None, timeout=600):
-    return subprocess.run([sys.executable, "-m", "quadjax.cli", *args], capture_output=True,
-                          text=True, cwd=cwd, timeout=timeout)  # fmt: skip
+def _cli(*args):
+    return run_cli(*args)
 
 
 @pytest.mark.parametrize(
@@ -144,6 +144,7 @@ def test_float64_agrees_with_float32():
     )
 
 
+@pytest.mark.slow  # a subprocess sweep interrupted; test_sweep's resume test is the default check
 def test_sigint_then_resume_gives_the_uninterrupted_metrics(tmp_path):
     # chunks long enough (128 flights of 4 s, a second or so each) that the signal lands
     # mid-sweep; a CPU chunk is at least 64 flights per device (quadjax.sweep.LANES)

@@ -8,9 +8,16 @@ from nbclient import NotebookClient
 from nbclient.exceptions import CellExecutionError
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
+# the default suite runs the paper's scenarios; the others (tuning, sweeps, controllers,
+# worst cases, the explorer: a minute or more each) run with -m slow
+DEFAULT = {"01_paper_scenarios"}
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+@pytest.mark.parametrize(
+    "path",
+    [pytest.param(p, marks=() if p.stem in DEFAULT else pytest.mark.slow) for p in NOTEBOOKS],
+    ids=[p.stem for p in NOTEBOOKS],
+)
 def test_notebook_runs(path, monkeypatch, tmp_path):
     monkeypatch.setenv("QUADJAX_NOTEBOOK_DURATION", "3")
     monkeypatch.setenv("QUADJAX_NOTEBOOK_SMALL", "1")

@@ -204,6 +204,7 @@ def test_inertia_sweep_of_scenario2_keeps_every_flight_with_the_paper_observer()
     np.testing.assert_array_equal(paper[:, 2:6], thrust[:, 2:6])  # the same draws
 
 
+@pytest.mark.slow  # two subprocesses joined by jax.distributed; the two-device test is the default check
 def test_two_local_processes_give_the_one_process_table(tmp_path):
     """--processes 2: two processes joined by jax.distributed (CPU collectives), each with
     its share of an odd count, gather the same metrics.csv as one process."""

@@ -95,6 +95,7 @@ def test_tune_end_to_end_small_lowers_the_validation_loss(tmp_path):
     assert summary["observer_xy"] == "virtual" and summary["steps"] == 4
 
 
+@pytest.mark.slow  # two float64 gradient compiles; the float64 central-difference test is the default check
 def test_per_flight_gradient_columns_are_each_flights_own():
     """The tuner's per-trajectory gradients: with the log-gains copied to every flight
     (6, B), column i of the gradient of sum_i J_i is flight i's gradient alone."""

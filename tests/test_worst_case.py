@@ -25,7 +25,9 @@ def _keys_and_factors(batch, spread=0.4, mass=0.1):
 
 
 @pytest.mark.parametrize(
-    "batch,realism,record_every", [(64, True, 0), (3, False, 10)], ids=["64-realism", "3-recorded"]
+    "batch,realism,record_every",
+    [pytest.param(64, True, 0, marks=pytest.mark.slow), (3, False, 10)],
+    ids=["64-realism", "3-recorded"],
 )
 def test_the_key_path_and_the_drawn_disturbance_fly_the_same_bits(batch, realism, record_every):
     sc = quadjax.build(2, duration=0.35, record_every=record_every, sensor_noise=realism,
@@ -130,6 +132,7 @@ def test_replay_reproduces_the_worst_case(small_worst_case, tmp_path, capsys):
     assert "replay of" in capsys.readouterr().out
 
 
+@pytest.mark.slow  # float64 gradients; the margin gradients' central-difference test is the default check
 def test_elasticities_match_finite_differences_float64():
     """d log M / d log theta of the sensitivity against central differences of log M in
     log theta, for a plant parameter, a gain channel and the gust scale, flight by flight."""

@@ -1,11 +1,11 @@
 r"""Adversarial training flights: the batch's worst flights, made worse by gradient.
 
-With ``TuneSpec.adversarial``, every adam step trains on the step's fresh draws plus
-``adversary.count`` hardened flights per scenario. They start from the worst flights of the
-previous step's batch (by their cost J; at the first step, the first draws), and climb
-``adversary.steps`` steps of projected gradient ascent on a failure margin of
-:mod:`quadjax.falsification` (default ``divergence``, the smooth distance to a flip), at the
-current gains:
+With ``TuneSpec.adversary``, every adam step trains on the step's fresh draws plus
+``adversary.count`` hardened flights per scenario (2 by default). They start from the worst
+flights of the previous step's batch (by their cost J; at the first step, the first draws),
+and climb ``adversary.steps`` steps of projected gradient ascent on a failure margin of
+:mod:`quadjax.falsification` (default ``divergence``, the smooth distance to a flip), at
+the current gains:
 
 - the flight's standard normals (gust and sensor) move along the normalised gradient, by
   ``2 radius / steps`` a step, and are projected back into the ball of radius ``radius``
@@ -38,7 +38,9 @@ from quadjax.validation import check_count, check_range, fail, spec_field
 class Adversary:
     """How the hardened flights of an adversarial tuning step are made (validated)."""
 
-    count: int = spec_field(4, "hardened flights per scenario and step", flag="--adversary-count")
+    # 2 of a batch of 16: on two held-out sets of 2,000 harsh flights, 2 kept 37 % of the
+    # paper's rms cut and 4 kept 30 %, neither losing a flight (docs/robustness.md)
+    count: int = spec_field(2, "hardened flights per scenario and step", flag="--adversary-count")
     steps: int = spec_field(
         3, "gradient-ascent steps per hardened flight", flag="--adversary-steps"
     )
