@@ -179,9 +179,13 @@ def power_current(s: BatteryState, power, m: BatteryModel):
     return power / (m.kappa * jnp.maximum(s.voltage, m.v_cutoff))
 
 
-def step(s: BatteryState, power, m: BatteryModel, config: SimConfig):
-    """One closed-loop step from rotor ``power`` [W]: ``(next_state, current [A])``."""
-    current = power_current(s, power, m)
+class BatteryInputs(NamedTuple):
+    power: jax.Array  # (*batch) rotor power drawn over the step [W]
+
+
+def step(s: BatteryState, inputs: BatteryInputs, m: BatteryModel, config: SimConfig):
+    """One closed-loop step drawing ``inputs.power``: ``(next_state, current [A])``."""
+    current = power_current(s, inputs.power, m)
     return advance(s, current, m, config.dt), current
 
 

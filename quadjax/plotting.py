@@ -1,7 +1,7 @@
 """Figures in the layout of the paper's (Figs 5-18): tracking, attitude, forces, 3-D path,
 battery (Fig 9) and gust (Fig 10); sweep distributions, tuning loss, battery discharge.
 
-Builders only: each returns matplotlib figures and writes nothing (:mod:`quadjax.io`
+Builders only: each returns matplotlib figures and writes nothing (:mod:`quadjax.reports`
 saves them). ``import quadjax`` does not import this module, so matplotlib loads only
 when a figure is asked for, and it never switches the backend (the CLI, which is headless,
 chooses Agg itself).

@@ -193,7 +193,7 @@ def step(state: SimState, params: Params, models: Models, noise, ref_fn, config:
 
     zeros3 = layout.zeros((3,), batch, dtype)
     if config.wind:
-        wind_next, g_xyz = wind.step(state.wind, wind.WindInputs(gust_noise), models.wind)
+        wind_next, g_xyz = wind.step(state.wind, wind.WindInputs(gust_noise), models.wind, config)
     else:
         wind_next, g_xyz = state.wind, zeros3
     g_zxy = _zxy(g_xyz)
@@ -213,7 +213,9 @@ def step(state: SimState, params: Params, models: Models, noise, ref_fn, config:
     obs_next, _ = observer.step(
         obs, observer.ObserverInputs(y_meas, u, gyro, ctrl.u_xy), params, config
     )
-    bat_next, current = battery.step(state.battery, power, models.battery, config)
+    bat_next, current = battery.step(
+        state.battery, battery.BatteryInputs(power), models.battery, config
+    )
 
     nxt = SimState(
         state.k + 1, plant_next, obs_next, ctrl_next, wind_next,

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 from jax.scipy.linalg import expm
 
 from quadjax import rng
-from quadjax.params import WindParams
+from quadjax.params import SimConfig, WindParams
 from quadjax.validation import check_count, check_positive, check_range
 
 
@@ -162,10 +162,11 @@ class WindInputs(NamedTuple):
     noise: jax.Array  # (5, *batch) the step's unit normals (block_noise)
 
 
-def step(x, inputs: WindInputs, model: WindModel, config=None):
+def step(x, inputs: WindInputs, model: WindModel, config: SimConfig):
     """``(filter state after the step, gust velocity at its start (x, y, z) [m/s])``,
-    (5, *batch) and (3, *batch), driven by the step's normals ``inputs.noise``. (The
-    discretisation step is in ``model``.)"""
+    (5, *batch) and (3, *batch), driven by the step's normals ``inputs.noise``. The step
+    has the loop's common shape; its discretisation (``config.dt``) is already in
+    ``model`` (:func:`discretise`)."""
     return _matvec(model.a_d, x) + _matvec(model.noise_chol, inputs.noise, lower=True), gust(
         x, model
     )

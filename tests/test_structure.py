@@ -176,6 +176,28 @@ def test_register_refuses_a_controller_without_observer_gains_or_declarations():
         register(toy._replace(name="afbc"))
 
 
+def test_every_part_of_the_loop_has_the_one_step_shape():
+    """step(state, inputs, params, config): four positional parameters, none optional, the
+    inputs a NamedTuple, the config the whole SimConfig (docs/architecture.md, One step)."""
+    import inspect
+    import typing
+
+    from quadjax import battery, controllers, observer, plant, wind
+    from quadjax.params import SimConfig
+
+    steps = {"plant": plant.step, "observer": observer.step, "wind": wind.step,
+             "battery": battery.step}  # fmt: skip
+    steps.update({f"controller {c.name}": c.step for c in controllers.CONTROLLERS.values()})
+    for name, fn in steps.items():
+        params = list(inspect.signature(fn).parameters.values())
+        assert len(params) == 4, f"{name}: {[p.name for p in params]}"
+        assert all(p.default is inspect.Parameter.empty for p in params), name
+        hints = typing.get_type_hints(fn)
+        inputs, config = hints[params[1].name], hints[params[3].name]
+        assert issubclass(inputs, tuple) and hasattr(inputs, "_fields"), f"{name}: {inputs}"
+        assert config is SimConfig, f"{name}: {config}"
+
+
 def test_import_quadjax_does_not_import_matplotlib():
     code = "import quadjax, sys; assert 'matplotlib' not in sys.modules; quadjax.plotting"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
