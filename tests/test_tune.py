@@ -165,13 +165,15 @@ def _interrupt_at(step):
     return hook
 
 
-@pytest.mark.parametrize("method", ["adam", "random", "cmaes"])
+@pytest.mark.parametrize("method", ["adam", "random", "cmaes", "adversarial"])
 def test_resume_after_an_interrupt_gives_the_uninterrupted_result(method, tmp_path):
     if method == "cmaes":
         pytest.importorskip("evosax")
     sc = quadjax.build(2, duration=0.5)
+    adv = {"adversary": tune.Adversary(count=1, steps=1)} if method == "adversarial" else {}
+    method = "adam" if adv else method
     spec = tune.TuneSpec(
-        steps=4, batch=4, val_every=2, val_count=4, method=method, val_duration=0.5
+        steps=4, batch=4, val_every=2, val_count=4, method=method, val_duration=0.5, **adv
     )
     whole = tune.tune(sc, spec)
     ck = tmp_path / tune.CHECKPOINT
@@ -184,9 +186,17 @@ def test_resume_after_an_interrupt_gives_the_uninterrupted_result(method, tmp_pa
     drop = ("step_s", "wall_s")
     strip = lambda h: [{k: v for k, v in r.items() if k not in drop} for r in h]  # noqa: E731
     assert strip(resumed.history) == strip(whole.history)
-    assert [r["flights"] for r in resumed.history] == [0, 4, 8, 12, 16]
+    per_step = 4 + (2 if adv else 0)  # and the hardened flight and its ascent
+    assert [r["flights"] for r in resumed.history] == [per_step * i for i in range(5)]
     other = tune.TuneSpec(
-        steps=4, batch=4, val_every=2, val_count=4, method=method, val_duration=0.5, lr=0.1
+        steps=4,
+        batch=4,
+        val_every=2,
+        val_count=4,
+        method=method,
+        val_duration=0.5,
+        lr=0.1,
+        **adv,
     )
     with pytest.raises(quadjax.ValidationError, match="another run"):
         tune.tune(sc, other, checkpoint=ck, resume=True)

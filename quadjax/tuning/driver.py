@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from quadjax import disturbance as dist
 from quadjax.controllers import get_controller
 from quadjax.params import SUBSYSTEMS, Saturation, as_arrays
 from quadjax.progress import Progress
@@ -20,7 +21,7 @@ from quadjax.scenarios import Scenario
 from quadjax.tuning import checkpoint as ckpt
 from quadjax.tuning import methods
 from quadjax.tuning.adversarial import Adversary, concat, harden, worst_starts
-from quadjax.tuning.loss import LossWeights
+from quadjax.tuning.loss import LossWeights, with_log_gains
 from quadjax.tuning.ordering import order_bound, order_ok, order_ratios
 from quadjax.tuning.validation import TAIL_COUNT, Validator, energy_refs, validation_score
 from quadjax.validation import (
@@ -260,8 +261,8 @@ def tune(
             for j, (d, seed) in enumerate(zip(draws, train_seeds, strict=True))
         ]  # fmt: skip
 
-    def first_starts():
-        return [dist_take_first(d, adv.count) for d in step_draws(1)]
+    def first_starts():  # the first draws of step 1: there is no ranking before it
+        return [dist.take(d, jnp.arange(adv.count)) for d in step_draws(1)]
 
     fp = ckpt.fingerprint(spec, scs, names)
     path = None if checkpoint is None else Path(checkpoint)
@@ -293,8 +294,8 @@ def tune(
         fresh = step_draws(step)
         t0 = time.perf_counter()
         if adv is not None:
-            p_now = [lp._replace(gains=lp.gains._replace(**{k: jnp.exp(v) for k, v in
-                     method.current(state).items()})) for lp in legs_params]  # fmt: skip
+            now = method.current(state)
+            p_now = [lp._replace(gains=with_log_gains(lp.gains, now)) for lp in legs_params]
             hard = [harden(p, st, spreads, adv, ref_fn=r, config=c)[0]
                     for p, st, r, c in zip(p_now, starts, ref_fns, configs, strict=True)]  # fmt: skip
             fresh = [concat(f, h) for f, h in zip(fresh, hard, strict=True)]
@@ -352,8 +353,3 @@ def tune(
         tuple(s.number for s in scs), order, flights,
         wall0 + time.perf_counter() - t_run, val_flights,
     )  # fmt: skip
-
-
-def dist_take_first(d, k: int):
-    """The first ``k`` flights of a batch (an adversarial run's first starts)."""
-    return jax.tree_util.tree_map(lambda x: x[..., :k], d)
