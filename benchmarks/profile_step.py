@@ -1,0 +1,163 @@
+"""Where a step's time goes: the compiled closed-loop step of a sweep chunk, profiled.
+
+Prints and saves (results/profile_step.json):
+
+- the fused loops per step: the fusions (and other kernels) of the scan body's HLO after
+  optimisation, by kind;
+- the fixed cost per step: steady-state seconds per step at B = 64 and B = 128 (a step
+  that costs the same at both is overhead, not work);
+- the cost per flight-step at B = 4096, in nanoseconds and in cycles of this CPU's clock
+  (``/proc/cpuinfo``);
+- whether the hot loops vectorise: the share of the step's LLVM IR functions that hold
+  vector instructions (``<N x float>``), from XLA's dump.
+
+``python benchmarks/profile_step.py [--scenario 1] [--duration 2]`` (about 2 minutes on 2
+cores). Compile time is reported apart from the steady state; the machine is noisy, so read
+the fixed and per-flight costs as ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+DUMP = Path(tempfile.mkdtemp(prefix="quadjax-xla-dump-"))
+os.environ["XLA_FLAGS"] = (
+    f"{os.environ.get('XLA_FLAGS', '')} --xla_dump_to={DUMP} --xla_dump_hlo_as_text "
+    "--xla_force_host_platform_device_count=1"
+).strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import quadjax  # noqa: E402
+from quadjax.params import as_arrays  # noqa: E402
+from quadjax.sampling import sample_factors, trajectory_keys  # noqa: E402
+from quadjax.simulate import perturb, rollout_jit  # noqa: E402
+
+HERE = Path(__file__).parent / "results"
+
+
+def _cpu_mhz() -> float | None:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return None
+    mhz = [float(m) for m in re.findall(r"cpu MHz\s*:\s*([\d.]+)", text)]
+    return float(np.mean(mhz)) if mhz else None
+
+
+def _batch(sc, b):
+    params = as_arrays(sc.params)
+    keys, _ = trajectory_keys(0, np.arange(b))
+    fac = jnp.asarray(sample_factors(0, np.arange(b), 0.4).T, jnp.result_type(float))
+    return perturb(params, fac), keys
+
+
+def _time(sc, b, repeats=3):
+    p, k = _batch(sc, b)
+    t0 = time.perf_counter()
+    jax.block_until_ready(rollout_jit(p, k, sc.ref_fn, sc.config))
+    compile_s = time.perf_counter() - t0
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(rollout_jit(p, k, sc.ref_fn, sc.config))
+        best = min(best, time.perf_counter() - t0)
+    return compile_s, best / sc.config.n_steps  # seconds per step
+
+
+def _step_kernels(sc, b) -> dict:
+    """Kernels of the step: the optimised HLO's computation with the most fusions is the
+    scan body of a block of steps' inner loop; its fusions and wrapped single ops, by kind."""
+    p, k = _batch(sc, b)
+    hlo = rollout_jit.lower(p, k, sc.ref_fn, sc.config).compile().as_text()
+    comps, name = {}, None
+    for line in hlo.split("\n"):
+        if line and not line.startswith(" ") and line.rstrip().endswith("{"):
+            name = line.split(" ", 1)[0]
+            comps[name] = []
+        elif name is not None:
+            comps[name].append(line)
+    body = max(comps, key=lambda c: sum(" fusion(" in x for x in comps[c]))
+    kinds = {}
+    for line in comps[body]:
+        m = re.search(r" fusion\(.*kind=(k\w+)", line)
+        kind = m.group(1) if m else ("wrapped op" if "calls=%wrapped_" in line else None)
+        if kind:
+            kinds[kind] = kinds.get(kind, 0) + 1
+    return {"step_computation": body, "kernels_in_step": kinds,
+            "kernels_total": sum(kinds.values())}  # fmt: skip
+
+
+def _vectorised() -> dict:
+    ir = sorted(DUMP.glob("*.ll")) + sorted(DUMP.glob("*ir-with-opt*"))
+    functions = vector = 0
+    for path in ir:
+        for fn in re.split(r"\ndefine ", path.read_text(errors="ignore"))[1:]:
+            functions += 1
+            vector += bool(re.search(r"<\d+ x (float|double)>", fn))
+    return {"ir_files": len(ir), "functions": functions, "with_vector_ops": vector,
+            "share": vector / functions if functions else None}  # fmt: skip
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", type=int, default=1)
+    ap.add_argument("--duration", type=float, default=2.0)
+    ap.add_argument("--out", default=str(HERE / "profile_step.json"))
+    a = ap.parse_args(argv)
+    sc = quadjax.build(a.scenario, duration=a.duration, record_every=0)
+    mhz = _cpu_mhz()
+    rows = {}
+    for b in (64, 128, 4096):
+        compile_s, per_step = _time(sc, b)
+        rows[b] = {"compile_s": compile_s, "s_per_step": per_step,
+                   "ns_per_flight_step": 1e9 * per_step / b}  # fmt: skip
+        print(
+            f"B = {b:5d}: {1e6 * per_step:8.1f} us per step, "
+            f"{rows[b]['ns_per_flight_step']:7.1f} ns per flight-step (compile {compile_s:.1f} s)"
+        )
+    kernels = _step_kernels(sc, 4096)
+    out = {
+        "machine": {"platform": platform.platform(), "cpu_mhz": mhz,
+                    "jax": jax.__version__, "dtype": str(jnp.result_type(float))},
+        "scenario": a.scenario, "duration": a.duration, "batches": rows, **kernels,
+        "fixed_cost_us_per_step": 1e6 * min(rows[64]["s_per_step"], rows[128]["s_per_step"]),
+        "cycles_per_flight_step_4096": None if mhz is None else
+        rows[4096]["ns_per_flight_step"] * mhz / 1e3,
+        "vectorisation": _vectorised(),
+    }  # fmt: skip
+    print(
+        f"kernels in the step ({kernels['step_computation']}): {kernels['kernels_total']}, "
+        f"{kernels['kernels_in_step']}"
+    )
+    print(
+        f"fixed cost: {out['fixed_cost_us_per_step']:.1f} us per step (B = 64 and 128: "
+        f"{1e6 * rows[64]['s_per_step']:.1f}, {1e6 * rows[128]['s_per_step']:.1f})"
+    )
+    if mhz:
+        print(
+            f"B = 4096: {out['cycles_per_flight_step_4096']:.0f} cycles per flight-step at "
+            f"{mhz:.0f} MHz"
+        )
+    v = out["vectorisation"]
+    print(
+        f"LLVM IR functions with vector instructions: {v['with_vector_ops']} of "
+        f"{v['functions']} ({v['ir_files']} IR files)"
+    )
+    Path(a.out).write_text(json.dumps(out, indent=2))
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
