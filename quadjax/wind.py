@@ -214,7 +214,7 @@ def _dryden_gust(key, n_steps, dt, params):
     noise = block_noise(noise_keys(key), 0, n_steps, model.a_d.dtype)
 
     def body(x, n):
-        return step(x, WindInputs(n), model)
+        return step(x, WindInputs(n), model, None)  # no loop here: the model holds dt
 
     _, out = jax.lax.scan(body, init(model, key), noise)
     return out

@@ -70,6 +70,7 @@ def test_loss_falls_on_a_small_problem():
 def test_tune_end_to_end_small_lowers_the_validation_loss(tmp_path):
     sc = quadjax.build(2, duration=1.0)
     spec = tune.TuneSpec(steps=4, batch=4, val_every=2, val_count=8, val_duration=1.0)
+    compiled = jit_cache_size(tune.methods._adam_step)
     res = quadjax.tune(sc, spec)
     start, best = res.history[0]["val_loss"], min(v for v in res.val_loss if np.isfinite(v))
     assert res.best_step > 0 and best < 0.97 * start  # adam's steps beat the paper's gains
@@ -78,7 +79,7 @@ def test_tune_end_to_end_small_lowers_the_validation_loss(tmp_path):
         v = np.asarray(getattr(res.gains, n))
         assert v.shape == (6,) and np.all(np.isfinite(v)) and np.all(v > 0)
     assert [r["step"] for r in res.history] == [0, 1, 2, 3, 4]
-    assert jit_cache_size(tune.methods._adam_step) == 1  # no recompilation across steps
+    assert jit_cache_size(tune.methods._adam_step) <= compiled + 1  # one compile for 4 steps
     reports.write_tune(tmp_path, res, spec, sc)
     back = quadjax.load_gains(tmp_path / "gains.json")
     for n in quadjax.params.GAIN_NAMES:
