@@ -96,7 +96,7 @@ def test_events_parse_and_name_the_field():
         R.FailureSpec(method="subset")
 
 
-@pytest.mark.parametrize("method", [pytest.param("mc", marks=pytest.mark.slow), "is"])
+@pytest.mark.parametrize("method", ["mc", pytest.param("is", marks=pytest.mark.slow)])
 def test_cli_failure_prob_writes_its_summary(method, tmp_path):
     out = tmp_path / method
     args = ["failure-prob", "--scenario", "2", "--duration", "0.5", "--event", "tilt:8",

@@ -203,11 +203,19 @@ def test_resume_after_an_interrupt_gives_the_uninterrupted_result(method, tmp_pa
         tune.tune(sc, other, checkpoint=ck, resume=True)
 
 
-def test_mixture_and_bad_method_settings():
+@pytest.mark.slow  # two scenarios' compiles; the single-scenario runs are the default check
+def test_a_mixture_of_scenarios_tunes_on_both():
     s2, s3 = quadjax.build(2, duration=0.3), quadjax.build(3, duration=0.3)
     spec = tune.TuneSpec(steps=1, batch=4, val_every=1, val_count=2, val_duration=0.3)
     res = tune.tune([s2, s3], spec)
     assert res.scenarios == (2, 3) and res.history[1]["flights"] == 4
+
+
+def test_bad_method_settings_are_refused_before_anything_flies():
+    with pytest.raises(quadjax.ValidationError, match="adversarial"):
+        tune.TuneSpec(method="cmaes", adversary=tune.Adversary())
+    with pytest.raises(quadjax.ValidationError, match="adversary.count"):
+        tune.TuneSpec(batch=4, adversary=tune.Adversary(count=5))
     with pytest.raises(quadjax.ValidationError, match="population"):
         tune.TuneSpec(batch=16, method="random", population=5)
     with pytest.raises(quadjax.ValidationError, match="method"):
@@ -261,6 +269,7 @@ def test_the_adversary_raises_the_margin_within_its_ball():
     assert np.all(np.abs(f[:3] - 1) <= 0.4 + 1e-6) and np.all(f[3] == 1)  # inside the box
 
 
+@pytest.mark.slow  # resume[adversarial] flies the same path in the default set
 def test_an_adversarial_run_trains_on_hardened_flights_and_screens_its_tail():
     sc = quadjax.build(2, duration=0.5)
     spec = tune.TuneSpec(steps=2, batch=4, val_every=1, val_count=4, val_duration=0.5,
@@ -269,5 +278,3 @@ def test_an_adversarial_run_trains_on_hardened_flights_and_screens_its_tail():
     assert res.flights == 2 * (4 + 2 * (1 + 1))  # fresh, hardened, and the ascent's flights
     screened = [r["tail_diverged"] for r in res.history[1:] if r["tail_diverged"] is not None]
     assert all(n == 0 for n in screened)  # these gains lose none of the 6 tail flights
-    with pytest.raises(quadjax.ValidationError, match="adversarial"):
-        tune.TuneSpec(method="cmaes", adversary=tune.Adversary())
