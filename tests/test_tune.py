@@ -166,7 +166,9 @@ def _interrupt_at(step):
     return hook
 
 
-@pytest.mark.parametrize("method", ["adam", "random", "cmaes", "adversarial"])
+@pytest.mark.parametrize(  # adversarial resumes adam's state and more; plain adam with -m slow
+    "method", [pytest.param("adam", marks=pytest.mark.slow), "random", "cmaes", "adversarial"]
+)
 def test_resume_after_an_interrupt_gives_the_uninterrupted_result(method, tmp_path):
     if method == "cmaes":
         pytest.importorskip("evosax")
