@@ -43,10 +43,8 @@ def centres_and_widths(dtype=None):
     return c, s
 
 
-def normalised_sets(v, centres, width):
-    """Normalised memberships (n, 3, *batch), summing to 1 over the sets, of the inputs ``v``
-    (n, *batch) of ``n`` subsystems with symmetric centres (n, 3), ``(-c, 0, c)``, and
-    widths (n,): the one-exponential form of the module docstring."""
+def _sets(v, centres, width):
+    """The three normalised memberships, set -c, 0, +c, each (n, *batch)."""
     nb = v.ndim - 1
     c, w2 = centres[:, 2], width**2
     t = v * lift(c / w2, nb)
@@ -55,15 +53,21 @@ def normalised_sets(v, centres, width):
     u = jnp.exp(-jnp.where(ahead, t, -t))
     inv = 1.0 / (u + k * (1.0 + u * u))
     near, far = k * inv, k * (u * u) * inv
-    return jnp.stack([jnp.where(ahead, far, near), u * inv, jnp.where(ahead, near, far)], axis=1)
+    return jnp.where(ahead, far, near), u * inv, jnp.where(ahead, near, far)
+
+
+def normalised_sets(v, centres, width):
+    """Normalised memberships (n, 3, *batch), summing to 1 over the sets, of the inputs ``v``
+    (n, *batch) of ``n`` subsystems with symmetric centres (n, 3), ``(-c, 0, c)``, and
+    widths (n,): the one-exponential form of the module docstring."""
+    return jnp.stack(_sets(v, centres, width), axis=1)
 
 
 def rules(v1, v2, centres, width):
     """The nine rule activations of :func:`basis` as a list of nine (n, *batch) arrays (the
     AFBC's step uses them rule by rule, so the (n, 9, *batch) stack is never built)."""
-    p = normalised_sets(v1, centres, width)
-    q = normalised_sets(v2, centres, width)
-    return [p[:, a] * q[:, b] for a in range(3) for b in range(3)]
+    p, q = _sets(v1, centres, width), _sets(v2, centres, width)
+    return [p[a] * q[b] for a in range(3) for b in range(3)]
 
 
 def basis(v1, v2, centres, width):

@@ -55,22 +55,26 @@ class ControllerState(NamedTuple):
     """Kept per group of loops, attitude (phi, theta, psi) and position (z, x, y), as the
     step computes them (a concatenation of the two would copy the weights every step)."""
 
-    theta_att: jax.Array  # (3, 9, *batch) fuzzy weights Theta_i of the attitude loops
-    theta_pos: jax.Array  # (3, 9, *batch) of the position loops
+    # The fuzzy weights Theta_i, rule by rule: nine (3, *batch) leaves per group, not one
+    # (3, 9, *batch) array, so that a rule's update is one contiguous loop of its own
+    theta_att: tuple  # 9 x (3, *batch), the attitude loops' weights of rules 0..8
+    theta_pos: tuple  # 9 x (3, *batch), the position loops'
+
     eps_att: jax.Array  # (3, *batch) robust-term gains epsilon_hat_i, attitude loops
     eps_pos: jax.Array  # (3, *batch) position loops
     filt: FilterState  # the command filter of (phi_d, theta_d)
 
 
 def init(dtype=None, batch_shape=()) -> ControllerState:
-    z9, z = zeros((3, 9), batch_shape, dtype), zeros((3,), batch_shape, dtype)
-    return ControllerState(z9, z9, z, z, filter_init(dtype, batch_shape))
+    z = zeros((3,), batch_shape, dtype)
+    rules = tuple(z for _ in range(9))
+    return ControllerState(rules, rules, z, z, filter_init(dtype, batch_shape))
 
 
 def _loops(x1d, x1d_dot, x1hat, x2hat, theta, eps, g: Gains, centres, widths, dt, position):
     """Backstepping, fuzzy, robust and PD terms of a group of subsystems, and the Euler step
-    of its adaptive laws: states (n, *batch), weights ``theta`` (n, 9, *batch); ``[:, None]``
-    puts a per-subsystem value beside the rule axis. Returns ``(u, theta_next, eps_next)``."""
+    of its adaptive laws: states (n, *batch), weights ``theta`` nine (n, *batch) leaves, one
+    per rule. Returns ``(u, theta_next, eps_next)``."""
     z1 = x1d - x1hat
     alpha = x1d_dot + g.c1 * z1
     z2 = alpha - x2hat
@@ -79,10 +83,9 @@ def _loops(x1d, x1d_dot, x1hat, x2hat, theta, eps, g: Gains, centres, widths, dt
     else:
         phi = fuzzy.rules(x1hat, x2hat, centres, widths)
     robust = jnp.tanh(z2 / g.iota)
-    u = sum(theta[:, k] * phi[k] for k in range(9)) + eps * robust + g.c2 * z2  # Theta^T phi
-    theta_next = jnp.stack(
-        [theta[:, k] + dt * (g.gamma * z2 * phi[k] - g.sigma1 * theta[:, k]) for k in range(9)],
-        axis=1,
+    u = sum(theta[k] * phi[k] for k in range(9)) + eps * robust + g.c2 * z2  # Theta^T phi
+    theta_next = tuple(
+        theta[k] + dt * (g.gamma * z2 * phi[k] - g.sigma1 * theta[k]) for k in range(9)
     )
     eps_next = eps + dt * (g.eta * z2 * robust - g.sigma2 * eps)
     return u, theta_next, eps_next
