@@ -558,7 +558,7 @@ def cmd_tune(a) -> int:
         return 130
     reports.write_tune(out, result, spec, scs[0], command=" ".join(["quadjax", *a.argv]))
     first = result.history[0]["val_loss"]
-    best = min(r["val_loss"] for r in result.history if r["val_loss"] is not None)
+    best = result.best_score
     print(f"  validation score (mean position rms [m]): starting gains {first:.4f}, best "
           f"{best:.4f} at step {result.best_step}")  # fmt: skip
     print(f"  first step (compile) {result.compile_s:.1f} s, then {result.step_s:.2f} s per step")

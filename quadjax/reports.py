@@ -112,7 +112,7 @@ def tune_provenance(result, spec, sc, command: str | None = None) -> dict:
         "validation_seed": one([sampling.stream_seed(spec.base_seed, sampling.VALIDATION_STREAM + j)
                                 for j in range(len(scenarios))]),
         "validation_count": spec.val_count, "validation_score_start": scores[0] if scores else None,
-        "validation_score_best": min(scores) if scores else None, "best_step": result.best_step,
+        "validation_score_best": result.best_score, "best_step": result.best_step,
         "order": result.order,
         "quadjax_version": version("quadjax"), "jax_version": jax.__version__,
     }  # fmt: skip

@@ -74,6 +74,7 @@ def test_tune_end_to_end_small_lowers_the_validation_loss(tmp_path):
     res = quadjax.tune(sc, spec)
     start, best = res.history[0]["val_loss"], min(v for v in res.val_loss if np.isfinite(v))
     assert res.best_step > 0 and best < 0.97 * start  # adam's steps beat the paper's gains
+    assert res.best_score == res.history[res.best_step]["val_loss"]  # the returned point's
     assert res.flights == 4 * 4 and res.to_pandas().shape[0] == 5
     for n in ("c1", "c2", "gamma"):
         v = np.asarray(getattr(res.gains, n))
@@ -125,7 +126,8 @@ def test_gains_json_keeps_its_provenance_apart(tmp_path):
 
     sc = quadjax.build(2, duration=0.2)
     res = tune.TuneResult(quadjax.Gains(c1=np.array([1.0, 1, 1, 2, 2, 2])), ("c1",),
-                          [{"val_loss": 0.3}, {"val_loss": 0.2}], 1, 0.0, 0.0)  # fmt: skip
+                          [{"val_loss": 0.3}, {"val_loss": 0.2}], 1, 0.0, 0.0,
+                          best_score=0.2)  # fmt: skip
     spec = tune.TuneSpec(steps=1, batch=2, base_seed=5)
     inputs.save_gains(
         tmp_path / "g.json", res.gains, reports.tune_provenance(res, spec, sc, "quadjax tune")
@@ -279,4 +281,5 @@ def test_an_adversarial_run_trains_on_hardened_flights_and_screens_its_tail():
     res = quadjax.tune(sc, spec)
     assert res.flights == 2 * (4 + 2 * (1 + 1))  # fresh, hardened, and the ascent's flights
     screened = [r["tail_diverged"] for r in res.history[1:] if r["tail_diverged"] is not None]
+    assert res.best_score == res.history[res.best_step]["val_loss"]
     assert all(n == 0 for n in screened)  # these gains lose none of the 6 tail flights

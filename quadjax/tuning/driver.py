@@ -156,6 +156,7 @@ class TuneResult:
     flights: int = 0  # training flights simulated (hardened ones and the ascent's included)
     wall_s: float = 0.0
     val_flights: int = 0  # validation and tail-screen flights (at the validation length)
+    best_score: float | None = None  # the returned gains' validation score
 
     @property
     def val_loss(self) -> np.ndarray:
@@ -351,5 +352,5 @@ def tune(
         best.gains, names, history, best.step, compile_s,
         float(np.mean(t_steps)) if t_steps else float("nan"), spec.method,
         tuple(s.number for s in scs), order, flights,
-        wall0 + time.perf_counter() - t_run, val_flights,
+        wall0 + time.perf_counter() - t_run, val_flights, best.score,
     )  # fmt: skip
