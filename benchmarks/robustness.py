@@ -42,7 +42,7 @@ HERE = Path(__file__).parent / "results"
 def _first_failure(sc, count, seed) -> dict:
     """Random sampling's first diverged flight (1-based), in a sweep of ``count``."""
     r = sweep.run_sweep(sc, sweep.SweepSpec(count, 0.4, base_seed=seed))
-    div = np.flatnonzero(r.table[:, sweep.COLUMNS.index("diverged")] > 0.5)
+    div = np.flatnonzero(r.diverged)
     return {"flights": count, "diverged": int(len(div)),
             "first_failure_at": int(div[0]) + 1 if len(div) else None,
             "wall_s": r.summary["performance"]["wall_s"]}  # fmt: skip

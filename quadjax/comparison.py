@@ -19,7 +19,7 @@ from quadjax.controllers import get_controller
 from quadjax.sampling import HELD_OUT_SEED
 from quadjax.scenarios import build
 from quadjax.simulate import flight_metrics
-from quadjax.sweep import COLUMNS, SweepResult, SweepSpec, metrics_table, position_rms, run_sweep
+from quadjax.sweep import SweepResult, SweepSpec, metrics_table, run_sweep
 from quadjax.validation import fail
 
 ROW_FIELDS = (
@@ -29,19 +29,17 @@ ROW_FIELDS = (
 )  # fmt: skip
 
 
-def _row(controller, gains_label, scenario, table) -> dict:
-    col = {c: i for i, c in enumerate(COLUMNS)}
-    pos = position_rms(table)
-    mpe = table[:, col["max_pos_err"]]
-    tilt = np.maximum(table[:, col["max_roll_deg"]], table[:, col["max_pitch_deg"]])
+def _row(controller, gains_label, scenario, r: SweepResult) -> dict:
+    pos, mpe = r.position_rms, r.column("max_pos_err")
+    tilt = np.maximum(r.column("max_roll_deg"), r.column("max_pitch_deg"))
     p = lambda v, q: float(np.percentile(v, q))  # noqa: E731
     return {
         "controller": controller, "gains": gains_label, "scenario": scenario,
-        "flights": int(len(table)), "diverged": int((table[:, col["diverged"]] > 0.5).sum()),
+        "flights": len(r), "diverged": int(r.diverged.sum()),
         "pos_rms_p50": p(pos, 50), "pos_rms_p95": p(pos, 95), "pos_rms_max": float(pos.max()),
         "max_pos_err_p50": p(mpe, 50), "max_pos_err_p95": p(mpe, 95),
         "max_pos_err_max": float(mpe.max()), "max_tilt_deg": float(tilt.max()),
-        "energy_j_mean": float(table[:, col["energy_j"]].mean()),
+        "energy_j_mean": float(r.column("energy_j").mean()),
     }  # fmt: skip
 
 
@@ -111,8 +109,9 @@ def compare(
             sc2 = build(2, duration=duration, controller=c, gains=g)
             r = run_sweep(sc2, spec, progress=progress)
             sweeps[c, label] = r
-            rows.append(_row(c, label, 2, r.table))
+            rows.append(_row(c, label, 2, r))
             m3 = flight_metrics(build(3, controller=c, gains=g, duration=scenario3_duration))
             one = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], m3)
-            rows.append(_row(c, label, 3, metrics_table([0], 0, [[1.4, 1.4, 1.4, 1.0]], one)))
+            table3 = metrics_table([0], 0, [[1.4, 1.4, 1.4, 1.0]], one)  # one flight
+            rows.append(_row(c, label, 3, SweepResult(table3, {}, SweepSpec(1, 0.0), c)))
     return CompareResult(rows, spec, sweeps)

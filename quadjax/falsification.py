@@ -54,13 +54,13 @@ import numpy as np
 import optax
 
 from quadjax import disturbance as dist
-from quadjax.metrics import NAMES, Metrics
+from quadjax.metrics import Metrics
 from quadjax.params import as_arrays
 from quadjax.progress import Progress
 from quadjax.sampling import draw_disturbance, stream_seed
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
-from quadjax.sweep import COLUMNS, SweepSpec, run_sweep, shard_last
+from quadjax.sweep import SweepSpec, run_sweep, shard_last
 from quadjax.validation import (
     check_count,
     check_range,
@@ -329,8 +329,6 @@ def random_worst(sc: Scenario, spec: WorstCaseSpec, count: int, seed: int) -> di
     :func:`quadjax.sweep.run_sweep` with base seed ``seed`` (the flights ``quadjax sweep
     --seed SEED`` flies), and its wall time: the baseline at an equal budget."""
     r = run_sweep(sc, SweepSpec(count, spec.inertia_spread, spec.mass_spread, base_seed=seed))
-    table = r.table
-    m = Metrics(*(table[:, COLUMNS.index(n)] for n in NAMES))
-    margin = np.asarray(MARGINS[spec.margin].of(m), np.float64)
+    margin = np.asarray(MARGINS[spec.margin].of(r.metrics), np.float64)
     return {"flights": count, "worst": float(np.max(margin)), "diverged": int(r.summary["diverged"]),
             "wall_s": r.summary["performance"]["wall_s"], "seed": seed}  # fmt: skip

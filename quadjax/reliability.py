@@ -55,13 +55,13 @@ import numpy as np
 from jax.scipy.special import ndtr, ndtri
 
 from quadjax import disturbance as dist
-from quadjax.metrics import NAMES, Metrics
+from quadjax.metrics import Metrics
 from quadjax.params import as_arrays
 from quadjax.progress import Progress
 from quadjax.sampling import draw_disturbance
 from quadjax.scenarios import Scenario
 from quadjax.simulate import rollout
-from quadjax.sweep import COLUMNS, SweepSpec, run_sweep, shard_last
+from quadjax.sweep import SweepSpec, run_sweep, shard_last
 from quadjax.validation import (
     check_count,
     check_range,
@@ -314,8 +314,7 @@ def failure_probability(sc: Scenario, spec: FailureSpec | None = None, *,
         r = run_sweep(sc, SweepSpec(spec.flights, spec.inertia_spread, spec.mass_spread,
                                     base_seed=spec.seed), progress=progress, out=out,
                       resume=resume)  # fmt: skip
-        m = Metrics(*(jnp.asarray(r.table[:, COLUMNS.index(n)]) for n in NAMES))
-        m = m._replace(diverged=m.diverged > 0.5)
+        m = jax.tree_util.tree_map(jnp.asarray, r.metrics)
         failed = np.asarray(limit_state(m, event)[1])
         k = int(failed.sum())
         lo, hi = wilson(k, spec.flights)

@@ -130,6 +130,12 @@ class SweepResult:
         """Per flight, sqrt(rms_x^2 + rms_y^2 + rms_z^2) [m]."""
         return position_rms(self.table)
 
+    @property
+    def metrics(self) -> metrics.Metrics:
+        """Every metric as a column (numpy, booleans as bool), in the in-graph
+        :class:`~quadjax.metrics.Metrics` the margins and limit states read."""
+        return metrics.Metrics(*(self.column(n) for n in metrics.NAMES))
+
     def to_pandas(self):
         """The table as a pandas DataFrame (index and seed as integers, flags as bools, the
         controller as a column). Needs pandas: ``pip install 'quadjax[jupyter]'``."""

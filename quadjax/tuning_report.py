@@ -23,7 +23,7 @@ from quadjax.sampling import HELD_OUT_SEED
 from quadjax.scenarios import build
 from quadjax.simulate import flight_metrics
 from quadjax.statistics import to_python
-from quadjax.sweep import COLUMNS, SweepSpec, position_rms, run_sweep
+from quadjax.sweep import SweepSpec, run_sweep
 
 # The realism levels a run trains at and every set is judged at: the paper's model, the cited
 # sensor noise and rotor lag (quadjax.params.SENSOR_STD_TYPICAL, ROTOR_TAU_TYPICAL), and a
@@ -60,13 +60,12 @@ def held_out(sc, gains, count: int, inertia_spread: float = 0.4, seed: int = HEL
     """``gains`` on ``count`` held-out flights of ``sc``: a dict of the report's numbers
     and the per-flight position rms (a diverged flight at the rms it flew)."""
     s = sc.replace(params=sc.params._replace(gains=gains))
-    table = run_sweep(s, SweepSpec(count, inertia_spread, base_seed=seed)).table
-    pos = position_rms(table)
-    col = {c: i for i, c in enumerate(COLUMNS)}
+    r = run_sweep(s, SweepSpec(count, inertia_spread, base_seed=seed))
+    pos = r.position_rms
     return {
         "mean": float(pos.mean()), "worst_decile": worst_decile(pos),
-        "diverged": int((table[:, col["diverged"]] > 0.5).sum()),
-        "energy_j": float(table[:, col["energy_j"]].mean()), "pos_rms": pos.tolist(),
+        "diverged": int(r.diverged.sum()), "energy_j": float(r.column("energy_j").mean()),
+        "pos_rms": pos.tolist(),
     }  # fmt: skip
 
 

@@ -6,7 +6,7 @@ Adding one: its gains pytree (with the observer's ``k1, k2``), ``init``, ``step`
 sweeps, tuning and the CLI pick it up by name (``SimConfig.controller``, ``--controller``).
 """
 
-from quadjax.controllers.base import UNDECLARED, ControlInputs, Controller, ControlOutputs
+from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
 from quadjax.validation import ValidationError, fail
 
 #: The registered controllers by name (filled by :func:`register`).
@@ -37,7 +37,7 @@ def register(controller: Controller, *, replace: bool = False) -> Controller:
             if g not in fields:
                 fail(f"controller {name}: {group}", g, f"gain names among {', '.join(fields)}")
     lp = controller.loop_polynomial
-    if isinstance(lp, str) and lp == UNDECLARED or not (lp is None or callable(lp)):
+    if not (lp is None or callable(lp)):  # UNDECLARED, the default, is neither
         raise ValidationError(
             f"controller {name}: declare loop_polynomial, f(gains) -> (a1, a0) of the loop's "
             "error polynomial s^2 + a1 s + a0 per channel, or None if it has none",

@@ -50,6 +50,10 @@ class ControlOutputs(NamedTuple):
     att_d: jax.Array  # (3,) desired (phi, theta, psi) [rad] (phi_d, theta_d before filtering)
 
 
+#: The default of ``Controller.loop_polynomial``: not declared, which ``register`` refuses.
+UNDECLARED = "undeclared"
+
+
 class Controller(NamedTuple):
     name: str
     gains: type  # NamedTuple of arrays; gains() are the defaults
@@ -59,9 +63,5 @@ class Controller(NamedTuple):
     nonnegative: tuple = ()  # gains that must be >= 0
     tunable: tuple = ()  # the gains `quadjax tune` tunes by default
     doc: str = ""  # one line for --help and errors
-    # f(gains) -> (a1, a0) of the loop's error polynomial per channel, or None: no such loop.
-    # Must be declared (register refuses UNDECLARED).
-    loop_polynomial: Callable | None | str = "undeclared"
-
-
-UNDECLARED = "undeclared"
+    # f(gains) -> (a1, a0) of the loop's error polynomial per channel, or None: no such loop
+    loop_polynomial: Callable | None | str = UNDECLARED

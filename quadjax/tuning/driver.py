@@ -23,7 +23,7 @@ from quadjax.tuning import methods
 from quadjax.tuning.adversarial import Adversary, concat, harden, worst_starts
 from quadjax.tuning.loss import LossWeights, with_log_gains
 from quadjax.tuning.ordering import order_bound, order_ok, order_ratios
-from quadjax.tuning.validation import TAIL_COUNT, Validator, energy_refs, validation_score
+from quadjax.tuning.validation import TAIL_COUNT, Validator, energy_refs, mean_score
 from quadjax.validation import (
     check_count,
     check_range,
@@ -262,14 +262,14 @@ def tune(
             for j, (d, seed) in enumerate(zip(draws, train_seeds, strict=True))
         ]  # fmt: skip
 
-    def first_starts():  # the first draws of step 1: there is no ranking before it
-        return [dist.take(d, jnp.arange(adv.count)) for d in step_draws(1)]
-
     fp = ckpt.fingerprint(spec, scs, names)
     path = None if checkpoint is None else Path(checkpoint)
-    starts = first_starts() if adv is not None else None
+    # an adversarial run's hardened flights grow from the previous step's worst flights;
+    # step 1 has no ranking yet and starts from its first draws
+    starts = None
     if resume:
-        state, meta, starts = ckpt.load(path, state, fp, starts)
+        template = None if adv is None else [_first(d, adv.count) for d in step_draws(1)]
+        state, meta, starts = ckpt.load(path, state, fp, template)
         refs, history = meta["energy_refs"], meta["history"]
         best = Best(meta["best"][0], meta["best"][1], controller.gains(
             **{k: np.asarray(v, np.float64) for k, v in meta["best"][2].items()}))  # fmt: skip
@@ -279,9 +279,7 @@ def tune(
         g0 = current_gains(log_gains0)
         start_vals = validator.sweeps(g0)
         refs = energy_refs(start_vals)
-        best = Best(float(np.mean([validation_score(r, e) for r, e in zip(start_vals, refs,
-                                                                           strict=True)])),
-                    0, g0)  # fmt: skip
+        best = Best(mean_score(start_vals, refs), 0, g0)
         history = [_row(0, None, best.score, g0, names)]
         history[0].update(
             train_diverged=None, flights=0, step_s=None, wall_s=0.0, tail_diverged=None
@@ -295,6 +293,8 @@ def tune(
         fresh = step_draws(step)
         t0 = time.perf_counter()
         if adv is not None:
+            if starts is None:
+                starts = [_first(f, adv.count) for f in fresh]
             now = method.current(state)
             p_now = [lp._replace(gains=with_log_gains(lp.gains, now)) for lp in legs_params]
             hard = [harden(p, st, spreads, adv, ref_fn=r, config=c)[0]
@@ -321,9 +321,10 @@ def tune(
             val = validator.score(gains, refs)
             val_flights += spec.val_count * len(scs)
             if val < best.score and order_ok(as_arrays(gains), bound):
-                tail = validator.tail_losses(gains)
-                val_flights += spec.tail_count * len(scs)
-                if tail == 0:
+                if spec.tail_count:  # the tail screen
+                    tail = validator.tail_losses(gains)
+                    val_flights += spec.tail_count * len(scs)
+                if not tail:
                     best = Best(val, step, gains)
         row = _row(step, info, val, gains, names)
         row.update(train_diverged=info.diverged, flights=flights, step_s=dt_step,
@@ -354,3 +355,8 @@ def tune(
         tuple(s.number for s in scs), order, flights,
         wall0 + time.perf_counter() - t_run, val_flights, best.score,
     )  # fmt: skip
+
+
+def _first(d, k: int):
+    """The first ``k`` flights of a batch."""
+    return dist.take(d, jnp.arange(k))

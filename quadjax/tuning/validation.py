@@ -76,17 +76,19 @@ class Validator(NamedTuple):
         return self._fly(gains, self.seeds, self.count)
 
     def score(self, gains, energy_refs) -> float:
-        results = self.sweeps(gains)
-        return float(np.mean([validation_score(r, e) for r, e in zip(results, energy_refs,
-                                                                     strict=True)]))  # fmt: skip
+        return mean_score(self.sweeps(gains), energy_refs)
 
     def tail_losses(self, gains) -> int:
         """Diverged flights of ``gains`` among the ``tail_count`` tail-screen flights of
-        every scenario (0 when the screen is off)."""
-        if not self.tail_count:
-            return 0
+        every scenario."""
         return int(sum(r.diverged.sum() for r in self._fly(gains, self.tail_seeds,
                                                            self.tail_count)))  # fmt: skip
+
+
+def mean_score(results, energy_refs) -> float:
+    """The validation score of a set of sweeps (one per scenario): their scores' mean."""
+    return float(np.mean([validation_score(r, e) for r, e in zip(results, energy_refs,
+                                                                 strict=True)]))  # fmt: skip
 
 
 def energy_refs(results) -> list:
