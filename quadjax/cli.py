@@ -54,15 +54,7 @@ from quadjax.scenarios import SCENARIOS, get_scenario
 from quadjax.validation import ValidationError
 
 # library field -> the flag that sets it, where the names differ
-FLAG_OF_FIELD = {
-    "names": "--tune",
-    "base_seed": "--seed",
-    "count": "--seeds",
-    "adversary.count": "--adversary-count",
-    "adversary.steps": "--adversary-steps",
-    "adversary.radius": "--adversary-radius",
-    "adversarial": "--adversarial",
-}
+FLAG_OF_FIELD = {"names": "--tune", "base_seed": "--seed", "count": "--seeds"}
 _NUMBERS = ", ".join(map(str, SCENARIOS))
 
 
@@ -129,7 +121,7 @@ def _flags(p, spec_type, *names, prefix: str = "", **defaults):
         f = fields[name]
         meta = f.metadata
         default = defaults.get(name, f.default)
-        kind = meta.get("type") or type(default)
+        kind = meta.get("type") or type(f.default)  # the field's, whatever this default
         if kind is bool:
             p.add_argument(_flag_of(f), action="store_true", help=meta["help"])
             continue
@@ -732,7 +724,8 @@ COMMANDS = {
 def _message(e: ValidationError, parser_flags: set) -> str:
     """The library's message, prefixed with the flag that set the field it names."""
     parts = (e.field or "").split(" ")[0].split(".")
-    for field in (parts[0], parts[-1]):  # "seeds", or "realism.rotor_tau"
+    # "seeds", "adversary.count" (--adversary-count), or "realism.rotor_tau" (--rotor-tau)
+    for field in ("_".join(parts), parts[0], parts[-1]):
         flag = FLAG_OF_FIELD.get(field, "--" + field.replace("_", "-"))
         if flag in parser_flags:
             return f"{flag}: {e}"

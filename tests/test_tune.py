@@ -233,6 +233,8 @@ def test_bad_method_settings_are_refused_before_anything_flies():
         (["--method", "random", "--population", "5"], "--population"),
         (["--scenario", "2,4"], "--scenario"),
         (["--sigma", "0"], "--sigma"),
+        (["--tail-count", "-2"], "--tail-count"),
+        (["--adversarial", "--adversary-count", "99"], "--adversary-count"),
     ],
 )
 def test_cli_tune_bad_settings_exit_2_in_one_line(args, flag, tmp_path, capsys):

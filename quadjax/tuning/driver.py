@@ -112,8 +112,10 @@ class TuneSpec:
             if self.method != "adam":
                 fail("adversarial", self.method, "method adam (the hardened flights need the "
                      "gradient's per-flight costs)")  # fmt: skip
-        if self.tail_count:
-            object.__setattr__(self, "tail_count", check_count("tail_count", self.tail_count))
+        if self.tail_count != 0:  # 0: no tail screen
+            if isinstance(self.tail_count, bool) or not isinstance(self.tail_count, int) or \
+                    self.tail_count < 0:  # fmt: skip
+                fail("tail_count", self.tail_count, "0 (no tail screen) or a positive integer")
         if self.adversary is not None and self.adversary.count > self.batch:
             fail("adversary.count", self.adversary.count, f"at most batch = {self.batch}")
         if self.names is not None:
