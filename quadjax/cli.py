@@ -262,16 +262,13 @@ def _parser():
     t = sub.add_parser("tune", help="tune gains (adam, CMA-ES or random search): gains.json, "
                        "history.csv, summary.json, loss.png", **kw)  # fmt: skip
     _common(t, 2, scenario_list=True)
-    _flags(t, tuning.TuneSpec, "method", "steps", "batch", "population", "sigma")
+    _flags(t, tuning.TuneSpec, *TUNE_FIELDS, tail_count=None)  # None: from --adversarial
     t.add_argument("--resume", action="store_true",
                    help="continue the interrupted run in --out from its checkpoint")  # fmt: skip
-    _flags(t, tuning.TuneSpec, "base_seed", "names", "lr", "inertia_spread", "cvar", "val_every",
-           "val_count", "val_duration")  # fmt: skip
     t.add_argument("--adversarial", action="store_true",
                    help="train on hardened flights too: the batch's worst flights climbed by "
                    "gradient toward a flip (adam only; docs/robustness.md)")  # fmt: skip
     _flags(t, tuning.Adversary, *ADVERSARY_FIELDS, prefix="adversary_")
-    _flags(t, tuning.TuneSpec, "tail_count", tail_count=None)
 
     wc = sub.add_parser(
         "worst-case", help="the disturbance (gusts, sensor noise, inertia and mass factors) "
