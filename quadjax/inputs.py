@@ -13,9 +13,7 @@ from quadjax import battery_presets
 from quadjax.battery import check_battery
 from quadjax.checks import gains_from_mapping, gains_to_dict, realism_from_dict
 from quadjax.controllers import Controller, get_controller
-from quadjax.files import (
-    write_json,
-)
+from quadjax.files import write_json
 from quadjax.params import BatteryParams, Realism
 from quadjax.scenarios import get_scenario
 from quadjax.validation import ValidationError, fail

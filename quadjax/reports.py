@@ -13,12 +13,7 @@ import numpy as np
 
 from quadjax import metrics, sampling
 from quadjax.battery_presets import DATASHEET_FIELDS
-from quadjax.files import (
-    save_figure,
-    write_csv,
-    write_json,
-    write_npz,
-)
+from quadjax.files import save_figure, write_csv, write_json, write_npz
 from quadjax.inputs import flight_settings, read_json, save_gains
 from quadjax.validation import ValidationError
 
