@@ -32,6 +32,7 @@ import jax.numpy as jnp
 
 from quadjax.numerics import sum0
 from quadjax.params import Integrator, PhysParams, Saturation, SimConfig
+from quadjax.vecmath import sincos
 
 _SPEED_EPS = 1e-9  # [N]: below this a rotor counts as stopped (safe sqrt)
 
@@ -112,12 +113,9 @@ def coefficients(p: PhysParams) -> Coefficients:
 def acceleration(x1, x2, u, gyro, p: PhysParams, w=None):
     """Second derivative of the pose (6, *batch) for pose ``x1``, rate ``x2`` (6, *batch),
     inputs ``u`` (4, *batch) and parameters ``p`` (scalars or ``batch``-shaped)."""
-    phi, theta, psi = x1[0], x1[1], x1[2]
     dphi, dtheta, dpsi = x2[0], x2[1], x2[2]
     a1, a2, a3, a4, a5, b1, b2, b3 = coefficients(p)
-    cphi, sphi = jnp.cos(phi), jnp.sin(phi)
-    cth, sth = jnp.cos(theta), jnp.sin(theta)
-    cpsi, spsi = jnp.cos(psi), jnp.sin(psi)
+    (sphi, sth, spsi), (cphi, cth, cpsi) = sincos(x1[:3])  # one reduction for the three
     thrust = u[3] / p.m
     acc = jnp.stack(
         [

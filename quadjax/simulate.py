@@ -55,7 +55,8 @@ from quadjax.disturbance import Disturbance, perturb
 from quadjax.metrics import Metrics, t_window
 from quadjax.params import GustCoupling, Params, SimConfig, as_arrays
 
-__all__ = ["Metrics", "Models", "Sample", "SimState", "rollout", "rollout_jit", "step", "t_window"]
+__all__ = ["Metrics", "Models", "Sample", "SimState", "block_length", "position_error", "rollout",
+           "rollout_jit", "step", "t_window"]  # fmt: skip
 
 
 class SimState(NamedTuple):
@@ -162,8 +163,7 @@ def step(state: SimState, params: Params, models: Models, noise, ref_fn, config:
     gust_noise, sensor_noise = noise
     dtype = state.plant.x1.dtype
     batch = state.diverged.shape
-    t = state.k.astype(dtype) * config.dt
-    t_ref = t if config.reference_period is None else jnp.mod(t, config.reference_period)
+    t, t_ref = _times(state, config)
     ref, ref_dot = reference.evaluate(ref_fn, t_ref, params.reference)  # (x, y, z, psi)
     ref_ddot = reference.acceleration(ref_fn, t_ref, params.reference)
     # evaluated once for the whole batch (the time is shared), then laid out per flight
@@ -229,6 +229,26 @@ def step(state: SimState, params: Params, models: Models, noise, ref_fn, config:
     return nxt, sample
 
 
+def _times(state: SimState, config: SimConfig):
+    """The step's time t_k and the reference's (t_k modulo a periodic reference's period)."""
+    t = state.k.astype(state.plant.x1.dtype) * config.dt
+    return t, (t if config.reference_period is None else jnp.mod(t, config.reference_period))
+
+
+def position_error(state: SimState, params: Params, ref_fn, config: SimConfig) -> jax.Array:
+    """Per flight (batch shape): the distance [m] from the true position to the desired one
+    at the state's instant (``params`` conformed). A probe for :func:`rollout`."""
+    ref, _ = reference.evaluate(ref_fn, _times(state, config)[1], params.reference)
+    err = _xyz(state.plant.x1) - layout.broadcast(ref[:3], state.diverged.shape)
+    return jnp.sqrt(err[0] ** 2 + err[1] ** 2 + err[2] ** 2)
+
+
+def block_length(config: SimConfig) -> int:
+    """Steps per block of the rollout's scan: ``record_every``, or 100 (at most the flight)
+    when nothing is recorded."""
+    return config.record_every if config.record_every > 0 else min(config.n_steps, 100)
+
+
 def advance(state: SimState, params: Params, models: Models, noise, ref_fn, config: SimConfig):
     """:func:`step` plus the metrics' accumulation: ``(next_state, sample at t_k)``."""
     nxt, sample = step(state, params, models, noise, ref_fn, config)
@@ -273,6 +293,7 @@ def rollout(
     config: SimConfig,
     remat: bool = False,
     stop: Callable[[SimState], jax.Array] | None = None,
+    probe: Callable[[SimState, Params], Any] | None = None,
 ):
     """Run one flight, or a batch of them: ``key`` is a typed key (one flight) or an array of
     them (a batch of that shape, see the module docstring); raw ``jax.random.PRNGKey`` keys
@@ -289,6 +310,12 @@ def rollout(
     flight ends where it holds and the loop when all have; ``final_state.k`` is the steps
     flown by the longest and ``metrics`` count each flight's own. Pure and traceable: jit and
     grad it (grad without ``stop``).
+
+    ``probe`` (with ``record_every = 0``): a function of the state and the conformed
+    parameters, read at the start of every block of :func:`block_length` steps and at the
+    end; the second output is then its values stacked on a leading axis (``n_blocks + 1``),
+    a cheap record of a few quantities inside a rollout that records nothing else (the
+    sweep's envelope, :func:`position_error`).
     """
     given = isinstance(key, Disturbance)
     if given:
@@ -313,7 +340,9 @@ def rollout(
     rec = config.record_every
     if stop is not None and rec > 0:
         raise ValueError("a rollout with a stop condition records nothing: record_every = 0")
-    block = rec if rec > 0 else min(n, 100)
+    if probe is not None and (rec > 0 or stop is not None):
+        raise ValueError("a probe needs record_every = 0 and no stop condition")
+    block = block_length(config)
     n_blocks, rest = divmod(n, block)
     hold = sensors.hold_steps(params.realism.sensor_period, config.dt)
 
@@ -345,6 +374,8 @@ def rollout(
     def run_block(s, xs=None):
         s_end, samples = jax.lax.scan(one, s, noise(s, block) if xs is None else xs, length=block)
         s_end = guard(s, s_end, config.divergence_bound, config.max_tilt)
+        if probe is not None:
+            return s_end, probe(s, params)
         return s_end, (jax.tree_util.tree_map(lambda x: x[0], samples) if rec > 0 else None)
 
     if remat:
@@ -382,6 +413,10 @@ def rollout(
         _, last = step(state, params, models, n_last, ref_fn, config)
         samples = jax.tree_util.tree_map(
             lambda xs, x: jnp.concatenate([xs, x[None]]), samples, last
+        )
+    if probe is not None:
+        samples = jax.tree_util.tree_map(
+            lambda xs, x: jnp.concatenate([xs, x[None]]), samples, probe(state, params)
         )
     return state, samples, finalise(state, models, config)
 

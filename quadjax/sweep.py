@@ -49,7 +49,7 @@ from quadjax.params import as_arrays
 from quadjax.progress import Progress
 from quadjax.sampling import perturb, sample_factors, trajectory_keys
 from quadjax.scenarios import Scenario
-from quadjax.simulate import rollout
+from quadjax.simulate import block_length, position_error, rollout
 from quadjax.validation import (
     check_count,
     check_range,
@@ -194,13 +194,21 @@ def shard_last(tree):
     return jax.tree_util.tree_map(put, tree)
 
 
-@functools.partial(jax.jit, static_argnames=("ref_fn", "config", "record"))
-def batch_rollout(params, gust_keys, factors, ref_fn, config, record=False):
+@functools.partial(jax.jit, static_argnames=("ref_fn", "config", "record", "probe_count"))
+def batch_rollout(params, gust_keys, factors, ref_fn, config, record=False, probe_count=0):
     """The batch of flights with gust keys ``gust_keys`` (B,) and perturbation ``factors``
     (B, 4) (rows as :func:`~quadjax.sampling.sample_factors` gives them): metrics (each
-    (B,)), and samples if asked (batch last: ``pos`` is (T, 3, B))."""
-    _, samples, m = rollout(perturb(params, factors.T), gust_keys, ref_fn, config)
-    return (samples if record else None), m
+    (B,)), and samples if asked (batch last: ``pos`` is (T, 3, B)), or with ``probe_count``
+    the position error of the batch's first ``probe_count`` flights at every block's start
+    and at the end, (T, probe_count), read inside the same compiled loop
+    (:func:`quadjax.simulate.position_error`)."""
+
+    def probe(s, p):
+        return position_error(s, p, ref_fn, config)[:probe_count]
+
+    _, samples, m = rollout(perturb(params, factors.T), gust_keys, ref_fn, config,
+                            probe=probe if probe_count else None)  # fmt: skip
+    return (samples if record or probe_count else None), m
 
 
 def metrics_table(indices, base_seed, factors, m: metrics.Metrics) -> np.ndarray:
@@ -214,7 +222,7 @@ def metrics_table(indices, base_seed, factors, m: metrics.Metrics) -> np.ndarray
 #: the newer fusion emitters measured 10-25 % faster steady state and 30 % less compile
 #: time on this batch-last step (README, Performance). Given per compilation, not in
 #: XLA_FLAGS, and dropped if this XLA does not know them.
-CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
 
 
 #: Flights per device in a CPU chunk come in multiples of this. The loops that
@@ -305,12 +313,19 @@ def run_sweep(
     chunk_dir = None if out is None else Path(out) / "chunks"
     bar = Progress(len(mine), progress)
     tables, compile_s, steady_time, steady_traj = [], None, 0.0, 0
+    # the envelope's flights (the sweep's first ones) are probed inside the chunks that fly
+    # them: no second rollout, no second compilation
+    n_env = min(spec.envelope, spec.count)
+    probe_count = min(n_env, chunk)
+    env_parts: dict[int, np.ndarray] = {}  # first flight index -> (T, flights)
     t_start = time.perf_counter()
     for start in range(mine.start, mine.stop, chunk):
         idx = np.arange(start, min(start + chunk, mine.stop))
         path = None if chunk_dir is None else chunk_dir / f"{key}_{start:09d}_{len(idx)}.npz"
         if resume and path is not None and path.exists():
             table = _reuse_chunk(path, key, idx, bar.write)
+            if start < n_env:
+                env_parts.clear()  # a reused chunk was not probed: the envelope is flown apart
             if table is not None:
                 tables.append(table)
                 bar.update(len(idx))
@@ -323,11 +338,14 @@ def run_sweep(
         f_dev = jax.device_put(jnp.asarray(factors, dtype), sharding)
         t0 = time.perf_counter()
         if compile_s is None:
-            compiled = compile_lowered(batch_rollout.lower(params, gkeys, f_dev, sc.ref_fn, cfg))
+            compiled = compile_lowered(batch_rollout.lower(params, gkeys, f_dev, sc.ref_fn, cfg,
+                                                           probe_count=probe_count))  # fmt: skip
             compile_s = time.perf_counter() - t0
             t0 = time.perf_counter()
-        _, m = compiled(params, gkeys, f_dev)
+        probed, m = compiled(params, gkeys, f_dev)
         m = jax.block_until_ready(m)
+        if start < n_env:
+            env_parts[start] = np.asarray(probed)[:, : min(n_env - start, len(idx))]
         dt_run = time.perf_counter() - t0
         steady_time += dt_run
         steady_traj += len(idx_run)
@@ -371,7 +389,13 @@ def run_sweep(
         "seeds": {"base_seed": spec.base_seed, "indices": [0, spec.count - 1]},
         "performance": {k: (_finite(v) if isinstance(v, float) else v) for k, v in perf.items()},
     }
-    envelope = envelope_series(sc, params, spec) if spec.envelope else None
+    if not n_env:
+        envelope = None
+    elif sum(p.shape[1] for p in env_parts.values()) == n_env:
+        err = np.concatenate([env_parts[k] for k in sorted(env_parts)], axis=1).T
+        envelope = {"t": _probe_times(cfg), "pos_err": err}
+    else:  # its chunk was reused from disk, or flown by another process
+        envelope = envelope_series(sc, params, spec)
     return SweepResult(table, summary, spec, cfg.controller, envelope)
 
 
@@ -410,14 +434,20 @@ def _finite(x):
     return x if math.isfinite(x) else None
 
 
+def _probe_times(cfg) -> np.ndarray:
+    """The instants [s] of a probed rollout's values: every block's start, and the end."""
+    block = block_length(cfg)
+    return np.append(np.arange(cfg.n_steps // block) * block, cfg.n_steps) * cfg.dt
+
+
 def envelope_series(sc, params, spec: SweepSpec):
-    """Decimated time series (t, position-error norm) of the first ``spec.envelope``
-    trajectories."""
+    """Time series (t, position-error norm), one value per block of steps, of the first
+    ``spec.envelope`` trajectories, flown apart (the sweep probes them inside its own chunks
+    when it flies them; this serves a resumed sweep whose first chunk was reused)."""
     idx = np.arange(min(spec.envelope, spec.count))
     gkeys, _ = trajectory_keys(spec.base_seed, idx)
     factors = sample_factors(spec.base_seed, idx, spec.inertia_spread, spec.mass_spread)
-    cfg = sc.config.replace(record_every=max(1, int(round(0.05 / sc.config.dt))))
-    s, _ = batch_rollout(params, gkeys, jnp.asarray(factors, jnp.result_type(float)), sc.ref_fn,
-                         cfg, record=True)  # fmt: skip
-    err = np.linalg.norm(np.asarray(s.pos) - np.asarray(s.pos_ref), axis=1).T  # (n, T)
-    return {"t": np.asarray(s.t), "pos_err": err}
+    cfg = sc.config.replace(record_every=0)
+    err, _ = batch_rollout(params, gkeys, jnp.asarray(factors, jnp.result_type(float)),
+                           sc.ref_fn, cfg, probe_count=len(idx))  # fmt: skip
+    return {"t": _probe_times(cfg), "pos_err": np.asarray(err).T}

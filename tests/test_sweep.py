@@ -14,7 +14,7 @@ import quadjax
 import quadjax.metrics
 from quadjax import sampling, sweep
 from quadjax.params import as_arrays
-from quadjax.simulate import rollout_jit
+from quadjax.simulate import block_length, rollout_jit
 from quadjax.sweep import SweepSpec
 
 DURATION = 0.6
@@ -226,3 +226,23 @@ def test_two_local_processes_give_the_one_process_table(tmp_path):
         assert summary["performance"]["process_count"] == n
     assert tables[1].shape == (7, len(header))
     np.testing.assert_allclose(tables[2], tables[1], rtol=1e-6, equal_nan=True)
+
+
+def test_envelope_is_probed_inside_the_chunk_and_equals_a_recorded_flight(sc2):
+    """The envelope's flights are read inside the sweep's own compiled chunk (block starts
+    and the end); their position errors are those of the same flights recorded sample by
+    sample, and flown apart (what a resumed sweep whose first chunk was reused does)."""
+    spec = SweepSpec(5, 0.4, base_seed=3, envelope=3)
+    r = sweep.run_sweep(sc2, spec, chunk=4)
+    env = r.envelope
+    block = block_length(sc2.config.replace(record_every=0))
+    cfg = sc2.config.replace(record_every=block)
+    keys, _ = sampling.trajectory_keys(3, np.arange(3))
+    fac = sampling.sample_factors(3, np.arange(3), 0.4)
+    s, _ = sweep.batch_rollout(as_arrays(sc2.params), keys, jnp.asarray(fac, jnp.float32),
+                               sc2.ref_fn, cfg, record=True)  # fmt: skip
+    err = np.linalg.norm(np.asarray(s.pos) - np.asarray(s.pos_ref), axis=1).T
+    np.testing.assert_allclose(env["t"], np.asarray(s.t), atol=1e-6)
+    np.testing.assert_allclose(env["pos_err"], err, rtol=1e-5, atol=1e-6)
+    apart = sweep.envelope_series(sc2, as_arrays(sc2.params), spec)
+    np.testing.assert_allclose(apart["pos_err"], env["pos_err"], rtol=1e-5, atol=1e-6)

@@ -47,6 +47,7 @@ from quadjax.controllers.common import (
     filter_init,
 )
 from quadjax.params import OBSERVER_K1, OBSERVER_K2, Params, SimConfig, readonly
+from quadjax.vecmath import cos
 
 
 class BacksteppingGains(NamedTuple):
@@ -78,7 +79,7 @@ def step(state: State, inputs: ControlInputs, params: Params, config: SimConfig)
     x1hat, x2hat = inputs.x1hat, inputs.x2hat
     v_pos = _law(inputs.pos_d, inputs.pos_d_dot, inputs.pos_d_ddot, x1hat[3:], x2hat[3:],
                  g.c1[3:], g.c2[3:])  # fmt: skip
-    tilt = jnp.cos(x1hat[0]) * jnp.cos(x1hat[1])
+    tilt = cos(x1hat[0]) * cos(x1hat[1])
     u4 = p.m * (v_pos[0] + p.g) / tilt
     u5, u6 = v_pos[1], v_pos[2]
     filt, ref = attitude_reference(state.filt, u5, u6, inputs, params, config)

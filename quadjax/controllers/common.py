@@ -25,12 +25,16 @@ import jax.numpy as jnp
 from quadjax.controllers.base import ControlOutputs
 from quadjax.layout import zeros
 from quadjax.params import RefDerivative, SimConfig
+from quadjax.vecmath import arctan, sincos
 
 
 def virtual_control(u5, u6, psi, gravity):
     """Eq 18: desired (phi_d, theta_d) from the virtual x, y inputs and the yaw estimate."""
-    theta_d = jnp.arctan((u5 * jnp.cos(psi) + u6 * jnp.sin(psi)) / gravity)
-    phi_d = jnp.arctan(jnp.cos(theta_d) * (u5 * jnp.sin(psi) - u6 * jnp.cos(psi)) / gravity)
+    s_psi, c_psi = sincos(psi)
+    tan_theta = (u5 * c_psi + u6 * s_psi) / gravity
+    # cos(theta_d) = 1 / sqrt(1 + tan^2 theta_d): both angles from one arctangent of a pair
+    tan_phi = (u5 * s_psi - u6 * c_psi) / (gravity * jnp.sqrt(1.0 + tan_theta * tan_theta))
+    theta_d, phi_d = arctan(jnp.stack([tan_theta, tan_phi]))
     return phi_d, theta_d
 
 

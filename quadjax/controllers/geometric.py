@@ -49,6 +49,7 @@ import numpy as np
 
 from quadjax.controllers.base import ControlInputs, Controller, ControlOutputs
 from quadjax.params import OBSERVER_K1, OBSERVER_K2, Params, PhysParams, SimConfig, readonly
+from quadjax.vecmath import sincos
 
 _NOMINAL = PhysParams()  # the paper's mass and inertia set the default gains
 _M, _IX, _IZ = _NOMINAL.m, _NOMINAL.ix, _NOMINAL.iz
@@ -100,8 +101,7 @@ def _tvec(a, v):
 
 def rotation(phi, theta, psi):
     """R = Rz(psi) Ry(theta) Rx(phi) (3, 3, *batch)."""
-    cf, sf, ct, st, cp, sp = (jnp.cos(phi), jnp.sin(phi), jnp.cos(theta), jnp.sin(theta),
-                              jnp.cos(psi), jnp.sin(psi))  # fmt: skip
+    (sf, cf), (st, ct), (sp, cp) = sincos(phi), sincos(theta), sincos(psi)
     return jnp.stack([
         jnp.stack([cp * ct, cp * st * sf - sp * cf, cp * st * cf + sp * sf]),
         jnp.stack([sp * ct, sp * st * sf + cp * cf, sp * st * cf - cp * sf]),

@@ -41,6 +41,7 @@ from quadjax.controllers.common import (
 )
 from quadjax.layout import zeros
 from quadjax.params import OBSERVER_K1, OBSERVER_K2, Params, SimConfig, readonly
+from quadjax.vecmath import cos
 
 
 class PIDGains(NamedTuple):
@@ -70,7 +71,7 @@ def step(state: State, inputs: ControlInputs, params: Params, config: SimConfig)
     a_pos = (
         g.kp[3:] * e_pos + g.ki[3:] * state.integral[3:] + g.kd[3:] * (inputs.pos_d_dot - x2hat[3:])
     )
-    u4 = p.m * (p.g + a_pos[0]) / (jnp.cos(x1hat[0]) * jnp.cos(x1hat[1]))
+    u4 = p.m * (p.g + a_pos[0]) / (cos(x1hat[0]) * cos(x1hat[1]))
     u5, u6 = a_pos[1], a_pos[2]
     filt, ref = attitude_reference(state.filt, u5, u6, inputs, params, config)
     e_att = ref.att - x1hat[:3]
