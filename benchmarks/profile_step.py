@@ -9,7 +9,10 @@ Prints and saves (results/profile_step.json):
 - the cost per flight-step at B = 4096, in nanoseconds and in cycles of this CPU's clock
   (``/proc/cpuinfo``);
 - whether the hot loops vectorise: the share of the step's LLVM IR functions that hold
-  vector instructions (``<N x float>``), from XLA's dump.
+  vector instructions (``<N x float>``), from XLA's dump;
+- each kernel's share of the step's time (``jax.profiler``'s trace of one run at B =
+  4096): the kernels run once per step and once per block of steps, the largest with
+  their operations.
 
 ``python benchmarks/profile_step.py [--scenario 1] [--duration 2]`` (about 2 minutes on 2
 cores). Compile time is reported apart from the steady state; the machine is noisy, so read
@@ -42,6 +45,7 @@ import quadjax  # noqa: E402
 from quadjax.params import as_arrays  # noqa: E402
 from quadjax.sampling import sample_factors, trajectory_keys  # noqa: E402
 from quadjax.simulate import perturb, rollout_jit  # noqa: E402
+from quadjax.sweep import compile_lowered  # noqa: E402
 
 HERE = Path(__file__).parent / "results"
 
@@ -62,15 +66,21 @@ def _batch(sc, b):
     return perturb(params, fac), keys
 
 
+def _compiled(sc, p, k):
+    """The flight compiled as a sweep's chunks are (``quadjax.sweep.compile_lowered``)."""
+    return compile_lowered(rollout_jit.lower(p, k, sc.ref_fn, sc.config))
+
+
 def _time(sc, b, repeats=3):
     p, k = _batch(sc, b)
     t0 = time.perf_counter()
-    jax.block_until_ready(rollout_jit(p, k, sc.ref_fn, sc.config))
+    compiled = _compiled(sc, p, k)
+    jax.block_until_ready(compiled(p, k))
     compile_s = time.perf_counter() - t0
     best = np.inf
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(rollout_jit(p, k, sc.ref_fn, sc.config))
+        jax.block_until_ready(compiled(p, k))
         best = min(best, time.perf_counter() - t0)
     return compile_s, best / sc.config.n_steps  # seconds per step
 
@@ -79,7 +89,7 @@ def _step_kernels(sc, b) -> dict:
     """Kernels of the step: the optimised HLO's computation with the most fusions is the
     scan body of a block of steps' inner loop; its fusions and wrapped single ops, by kind."""
     p, k = _batch(sc, b)
-    hlo = rollout_jit.lower(p, k, sc.ref_fn, sc.config).compile().as_text()
+    hlo = _compiled(sc, p, k).as_text()
     comps, name = {}, None
     for line in hlo.split("\n"):
         if line and not line.startswith(" ") and line.rstrip().endswith("{"):
@@ -96,6 +106,53 @@ def _step_kernels(sc, b) -> dict:
             kinds[kind] = kinds.get(kind, 0) + 1
     return {"step_computation": body, "kernels_in_step": kinds,
             "kernels_total": sum(kinds.values())}  # fmt: skip
+
+
+def _kernel_shares(sc, b, top=15) -> dict:
+    """Each kernel's share of the step's time, from ``jax.profiler``'s trace of one run
+    (Perfetto JSON): the kernels that run once per step (their call count is the flight's
+    steps) and once per block of steps (the gust draws), with their cost per flight-step
+    in nanoseconds and their operations (from the compiled HLO). The trace adds its own
+    overhead to every kernel, so read shares, not absolute times."""
+    import collections
+    import gzip
+
+    p, k = _batch(sc, b)
+    compiled = _compiled(sc, p, k)
+    jax.block_until_ready(compiled(p, k))
+    trace_dir = Path(tempfile.mkdtemp(prefix="quadjax-trace-"))
+    with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+        jax.block_until_ready(compiled(p, k))
+    events = json.load(gzip.open(next(trace_dir.rglob("*.json.gz"))))
+    events = events["traceEvents"] if isinstance(events, dict) else events
+    total, calls = collections.Counter(), collections.Counter()
+    for e in events:
+        if e.get("ph") == "X":
+            total[e["name"]] += e["dur"]
+            calls[e["name"]] += 1
+    hlo = compiled.as_text()
+
+    def ops(name):
+        m = re.search("%" + re.escape(name) + r" = .*?calls=%([\w.\-]+)", hlo)
+        if not m:
+            return {}
+        body = hlo.split("%" + m.group(1) + " ", 1)[1].split("\n}", 1)[0]
+        found = re.findall(r"= \w+\[[\d,]*\][^ ]* ([a-z\-]+)\(", body)
+        skip = {"parameter", "broadcast", "constant", "bitcast", "slice"}
+        return dict(collections.Counter(x for x in found if x not in skip).most_common(8))
+
+    n = sc.config.n_steps
+    rows = {}
+    for label, count in (("per step", n), ("per block", n // 100)):
+        names = [x for x in total if calls[x] == count]
+        us = sum(total[x] for x in names)
+        rows[label] = {
+            "kernels": len(names),
+            "ns_per_flight_step": 1e3 * us / (n * b),
+            "top": [{"kernel": x, "share": total[x] / us, "ns_per_flight_step": 1e3 * total[x] / (n * b),
+                     "ops": ops(x)} for x in sorted(names, key=total.get, reverse=True)[:top]],
+        }  # fmt: skip
+    return rows
 
 
 def _vectorised() -> dict:
@@ -127,6 +184,7 @@ def main(argv=None) -> int:
             f"{rows[b]['ns_per_flight_step']:7.1f} ns per flight-step (compile {compile_s:.1f} s)"
         )
     kernels = _step_kernels(sc, 4096)
+    shares = _kernel_shares(sc, 4096)
     out = {
         "machine": {"platform": platform.platform(), "cpu_mhz": mhz,
                     "jax": jax.__version__, "dtype": str(jnp.result_type(float))},
@@ -135,6 +193,7 @@ def main(argv=None) -> int:
         "cycles_per_flight_step_4096": None if mhz is None else
         rows[4096]["ns_per_flight_step"] * mhz / 1e3,
         "vectorisation": _vectorised(),
+        "kernel_shares_4096": shares,
     }  # fmt: skip
     print(
         f"kernels in the step ({kernels['step_computation']}): {kernels['kernels_total']}, "
@@ -154,6 +213,17 @@ def main(argv=None) -> int:
         f"LLVM IR functions with vector instructions: {v['with_vector_ops']} of "
         f"{v['functions']} ({v['ir_files']} IR files)"
     )
+    for label, r in shares.items():
+        print(
+            f"kernels run {label} (traced, B = 4096): {r['kernels']}, "
+            f"{r['ns_per_flight_step']:.0f} ns per flight-step; the largest:"
+        )
+        for row in r["top"][:10]:
+            mix = " ".join(f"{k}:{v}" for k, v in row["ops"].items())
+            print(
+                f"  {100 * row['share']:5.1f} %  {row['ns_per_flight_step']:6.1f} ns  "
+                f"{row['kernel'][:34]:34s} {mix[:70]}"
+            )
     Path(a.out).write_text(json.dumps(out, indent=2))
     print(f"wrote {a.out}")
     return 0

@@ -1,8 +1,12 @@
 """Sweep throughput (trajectory-steps per second) against batch size, scenarios 1 and 2,
 float32 and float64, compile time apart from steady state; the speed goals measured side
 by side with the scalar C loop (``c_reference.py``, run before and after them on every
-core); the end-to-end 1000-seed x 60 s scenario-2 sweep; ``--processes 2`` against one
-process; the NumPy baseline; and a GPU row where JAX finds a GPU.
+core, with the spread of its two runs); the README's sweep command end to end (``quadjax
+sweep --scenario 2 --seeds 1000 --inertia-spread 0.4 --duration 60`` in a fresh process,
+start-up, compilation, envelope and figures included) against the C loop's time for the
+same 60 M steps; the fixed cost per step and the cost per flight-step; a tuning step's
+cost per flight-step against a forward sweep's; ``--processes 2`` against one process; the
+NumPy baseline; and a GPU row where JAX finds a GPU.
 
     python benchmarks/throughput.py            # full table (about 10 minutes on 2 cores)
     python benchmarks/throughput.py --quick    # small sizes
@@ -44,7 +48,63 @@ def _goal_rows(goal_batch, goal_duration):
     return rows
 
 
-def _measure(dtype_name, batches, scenarios, duration, end_to_end):
+def _end_to_end(seeds, duration):
+    """The README's sweep command as a user runs it, in a fresh process (Python and JAX
+    start-up, compilation, the envelope and the figures included): its wall time."""
+    import tempfile
+
+    out = Path(tempfile.mkdtemp()) / "sweep"
+    cmd = [sys.executable, "-m", "quadjax", "sweep", "--scenario", "2", "--seeds", str(seeds),
+           "--inertia-spread", "0.4", "--duration", str(duration), "--out", str(out)]  # fmt: skip
+    env = {
+        k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")
+    }
+    t0 = time.perf_counter()
+    subprocess.run(cmd, env=env, check=True, capture_output=True)
+    wall = time.perf_counter() - t0
+    perf = json.loads((out / "summary.json").read_text())["performance"]
+    row = {"command": " ".join(["quadjax"] + cmd[3:-2]), "wall_s": wall,
+           "compile_s": perf["compile_s"], "traj_steps_per_s": perf["traj_steps_per_s"],
+           "steps": seeds * round(duration / 1e-3)}  # fmt: skip
+    print(f"  `{row['command']}`: {wall:.1f} s wall (compile {perf['compile_s']:.1f} s, "
+          f"{perf['traj_steps_per_s'] / 1e6:.2f} M traj-steps/s steady)", flush=True)  # fmt: skip
+    return row
+
+
+def _gradient_row(batch, duration):
+    """A tuning step's cost per flight-step against a forward sweep's, same flights: the
+    README's tuning command's settings (scenario 2, adam)."""
+    import quadjax
+    from quadjax.sweep import SweepSpec, run_sweep
+    from quadjax.tuning import TuneSpec, tune
+
+    spec = TuneSpec(steps=4, batch=batch, val_every=100, tail_count=0)
+    r = tune(quadjax.build(2, duration=duration), spec)
+    fwd = run_sweep(quadjax.build(2, duration=duration), SweepSpec(batch, 0.4), chunk=batch)
+    fwd_step = batch / fwd.summary["performance"]["traj_steps_per_s"]  # s per step of the loop
+    n_steps = round(duration / 1e-3)
+    row = {"batch": batch, "duration": duration, "tune_step_s": r.step_s,
+           "tune_first_step_s": r.compile_s, "forward_s": fwd_step * n_steps,
+           "gradient_vs_forward": r.step_s / (fwd_step * n_steps)}  # fmt: skip
+    print(f"  tuning step, {batch} x {duration:g} s: {r.step_s:.2f} s (first {r.compile_s:.1f} s) "
+          f"against {row['forward_s']:.2f} s forward: {row['gradient_vs_forward']:.1f} x per flight-step",
+          flush=True)  # fmt: skip
+    return row
+
+
+def _costs(rows, scenario, dtype_name):
+    """Fixed cost per step (the step time at the smallest batch) and cost per flight-step
+    (the slope between the two largest batches), from the batch rows."""
+    rs = sorted((r for r in rows if r["scenario"] == scenario and r["dtype"] == dtype_name),
+                key=lambda r: r["batch"])  # fmt: skip
+    step = [r["batch"] / r["traj_steps_per_s"] for r in rs]  # s per step
+    slope = (step[-1] - step[-2]) / (rs[-1]["batch"] - rs[-2]["batch"])
+    return {"fixed_us_per_step": 1e6 * step[0], "batch_fixed": rs[0]["batch"],
+            "ns_per_flight_step": 1e9 * slope,
+            "batches_slope": [rs[-2]["batch"], rs[-1]["batch"]]}  # fmt: skip
+
+
+def _measure(dtype_name, batches, scenarios, duration, gradient):
     import jax
 
     import quadjax
@@ -62,18 +122,7 @@ def _measure(dtype_name, batches, scenarios, duration, end_to_end):
             print(f"  scenario {scenario} {dtype_name} batch {b:5d}: "
                   f"{p['traj_steps_per_s'] / 1e6:6.2f} M traj-steps/s, compile {p['compile_s']:.1f} s",
                   flush=True)  # fmt: skip
-    e2e = None
-    if end_to_end:
-        sc = quadjax.build(2, duration=60.0)
-        t0 = time.perf_counter()
-        r = run_sweep(sc, SweepSpec(1000, 0.4), chunk=1000)
-        wall = time.perf_counter() - t0
-        p = r.summary["performance"]
-        e2e = {"wall_s": wall, "compile_s": p["compile_s"], "traj_steps_per_s": p["traj_steps_per_s"],
-               "diverged": r.summary["diverged"]}  # fmt: skip
-        print(f"  1000 seeds x 60 s, scenario 2, {dtype_name}: {wall:.1f} s wall incl. compile "
-              f"({p['compile_s']:.1f} s), {p['traj_steps_per_s'] / 1e6:.2f} M traj-steps/s", flush=True)  # fmt: skip
-    return {"rows": rows, "end_to_end": e2e, "devices": [str(d) for d in jax.local_devices()],
+    return {"rows": rows, "devices": [str(d) for d in jax.local_devices()],
             "jax_version": jax.__version__, "backend": jax.default_backend()}  # fmt: skip
 
 
@@ -88,10 +137,14 @@ def main():
     if a.child == "goal":
         print("RESULT " + json.dumps(_goal_rows(goal_batch, goal_duration)))
         return
+    if a.child == "e2e":
+        seeds, dur = (64, 2.0) if a.quick else (1000, 60.0)
+        print("RESULT " + json.dumps(_end_to_end(seeds, dur)))
+        return
     if a.child:
-        out = _measure(
-            a.child, batches, (1, 2), duration, end_to_end=not a.quick and a.child == "float32"
-        )
+        out = _measure(a.child, batches, (1, 2), duration, gradient=a.child == "float32")
+        if a.child == "float32":
+            out["gradient"] = _gradient_row(*((16, 1.0) if a.quick else (64, 10.0)))
         print("RESULT " + json.dumps(out))
         return
     env = dict(os.environ)
@@ -119,11 +172,18 @@ def main():
     c_runs = [c_reference.run(exe, c_flights, c_steps)] if exe else []
     print("goal rows (float32):", flush=True)
     goal = child("goal", dict(env, JAX_ENABLE_X64="0"))
+    print("the README's sweep command, end to end:", flush=True)
+    e2e = child("e2e", dict(env, JAX_ENABLE_X64="0"))
     if exe:
         c_runs.append(c_reference.run(exe, c_flights, c_steps))
     c_rate = sum(r["traj_steps_per_s"] for r in c_runs) / len(c_runs) if c_runs else None
-    results["c_loop"] = {"runs": c_runs, "mean_traj_steps_per_s": c_rate}
+    rates = [r["traj_steps_per_s"] for r in c_runs]
+    results["c_loop"] = {"runs": c_runs, "mean_traj_steps_per_s": c_rate,
+                         "spread_max_over_min": max(rates) / min(rates) if rates else None}  # fmt: skip
     results["goal"] = goal
+    if c_rate:
+        print(f"  scalar C loop before / after: {rates[0] / 1e6:.2f} / {rates[-1] / 1e6:.2f} M "
+              f"traj-steps/s (spread {results['c_loop']['spread_max_over_min']:.2f} x)")  # fmt: skip
     if c_rate:
         print(
             f"  scalar C loop ({len(c_runs)} runs around them): {c_rate / 1e6:.2f} M traj-steps/s"
@@ -135,16 +195,22 @@ def main():
     results["scenario2_cost_per_step_vs_scenario1"] = s1 / s2
     print(f"  scenario 2 costs {s1 / s2:.2f} x scenario 1 per step")
 
-    for dtype_name, x64 in (("float32", "0"), ("float64", "1")):
-        print(f"{dtype_name}:", flush=True)
-        results["runs"][dtype_name] = child(dtype_name, dict(env, JAX_ENABLE_X64=x64))
-    e2e = results["runs"]["float32"]["end_to_end"]
     if e2e and c_rate:
-        c_time = 1000 * 60_000 / c_rate
+        c_time = e2e["steps"] / c_rate
         e2e["c_loop_s"] = c_time
         e2e["vs_c_loop_time"] = e2e["wall_s"] / c_time
-        print(f"  1000 x 60 s sweep: {e2e['wall_s']:.1f} s against {c_time:.1f} s for the C loop "
-              f"({e2e['vs_c_loop_time']:.2f} of its time)")  # fmt: skip
+        print(f"  end to end: {e2e['wall_s']:.1f} s against {c_time:.1f} s for the C loop's "
+              f"{e2e['steps'] / 1e6:.0f} M steps ({e2e['vs_c_loop_time']:.2f} of its time)")  # fmt: skip
+    results["end_to_end"] = e2e
+
+    for dtype_name, x64 in (("float32", "0"), ("float64", "1")):
+        print(f"{dtype_name}:", flush=True)
+        run = results["runs"][dtype_name] = child(dtype_name, dict(env, JAX_ENABLE_X64=x64))
+        run["costs"] = {s: _costs(run["rows"], s, dtype_name) for s in (1, 2)}
+        for s, c in run["costs"].items():
+            print(f"  scenario {s} {dtype_name}: fixed {c['fixed_us_per_step']:.0f} us per step "
+                  f"(B = {c['batch_fixed']}), {c['ns_per_flight_step']:.0f} ns per flight-step "
+                  f"(slope over B = {c['batches_slope']})")  # fmt: skip
     results["processes"] = _processes_row(a.quick)
     gpu = _gpu_env()
     results["gpu"] = child("float32", gpu) if gpu else "no GPU on this machine: no GPU row"
