@@ -220,8 +220,9 @@ def metrics_table(indices, base_seed, factors, m: metrics.Metrics) -> np.ndarray
 
 #: XLA options for the sweep's compiled chunks on CPU: the classic loop emitters instead of
 #: the newer fusion emitters measured 10-25 % faster steady state and 30 % less compile
-#: time on this batch-last step (README, Performance). Given per compilation, not in
-#: XLA_FLAGS, and dropped if this XLA does not know them.
+#: time on this batch-last step, and 512-bit vectors where the CPU has them (AVX-512;
+#: XLA's default prefers 256) another 1.3x (docs/results.md, Performance). Given per
+#: compilation, not in XLA_FLAGS, and dropped if this XLA does not know them.
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
 
 
