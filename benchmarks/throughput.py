@@ -104,7 +104,7 @@ def _costs(rows, scenario, dtype_name):
             "batches_slope": [rs[-2]["batch"], rs[-1]["batch"]]}  # fmt: skip
 
 
-def _measure(dtype_name, batches, scenarios, duration, gradient):
+def _measure(dtype_name, batches, scenarios, duration):
     import jax
 
     import quadjax
@@ -142,7 +142,7 @@ def main():
         print("RESULT " + json.dumps(_end_to_end(seeds, dur)))
         return
     if a.child:
-        out = _measure(a.child, batches, (1, 2), duration, gradient=a.child == "float32")
+        out = _measure(a.child, batches, (1, 2), duration)
         if a.child == "float32":
             out["gradient"] = _gradient_row(*((16, 1.0) if a.quick else (64, 10.0)))
         print("RESULT " + json.dumps(out))

@@ -18,19 +18,19 @@ Functions*, 1989), with one coefficient set per precision:
 
 - :func:`sincos`: :math:`x = n\,\pi/2 + r`, :math:`|r| \le \pi/4`, with :math:`\pi/2` in
   three parts (Cody and Waite) so that :math:`r` is exact to the working precision for
-  :math:`|x|` up to about :math:`10^4` (float32) or :math:`10^9` (float64); minimax
-  polynomials of :math:`r` for the sine and the cosine, and the quadrant :math:`n \bmod 4`
-  picks and signs them.
+  :math:`|x|` up to about :math:`5\cdot10^4` (float32) or :math:`1.6\cdot10^6` (float64),
+  and NaN beyond (never a wrong number); minimax polynomials of :math:`r` for the sine and
+  the cosine, and the quadrant :math:`n \bmod 4` picks and signs them.
 - :func:`arctan`: :math:`\arctan x = \pi/2 + \arctan(-1/x)` above :math:`\tan(3\pi/8)`,
   :math:`\pi/4 + \arctan((x-1)/(x+1))` above :math:`\tan(\pi/8)` (float32) or 0.66
   (float64), then a polynomial (float32) or a rational function (float64); odd.
 
 Both are within a few units in the last place of the correctly rounded values (tested
-against NumPy in float64 and float32 over wide ranges, with NaN, infinities and signed
-zeros), and their derivatives are the exact ones (:math:`\cos`, :math:`-\sin`,
-:math:`1/(1+x^2)`) through ``jax.custom_jvp``, so gradients never differentiate a
-polynomial or a branch. They serve every backend (one code path): on a GPU they cost
-about what the built-in ones do.
+against NumPy in float64 and float32 over wide ranges, with NaN and infinities; the
+arctangent keeps the sign of zero), and their derivatives are the exact ones
+(:math:`\cos`, :math:`-\sin`, :math:`1/(1+x^2)`) through ``jax.custom_jvp``, so gradients
+never differentiate a polynomial or a branch. They serve every backend (one code path);
+their cost on a GPU has not been measured.
 """
 
 from __future__ import annotations
@@ -73,10 +73,12 @@ _TAN_3PI_8 = 2.41421356237309504880
 _PIO2_LOW = 6.123233995736765886130e-17  # pi/2 - fl64(pi/2)
 
 
-def _kind(x) -> str:
-    """The coefficient set for ``x``'s dtype: float64's for float64, float32's otherwise
-    (half precisions compute in float32)."""
-    return "float64" if x.dtype == jnp.float64 else "float32"
+def _working(x):
+    """``(kind, x in its working precision)``: float64's coefficients for float64,
+    float32's otherwise (half precisions compute in float32)."""
+    if x.dtype == jnp.float64:
+        return "float64", x
+    return "float32", x.astype(jnp.float32)
 
 
 def _poly(z, coefs):
@@ -95,8 +97,7 @@ def _as_float(x):
 
 
 def _sincos(x):
-    kind = _kind(x)
-    work = x if kind == "float64" or x.dtype == jnp.float32 else x.astype(jnp.float32)
+    kind, work = _working(x)
     p1, p2, p3 = _PIO2[kind]
     n = jnp.round(work * (2.0 / jnp.pi))  # nearest, ties to even
     r = ((work - n * p1) - n * p2) - n * p3
@@ -116,32 +117,35 @@ def _sincos(x):
 
 
 @jax.custom_jvp
-def sincos(x):
-    """``(sin x, cos x)`` elementwise, from one range reduction."""
+def _sincos_jvp(x):
     return _sincos(x)
 
 
-@sincos.defjvp
-def _sincos_jvp(primals, tangents):
+@_sincos_jvp.defjvp
+def _sincos_rule(primals, tangents):
     (x,), (dx,) = primals, tangents
-    s, c = sincos(x)
+    s, c = _sincos_jvp(x)
     return (s, c), (c * dx, -s * dx)
+
+
+def sincos(x):
+    """``(sin x, cos x)`` elementwise, from one range reduction."""
+    return _sincos_jvp(_as_float(x))
 
 
 def sin(x):
     """Elementwise sine (see :func:`sincos`)."""
-    return sincos(_as_float(x))[0]
+    return sincos(x)[0]
 
 
 def cos(x):
     """Elementwise cosine (see :func:`sincos`)."""
-    return sincos(_as_float(x))[1]
+    return sincos(x)[1]
 
 
 @jax.custom_jvp
 def _arctan(x):
-    kind = _kind(x)
-    work = x if kind == "float64" or x.dtype == jnp.float32 else x.astype(jnp.float32)
+    kind, work = _working(x)
     a = jnp.abs(work)
     big = a > _TAN_3PI_8
     mid = ~big & (a > (0.66 if kind == "float64" else 0.4142135623730950))
