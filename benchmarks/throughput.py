@@ -200,7 +200,7 @@ def main():
         e2e["c_loop_s"] = c_time
         e2e["vs_c_loop_time"] = e2e["wall_s"] / c_time
         print(f"  end to end: {e2e['wall_s']:.1f} s against {c_time:.1f} s for the C loop's "
-              f"{e2e['steps'] / 1e6:.0f} M steps ({e2e['vs_c_loop_time']:.2f} of its time)")  # fmt: skip
+              f"{e2e['steps'] / 1e6:.1f} M steps ({e2e['vs_c_loop_time']:.2f} of its time)")  # fmt: skip
     results["end_to_end"] = e2e
 
     for dtype_name, x64 in (("float32", "0"), ("float64", "1")):
