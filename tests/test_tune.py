@@ -10,7 +10,7 @@ import optax
 import pytest
 
 import quadjax
-from quadjax import inputs, reports
+from quadjax import disturbance, inputs, reports, sampling
 from quadjax import tuning as tune
 from quadjax.params import Saturation, as_arrays
 from quadjax.sampling import sample_factors, trajectory_keys
@@ -285,3 +285,73 @@ def test_an_adversarial_run_trains_on_hardened_flights_and_screens_its_tail():
     screened = [r["tail_diverged"] for r in res.history[1:] if r["tail_diverged"] is not None]
     assert res.best_score == res.history[res.best_step]["val_loss"]
     assert all(n == 0 for n in screened)  # these gains lose none of the 6 tail flights
+
+
+def test_noise_scale_is_unbiased_and_its_interval_covers():
+    """Gaussian per-flight gradients g_i = G + N(0, Sigma) of known noise scale
+    tr(Sigma) / |G|^2 = 20: the trace and |G|^2 estimates are unbiased, and the 90 %
+    bootstrap interval covers the truth about 90 % of the time."""
+    rng = np.random.default_rng(7)
+    g_true = np.array([1.0, -2.0, 0.5, 0.0, 1.5, -1.0])
+    sd = np.array([3.0, 1.0, 2.0, 4.0, 0.5, 1.0])
+    sd *= np.sqrt(20 * g_true @ g_true / np.sum(sd**2))  # B_noise = 20
+    reps, n = 300, 200
+    est = [tune.noise_scale(g_true + sd * rng.normal(size=(n, 6)), resamples=400, seed=i)
+           for i in range(reps)]  # fmt: skip
+    trace, grad_sq = np.array([e.trace_cov for e in est]), np.array([e.grad_sq for e in est])
+    for values, truth in ((trace, np.sum(sd**2)), (grad_sq, g_true @ g_true)):
+        assert abs(values.mean() - truth) < 4 * values.std() / np.sqrt(reps), (values.mean(), truth)
+    covered = np.mean([e.interval[0] <= 20 <= e.interval[1] for e in est])
+    assert 0.82 <= covered <= 0.97, covered
+    assert all(e.flights == n and e.level == 0.9 for e in est)
+    # pure noise: no signal to estimate, the scale's interval reaches infinity
+    assert tune.noise_scale(rng.normal(size=(50, 3))).interval[1] == np.inf
+
+
+def test_the_best_batch_minimises_the_modelled_wall_time():
+    a, b = tune.step_cost([16, 64, 256], [1.3 + 0.02 * x for x in (16, 64, 256)])
+    assert np.isclose(a, 1.3) and np.isclose(b, 0.02)
+    grid = np.arange(1, 4000)
+    for b_noise in (5.0, 100.0, 1e3):
+        best = tune.best_batch(b_noise, a, b)
+        rel = tune.relative_time(grid, b_noise, a, b)
+        assert abs(grid[np.argmin(rel)] - best) <= 1 and rel.min() >= 1 - 1e-12
+    with pytest.raises(quadjax.ValidationError, match="step cost"):
+        tune.best_batch(10.0, -1.0, 0.02)
+
+
+def test_gradient_noise_refuses_bad_input_before_flying():
+    sc = quadjax.build(2, duration=0.2)
+    for kw, field in (({"count": 2}, "count"), ({"spec": "adam"}, "spec"),
+                      ({"spec": tune.TuneSpec(names=("c9",))}, "names")):  # fmt: skip
+        with pytest.raises(quadjax.ValidationError, match=field):
+            tune.gradient_noise(sc, **kw)
+    with pytest.raises(quadjax.ValidationError, match="grads"):
+        tune.noise_scale(np.array([[1.0, np.nan]] * 4))
+
+
+@pytest.mark.slow  # a gradient compile of its own; the estimator's own tests are the default check
+def test_gradient_noise_is_the_scale_of_each_flights_own_gradient():
+    sc = quadjax.build(2, duration=0.3)
+    spec = tune.TuneSpec(names=("c1", "gamma"), base_seed=5)
+    got = tune.gradient_noise(sc, spec, count=5)
+    cfg = tune.training_config(sc.config)
+    params = as_arrays(sc.params)
+    flights = sampling.draw_disturbance(
+        sampling.stream_seed(5, sampling.TRAIN_STREAM), np.arange(5), 0.4, 0.0,
+        params, cfg,
+    )  # fmt: skip
+    lg = {n: jnp.log(getattr(params.gains, n)) for n in spec.names}
+
+    def cost(lg, i):
+        one = disturbance.take(flights, jnp.arange(i, i + 1))
+        c, _ = tune.flight_costs(lg, params, one, ref_fn=sc.ref_fn, config=cfg,
+                                 weights=spec.weights)  # fmt: skip
+        return c[0]
+
+    own = np.stack([np.concatenate([np.asarray(v) for v in jax.grad(cost)(lg, i).values()])
+                    for i in range(5)])  # fmt: skip
+    want = tune.noise_scale(own)
+    assert got.flights == 5
+    np.testing.assert_allclose([got.trace_cov, got.grad_sq], [want.trace_cov, want.grad_sq],
+                               rtol=2e-3)  # fmt: skip

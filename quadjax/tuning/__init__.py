@@ -10,6 +10,7 @@ The package, one job per module:
 - :mod:`~quadjax.tuning.adversarial`: hardened training flights (``TuneSpec.adversary``);
 - :mod:`~quadjax.tuning.validation`: the held-out score and the tail screen;
 - :mod:`~quadjax.tuning.checkpoint`: save and resume;
+- :mod:`~quadjax.tuning.noise`: the gradient noise scale and the batch it calls for;
 - :mod:`~quadjax.tuning.driver`: :class:`TuneSpec`, :func:`tune`, :class:`TuneResult`.
 
 The tuned gains (by default the controller's ``tunable`` ones: the AFBC's ``c1, c2, gamma,
@@ -25,12 +26,21 @@ one would (every step's draws and candidates are a function of the base seed and
 from quadjax.tuning.adversarial import Adversary
 from quadjax.tuning.checkpoint import CHECKPOINT
 from quadjax.tuning.driver import METHODS, TuneResult, TuneSpec, tune
-from quadjax.tuning.loss import LossWeights, aggregate_weights, flight_costs
+from quadjax.tuning.loss import LossWeights, aggregate_weights, flight_costs, training_config
+from quadjax.tuning.noise import (
+    NoiseScale,
+    best_batch,
+    gradient_noise,
+    noise_scale,
+    relative_time,
+    step_cost,
+)
 from quadjax.tuning.ordering import ORDER_SLACK, ORDER_WEIGHT, order_penalty, order_ratios
 from quadjax.tuning.validation import TAIL_COUNT, validation_score
 
 __all__ = [
     "CHECKPOINT", "METHODS", "TAIL_COUNT", "ORDER_SLACK", "ORDER_WEIGHT", "Adversary", "LossWeights",
-    "TuneResult", "TuneSpec", "aggregate_weights", "flight_costs", "order_penalty",
-    "order_ratios", "tune", "validation_score",
+    "NoiseScale", "TuneResult", "TuneSpec", "aggregate_weights", "best_batch", "flight_costs",
+    "gradient_noise", "noise_scale", "order_penalty", "order_ratios", "relative_time",
+    "step_cost", "training_config", "tune", "validation_score",
 ]  # fmt: skip

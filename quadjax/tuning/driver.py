@@ -14,14 +14,14 @@ import numpy as np
 
 from quadjax import disturbance as dist
 from quadjax.controllers import get_controller
-from quadjax.params import SUBSYSTEMS, Saturation, as_arrays
+from quadjax.params import SUBSYSTEMS, as_arrays
 from quadjax.progress import Progress
 from quadjax.sampling import TRAIN_STREAM, draw_disturbance, stream_seed
 from quadjax.scenarios import Scenario
 from quadjax.tuning import checkpoint as ckpt
 from quadjax.tuning import methods
 from quadjax.tuning.adversarial import Adversary, concat, harden, worst_starts
-from quadjax.tuning.loss import LossWeights, with_log_gains
+from quadjax.tuning.loss import LossWeights, training_config, with_log_gains
 from quadjax.tuning.ordering import order_bound, order_ok, order_ratios
 from quadjax.tuning.validation import TAIL_COUNT, Validator, energy_refs, mean_score
 from quadjax.validation import (
@@ -42,7 +42,9 @@ class TuneSpec:
     """What a tuning run does (validated on construction)."""
 
     steps: int = spec_field(30, "optimisation steps")
-    batch: int = spec_field(16, "flights simulated per step")
+    batch: int = spec_field(
+        16, "flights simulated per step (16: near the least wall time for the gradient's noise)"
+    )
     base_seed: int = seed_field()
     names: tuple | None = spec_field(
         None,
@@ -235,7 +237,7 @@ def tune(
 
     user_gains = sc.params.gains
     legs_params = [as_arrays(s.params._replace(gains=user_gains)) for s in scs]
-    configs = tuple(s.config.replace(record_every=0, saturation=Saturation.SMOOTH) for s in scs)
+    configs = tuple(training_config(s.config) for s in scs)
     ref_fns = tuple(s.ref_fn for s in scs)
     log_gains0 = {n: jnp.log(getattr(legs_params[0].gains, n)) for n in names}
     method = spec.make_method(log_gains0)

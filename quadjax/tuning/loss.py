@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax.disturbance import Disturbance, perturb
+from quadjax.params import Saturation
 from quadjax.simulate import rollout
 
 
@@ -31,6 +32,12 @@ class LossWeights(NamedTuple):
     effort: float = 1e-3  # w_u [1/(N^2 s)]
     energy: float = 1e-3  # w_E [1/J]
     tilt: float = 0.3  # w_theta [1/(rad^2 s)]
+
+
+def training_config(config):
+    """A flight's config as tuning flies it: no recording, and the smooth rotor saturation
+    (differentiable everywhere)."""
+    return config.replace(record_every=0, saturation=Saturation.SMOOTH)
 
 
 def with_log_gains(gains, log_gains: dict):

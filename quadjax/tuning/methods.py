@@ -92,8 +92,10 @@ def _costs(per_flight, legs, *, ref_fns, configs, weights):
     return jnp.concatenate([o[0] for o in out]), jnp.concatenate([o[1] for o in out])
 
 
-@functools.partial(jax.jit, static_argnames=("ref_fns", "configs", "weights", "cvar", "opt"))
-def _adam_step(log_gains, opt_state, legs, bound, *, ref_fns, configs, weights, cvar, opt):
+def _flight_gradients(log_gains, legs, *, ref_fns, configs, weights):
+    """Every flight's own gradient of its cost (dict of (6, B) leaves, the legs' flights
+    concatenated), with the costs, the divergence flags and which flights are usable
+    (healthy, with finite cost and gradient)."""
     per_flight = [
         {k: layout.broadcast(v, leg.flights.batch_shape) for k, v in log_gains.items()}
         for leg in legs
@@ -108,7 +110,18 @@ def _adam_step(log_gains, opt_state, legs, bound, *, ref_fns, configs, weights, 
     finite = jnp.stack(
         [jnp.all(jnp.isfinite(g), axis=0) for g in jax.tree_util.tree_leaves(grads)]
     ).all(axis=0)
-    usable = ~diverged & finite & jnp.isfinite(costs)
+    return grads, costs, diverged, ~diverged & finite & jnp.isfinite(costs)
+
+
+#: :func:`_flight_gradients` compiled: the per-flight gradients alone (:mod:`~quadjax.tuning.noise`).
+flight_gradients = jax.jit(_flight_gradients, static_argnames=("ref_fns", "configs", "weights"))
+
+
+@functools.partial(jax.jit, static_argnames=("ref_fns", "configs", "weights", "cvar", "opt"))
+def _adam_step(log_gains, opt_state, legs, bound, *, ref_fns, configs, weights, cvar, opt):
+    grads, costs, diverged, usable = _flight_gradients(
+        log_gains, legs, ref_fns=ref_fns, configs=configs, weights=weights
+    )
     w = aggregate_weights(costs, usable, cvar)
     grad = jax.tree_util.tree_map(lambda g: jnp.sum(w * jnp.where(usable, g, 0.0), axis=-1), grads)
     base = legs[0].params.gains
