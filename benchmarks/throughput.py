@@ -50,25 +50,35 @@ def _goal_rows(goal_batch, goal_duration):
 
 def _end_to_end(seeds, duration):
     """The README's sweep command as a user runs it, in a fresh process (Python and JAX
-    start-up, compilation, the envelope and the figures included): its wall time."""
+    start-up, compilation, the envelope and the figures included): its wall time with a
+    cold compilation cache (a fresh user cache folder), then run again with the cache the
+    first run left (the CLI keeps it, ``quadjax.cli._compilation_cache``)."""
     import tempfile
 
-    out = Path(tempfile.mkdtemp()) / "sweep"
-    cmd = [sys.executable, "-m", "quadjax", "sweep", "--scenario", "2", "--seeds", str(seeds),
-           "--inertia-spread", "0.4", "--duration", str(duration), "--out", str(out)]  # fmt: skip
+    tmp = Path(tempfile.mkdtemp())
     env = {
         k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")
     }
-    t0 = time.perf_counter()
-    subprocess.run(cmd, env=env, check=True, capture_output=True)
-    wall = time.perf_counter() - t0
-    perf = json.loads((out / "summary.json").read_text())["performance"]
-    row = {"command": " ".join(["quadjax"] + cmd[3:-2]), "wall_s": wall,
-           "compile_s": perf["compile_s"], "traj_steps_per_s": perf["traj_steps_per_s"],
-           "steps": seeds * round(duration / 1e-3)}  # fmt: skip
-    print(f"  `{row['command']}`: {wall:.1f} s wall (compile {perf['compile_s']:.1f} s, "
-          f"{perf['traj_steps_per_s'] / 1e6:.2f} M traj-steps/s steady)", flush=True)  # fmt: skip
-    return row
+    env["XDG_CACHE_HOME"] = str(tmp / "cache")
+    env.pop("QUADJAX_CACHE", None)
+    runs = []
+    for label in ("cold", "warm"):
+        out = tmp / f"sweep-{label}"
+        cmd = [sys.executable, "-m", "quadjax", "sweep", "--scenario", "2", "--seeds", str(seeds),
+               "--inertia-spread", "0.4", "--duration", str(duration), "--out", str(out)]  # fmt: skip
+        t0 = time.perf_counter()
+        subprocess.run(cmd, env=env, check=True, capture_output=True)
+        wall = time.perf_counter() - t0
+        perf = json.loads((out / "summary.json").read_text())["performance"]
+        runs.append({"cache": label, "wall_s": wall, "compile_s": perf["compile_s"],
+                     "traj_steps_per_s": perf["traj_steps_per_s"]})  # fmt: skip
+        print(f"  `quadjax {' '.join(cmd[3:-2])}`, {label} cache: {wall:.1f} s wall (compile "
+              f"{perf['compile_s']:.1f} s, {perf['traj_steps_per_s'] / 1e6:.2f} M traj-steps/s "
+              "steady)", flush=True)  # fmt: skip
+    return {"command": " ".join(["quadjax"] + cmd[3:-2]), "wall_s": runs[0]["wall_s"],
+            "warm_wall_s": runs[1]["wall_s"], "compile_s": runs[0]["compile_s"],
+            "traj_steps_per_s": runs[0]["traj_steps_per_s"], "runs": runs,
+            "steps": seeds * round(duration / 1e-3)}  # fmt: skip
 
 
 def _gradient_row(batch, duration):
@@ -199,8 +209,10 @@ def main():
         c_time = e2e["steps"] / c_rate
         e2e["c_loop_s"] = c_time
         e2e["vs_c_loop_time"] = e2e["wall_s"] / c_time
-        print(f"  end to end: {e2e['wall_s']:.1f} s against {c_time:.1f} s for the C loop's "
-              f"{e2e['steps'] / 1e6:.1f} M steps ({e2e['vs_c_loop_time']:.2f} of its time)")  # fmt: skip
+        e2e["vs_c_loop_time_warm"] = e2e["warm_wall_s"] / c_time
+        print(f"  end to end: {e2e['wall_s']:.1f} s cold, {e2e['warm_wall_s']:.1f} s warm, "
+              f"against {c_time:.1f} s for the C loop's {e2e['steps'] / 1e6:.1f} M steps "
+              f"({e2e['vs_c_loop_time']:.2f} / {e2e['vs_c_loop_time_warm']:.2f} of its time)")  # fmt: skip
     results["end_to_end"] = e2e
 
     for dtype_name, x64 in (("float32", "0"), ("float64", "1")):

@@ -17,6 +17,7 @@ import os
 import sys
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -142,6 +143,24 @@ def _expose_cpu_cores():
     if "xla_force_host_platform_device_count" not in flags and not os.environ.get("JAX_PLATFORMS"):
         n = os.cpu_count() or 1
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
+def _compilation_cache() -> Path | None:
+    """Keep compiled flights between commands: JAX's persistent compilation cache in the
+    user's cache folder (``$XDG_CACHE_HOME/quadjax/jax``, by default under ``~/.cache``),
+    unless ``JAX_COMPILATION_CACHE_DIR`` names another (JAX reads it itself) or
+    ``QUADJAX_CACHE=off``. A command's second run then skips XLA's compilation; the flight
+    is still traced. An unwritable folder leaves the cache off. Returns the folder used."""
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR") or \
+            os.environ.get("QUADJAX_CACHE", "").strip().lower() in ("off", "0", "no", "false"):  # fmt: skip
+        return None
+    path = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "quadjax" / "jax"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    return path
 
 
 def _common(p, scenario_default: int, scenario_list: bool = False):
@@ -737,6 +756,7 @@ def main(argv=None) -> int:
     if a.command in ("sweep", "tune", "compare", "worst-case", "sensitivity", "failure-prob"):
         _expose_cpu_cores()
     os.environ.setdefault("MPLBACKEND", "Agg")  # headless figures
+    _compilation_cache()
     sub = parser._subparsers._group_actions[0].choices[a.command]
     flags = {s for act in sub._actions for s in act.option_strings}
     try:

@@ -5,6 +5,7 @@ import sys
 import numpy as np
 import pytest
 
+from quadjax import cli
 from quadjax.cli import COMMANDS, main
 from tests.helpers import run_cli
 
@@ -90,3 +91,24 @@ def test_every_help_prints(command, capsys):
     with pytest.raises(SystemExit) as e:
         main([command, "--help"] if command else ["--help"])
     assert e.value.code == 0 and "usage: quadjax" in capsys.readouterr().out
+
+
+def test_the_cli_keeps_compiled_flights_in_the_users_cache(tmp_path, monkeypatch):
+    """Without JAX_COMPILATION_CACHE_DIR the CLI turns on JAX's persistent cache under
+    $XDG_CACHE_HOME/quadjax/jax; QUADJAX_CACHE=off and an explicit folder are respected."""
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+        monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+        monkeypatch.setenv("QUADJAX_CACHE", "off")
+        assert cli._compilation_cache() is None
+        monkeypatch.delenv("QUADJAX_CACHE")
+        path = cli._compilation_cache()
+        assert path == tmp_path / "quadjax" / "jax" and path.is_dir()
+        assert jax.config.jax_compilation_cache_dir == str(path)
+        monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
+        assert cli._compilation_cache() is None  # JAX reads the user's own folder itself
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
