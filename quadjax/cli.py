@@ -15,6 +15,7 @@ import contextlib
 import dataclasses
 import os
 import sys
+import warnings
 from pathlib import Path
 
 import jax
@@ -150,7 +151,10 @@ def _compilation_cache() -> Path | None:
     user's cache folder (``$XDG_CACHE_HOME/quadjax/jax``, by default under ``~/.cache``),
     unless ``JAX_COMPILATION_CACHE_DIR`` names another (JAX reads it itself) or
     ``QUADJAX_CACHE=off``. A command's second run then skips XLA's compilation; the flight
-    is still traced. An unwritable folder leaves the cache off. Returns the folder used."""
+    is still traced. An unwritable folder leaves the cache off, and a cache entry that
+    cannot be read or written (a full disk) is JAX's loss alone, not a warning: the
+    command's own errors stay one line. Returns the folder used."""
+    warnings.filterwarnings("ignore", "Error (reading|writing) persistent compilation cache")
     if os.environ.get("JAX_COMPILATION_CACHE_DIR") or \
             os.environ.get("QUADJAX_CACHE", "").strip().lower() in ("off", "0", "no", "false"):  # fmt: skip
         return None

@@ -274,6 +274,8 @@ def test_a_full_disk_fails_in_one_line_and_leaves_no_partial_file(tmp_path):
     stops there in one line naming it."""
     out = tmp_path / "o"
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["XDG_CACHE_HOME"] = str(tmp_path / "cache")  # the CLI's own cache fails to write too
+    env.pop("QUADJAX_CACHE", None)
     rc, _, err = _cli(["simulate", "--scenario", "1", "--duration", "10"], out,
                       file_limit_kib=64, env=env)  # fmt: skip
     assert rc == 1, err
