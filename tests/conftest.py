@@ -8,8 +8,9 @@ _cache = os.environ.get("JAX_COMPILATION_CACHE_DIR")
 if _cache:
     jax.config.update("jax_compilation_cache_dir", _cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-else:  # the CLI's own cache (quadjax.cli._compilation_cache) stays out of the user's home
-    os.environ.setdefault("QUADJAX_CACHE", "off")
+# the CLI's own cache (quadjax.cli._compilation_cache) stays out of the user's home, in this
+# process and in the commands the tests start
+os.environ.setdefault("QUADJAX_CACHE", "off")
 
 
 @pytest.fixture(scope="session")

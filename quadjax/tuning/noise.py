@@ -92,8 +92,9 @@ def gradient_noise(
     """The noise scale of the tuning gradient at ``scenario``'s gains: ``count`` flights of
     the draws that ``tune(scenario, spec)`` flies first (``spec`` default ``TuneSpec()``:
     its base seed, inertia spread, loss weights and tuned gains ``spec.names``, default the
-    controller's tunable ones), the gradient in the gains' logarithms as adam sees it. Diverged flights, and those with a
-    non-finite cost or gradient, are left out, as a tuning step leaves them out."""
+    controller's tunable ones), the gradient in the gains' logarithms as adam sees it.
+    Diverged flights, and those with a non-finite cost or gradient, are left out, as a
+    tuning step leaves them out."""
     if not isinstance(scenario, Scenario):
         fail("scenario", scenario, "a quadjax Scenario")
     spec = TuneSpec() if spec is None else spec
@@ -139,5 +140,8 @@ def best_batch(b_noise: float, fixed_s: float, per_flight_s: float) -> float:
 
 def relative_time(batch, b_noise: float, fixed_s: float, per_flight_s: float):
     """T(B) / T(B*): the model's wall time to a given loss, relative to its least."""
-    t = lambda x: (1 + b_noise / x) * (fixed_s + per_flight_s * x)  # noqa: E731
-    return t(np.asarray(batch, np.float64)) / t(best_batch(b_noise, fixed_s, per_flight_s))
+
+    def wall(x):
+        return (1 + b_noise / x) * (fixed_s + per_flight_s * x)
+
+    return wall(np.asarray(batch, np.float64)) / wall(best_batch(b_noise, fixed_s, per_flight_s))
