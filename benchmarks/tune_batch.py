@@ -11,7 +11,7 @@ the least wall time (:mod:`quadjax.tuning.noise`).
   update) at each batch, compile time apart, and the line a + b B through them;
 - B* = sqrt(a B_noise / b) and the model's wall time to a given loss against the batch.
 
-Writes ``results/tune_batch.json`` and ``results/tune_batch.png``. About 4 minutes on 2
+Writes ``results/tune_batch.json`` and ``results/tune_batch.png``. About 5 minutes on 2
 cores at the defaults.
 """
 
