@@ -2,6 +2,9 @@
 tuned gains are finite and positive, and no step recompiles."""
 
 import json
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -355,3 +358,36 @@ def test_gradient_noise_is_the_scale_of_each_flights_own_gradient():
     assert got.flights == 5
     np.testing.assert_allclose([got.trace_cov, got.grad_sq], [want.trace_cov, want.grad_sq],
                                rtol=2e-3)  # fmt: skip
+
+
+def test_the_gradient_split_over_two_devices_is_each_flights_own(tmp_path):
+    """On two CPU devices (the CLI's layout) the flights' gradients are split over them,
+    bit for bit the unsplit ones, and a run's steps keep one compiled step."""
+    code = """
+import jax, jax.numpy as jnp, numpy as np, quadjax
+from quadjax import tuning as tune
+from quadjax.params import as_arrays
+from quadjax.sampling import TRAIN_STREAM, draw_disturbance, stream_seed
+from quadjax.tuning import methods
+assert len(jax.devices()) == 2, jax.devices()
+sc = quadjax.build(2, duration=0.2)
+params, cfg = as_arrays(sc.params), tune.training_config(sc.config)
+legs = (methods.Leg(params, draw_disturbance(stream_seed(0, TRAIN_STREAM), np.arange(4), 0.4,
+                                             0.0, params, cfg)),)
+lg = {"c1": jnp.log(params.gains.c1)}
+kw = dict(ref_fns=(sc.ref_fn,), configs=(cfg,), weights=tune.LossWeights())
+split = methods.flight_gradients(lg, legs, **kw)
+whole = jax.jit(methods._flight_gradients, static_argnames=tuple(kw))(lg, legs, **kw)
+assert "batch" in str(split[1].sharding), split[1].sharding
+for a, b in zip(jax.tree_util.tree_leaves(split), jax.tree_util.tree_leaves(whole)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+spec = tune.TuneSpec(steps=3, batch=4, names=("c1",), val_every=100, val_count=4)
+tune.tune(sc, spec)
+assert methods._adam_step._cache_size() == 1, methods._adam_step._cache_size()
+print("OK")
+"""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env.pop("JAX_PLATFORMS", None)
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=900)  # fmt: skip
+    assert r.returncode == 0 and r.stdout.strip().endswith("OK"), r.stderr[-3000:]

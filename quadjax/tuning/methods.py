@@ -113,13 +113,53 @@ def _flight_gradients(log_gains, legs, *, ref_fns, configs, weights):
     return grads, costs, diverged, ~diverged & finite & jnp.isfinite(costs)
 
 
-#: :func:`_flight_gradients` compiled: the per-flight gradients alone (:mod:`~quadjax.tuning.noise`).
-flight_gradients = jax.jit(_flight_gradients, static_argnames=("ref_fns", "configs", "weights"))
+def _flight_gradients_split(log_gains, legs, *, ref_fns, configs, weights):
+    """:func:`_flight_gradients` with every leg's flights split over the local devices
+    (``shard_map``: each device flies and differentiates its own share, with no exchange
+    inside the flight), where every leg's batch divides the device count; on one device,
+    or a batch that does not divide, the same function unsplit. A flight's gradient, cost
+    and flags are its own either way: the split changes none of them (only the order of
+    the batch's sums after it, in their last bits)."""
+    devices = jax.local_devices()
+    n = len(devices)
+    if n == 1 or any(leg.flights.batch_shape[-1] % n for leg in legs):
+        return _flight_gradients(log_gains, legs, ref_fns=ref_fns, configs=configs,
+                                 weights=weights)  # fmt: skip
+    P = jax.sharding.PartitionSpec
+    last = lambda x: P(*([None] * (jnp.ndim(x) - 1)), "batch")  # noqa: E731
+    legs_spec = tuple(
+        Leg(jax.tree_util.tree_map(lambda _: P(), leg.params), jax.tree_util.tree_map(last, leg.flights))
+        for leg in legs
+    )  # fmt: skip
+    fn = jax.shard_map(
+        functools.partial(_flight_gradients, ref_fns=ref_fns, configs=configs, weights=weights),
+        mesh=jax.sharding.Mesh(np.asarray(devices), ("batch",)),
+        in_specs=(jax.tree_util.tree_map(lambda _: P(), log_gains), legs_spec),
+        out_specs=({k: P(None, "batch") for k in log_gains}, P("batch"), P("batch"), P("batch")),
+        check_vma=False,
+    )
+    return fn(log_gains, legs)
+
+
+def _replicated(tree):
+    """``tree`` on every local device (where there are several): the placement the split
+    gradient's outputs come back with, so that a step's inputs never change it."""
+    devices = jax.local_devices()
+    if len(devices) == 1:
+        return tree
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
+    return jax.device_put(tree, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+
+
+#: The per-flight gradients alone, compiled (:mod:`~quadjax.tuning.noise`).
+flight_gradients = jax.jit(
+    _flight_gradients_split, static_argnames=("ref_fns", "configs", "weights")
+)
 
 
 @functools.partial(jax.jit, static_argnames=("ref_fns", "configs", "weights", "cvar", "opt"))
 def _adam_step(log_gains, opt_state, legs, bound, *, ref_fns, configs, weights, cvar, opt):
-    grads, costs, diverged, usable = _flight_gradients(
+    grads, costs, diverged, usable = _flight_gradients_split(
         log_gains, legs, ref_fns=ref_fns, configs=configs, weights=weights
     )
     w = aggregate_weights(costs, usable, cvar)
@@ -143,7 +183,7 @@ def adam(lr: float = 0.05) -> Method:
         return (x0, opt.init(x0))
 
     def step(state, key, problem: Problem):
-        lg, os = state
+        lg, os = _replicated(state)  # the same placement every step: no recompilation
         lg, os, loss, gnorm, n_div, costs = _adam_step(
             lg, os, problem.legs, problem.bound, opt=opt, **problem.static
         )
