@@ -19,19 +19,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+# the CLI's layout: every core a device, the step's flights split over them
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count()}")
 
-import quadjax
-from quadjax import tuning as tune
-from quadjax.params import as_arrays
-from quadjax.sampling import TRAIN_STREAM, draw_disturbance, stream_seed
-from quadjax.tuning.methods import Leg, flight_gradients
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import quadjax  # noqa: E402
+from quadjax import tuning as tune  # noqa: E402
+from quadjax.params import as_arrays  # noqa: E402
+from quadjax.sampling import TRAIN_STREAM, draw_disturbance, stream_seed  # noqa: E402
+from quadjax.tuning.methods import Leg, flight_gradients  # noqa: E402
 
 HERE = Path(__file__).parent / "results"
 
@@ -77,7 +81,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     batches = [int(x) for x in a.batches.split(",")]
     print(f"tuning batch: scenario 2, {a.duration:g} s flights, jax {jax.__version__}, "
-          f"{jnp.result_type(float)} on {jax.default_backend()}", flush=True)  # fmt: skip
+          f"{jnp.result_type(float)} on {len(jax.devices())} {jax.default_backend()} "
+          "device(s)", flush=True)  # fmt: skip
     sc = quadjax.build(2, duration=a.duration)
     rows = [_noise_row("paper's", sc, a.count)]
     tuned = HERE / "tuned_gains_scenario2.json"
@@ -104,7 +109,8 @@ def main(argv=None) -> int:
     out = {
         "machine": {"processor": platform.processor() or platform.machine(),
                     "platform": platform.platform(), "jax": jax.__version__,
-                    "dtype": str(jnp.result_type(float)), "backend": jax.default_backend()},
+                    "dtype": str(jnp.result_type(float)), "backend": jax.default_backend(),
+                    "devices": len(jax.devices())},
         "scenario": 2, "duration": a.duration, "noise": rows, "steps": steps,
         "step_cost": {"fixed_s": fixed, "per_flight_s": per_flight}, "best": best,
     }  # fmt: skip

@@ -370,6 +370,7 @@ from quadjax.params import as_arrays
 from quadjax.sampling import TRAIN_STREAM, draw_disturbance, stream_seed
 from quadjax.tuning import methods
 assert len(jax.devices()) == 2, jax.devices()
+methods.SPLIT_MIN_FLIGHTS = 1  # split these few flights too
 sc = quadjax.build(2, duration=0.2)
 params, cfg = as_arrays(sc.params), tune.training_config(sc.config)
 legs = (methods.Leg(params, draw_disturbance(stream_seed(0, TRAIN_STREAM), np.arange(4), 0.4,

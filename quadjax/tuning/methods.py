@@ -113,16 +113,34 @@ def _flight_gradients(log_gains, legs, *, ref_fns, configs, weights):
     return grads, costs, diverged, ~diverged & finite & jnp.isfinite(costs)
 
 
+#: Flights per device below which a tuning step is not split over the devices: each device
+#: pays the step's fixed cost, so a small batch runs faster on one. Measured on 2 CPU cores,
+#: scenario 2 at 10 s: 1.67 s + 37 ms per flight on one device, 1.93 s + 22.7 ms split over
+#: two, even at about 18 flights (``benchmarks/tune_batch.py``, docs/results.md).
+SPLIT_MIN_FLIGHTS = 32
+
+
+def _split_devices(legs):
+    """The local devices a step over ``legs`` is split over, or None (see
+    :func:`_flight_gradients_split`)."""
+    devices = jax.local_devices()
+    n = len(devices)
+    sizes = [leg.flights.batch_shape[-1] for leg in legs]
+    if n == 1 or any(b % n or b // n < SPLIT_MIN_FLIGHTS for b in sizes):
+        return None
+    return devices
+
+
 def _flight_gradients_split(log_gains, legs, *, ref_fns, configs, weights):
     """:func:`_flight_gradients` with every leg's flights split over the local devices
     (``shard_map``: each device flies and differentiates its own share, with no exchange
-    inside the flight), where every leg's batch divides the device count; on one device,
-    or a batch that does not divide, the same function unsplit. A flight's gradient, cost
-    and flags are its own either way: the split changes none of them (only the order of
-    the batch's sums after it, in their last bits)."""
-    devices = jax.local_devices()
-    n = len(devices)
-    if n == 1 or any(leg.flights.batch_shape[-1] % n for leg in legs):
+    inside the flight), where every leg's batch divides the device count into shares of at
+    least :data:`SPLIT_MIN_FLIGHTS`; otherwise (one device, a small batch, a batch that does
+    not divide) the same function unsplit. A flight's gradient, cost and flags are its own
+    either way: the split changes none of them (only the order of the batch's sums after
+    it, in their last bits)."""
+    devices = _split_devices(legs)
+    if devices is None:
         return _flight_gradients(log_gains, legs, ref_fns=ref_fns, configs=configs,
                                  weights=weights)  # fmt: skip
     P = jax.sharding.PartitionSpec
@@ -141,11 +159,12 @@ def _flight_gradients_split(log_gains, legs, *, ref_fns, configs, weights):
     return fn(log_gains, legs)
 
 
-def _replicated(tree):
-    """``tree`` on every local device (where there are several): the placement the split
-    gradient's outputs come back with, so that a step's inputs never change it."""
-    devices = jax.local_devices()
-    if len(devices) == 1:
+def _replicated(tree, legs):
+    """``tree`` on every device a step over ``legs`` is split over (unchanged where it is
+    not split): the placement the split gradient's outputs come back with, so that a step's
+    inputs never change it."""
+    devices = _split_devices(legs)
+    if devices is None:
         return tree
     mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
     return jax.device_put(tree, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
@@ -183,7 +202,7 @@ def adam(lr: float = 0.05) -> Method:
         return (x0, opt.init(x0))
 
     def step(state, key, problem: Problem):
-        lg, os = _replicated(state)  # the same placement every step: no recompilation
+        lg, os = _replicated(state, problem.legs)  # the same placement every step
         lg, os, loss, gnorm, n_div, costs = _adam_step(
             lg, os, problem.legs, problem.bound, opt=opt, **problem.static
         )
