@@ -8,7 +8,8 @@ the least wall time (:mod:`quadjax.tuning.noise`).
   tunable AFBC gains, ``TuneSpec()``'s draws) at the paper's gains and at the tuned gains
   of ``results/tuned_gains_scenario2.json``, with 90 % bootstrap intervals;
 - the step time t(B) of the per-flight gradient (what an adam step costs, less optax's
-  update) at each batch, compile time apart, and the line a + b B through them;
+  update) at each batch, split over every core as the CLI splits a large batch (here at
+  every batch, so that one line fits), compile time apart, and the line a + b B;
 - B* = sqrt(a B_noise / b) and the model's wall time to a given loss against the batch.
 
 Writes ``results/tune_batch.json`` and ``results/tune_batch.png``. About 5 minutes on 2
@@ -35,6 +36,7 @@ import quadjax  # noqa: E402
 from quadjax import tuning as tune  # noqa: E402
 from quadjax.params import as_arrays  # noqa: E402
 from quadjax.sampling import TRAIN_STREAM, draw_disturbance, stream_seed  # noqa: E402
+from quadjax.tuning import methods  # noqa: E402
 from quadjax.tuning.methods import Leg, flight_gradients  # noqa: E402
 
 HERE = Path(__file__).parent / "results"
@@ -80,6 +82,7 @@ def main(argv=None) -> int:
     ap.add_argument("--batches", default="16,64,128", help="batches whose step time is fit")
     a = ap.parse_args(argv)
     batches = [int(x) for x in a.batches.split(",")]
+    methods.SPLIT_MIN_FLIGHTS = 1  # the split step at every batch: one line to fit
     print(f"tuning batch: scenario 2, {a.duration:g} s flights, jax {jax.__version__}, "
           f"{jnp.result_type(float)} on {len(jax.devices())} {jax.default_backend()} "
           "device(s)", flush=True)  # fmt: skip
