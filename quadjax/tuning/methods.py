@@ -6,10 +6,12 @@ checkpoint is its leaves). Every method simulates ``batch`` flights per step.
 - :func:`adam`: one gradient step on the batch's loss. Gradients are per flight: the
   log-gains are copied to every flight (6, B), so column i of the gradient of sum J_i is
   flight i's own. Diverged flights are left out by selection, not multiplication, so a NaN
-  cannot leak into the others. The rollout is differentiated with the smooth rotor
-  saturation and ``jax.checkpoint`` around every block of 100 steps. Adam with global-norm
-  clipping at 1 and NaN gradients zeroed, ``lr = 0.05`` on the log-gains (about 5 % per
-  step).
+  cannot leak into the others. On several devices (the CLI makes a CPU's cores its
+  devices) a batch of at least :data:`SPLIT_MIN_FLIGHTS` flights per device is split over
+  them, each device differentiating its own flights. The rollout is differentiated with
+  the smooth rotor saturation and ``jax.checkpoint`` around every block of 100 steps. Adam
+  with global-norm clipping at 1 and NaN gradients zeroed, ``lr = 0.05`` on the log-gains
+  (about 5 % per step).
 - :func:`cmaes`: one generation of evosax's CMA-ES on the log-gains (initial step ``sigma =
   0.3``, about 35 %). ``population`` candidates (default ``batch // 2``) each fly the same
   ``batch // population`` draws (common random numbers): with one draw per candidate the
