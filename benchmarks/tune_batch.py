@@ -34,31 +34,22 @@ import numpy as np  # noqa: E402
 
 import quadjax  # noqa: E402
 from quadjax import tuning as tune  # noqa: E402
-from quadjax.params import as_arrays  # noqa: E402
-from quadjax.sampling import TRAIN_STREAM, draw_disturbance, stream_seed  # noqa: E402
 from quadjax.tuning import methods  # noqa: E402
-from quadjax.tuning.methods import Leg, flight_gradients  # noqa: E402
+from quadjax.tuning.methods import flight_gradients  # noqa: E402
 
 HERE = Path(__file__).parent / "results"
 
 
 def _step_time(sc, batch, repeats=3):
     """Compile seconds and the median steady seconds of one batch's per-flight gradients."""
-    spec = tune.TuneSpec()
-    params, cfg = as_arrays(sc.params), tune.training_config(sc.config)
-    flights = draw_disturbance(stream_seed(0, TRAIN_STREAM), np.arange(batch), 0.4, 0.0,
-                               params, cfg)  # fmt: skip
-    names = quadjax.get_controller(sc.config.controller).tunable
-    lg = {n: jnp.log(getattr(params.gains, n)) for n in names}
-    args = (lg, (Leg(params, flights),))
-    kw = {"ref_fns": (sc.ref_fn,), "configs": (cfg,), "weights": spec.weights}
+    log_gains, legs, static = tune.first_flights(sc, count=batch)
     t0 = time.perf_counter()
-    jax.block_until_ready(flight_gradients(*args, **kw))
+    jax.block_until_ready(flight_gradients(log_gains, legs, **static))
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(flight_gradients(*args, **kw))
+        jax.block_until_ready(flight_gradients(log_gains, legs, **static))
         times.append(time.perf_counter() - t0)
     return compile_s, float(np.median(times))
 

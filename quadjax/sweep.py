@@ -176,14 +176,16 @@ def partition(count: int, process_index: int, process_count: int) -> range:
     return range(start, start + base + (process_index < extra))
 
 
-def _mesh():
-    return Mesh(np.asarray(jax.local_devices()), ("batch",))
+def device_mesh(devices=None) -> Mesh:
+    """The 1-D mesh (axis ``batch``) of ``devices`` (default: the local ones) that batches
+    are split over."""
+    return Mesh(np.asarray(jax.local_devices() if devices is None else devices), ("batch",))
 
 
 def shard_last(tree):
     """Every leaf's last (batch) axis split over the local devices where it divides evenly
     (the sweep's layout; the CLI makes a CPU's cores its devices)."""
-    mesh, n = _mesh(), len(jax.local_devices())
+    mesh, n = device_mesh(), len(jax.local_devices())
 
     def put(x):
         if x is None or x.ndim == 0 or x.shape[-1] % n:
@@ -310,7 +312,7 @@ def run_sweep(
     dtype = str(jnp.result_type(float))
     key = spec.key(sc, dtype)
 
-    sharding = NamedSharding(_mesh(), PartitionSpec("batch"))
+    sharding = NamedSharding(device_mesh(), PartitionSpec("batch"))
     chunk_dir = None if out is None else Path(out) / "chunks"
     bar = Progress(len(mine), progress)
     tables, compile_s, steady_time, steady_traj = [], None, 0.0, 0

@@ -30,6 +30,7 @@ from quadjax.tuning.loss import LossWeights, aggregate_weights, flight_costs, tr
 from quadjax.tuning.noise import (
     NoiseScale,
     best_batch,
+    first_flights,
     gradient_noise,
     noise_scale,
     relative_time,
@@ -40,7 +41,8 @@ from quadjax.tuning.validation import TAIL_COUNT, validation_score
 
 __all__ = [
     "CHECKPOINT", "METHODS", "TAIL_COUNT", "ORDER_SLACK", "ORDER_WEIGHT", "Adversary", "LossWeights",
-    "NoiseScale", "TuneResult", "TuneSpec", "aggregate_weights", "best_batch", "flight_costs",
+    "NoiseScale", "TuneResult", "TuneSpec", "aggregate_weights", "best_batch", "first_flights",
+    "flight_costs",
     "gradient_noise", "noise_scale", "order_penalty", "order_ratios", "relative_time",
     "step_cost", "training_config", "tune", "validation_score",
 ]  # fmt: skip

@@ -39,6 +39,7 @@ import optax
 
 from quadjax import disturbance as dist
 from quadjax import layout
+from quadjax.sweep import device_mesh
 from quadjax.tuning.loss import aggregate_weights, flight_costs, global_norm, with_log_gains
 from quadjax.tuning.ordering import order_penalty
 from quadjax.validation import ValidationError
@@ -153,7 +154,7 @@ def _flight_gradients_split(log_gains, legs, *, ref_fns, configs, weights):
     )  # fmt: skip
     fn = jax.shard_map(
         functools.partial(_flight_gradients, ref_fns=ref_fns, configs=configs, weights=weights),
-        mesh=jax.sharding.Mesh(np.asarray(devices), ("batch",)),
+        mesh=device_mesh(devices),
         in_specs=(jax.tree_util.tree_map(lambda _: P(), log_gains), legs_spec),
         out_specs=({k: P(None, "batch") for k in log_gains}, P("batch"), P("batch"), P("batch")),
         check_vma=False,
@@ -168,8 +169,9 @@ def _replicated(tree, legs):
     devices = _split_devices(legs)
     if devices is None:
         return tree
-    mesh = jax.sharding.Mesh(np.asarray(devices), ("batch",))
-    return jax.device_put(tree, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    return jax.device_put(
+        tree, jax.sharding.NamedSharding(device_mesh(devices), jax.sharding.PartitionSpec())
+    )
 
 
 #: The per-flight gradients alone, compiled (:mod:`~quadjax.tuning.noise`).

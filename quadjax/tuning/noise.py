@@ -86,23 +86,18 @@ def noise_scale(grads, *, level: float = 0.9, resamples: int = 2000, seed: int =
     return NoiseScale(float(b), (float(lo), float(hi)), level, float(trace), float(grad_sq), n)
 
 
-def gradient_noise(
-    scenario: Scenario, spec: TuneSpec | None = None, *, count: int = 128, level: float = 0.9
-) -> NoiseScale:
-    """The noise scale of the tuning gradient at ``scenario``'s gains: ``count`` flights of
-    the draws that ``tune(scenario, spec)`` flies first (``spec`` default ``TuneSpec()``:
-    its base seed, inertia spread, loss weights and tuned gains ``spec.names``, default the
-    controller's tunable ones), the gradient in the gains' logarithms as adam sees it.
-    Diverged flights, and those with a non-finite cost or gradient, are left out, as a
-    tuning step leaves them out."""
+def first_flights(scenario: Scenario, spec: TuneSpec | None = None, count: int = 128):
+    """``(log_gains, legs, static)``: the arguments of
+    :func:`~quadjax.tuning.methods.flight_gradients` for ``count`` flights of the draws that
+    ``tune(scenario, spec)`` flies first (``spec`` default ``TuneSpec()``: its base seed,
+    inertia spread, loss weights and tuned gains ``spec.names``, default the controller's
+    tunable ones), at ``scenario``'s gains."""
     if not isinstance(scenario, Scenario):
         fail("scenario", scenario, "a quadjax Scenario")
     spec = TuneSpec() if spec is None else spec
     if not isinstance(spec, TuneSpec):
         fail("spec", spec, "a quadjax.TuneSpec")
     count = check_count("count", count)
-    if count < 3:
-        fail("count", count, "at least 3 flights")
     controller = get_controller(scenario.config.controller)
     names = spec.names or controller.tunable
     for n in names:
@@ -113,14 +108,26 @@ def gradient_noise(
     flights = draw_disturbance(stream_seed(spec.base_seed, TRAIN_STREAM), np.arange(count),
                                spec.inertia_spread, 0.0, params, config)  # fmt: skip
     log_gains = {n: jnp.log(getattr(params.gains, n)) for n in names}
-    grads, _, _, usable = flight_gradients(log_gains, (Leg(params, flights),),
-                                           ref_fns=(scenario.ref_fn,), configs=(config,),
-                                           weights=spec.weights)  # fmt: skip
+    static = {"ref_fns": (scenario.ref_fn,), "configs": (config,), "weights": spec.weights}
+    return log_gains, (Leg(params, flights),), static
+
+
+def gradient_noise(
+    scenario: Scenario, spec: TuneSpec | None = None, *, count: int = 128, level: float = 0.9
+) -> NoiseScale:
+    """The noise scale of the tuning gradient at ``scenario``'s gains over
+    :func:`first_flights` (``count`` >= 3 of them), the gradient in the gains' logarithms
+    as adam sees it. Diverged flights, and those with a non-finite cost or gradient, are
+    left out, as a tuning step leaves them out."""
+    if check_count("count", count) < 3:
+        fail("count", count, "at least 3 flights")
+    log_gains, legs, static = first_flights(scenario, spec, count)
+    grads, _, _, usable = flight_gradients(log_gains, legs, **static)
     usable = np.asarray(usable)
     if usable.sum() < 3:
         fail("scenario", f"{int(usable.sum())} usable flights of {count}", "at least 3 "
              "flights that neither diverge nor give a non-finite gradient")  # fmt: skip
-    g = np.concatenate([np.asarray(grads[n]).reshape(-1, count) for n in names]).T  # (B, d)
+    g = np.concatenate([np.asarray(grads[n]).reshape(-1, count) for n in log_gains]).T  # (B, d)
     return noise_scale(g[usable], level=level)
 
 
