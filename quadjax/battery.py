@@ -116,7 +116,8 @@ def extract(pk: Pack, extraction: BatteryExtraction = BatteryExtraction.MATLAB):
     """(E0, K, A, B) from a pack's datasheet points (see the module docstring)."""
     a = pk.v_full - pk.v_exp
     b = 3.0 / pk.q_exp
-    tail = a * jnp.exp(-b * pk.q_nom)
+    # the datasheet check passes Python floats: they stay floats, no JAX op to compile
+    tail = a * (math.exp if isinstance(b, float) else jnp.exp)(-b * pk.q_nom)
     if BatteryExtraction(extraction) is BatteryExtraction.MATLAB:
         e0 = pk.v_full + pk.r * pk.i_typ - a
         k = (

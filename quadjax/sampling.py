@@ -31,19 +31,29 @@ def stream_seed(base_seed: int, stream: int) -> int:
 
 def trajectory_keys(base_seed: int, indices):
     """(gust key, factor key) of each trajectory index: a pure function of (BASE, i)."""
-    root = jax.random.key(base_seed)
-    keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(jnp.asarray(indices, jnp.uint32))
-    return jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys), jax.vmap(
-        lambda k: jax.random.fold_in(k, 1)
-    )(keys)
+    return _keys_of(jax.random.key(base_seed), np.asarray(indices, np.uint32))
 
 
 def sample_factors(base_seed: int, indices, inertia_spread: float, mass_spread: float = 0.0):
     """Perturbation factors (n, 4): inertia x, y, z and mass, from (BASE, i) alone."""
     _, fkeys = trajectory_keys(base_seed, indices)
-    r = jax.vmap(lambda k: jax.random.uniform(k, (4,), jnp.float32))(fkeys)
-    spread = jnp.asarray([inertia_spread] * 3 + [mass_spread], jnp.float32)
-    return np.asarray(1.0 + spread * (2.0 * r - 1.0), dtype=np.float64)
+    r = np.asarray(_uniforms(fkeys))
+    spread = np.asarray([inertia_spread] * 3 + [mass_spread], np.float32)
+    return np.asarray(1.0 + spread * (2.0 * r - 1.0), dtype=np.float64)  # float32 arithmetic
+
+
+# The draws compiled whole, once per number of indices (the seed is an argument): eagerly,
+# each fold-in and the uniforms compiled apart, a dozen small compilations per sweep.
+@jax.jit
+def _keys_of(root, indices):
+    keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(indices)
+    return (jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys),
+            jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))  # fmt: skip
+
+
+@jax.jit
+def _uniforms(fkeys):
+    return jax.vmap(lambda k: jax.random.uniform(k, (4,), jnp.float32))(fkeys)
 
 
 def draw_disturbance(base_seed: int, indices, inertia_spread: float, mass_spread: float,

@@ -338,7 +338,7 @@ def run_sweep(
         gkeys, _ = trajectory_keys(spec.base_seed, idx_run)
         factors = sample_factors(spec.base_seed, idx_run, spec.inertia_spread, spec.mass_spread)
         gkeys = jax.device_put(gkeys, sharding)
-        f_dev = jax.device_put(jnp.asarray(factors, dtype), sharding)
+        f_dev = jax.device_put(np.asarray(factors, dtype), sharding)
         t0 = time.perf_counter()
         if compile_s is None:
             compiled = compile_lowered(batch_rollout.lower(params, gkeys, f_dev, sc.ref_fn, cfg,

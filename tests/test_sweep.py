@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -52,6 +53,23 @@ def test_factors_cover_the_spread():
     assert f[:, :3].min() < 0.61 and f[:, :3].max() > 1.39
     np.testing.assert_allclose(f[:, 3], 1.0)
     np.testing.assert_allclose(f[:, :3].mean(axis=0), 1.0, atol=0.02)
+
+
+def test_draws_are_their_definition_whatever_the_batch():
+    """Trajectory i's keys and factors are fold_in(key(BASE), i) and, from its factor key,
+    1 + F (2 r - 1) with four float32 uniforms r, computed one trajectory at a time here;
+    the batched (compiled) draws give the same bits for any set of indices."""
+    idx = np.array([0, 5, 17, 2**31 + 3])
+    gk, fk = sampling.trajectory_keys(42, idx)
+    f = sampling.sample_factors(42, idx, 0.4, 0.1)
+    for j, i in enumerate(idx):
+        k = jax.random.fold_in(jax.random.key(42), int(i))
+        assert jax.random.key_data(gk[j]).tolist() == jax.random.key_data(
+            jax.random.fold_in(k, 0)).tolist()  # fmt: skip
+        r = np.asarray(jax.random.uniform(jax.random.fold_in(k, 1), (4,), jnp.float32))
+        want = np.float32(1.0) + np.float32([0.4, 0.4, 0.4, 0.1]) * (2 * r - np.float32(1.0))
+        np.testing.assert_array_equal(f[j], want.astype(np.float64))
+        np.testing.assert_array_equal(sampling.sample_factors(42, [i], 0.4, 0.1)[0], f[j])
 
 
 def test_batched_trajectory_equals_single_simulate(sc2, base):
