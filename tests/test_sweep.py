@@ -64,8 +64,9 @@ def test_draws_are_their_definition_whatever_the_batch():
     f = sampling.sample_factors(42, idx, 0.4, 0.1)
     for j, i in enumerate(idx):
         k = jax.random.fold_in(jax.random.key(42), int(i))
-        assert jax.random.key_data(gk[j]).tolist() == jax.random.key_data(
-            jax.random.fold_in(k, 0)).tolist()  # fmt: skip
+        for got, stream in ((gk[j], 0), (fk[j], 1)):
+            want_key = jax.random.key_data(jax.random.fold_in(k, stream))
+            assert jax.random.key_data(got).tolist() == want_key.tolist()
         r = np.asarray(jax.random.uniform(jax.random.fold_in(k, 1), (4,), jnp.float32))
         want = np.float32(1.0) + np.float32([0.4, 0.4, 0.4, 0.1]) * (2 * r - np.float32(1.0))
         np.testing.assert_array_equal(f[j], want.astype(np.float64))
