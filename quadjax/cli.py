@@ -164,8 +164,8 @@ def _compilation_cache() -> Path | None:
     except OSError:
         return None
     jax.config.update("jax_compilation_cache_dir", str(path))
-    # every compilation, not only those over JAX's default second: a sweep's 20-odd small
-    # eager ones cost about 0.12 s each to compile and a few ms to load
+    # every compilation, not only those over JAX's default second: a sweep's few small
+    # eager ones cost about 0.1 s each to compile and a few ms to load
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path
 
