@@ -177,11 +177,6 @@ def step(state: SimState, params: Params, models: Models, noise, ref_fn, config:
     ctrl_next, ctrl = get_controller(config.controller).step(
         state.controller, ctrl_in, params, config
     )
-    # The controller's outputs are materialised (an optimisation barrier, which leaves the
-    # numbers and the derivatives as they are). Otherwise XLA fuses the whole control law
-    # into each of the four rows of the rotor mixing below and computes it once per rotor:
-    # about 20 % of a sweep's step at 4096 flights (docs/results.md).
-    ctrl = jax.lax.optimization_barrier(ctrl)
 
     f_max = params.plant.f_max
     if config.voltage_sag:  # a tired pack loses thrust margin: F_max (V / V_full)^2, V <= V_full

@@ -112,7 +112,11 @@ def step(state: ControllerState, inputs: ControlInputs, params: Params, config: 
     )  # fmt: skip
 
     new_state = ControllerState(theta_att, theta_pos, eps_att, eps_pos, filt)
-    return new_state, eq18_outputs(u_att, u4, u5, u6, ref)
+    # The outputs are materialised (an optimisation barrier: the same values and
+    # derivatives). Otherwise XLA fuses the whole fuzzy law into each of the four rows of
+    # the rotor mixing that reads u, and computes it once per rotor: 16-32 % of a sweep's
+    # step (docs/results.md). The cheaper laws measured no faster with it.
+    return new_state, jax.lax.optimization_barrier(eq18_outputs(u_att, u4, u5, u6, ref))
 
 
 CONTROLLER = Controller(
