@@ -97,7 +97,10 @@ def _step_kernels(sc, b) -> dict:
             comps[name] = []
         elif name is not None:
             comps[name].append(line)
-    body = max(comps, key=lambda c: sum(" fusion(" in x for x in comps[c]))
+    # the entry computation (outside every loop) can hold more fusions than the step
+    body = max(
+        (c for c in comps if c != "ENTRY"), key=lambda c: sum(" fusion(" in x for x in comps[c])
+    )
     kinds = {}
     for line in comps[body]:
         m = re.search(r" fusion\(.*kind=(k\w+)", line)
