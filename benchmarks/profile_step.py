@@ -1,13 +1,15 @@
 """Where a step's time goes: the compiled closed-loop step of a sweep chunk, profiled.
 
-Prints and saves (results/profile_step.json):
+Prints and saves (``results/profile_step.json``, ``profile_step_scenarioN.json`` for
+scenario N > 1):
 
 - the fused loops per step: the fusions (and other kernels) of the scan body's HLO after
   optimisation, by kind;
 - the fixed cost per step: steady-state seconds per step at B = 64 and B = 128 (a step
   that costs the same at both is overhead, not work);
 - the cost per flight-step at B = 4096, in nanoseconds and in cycles of this CPU's clock
-  (``/proc/cpuinfo``);
+  (``/proc/cpuinfo``), of the wall clock and of all the cores busy (XLA splits a large
+  kernel over the cores, so one device uses more than one);
 - whether the hot loops vectorise: the share of the step's LLVM IR functions that hold
   vector instructions (``<N x float>``), from XLA's dump;
 - each kernel's share of the step's time (``jax.profiler``'s trace of one run at B =
@@ -77,12 +79,17 @@ def _time(sc, b, repeats=3):
     compiled = _compiled(sc, p, k)
     jax.block_until_ready(compiled(p, k))
     compile_s = time.perf_counter() - t0
-    best = np.inf
+    best, cpu = np.inf, np.nan
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(compiled(p, k))
-        best = min(best, time.perf_counter() - t0)
-    return compile_s, best / sc.config.n_steps  # seconds per step
+        wall = time.perf_counter() - t0
+        if wall < best:
+            best, cpu = wall, (time.process_time() - c0) / wall
+    # XLA splits a large kernel over the CPU's cores (its outer dimension, in partitions):
+    # ``cpu`` is the cores busy on average during the best run, so that the cost per
+    # flight-step can be read per core too
+    return compile_s, best / sc.config.n_steps, cpu  # seconds per step, busy cores
 
 
 def _step_kernels(sc, b) -> dict:
@@ -173,18 +180,23 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", type=int, default=1)
     ap.add_argument("--duration", type=float, default=2.0)
-    ap.add_argument("--out", default=str(HERE / "profile_step.json"))
+    ap.add_argument("--out", default=None,
+                    help="default results/profile_step.json, or profile_step_scenarioN.json")
     a = ap.parse_args(argv)
+    if a.out is None:
+        name = "profile_step" + ("" if a.scenario == 1 else f"_scenario{a.scenario}")
+        a.out = str(HERE / f"{name}.json")
     sc = quadjax.build(a.scenario, duration=a.duration, record_every=0)
     mhz = _cpu_mhz()
     rows = {}
     for b in (64, 128, 4096):
-        compile_s, per_step = _time(sc, b)
+        compile_s, per_step, cores = _time(sc, b)
         rows[b] = {"compile_s": compile_s, "s_per_step": per_step,
-                   "ns_per_flight_step": 1e9 * per_step / b}  # fmt: skip
+                   "ns_per_flight_step": 1e9 * per_step / b, "cores_busy": cores}  # fmt: skip
         print(
             f"B = {b:5d}: {1e6 * per_step:8.1f} us per step, "
-            f"{rows[b]['ns_per_flight_step']:7.1f} ns per flight-step (compile {compile_s:.1f} s)"
+            f"{rows[b]['ns_per_flight_step']:7.1f} ns per flight-step, {cores:.2f} cores busy "
+            f"(compile {compile_s:.1f} s)"
         )
     kernels = _step_kernels(sc, 4096)
     shares = _kernel_shares(sc, 4096)
@@ -195,6 +207,8 @@ def main(argv=None) -> int:
         "fixed_cost_us_per_step": 1e6 * min(rows[64]["s_per_step"], rows[128]["s_per_step"]),
         "cycles_per_flight_step_4096": None if mhz is None else
         rows[4096]["ns_per_flight_step"] * mhz / 1e3,
+        "core_cycles_per_flight_step_4096": None if mhz is None else
+        rows[4096]["ns_per_flight_step"] * rows[4096]["cores_busy"] * mhz / 1e3,
         "vectorisation": _vectorised(),
         "kernel_shares_4096": shares,
     }  # fmt: skip
@@ -209,7 +223,7 @@ def main(argv=None) -> int:
     if mhz:
         print(
             f"B = 4096: {out['cycles_per_flight_step_4096']:.0f} cycles per flight-step at "
-            f"{mhz:.0f} MHz"
+            f"{mhz:.0f} MHz, {out['core_cycles_per_flight_step_4096']:.0f} of all busy cores"
         )
     v = out["vectorisation"]
     print(

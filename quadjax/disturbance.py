@@ -19,6 +19,7 @@ from keys to it: ``rollout(params, draw(keys, factors, ...))`` flies exactly the
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -65,14 +66,22 @@ def draw(keys, factors, params: Params, config: SimConfig) -> Disturbance:
     if factors.shape != (4, *keys.shape):
         fail("factors", factors.shape, f"shape (4, *keys.shape) = {(4, *keys.shape)}")
     n = config.n_steps
+    m = sensor_samples(n, sensor_hold(params, config)) if config.sensor_noise else None
+    return Disturbance(*_normals(keys, n=n if config.wind else None, m=m, dtype=dtype), factors)
+
+
+@functools.partial(jax.jit, static_argnames=("n", "m", "dtype"))
+def _normals(keys, *, n, m, dtype):
+    """The gust's initial and per-step normals (``n`` steps, None: no wind) and the sensor's
+    (``m`` samples, None: no noise), in one compiled program: op by op, each of the hash's
+    few dozen operations would compile on its own the first time (seconds in all)."""
     gust_init = gust = sensor = None
-    if config.wind:
+    if n is not None:
         gust_init = rng.normal(rng.fold_in(keys, 0), wind.N_STATES, dtype)
         gust = wind.block_noise(wind.noise_keys(keys), 0, n, dtype)
-    if config.sensor_noise:
-        m = sensor_samples(n, sensor_hold(params, config))
+    if m is not None:
         sensor = rng.block_normals(sensors.noise_keys(keys), 0, m, sensors.N_CHANNELS, dtype)
-    return Disturbance(gust_init, gust, sensor, factors)
+    return gust_init, gust, sensor
 
 
 def zeros(params: Params, config: SimConfig, batch_shape=()) -> Disturbance:
