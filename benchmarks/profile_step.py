@@ -180,8 +180,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", type=int, default=1)
     ap.add_argument("--duration", type=float, default=2.0)
-    ap.add_argument("--out", default=None,
-                    help="default results/profile_step.json, or profile_step_scenarioN.json")
+    ap.add_argument(
+        "--out",
+        default=None,
+        help="default results/profile_step.json, or profile_step_scenarioN.json",
+    )
     a = ap.parse_args(argv)
     if a.out is None:
         name = "profile_step" + ("" if a.scenario == 1 else f"_scenario{a.scenario}")
