@@ -50,6 +50,20 @@ def test_the_key_path_and_the_drawn_disturbance_fly_the_same_bits(batch, realism
         assert hold == 10 and d.sensor.shape == (-(-sc.config.n_steps // hold), 6, batch)
 
 
+def test_a_new_seed_draws_from_the_same_compiled_program():
+    """The normals are drawn by one compiled program per shape: another seed's flights
+    reuse it (and draw other numbers)."""
+    sc = quadjax.build(2, duration=0.2, sensor_noise=True)
+    p = as_arrays(sc.params)
+    first = sampling.draw_disturbance(1, np.arange(3), 0.4, 0.0, p, sc.config)
+    size = dist._normals._cache_size()
+    second = sampling.draw_disturbance(2, np.arange(3), 0.4, 0.0, p, sc.config)
+    assert dist._normals._cache_size() == size
+    assert second.gust.shape == first.gust.shape == (sc.config.n_steps, 5, 3)
+    assert second.sensor.shape == first.sensor.shape
+    assert not np.array_equal(np.asarray(first.gust), np.asarray(second.gust))
+
+
 def test_margin_gradients_match_central_differences_float64():
     """d margin / d (gust normals, sensor normals, factors) along random directions, on a
     short flight with gusts and sensor noise, for three margins at once."""
