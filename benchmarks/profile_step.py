@@ -86,9 +86,9 @@ def _time(sc, b, repeats=3):
         wall = time.perf_counter() - t0
         if wall < best:
             best, cpu = wall, (time.process_time() - c0) / wall
-    # XLA splits a large kernel over the CPU's cores (its outer dimension, in partitions):
-    # ``cpu`` is the cores busy on average during the best run, so that the cost per
-    # flight-step can be read per core too
+    # XLA splits a large kernel over the CPU's cores (its outer dimension, in partitions),
+    # and the thread pool's idle threads spin: ``cpu`` is the cores busy on average during
+    # the best run, so that the cost per flight-step can be read per busy core too
     return compile_s, best / sc.config.n_steps, cpu  # seconds per step, busy cores
 
 
