@@ -16,6 +16,8 @@ from quadjax.cli import main
 from quadjax.params import as_arrays
 from quadjax.simulate import rollout
 
+from .conftest import jit_cache_size
+
 
 def _keys_and_factors(batch, spread=0.4, mass=0.1):
     idx = np.arange(batch)
@@ -56,9 +58,9 @@ def test_a_new_seed_draws_from_the_same_compiled_program():
     sc = quadjax.build(2, duration=0.2, sensor_noise=True)
     p = as_arrays(sc.params)
     first = sampling.draw_disturbance(1, np.arange(3), 0.4, 0.0, p, sc.config)
-    size = dist._normals._cache_size()
+    size = jit_cache_size(dist._normals)
     second = sampling.draw_disturbance(2, np.arange(3), 0.4, 0.0, p, sc.config)
-    assert dist._normals._cache_size() == size
+    assert jit_cache_size(dist._normals) == size
     assert second.gust.shape == first.gust.shape == (sc.config.n_steps, 5, 3)
     assert second.sensor.shape == first.sensor.shape
     assert not np.array_equal(np.asarray(first.gust), np.asarray(second.gust))
@@ -200,8 +202,6 @@ def test_cli_sensitivity_writes_a_ranked_table_and_a_tornado(tmp_path, capsys):
 def test_a_new_beta_gain_or_seed_does_not_recompile_the_search(small_worst_case):
     """After the command's search (1 s flights, 8 starts), searches with other beta, gains
     and seeds reuse its compiled gradient."""
-    from .conftest import jit_cache_size
-
     sc = quadjax.build(2, duration=1.0)
     before = jit_cache_size(falsification.margin_and_grad)
     for beta, c2x, seed in ((2.0, 10.0, 0), (4.0, 12.0, 1)):
