@@ -50,6 +50,7 @@ def test_animate_writes_a_gif_of_the_flight(tmp_path):
         quadjax.animate(quadjax.simulate(1, duration=0.5), tmp_path / "a.png")
 
 
+@pytest.mark.optimized  # exact bits of the users' program
 def test_a_sweep_is_a_frame_and_its_folder_loads_back(tmp_path, capsys):
     r = quadjax.run_sweep(
         quadjax.build(2, duration=2), quadjax.SweepSpec(count=8, inertia_spread=0.4)

@@ -7,6 +7,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import quadjax
 from quadjax.params import as_arrays
@@ -17,6 +18,7 @@ sys.path.insert(0, str(Path(__file__).parent.parent / "benchmarks"))
 from numpy_baseline import rollout_numpy  # noqa: E402
 
 
+@pytest.mark.optimized  # the users' program against the reference
 def test_numpy_reference_agrees_on_a_short_batched_run():
     n, dt = 1500, 1e-3
     factors = np.array([[1.0, 1.0, 1.0, 1.0], [1.3, 0.8, 1.1, 1.0], [0.7, 1.2, 0.9, 1.1]])

@@ -3,12 +3,14 @@ docs/architecture.md, import quadjax leaves matplotlib alone, a controller defin
 the package flies every job once registered, validation errors name fields."""
 
 import ast
+import os
 import re
 import subprocess
 import sys
 from pathlib import Path
 from typing import NamedTuple
 
+import jax
 import numpy as np
 import pytest
 
@@ -250,3 +252,17 @@ def test_an_out_that_cannot_be_created_exits_2_in_one_line(tmp_path):
         )  # fmt: skip
         assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
         assert len(r.stderr.strip().splitlines()) == 1 and "--out" in r.stderr
+
+
+@pytest.mark.optimized
+def test_the_optimized_marker_compiles_as_users_do():
+    """The suite's harness (tests/conftest.py): a test marked ``optimized`` compiles with
+    XLA's optimisations on, here and in the commands it starts; the others with them off."""
+    assert not jax.config.read("jax_disable_most_optimizations")
+    assert os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] == "0"
+
+
+def test_the_default_suite_compiles_with_most_optimisations_off():
+    if os.environ.get("JAX_DISABLE_MOST_OPTIMIZATIONS") == "0":
+        pytest.skip("the whole suite was asked to run optimized")
+    assert jax.config.read("jax_disable_most_optimizations")

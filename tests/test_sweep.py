@@ -38,6 +38,7 @@ def test_prefix_and_chunk_invariance(sc2, base):
     np.testing.assert_allclose(other_chunk, base, rtol=1e-6)
 
 
+@pytest.mark.optimized  # exact bits of the users' program
 def test_chunk_size_does_not_change_a_single_bit():
     """Every flight is computed by the vectorised body of XLA's loops (sweep.LANES), so two
     chunkings of the same sweep agree exactly."""
@@ -224,6 +225,7 @@ def test_inertia_sweep_of_scenario2_keeps_every_flight_with_the_paper_observer()
 
 
 @pytest.mark.slow  # two subprocesses joined by jax.distributed; the two-device test is the default check
+@pytest.mark.optimized
 def test_two_local_processes_give_the_one_process_table(tmp_path):
     """--processes 2: two processes joined by jax.distributed (CPU collectives), each with
     its share of an odd count, gather the same metrics.csv as one process."""

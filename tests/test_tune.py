@@ -360,6 +360,7 @@ def test_gradient_noise_is_the_scale_of_each_flights_own_gradient():
                                rtol=2e-3)  # fmt: skip
 
 
+@pytest.mark.optimized  # exact bits of the users' program
 def test_the_gradient_split_over_two_devices_is_each_flights_own():
     """On two CPU devices (the CLI's layout) the flights' gradients are split over them,
     bit for bit the unsplit ones, and a run's steps keep one compiled step."""

@@ -26,6 +26,7 @@ def _keys_and_factors(batch, spread=0.4, mass=0.1):
     return gk, jnp.asarray(f.T, jnp.result_type(float))
 
 
+@pytest.mark.optimized  # exact bits of the users' program
 @pytest.mark.parametrize(
     "batch,realism,record_every",
     [pytest.param(64, True, 0, marks=pytest.mark.slow), (3, False, 10)],
