@@ -99,6 +99,7 @@ def test_checked_npz_detects_truncation_corruption_and_another_owner(tmp_path):
     assert files.set_aside(p).name == "a.npz.damaged-2"
 
 
+@pytest.mark.xdist_group("finished_sweep")  # one worker builds the fixture
 def test_damaged_and_foreign_chunks_are_set_aside_and_recomputed(finished_sweep, tmp_path):
     src, csv = finished_sweep
     out = tmp_path / "sw"
@@ -122,6 +123,7 @@ def test_damaged_and_foreign_chunks_are_set_aside_and_recomputed(finished_sweep,
 # -- a folder belongs to one spec ------------------------------------------------------
 
 
+@pytest.mark.xdist_group("finished_sweep")  # one worker builds the fixture
 def test_resume_of_another_spec_is_refused_and_nothing_changes(finished_sweep, tmp_path, capsys):
     src, csv = finished_sweep
     out = tmp_path / "sw"

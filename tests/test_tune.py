@@ -360,7 +360,6 @@ def test_gradient_noise_is_the_scale_of_each_flights_own_gradient():
                                rtol=2e-3)  # fmt: skip
 
 
-@pytest.mark.optimized  # exact bits of the users' program
 def test_the_gradient_split_over_two_devices_is_each_flights_own():
     """On two CPU devices (the CLI's layout) the flights' gradients are split over them,
     bit for bit the unsplit ones, and a run's steps keep one compiled step."""
@@ -383,7 +382,8 @@ whole = jax.jit(methods._flight_gradients, static_argnames=tuple(kw))(lg, legs, 
 assert "batch" in str(split[1].sharding), split[1].sharding
 for a, b in zip(jax.tree_util.tree_leaves(split), jax.tree_util.tree_leaves(whole)):
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-spec = tune.TuneSpec(steps=3, batch=4, names=("c1",), val_every=100, val_count=4)
+spec = tune.TuneSpec(steps=3, batch=4, names=("c1",), val_every=100, val_count=4,
+                     val_duration=0.2)
 tune.tune(sc, spec)
 assert methods._adam_step._cache_size() == 1, methods._adam_step._cache_size()
 print("OK")

@@ -117,29 +117,31 @@ def test_bad_worst_case_settings_name_the_field():
 @pytest.fixture(scope="module")
 def small_worst_case(tmp_path_factory):
     out = tmp_path_factory.mktemp("wc") / "w"
-    args = ["worst-case", "--scenario", "2", "--duration", "1", "--budget", "40", "--starts",
+    args = ["worst-case", "--scenario", "2", "--duration", "0.5", "--budget", "40", "--starts",
             "8", "--beta", "3", "--random", "1", "--out", str(out)]  # fmt: skip
     assert main(args) == 0
     return out, json.loads((out / "worst.json").read_text())
 
 
+@pytest.mark.xdist_group("small_worst_case")  # one worker builds the fixture
 def test_the_search_stays_in_the_ball_and_box_and_beats_the_origin(small_worst_case):
     out, w = small_worst_case
     assert w["margin_name"] == "max_tilt" and w["unit"] == "deg" and w["flights"] <= 40
     assert w["norm"] <= 3.0 * (1 + 1e-5)
     f = np.asarray(w["factors"])
     assert np.all(np.abs(f[:3] - 1) <= 0.4 + 1e-6) and f[3] == pytest.approx(1.0)
-    nominal = quadjax.simulate(2, duration=1.0, wind=False, record_every=0)
+    nominal = quadjax.simulate(2, duration=0.5, wind=False, record_every=0)
     assert w["margin"] > float(falsification.MARGINS["max_tilt"].of(nominal.metrics))
     with np.load(out / "worst.npz") as z:
         assert set(z.files) == {"gust_init", "gust", "factors"}
-        assert z["gust"].shape == (1000, 5)
+        assert z["gust"].shape == (500, 5)
     rows = (out / "comparison.csv").read_text().splitlines()
     assert rows[0].startswith("method,flights") and rows[1].startswith("search,") and len(rows) == 3
     for name in ("search.png", "position.png", "attitude.png"):
         assert (out / name).exists()
 
 
+@pytest.mark.xdist_group("small_worst_case")  # one worker builds the fixture
 def test_replay_reproduces_the_worst_case(small_worst_case, tmp_path, capsys):
     out, w = small_worst_case
     assert main(["simulate", "--replay", str(out / "worst.npz"), "--out", str(tmp_path)]) == 0
@@ -200,10 +202,11 @@ def test_cli_sensitivity_writes_a_ranked_table_and_a_tornado(tmp_path, capsys):
     assert json.loads((out / "summary.json").read_text())["metric"] == "pos_rms"
 
 
+@pytest.mark.xdist_group("small_worst_case")  # one worker builds the fixture
 def test_a_new_beta_gain_or_seed_does_not_recompile_the_search(small_worst_case):
-    """After the command's search (1 s flights, 8 starts), searches with other beta, gains
+    """After the command's search (0.5 s flights, 8 starts), searches with other beta, gains
     and seeds reuse its compiled gradient."""
-    sc = quadjax.build(2, duration=1.0)
+    sc = quadjax.build(2, duration=0.5)
     before = jit_cache_size(falsification.margin_and_grad)
     for beta, c2x, seed in ((2.0, 10.0, 0), (4.0, 12.0, 1)):
         gains = sc.params.gains._replace(c2=sc.params.gains.c2.copy())

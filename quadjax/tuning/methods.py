@@ -198,9 +198,17 @@ def _adam_step(log_gains, opt_state, legs, bound, *, ref_fns, configs, weights, 
             jnp.sum(diverged), jnp.where(usable, costs, jnp.nan))  # fmt: skip
 
 
+@functools.lru_cache(maxsize=16)
+def _optimizer(lr: float) -> optax.GradientTransformation:
+    """The optax chain of :func:`adam`, one object per learning rate: ``_adam_step`` takes it
+    as a static argument, which jax compares by identity, so another run at the same rate
+    reuses the traced step instead of tracing the gradient again (3-4 s)."""
+    return optax.chain(optax.zero_nans(), optax.clip_by_global_norm(1.0), optax.adam(lr))
+
+
 def adam(lr: float = 0.05) -> Method:
     """One optax adam step per tuning step (clipped at global norm 1, NaNs zeroed)."""
-    opt = optax.chain(optax.zero_nans(), optax.clip_by_global_norm(1.0), optax.adam(lr))
+    opt = _optimizer(float(lr))
 
     def init(x0, key=None):
         return (x0, opt.init(x0))
