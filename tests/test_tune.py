@@ -184,10 +184,13 @@ def test_resume_after_an_interrupt_gives_the_uninterrupted_result(method, tmp_pa
         steps=4, batch=4, val_every=2, val_count=4, method=method, val_duration=0.5, **adv
     )
     whole = tune.tune(sc, spec)
+    traced = jit_cache_size(tune.methods._adam_step)
     ck = tmp_path / tune.CHECKPOINT
     with pytest.raises(KeyboardInterrupt):
         tune.tune(sc, spec, checkpoint=ck, on_step=_interrupt_at(2))
     resumed = tune.tune(sc, spec, checkpoint=ck, resume=True)
+    # the later runs reuse the first one's traced step (one optax chain per learning rate)
+    assert jit_cache_size(tune.methods._adam_step) == traced
     for n in quadjax.params.GAIN_NAMES:
         np.testing.assert_array_equal(getattr(resumed.gains, n), getattr(whole.gains, n))
     assert resumed.best_step == whole.best_step
