@@ -7,7 +7,7 @@ import tempfile
 # last bits are not the users' program's, so the tests of exact bit equality between two
 # compiled programs (chunkings, devices, the CLI against the library, the key path) and
 # the check against the NumPy reference carry the ``optimized`` marker and compile as the
-# users do. Set
+# users do, like the ``slow`` ones (see ``_optimized``). Set
 # JAX_DISABLE_MOST_OPTIMIZATIONS=0 to run every test optimized. Read by jax at import.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
@@ -28,24 +28,27 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 os.environ.setdefault("QUADJAX_CACHE", "off")
 
 
+#: the suite's own mode, as this process started it (the test's mode is set per test)
+_SUITE_UNOPTIMIZED = jax.config.read("jax_disable_most_optimizations")
+
+
 @pytest.fixture(autouse=True)
 def _optimized(request, monkeypatch):
-    """Tests marked ``optimized`` compile (in this process and in the commands they start)
-    with XLA's optimisations on, as users run. JAX's in-memory caches do not key on the
-    option, so they are cleared before and after: neither mode reuses the other's
-    programs (the persistent cache keys on it)."""
-    if request.node.get_closest_marker("optimized") is None or \
-            not jax.config.read("jax_disable_most_optimizations"):  # fmt: skip
-        yield
-        return
-    monkeypatch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "0")
-    jax.clear_caches()
-    jax.config.update("jax_disable_most_optimizations", False)
-    try:
-        yield
-    finally:
-        jax.config.update("jax_disable_most_optimizations", True)
+    """Tests marked ``optimized``, and the long ones marked ``slow`` (their flights, not
+    their compiles, are most of their time), compile with XLA's optimisations on, in this
+    process and in the commands they start, as users run. JAX's in-memory caches do not
+    key on the option, so they are cleared where a test's mode differs from its
+    predecessor's: neither mode reuses the other's programs (the persistent cache keys on
+    it)."""
+    node = request.node
+    unoptimized = _SUITE_UNOPTIMIZED and not (
+        node.get_closest_marker("optimized") or node.get_closest_marker("slow")
+    )
+    if unoptimized != jax.config.read("jax_disable_most_optimizations"):
         jax.clear_caches()
+        jax.config.update("jax_disable_most_optimizations", unoptimized)
+    monkeypatch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "1" if unoptimized else "0")
+    yield
 
 
 @pytest.fixture(scope="session")
