@@ -139,11 +139,24 @@ def _spec_kwargs(a, *names, prefix: str = "") -> dict:
 def _expose_cpu_cores():
     """On CPU, expose every core as a JAX device unless the user configured XLA already.
 
-    Must run before JAX creates its backend (the first computation)."""
+    Only before JAX creates its backend (the first computation): later the devices are
+    fixed, and ``main()`` called in a running session (a notebook, the tests) leaves
+    XLA_FLAGS alone. Set there, it still reached the process's later compilations: a
+    sweep's two chunkings then differed in their last bits."""
+    if _backends_started():
+        return
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags and not os.environ.get("JAX_PLATFORMS"):
         n = os.cpu_count() or 1
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
+def _backends_started() -> bool:
+    try:
+        from jax._src.xla_bridge import backends_are_initialized
+    except ImportError:  # a jax without it: assume a fresh process, as the CLI is
+        return False
+    return backends_are_initialized()
 
 
 def _compilation_cache() -> Path | None:

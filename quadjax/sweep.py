@@ -232,8 +232,12 @@ CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_ve
 #: :data:`CPU_COMPILER_OPTIONS` select run a vectorised body and a scalar remainder whose
 #: transcendentals round differently (by about 2e-6 in float32), so a flight's result would
 #: depend on its position in the chunk, and a sweep on its chunk size; padding every
-#: device's share to a multiple of 64 flights keeps every flight in the vectorised body
-#: (two chunkings are tested equal to the last bit).
+#: device's share to a multiple of 64 flights keeps every flight in the vectorised body.
+#: Shares of 128 flights and more then agree to the last bit whatever the chunking (128,
+#: 192, 256, 512 and 1024 measured, on one device and on two; two chunkings are tested
+#: equal). A share of exactly 64 compiles to other code and differs from them in the last
+#: bits (15 of the 4800 numbers of a 160-flight sweep, 2e-7 relative), so a sweep of at
+#: most 64 flights per device, or one chunked that finely, is not bit-equal to a larger one.
 LANES = 64
 
 

@@ -23,6 +23,9 @@ _cache = os.environ.setdefault(
 )
 jax.config.update("jax_compilation_cache_dir", _cache)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+# start JAX's backend now: one CPU device per worker, whatever the tests run first (the
+# CLI's main() run in-process would otherwise give the worker every core as a device)
+jax.devices()
 # the CLI's own cache (quadjax.cli._compilation_cache) stays out of the user's home, in this
 # process and in the commands the tests start
 os.environ.setdefault("QUADJAX_CACHE", "off")

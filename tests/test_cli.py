@@ -1,4 +1,5 @@
 import json
+import os
 import subprocess
 import sys
 
@@ -84,6 +85,16 @@ def test_distributed_flags_fail_in_one_line(tmp_path):
                            capture_output=True, text=True, timeout=120)  # fmt: skip
         assert r.returncode == 2 and "Traceback" not in r.stderr
         assert r.stderr.strip().splitlines()[-1].startswith(f"quadjax sweep: error: {flag}")
+
+
+def test_main_in_a_running_session_leaves_xla_flags_alone(tmp_path, capsys, monkeypatch):
+    """Once JAX's backend is up (conftest starts it), the CLI's device setting could no longer
+    take effect, and XLA_FLAGS set then changed later compilations' last bits: main() run
+    in-process leaves it alone."""
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    assert main(["sweep", "--seeds", "0", "--out", str(tmp_path / "o")]) == 2
+    assert "XLA_FLAGS" not in os.environ
+    capsys.readouterr()
 
 
 @pytest.mark.parametrize("command", [None, *COMMANDS])
