@@ -139,10 +139,10 @@ def _spec_kwargs(a, *names, prefix: str = "") -> dict:
 def _expose_cpu_cores():
     """On CPU, expose every core as a JAX device unless the user configured XLA already.
 
-    Only before JAX creates its backend (the first computation): later the devices are
-    fixed, and ``main()`` called in a running session (a notebook, the tests) leaves
-    XLA_FLAGS alone. Set there, it still reached the process's later compilations: a
-    sweep's two chunkings then differed in their last bits."""
+    Only before JAX creates its backend (the first computation); after it the devices are
+    fixed, and ``main()`` called in a session that has computed already (a notebook, the
+    tests) leaves XLA_FLAGS alone, for the commands that session starts later too. In a
+    session that has not, the whole session gets one device per core, as a CLI process."""
     if _backends_started():
         return
     flags = os.environ.get("XLA_FLAGS", "")

@@ -88,9 +88,9 @@ def test_distributed_flags_fail_in_one_line(tmp_path):
 
 
 def test_main_in_a_running_session_leaves_xla_flags_alone(tmp_path, capsys, monkeypatch):
-    """Once JAX's backend is up (conftest starts it), the CLI's device setting could no longer
-    take effect, and XLA_FLAGS set then changed later compilations' last bits: main() run
-    in-process leaves it alone."""
+    """Once JAX's backend is up (conftest starts it) the CLI's device setting can no longer
+    take effect: main() run in-process leaves XLA_FLAGS alone (the commands a session starts
+    later inherit it)."""
     monkeypatch.delenv("XLA_FLAGS", raising=False)
     assert main(["sweep", "--seeds", "0", "--out", str(tmp_path / "o")]) == 2
     assert "XLA_FLAGS" not in os.environ
