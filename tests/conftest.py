@@ -5,7 +5,7 @@ import tempfile
 # quarter less CPU time from a cold cache, which is what a new user's first run pays, at a
 # cost of about 10 % warm. The numbers are the same physics to the tests' tolerances; the
 # last bits are not the users' program's, so the tests of exact bit equality between two
-# compiled programs (chunkings, devices, the CLI against the library, the key path) and
+# compiled programs (chunkings, --processes 2, the CLI against the library, the key path) and
 # the check against the NumPy reference carry the ``optimized`` marker and compile as the
 # users do, like the ``slow`` ones (see ``_optimized``). Set
 # JAX_DISABLE_MOST_OPTIMIZATIONS=0 to run every test optimized. Read by jax at import.

@@ -41,7 +41,8 @@ def test_prefix_and_chunk_invariance(sc2, base):
 @pytest.mark.optimized  # exact bits of the users' program
 def test_chunk_size_does_not_change_a_single_bit():
     """Every flight is computed by the vectorised body of XLA's loops (sweep.LANES), so two
-    chunkings of the same sweep agree exactly."""
+    chunkings of the same sweep whose device shares are 128 flights or more (192 and 128
+    here) agree exactly."""
     sc = quadjax.build(2, duration=0.1)
     one = sweep.run_sweep(sc, SweepSpec(160, 0.4, base_seed=9), chunk=256).table
     two = sweep.run_sweep(sc, SweepSpec(160, 0.4, base_seed=9), chunk=128).table
