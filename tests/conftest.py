@@ -7,7 +7,7 @@ import tempfile
 # last bits are not the users' program's, so the tests of exact bit equality between two
 # compiled programs (chunkings, --processes 2, the CLI against the library, the key path) and
 # the check against the NumPy reference carry the ``optimized`` marker and compile as the
-# users do, like the ``slow`` ones (see ``_optimized``). Set
+# users do (see ``_optimized``). Set
 # JAX_DISABLE_MOST_OPTIMIZATIONS=0 to run every test optimized. Read by jax at import.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
@@ -39,16 +39,14 @@ _SUITE_UNOPTIMIZED = jax.config.read("jax_disable_most_optimizations")
 
 @pytest.fixture(autouse=True)
 def _optimized(request, monkeypatch):
-    """Tests marked ``optimized``, and the long ones marked ``slow`` (their flights, not
-    their compiles, are most of their time), compile with XLA's optimisations on, in this
-    process and in the commands they start, as users run. JAX's in-memory caches do not
-    key on the option, so they are cleared where a test's mode differs from its
-    predecessor's: neither mode reuses the other's programs (the persistent cache keys on
-    it)."""
-    node = request.node
-    unoptimized = _SUITE_UNOPTIMIZED and not (
-        node.get_closest_marker("optimized") or node.get_closest_marker("slow")
-    )
+    """Tests marked ``optimized`` compile with XLA's optimisations on, in this process and
+    in the commands they start, as users run. JAX's in-memory caches do not key on the
+    option, so they are cleared where a test's mode differs from its predecessor's:
+    neither mode reuses the other's programs (the persistent cache keys on it). A module
+    or session fixture is built before a test's mode is set (in this process in the mode
+    of the test before it, in the commands it starts in the suite's), so the marked tests
+    use none whose numbers they compare."""
+    unoptimized = _SUITE_UNOPTIMIZED and request.node.get_closest_marker("optimized") is None
     if unoptimized != jax.config.read("jax_disable_most_optimizations"):
         jax.clear_caches()
         jax.config.update("jax_disable_most_optimizations", unoptimized)
