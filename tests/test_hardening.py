@@ -145,6 +145,7 @@ def test_float64_agrees_with_float32():
 
 
 @pytest.mark.slow  # a subprocess sweep interrupted; test_sweep's resume test is the default check
+@pytest.mark.optimized  # exact bits across one device (in-process) and two (the subprocess)
 def test_sigint_then_resume_gives_the_uninterrupted_metrics(tmp_path):
     # chunks long enough (128 flights of 4 s, a second or so each) that the signal lands
     # mid-sweep; a CPU chunk is at least 64 flights per device (quadjax.sweep.LANES)
