@@ -3,11 +3,11 @@ import tempfile
 
 # The default suite compiles with most of XLA's optimisations off (LLVM at -O0): about a
 # quarter less CPU time from a cold cache, which is what a new user's first run pays, at a
-# cost of about 10 % warm. The numbers are the same physics to the tests' tolerances; the
-# last bits are not the users' program's, so the tests of exact bit equality between two
-# compiled programs (chunkings, --processes 2, the CLI against the library, the key path) and
-# the check against the NumPy reference carry the ``optimized`` marker and compile as the
-# users do (see ``_optimized``). Set
+# cost of about 13 % warm (docs/results.md). The numbers are the same physics to the tests'
+# tolerances; the last bits are not the users' program's, so the tests of exact bit
+# equality between two compiled programs (chunkings, --processes 2, the CLI against the
+# library, the key path, one device against two) and the check against the NumPy reference
+# carry the ``optimized`` marker and compile as the users do (see ``_optimized``). Set
 # JAX_DISABLE_MOST_OPTIMIZATIONS=0 to run every test optimized. Read by jax at import.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
