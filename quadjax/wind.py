@@ -119,10 +119,16 @@ def continuous_lyapunov(a, bqb):
 
 
 def _chol(m):
-    # Q_d is ill-conditioned at small dt (eigenvalues ~dt and ~dt^3): a jitter of a few
-    # float eps of its trace keeps the factor finite in float32 and is invisible in float64.
+    # Q_d is ill-conditioned at small dt (eigenvalues ~dt and ~dt^3, though the correlation
+    # of a filter's two states is only sqrt(3)/2), and the stationary covariance's states
+    # differ in scale by the cube of a time constant (1e8 for a 500 m length at 1 m/s). A
+    # jitter of 10 float eps of each diagonal entry keeps the factor finite in float32
+    # whatever the scales, and is invisible in float64. (One of 10 eps of the trace on
+    # every diagonal entry made, in float32, the per-step noise of the v and w filters'
+    # first states 11x too large at dt = 1 ms, and a w state's stationary variance 12x too
+    # large at that length: tests/test_wind.py.)
     eps = jnp.finfo(m.dtype).eps
-    return jnp.linalg.cholesky(m + 10 * eps * jnp.trace(m) * jnp.eye(m.shape[0], dtype=m.dtype))
+    return jnp.linalg.cholesky(m + 10 * eps * jnp.diag(jnp.diag(m)))
 
 
 def discretise(wp: WindParams, dt, intensity=math.pi) -> WindModel:

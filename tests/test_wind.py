@@ -187,3 +187,28 @@ def test_the_filter_matrices_have_no_entries_across_filters():
         for a, lower in ((m.a_d, False), (m.noise_chol, True)):
             np.testing.assert_allclose(wind._matvec(a, x, lower), a @ x, rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(wind.gust(x, m), m.c @ x, rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    "wp", [WindParams(), WindParams(l_u=500.0, l_v=300.0, airspeed=1.0)], ids=["paper", "long"]
+)
+def test_float32_factors_carry_every_states_own_variance(wp):
+    """The Cholesky factors in float32 (the default) reproduce each state's variance, the
+    per-step noise's and the stationary one's, as float64 does. The states differ in
+    scale by the cube of a time constant, so a jitter scaled by the trace, not by each
+    diagonal entry, swamps the small ones: it made the per-step noise of the v and w
+    filters' first states 11x too large at dt = 1 ms (the paper's wind too), and at a
+    500 m length and 1 m/s a w state's stationary variance 12x too large."""
+    m32 = jit(lambda p: wind.discretise(p, 1e-3))(as_arrays(wp))
+    assert m32.noise_chol.dtype == jnp.float32
+    with jax.enable_x64(True):
+        m64 = wind.discretise(wp, 1e-3)
+
+    def diag_cov(f):
+        f = np.asarray(f, np.float64)
+        return np.diag(f @ f.T)
+
+    for name in ("noise_chol", "stationary_chol"):
+        np.testing.assert_allclose(
+            diag_cov(getattr(m32, name)), diag_cov(getattr(m64, name)), rtol=2e-5, err_msg=name
+        )
