@@ -199,7 +199,8 @@ def test_float32_factors_carry_every_states_own_variance(wp):
     diagonal entry, swamps the small ones: it made the per-step noise of the v and w
     filters' first states 11x too large at dt = 1 ms (the paper's wind too), and at a
     500 m length and 1 m/s a w state's stationary variance 12x too large."""
-    m32 = jit(lambda p: wind.discretise(p, 1e-3))(as_arrays(wp))
+    with jax.enable_x64(False):  # also under JAX_ENABLE_X64=1 (.ci/run)
+        m32 = jit(lambda p: wind.discretise(p, 1e-3))(as_arrays(wp))
     assert m32.noise_chol.dtype == jnp.float32
     with jax.enable_x64(True):
         m64 = wind.discretise(wp, 1e-3)
