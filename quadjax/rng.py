@@ -47,10 +47,44 @@ def as_key(key, field: str = "key"):
          "with a last axis of 2)")  # fmt: skip
 
 
+def _hashable(keys) -> bool:
+    """Whether ``keys`` are JAX's default Threefry keys under the counter layout written out
+    here (``jax_threefry_partitionable``, JAX's default since 0.5): then :func:`fold_in`
+    and :func:`normal` hash their words with :func:`threefry2x32` and give jax.random's
+    numbers exactly; for any other key or layout they call jax.random."""
+    return str(jax.random.key_impl(keys)) == "threefry2x32" and bool(
+        jax.config.jax_threefry_partitionable
+    )
+
+
+def fold_in_words(k1, k2, data):
+    """The two words of ``jax.random.fold_in(key, d)``, for a Threefry key of words ``(k1,
+    k2)`` and uint32 ``d``: the hash of the counter ``(0, d)`` (``d`` as a 64-bit seed).
+    Elementwise, broadcast; NumPy or JAX arrays (:func:`threefry2x32`)."""
+    return threefry2x32(k1, k2, 0 * data, data)
+
+
+def random_words(k1, k2, n: int, wide: bool = False):
+    """The bits of ``jax.random.bits(key, (n,))`` (uint32, or uint64 if ``wide``) for a
+    Threefry key of words ``(k1, k2)``, on a new leading axis: the hash of the counters
+    ``(0, i)``, its two output words xor-ed (``wide``: joined). NumPy or JAX arrays."""
+    xp = np if isinstance(k1, np.ndarray | np.generic) else jnp
+    i = xp.arange(n, dtype=np.uint32).reshape((n,) + (1,) * np.ndim(k1))
+    h1, h2 = threefry2x32(k1, k2, 0 * i, i + 0 * k1)
+    if wide:
+        return (h1.astype(np.uint64) << np.uint64(32)) | h2.astype(np.uint64)
+    return h1 ^ h2
+
+
 def fold_in(keys, data):
     """``jax.random.fold_in(key, d)`` for every key of ``keys`` and integer ``d`` of ``data``,
     broadcast together (``data`` of shape ``(n, 1)`` and keys ``(B,)`` give ``(n, B)``)."""
     shape = jnp.broadcast_shapes(jnp.shape(data), keys.shape)
+    if _hashable(keys):  # one fused hash (jax.random's is a loop of rounds per key)
+        words = jax.random.key_data(keys)
+        k1, k2 = (jnp.broadcast_to(words[..., i], shape) for i in (0, 1))
+        d = jnp.broadcast_to(jnp.asarray(data).astype(jnp.uint32), shape)
+        return jax.random.wrap_key_data(jnp.stack(fold_in_words(k1, k2, d), axis=-1))
     flat_k = jnp.broadcast_to(keys, shape).reshape(-1)
     flat_d = jnp.broadcast_to(jnp.asarray(data), shape).reshape(-1)
     return jax.vmap(jax.random.fold_in)(flat_k, flat_d).reshape(shape)
@@ -59,6 +93,11 @@ def fold_in(keys, data):
 def normal(keys, n: int, dtype=None):
     """Standard normals ``(n, *keys.shape)``: ``jax.random.normal(key, (n,), dtype)`` of every
     key of the batch, components first."""
+    dtype = jnp.dtype(dtype or jnp.result_type(float))
+    if _hashable(keys):
+        words = jax.random.key_data(keys)
+        bits = random_words(words[..., 0], words[..., 1], n, jnp.finfo(dtype).bits == 64)
+        return _normals_from_bits(bits, dtype)
     draws = jax.vmap(lambda k: jax.random.normal(k, (n,), dtype))(keys.reshape(-1))
     return draws.T.reshape((n,) + keys.shape)
 
@@ -85,23 +124,34 @@ _ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
 _PARITY = np.uint32(0x1BD11BDA)
 
 
-def _rotl(v, r: int):
-    return lax.shift_left(v, np.uint32(r)) | lax.shift_right_logical(v, np.uint32(32 - r))
+#: The hash's operations on NumPy arrays (the sweeps' draws) and on JAX arrays: lax's own,
+#: not the ``jnp`` operators, each of which is a small jitted function that costs four
+#: times as much to trace and lower (0.3 ms an operation; a hash has about 110).
+_NUMPY_OPS = (np.add, np.bitwise_xor, np.bitwise_or, np.left_shift, np.right_shift)
+_LAX_OPS = (lax.add, lax.bitwise_xor, lax.bitwise_or, lax.shift_left, lax.shift_right_logical)
 
 
 def threefry2x32(k1, k2, x1, x2):
     """The Threefry-2x32 hash (20 rounds) of the counter words ``(x1, x2)`` under the key
-    ``(k1, k2)``, elementwise on uint32 arrays of one shape: the two output words, equal
-    bit for bit to ``jax.extend.random.threefry2x32_p``. Written out, its rounds fuse into
-    one loop (the module docstring)."""
-    ks = (k1, k2, k1 ^ k2 ^ _PARITY)
-    x1, x2 = x1 + ks[0], x2 + ks[1]
+    ``(k1, k2)``, elementwise on uint32 arrays (broadcast together): the two output words,
+    equal bit for bit to ``jax.extend.random.threefry2x32_p``. On JAX arrays its rounds
+    fuse into one loop (the module docstring); on NumPy arrays it needs no compilation
+    (the sweeps' draws, :mod:`quadjax.sampling`)."""
+    on_numpy = all(isinstance(v, np.ndarray | np.generic) for v in (k1, k2, x1, x2))
+    add, xor, or_, shl, shr = _NUMPY_OPS if on_numpy else _LAX_OPS
+    k1, k2, x1, x2 = (np if on_numpy else jnp).broadcast_arrays(k1, k2, x1, x2)
+
+    def rotl(v, r):
+        return or_(shl(v, np.uint32(r)), shr(v, np.uint32(32 - r)))
+
+    ks = (k1, k2, xor(xor(k1, k2), _PARITY))
+    x1, x2 = add(x1, ks[0]), add(x2, ks[1])
     for i in range(5):  # five groups of four rounds, a key injection after each
         for r in _ROTATIONS[i % 2]:
-            x1 = x1 + x2
-            x2 = x1 ^ _rotl(x2, r)
-        x1 = x1 + ks[(i + 1) % 3]
-        x2 = x2 + ks[(i + 2) % 3] + np.uint32(i + 1)
+            x1 = add(x1, x2)
+            x2 = xor(x1, rotl(x2, r))
+        x1 = add(x1, ks[(i + 1) % 3])
+        x2 = add(add(x2, ks[(i + 2) % 3]), np.uint32(i + 1))
     return x1, x2
 
 

@@ -14,8 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import disturbance
-from quadjax.compiling import jit
+from quadjax import disturbance, rng
 from quadjax.disturbance import perturb  # noqa: F401 - the sweeps' and tuner's spelling
 
 TRAIN_STREAM = 0x5EED
@@ -32,29 +31,38 @@ def stream_seed(base_seed: int, stream: int) -> int:
 
 def trajectory_keys(base_seed: int, indices):
     """(gust key, factor key) of each trajectory index: a pure function of (BASE, i)."""
-    return _keys_of(jax.random.key(base_seed), np.asarray(indices, np.uint32))
+    gust, factor = _key_words(base_seed, indices)
+    return jax.random.wrap_key_data(gust), jax.random.wrap_key_data(factor)
 
 
 def sample_factors(base_seed: int, indices, inertia_spread: float, mass_spread: float = 0.0):
     """Perturbation factors (n, 4): inertia x, y, z and mass, from (BASE, i) alone."""
-    _, fkeys = trajectory_keys(base_seed, indices)
-    r = np.asarray(_uniforms(fkeys))
+    _, fwords = _key_words(base_seed, indices)
+    r = _uniforms(fwords)
     spread = np.asarray([inertia_spread] * 3 + [mass_spread], np.float32)
     return np.asarray(1.0 + spread * (2.0 * r - 1.0), dtype=np.float64)  # float32 arithmetic
 
 
-# The draws compiled whole, once per number of indices (the seed is an argument): eagerly,
-# each fold-in and the uniforms compiled apart, a dozen small compilations per sweep.
-@jit
-def _keys_of(root, indices):
-    keys = jax.vmap(lambda i: jax.random.fold_in(root, i))(indices)
-    return (jax.vmap(lambda k: jax.random.fold_in(k, 0))(keys),
-            jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys))  # fmt: skip
+# The draws in NumPy, with the hash quadjax.rng writes out: jax.random's numbers bit for bit
+# (tests/test_sweep.py), and nothing to compile. jax.random's own lowers each hash to a loop
+# of rounds; its two programs (keys, uniforms) took 0.8 s of a cold sweep command to
+# trace and compile, a twentieth of its time.
+def _key_words(base_seed: int, indices):
+    """The words (n, 2) of ``fold_in(fold_in(key(base_seed), i), j)`` for j = 0 (gust) and
+    1 (factors), of every index i."""
+    s = int(base_seed)
+    # key(s): the seed's two 32-bit words, high first (JAX's threefry_seed)
+    root = [s >> 32, s & 0xFFFFFFFF] if 0 <= s < 2**63 else jax.random.key_data(jax.random.key(s))
+    i = np.atleast_1d(np.asarray(indices, np.uint32))
+    k1, k2 = rng.fold_in_words(np.full_like(i, root[0]), np.full_like(i, root[1]), i)
+    return tuple(np.stack(rng.fold_in_words(k1, k2, np.full_like(i, j)), axis=-1) for j in (0, 1))
 
 
-@jit
-def _uniforms(fkeys):
-    return jax.vmap(lambda k: jax.random.uniform(k, (4,), jnp.float32))(fkeys)
+def _uniforms(words):
+    """``jax.random.uniform(key, (4,), float32)`` (n, 4) of keys with words ``words`` (n, 2):
+    the bits' top 23 as a float's mantissa in [1, 2), minus 1."""
+    bits = rng.random_words(words[:, 0], words[:, 1], 4).T  # (n, 4)
+    return ((bits >> np.uint32(9)) | np.uint32(0x3F800000)).view(np.float32) - np.float32(1.0)
 
 
 def draw_disturbance(base_seed: int, indices, inertia_spread: float, mass_spread: float,

@@ -61,18 +61,23 @@ def test_draws_are_their_definition_whatever_the_batch():
     """Trajectory i's keys and factors are fold_in(key(BASE), i) and, from its factor key,
     1 + F (2 r - 1) with four float32 uniforms r, computed one trajectory at a time here;
     the batched (compiled) draws give the same bits for any set of indices."""
-    idx = np.array([0, 5, 17, 2**31 + 3])
-    gk, fk = sampling.trajectory_keys(42, idx)
-    f = sampling.sample_factors(42, idx, 0.4, 0.1)
+    idx = np.array([0, 5, 17, 2**31 + 3, 2**32 - 1])
+    for seed in (0, 42, 2**31 - 1):
+        _draws_are_jax_randoms(seed, idx)
+
+
+def _draws_are_jax_randoms(seed, idx):
+    gk, fk = sampling.trajectory_keys(seed, idx)
+    f = sampling.sample_factors(seed, idx, 0.4, 0.1)
     for j, i in enumerate(idx):
-        k = jax.random.fold_in(jax.random.key(42), int(i))
+        k = jax.random.fold_in(jax.random.key(seed), int(i))
         for got, stream in ((gk[j], 0), (fk[j], 1)):
             want_key = jax.random.key_data(jax.random.fold_in(k, stream))
             assert jax.random.key_data(got).tolist() == want_key.tolist()
         r = np.asarray(jax.random.uniform(jax.random.fold_in(k, 1), (4,), jnp.float32))
         want = np.float32(1.0) + np.float32([0.4, 0.4, 0.4, 0.1]) * (2 * r - np.float32(1.0))
         np.testing.assert_array_equal(f[j], want.astype(np.float64))
-        np.testing.assert_array_equal(sampling.sample_factors(42, [i], 0.4, 0.1)[0], f[j])
+        np.testing.assert_array_equal(sampling.sample_factors(seed, [i], 0.4, 0.1)[0], f[j])
 
 
 def test_batched_trajectory_equals_single_simulate(sc2, base):
