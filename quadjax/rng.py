@@ -1,8 +1,10 @@
 r"""Random draws for a batch of typed keys, components first: jax.random's, and the gusts'.
 
-:func:`fold_in` and :func:`normal` are ``jax.random``'s own, mapped over a batch of keys and
+:func:`fold_in` and :func:`normal` give ``jax.random``'s own numbers, for a batch of keys
 laid out batch last; a flight draws them once (its noise key, its filter's initial state),
-outside the step's loop.
+outside the step's loop. For JAX's default Threefry keys (:func:`written_out`) they hash
+the key words with :func:`threefry2x32`, as jax.random does, bit for bit (tested);
+otherwise they call jax.random under ``vmap``.
 
 :func:`counter_normals` is the gust stream, drawn every step. ``jax.random.normal(
 fold_in(key, k), (5,))`` under ``vmap`` costs six Threefry hashes per step (a fold-in, then
@@ -18,7 +20,8 @@ in uint32 arithmetic, equal bit for bit to JAX's primitive (``jax.extend.random.
 threefry2x32_p``, tested). On CPU the primitive lowers to a rolled loop of five passes,
 each reading and writing the whole ``(n, *batch)`` words through memory; written out, the
 rounds fuse into one vectorised loop: 11 ns against 124 ns per flight-step for a block's
-three hashes (``docs/results.md``, Performance).
+three hashes (``docs/results.md``, Performance). The same function hashes NumPy arrays, so
+a sweep's keys and factors (:mod:`quadjax.sampling`) need no compiled program.
 """
 
 from __future__ import annotations
@@ -47,14 +50,14 @@ def as_key(key, field: str = "key"):
          "with a last axis of 2)")  # fmt: skip
 
 
-def _hashable(keys) -> bool:
-    """Whether ``keys`` are JAX's default Threefry keys under the counter layout written out
-    here (``jax_threefry_partitionable``, JAX's default since 0.5): then :func:`fold_in`
-    and :func:`normal` hash their words with :func:`threefry2x32` and give jax.random's
-    numbers exactly; for any other key or layout they call jax.random."""
-    return str(jax.random.key_impl(keys)) == "threefry2x32" and bool(
-        jax.config.jax_threefry_partitionable
-    )
+def written_out(keys=None) -> bool:
+    """Whether ``keys`` (by default, those ``jax.random.key`` makes) are Threefry keys under
+    the counter layout this module writes out (``jax_threefry_partitionable``, JAX's
+    default since 0.5). Then :func:`fold_in`, :func:`normal` and the sweeps' NumPy draws
+    (:mod:`quadjax.sampling`) hash their words with :func:`threefry2x32` and give
+    jax.random's numbers exactly; for other keys or layouts they call jax.random."""
+    impl = jax.config.jax_default_prng_impl if keys is None else jax.random.key_impl(keys)
+    return str(impl) == "threefry2x32" and bool(jax.config.jax_threefry_partitionable)
 
 
 def fold_in_words(k1, k2, data):
@@ -66,8 +69,9 @@ def fold_in_words(k1, k2, data):
 
 def random_words(k1, k2, n: int, wide: bool = False):
     """The bits of ``jax.random.bits(key, (n,))`` (uint32, or uint64 if ``wide``) for a
-    Threefry key of words ``(k1, k2)``, on a new leading axis: the hash of the counters
-    ``(0, i)``, its two output words xor-ed (``wide``: joined). NumPy or JAX arrays."""
+    Threefry key of words ``(k1, k2)`` under the written-out layout (:func:`written_out`),
+    on a new leading axis: the hash of the counters ``(0, i)``, its two output words
+    xor-ed (``wide``: joined). NumPy or JAX arrays."""
     xp = np if isinstance(k1, np.ndarray | np.generic) else jnp
     i = xp.arange(n, dtype=np.uint32).reshape((n,) + (1,) * np.ndim(k1))
     h1, h2 = threefry2x32(k1, k2, 0 * i, i + 0 * k1)
@@ -80,7 +84,7 @@ def fold_in(keys, data):
     """``jax.random.fold_in(key, d)`` for every key of ``keys`` and integer ``d`` of ``data``,
     broadcast together (``data`` of shape ``(n, 1)`` and keys ``(B,)`` give ``(n, B)``)."""
     shape = jnp.broadcast_shapes(jnp.shape(data), keys.shape)
-    if _hashable(keys):  # one fused hash (jax.random's is a loop of rounds per key)
+    if written_out(keys):  # one fused hash (jax.random's is a loop of rounds per key)
         words = jax.random.key_data(keys)
         k1, k2 = (jnp.broadcast_to(words[..., i], shape) for i in (0, 1))
         d = jnp.broadcast_to(jnp.asarray(data).astype(jnp.uint32), shape)
@@ -94,7 +98,7 @@ def normal(keys, n: int, dtype=None):
     """Standard normals ``(n, *keys.shape)``: ``jax.random.normal(key, (n,), dtype)`` of every
     key of the batch, components first."""
     dtype = jnp.dtype(dtype or jnp.result_type(float))
-    if _hashable(keys):
+    if written_out(keys):
         words = jax.random.key_data(keys)
         bits = random_words(words[..., 0], words[..., 1], n, jnp.finfo(dtype).bits == 64)
         return _normals_from_bits(bits, dtype)

@@ -31,16 +31,26 @@ def stream_seed(base_seed: int, stream: int) -> int:
 
 def trajectory_keys(base_seed: int, indices):
     """(gust key, factor key) of each trajectory index: a pure function of (BASE, i)."""
+    if not rng.written_out():  # another key type or counter layout: jax.random's own
+        keys = jax.vmap(lambda d: jax.random.fold_in(jax.random.key(base_seed), d))(_u32(indices))
+        return rng.fold_in(keys, 0), rng.fold_in(keys, 1)
     gust, factor = _key_words(base_seed, indices)
     return jax.random.wrap_key_data(gust), jax.random.wrap_key_data(factor)
 
 
 def sample_factors(base_seed: int, indices, inertia_spread: float, mass_spread: float = 0.0):
     """Perturbation factors (n, 4): inertia x, y, z and mass, from (BASE, i) alone."""
-    _, fwords = _key_words(base_seed, indices)
-    r = _uniforms(fwords)
+    if rng.written_out():
+        r = _uniforms(_key_words(base_seed, indices)[1])
+    else:
+        fkeys = trajectory_keys(base_seed, indices)[1]
+        r = np.asarray(jax.vmap(lambda k: jax.random.uniform(k, (4,), jnp.float32))(fkeys))
     spread = np.asarray([inertia_spread] * 3 + [mass_spread], np.float32)
     return np.asarray(1.0 + spread * (2.0 * r - 1.0), dtype=np.float64)  # float32 arithmetic
+
+
+def _u32(indices):
+    return np.atleast_1d(np.asarray(indices, np.uint32))
 
 
 # The draws in NumPy, with the hash quadjax.rng writes out: jax.random's numbers bit for bit
@@ -53,7 +63,7 @@ def _key_words(base_seed: int, indices):
     s = int(base_seed)
     # key(s): the seed's two 32-bit words, high first (JAX's threefry_seed)
     root = [s >> 32, s & 0xFFFFFFFF] if 0 <= s < 2**63 else jax.random.key_data(jax.random.key(s))
-    i = np.atleast_1d(np.asarray(indices, np.uint32))
+    i = _u32(indices)
     k1, k2 = rng.fold_in_words(np.full_like(i, root[0]), np.full_like(i, root[1]), i)
     return tuple(np.stack(rng.fold_in_words(k1, k2, np.full_like(i, j)), axis=-1) for j in (0, 1))
 

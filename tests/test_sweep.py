@@ -64,6 +64,8 @@ def test_draws_are_their_definition_whatever_the_batch():
     idx = np.array([0, 5, 17, 2**31 + 3, 2**32 - 1])
     for seed in (0, 42, 2**31 - 1):
         _draws_are_jax_randoms(seed, idx)
+    with jax.threefry_partitionable(False):  # the other counter layout: jax.random's own
+        _draws_are_jax_randoms(42, idx)
 
 
 def _draws_are_jax_randoms(seed, idx):

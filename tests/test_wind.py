@@ -116,11 +116,14 @@ def test_altitude_formulas_reproduce_the_papers_numbers_in_feet():
 
 
 @pytest.mark.parametrize("x64", [False, True])
-def test_batch_last_draws_are_jax_randoms_bit_for_bit(x64):
-    """quadjax.rng hashes batch-last; its numbers are jax.random's, exactly."""
+@pytest.mark.parametrize("written_out", [True, False])
+def test_batch_last_draws_are_jax_randoms_bit_for_bit(x64, written_out):
+    """quadjax.rng hashes batch-last; its numbers are jax.random's, exactly (in the other
+    counter layout, by calling jax.random)."""
     from quadjax import rng
 
-    with jax.enable_x64(x64):
+    with jax.enable_x64(x64), jax.threefry_partitionable(written_out):
+        assert rng.written_out() is written_out
         dtype = jnp.float64 if x64 else jnp.float32
         keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(11), i))(jnp.arange(9))
         steps = jnp.arange(4).reshape(4, 1)
