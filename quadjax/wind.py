@@ -100,17 +100,10 @@ def van_loan(a, bqb, dt):
     return a_d, 0.5 * (q_d + q_d.T)
 
 
-def discrete_lyapunov(a_d, q_d):
-    """Solve P = A_d P A_d^T + Q_d by the Kronecker form (small systems only)."""
-    n = a_d.shape[0]
-    lhs = jnp.eye(n * n, dtype=a_d.dtype) - jnp.kron(a_d, a_d)
-    p = jnp.linalg.solve(lhs, q_d.reshape(-1)).reshape(n, n)
-    return 0.5 * (p + p.T)
-
-
 def continuous_lyapunov(a, bqb):
     """Solve A P + P A^T + BqB^T = 0 (the stationary covariance, exact for the discretised
-    process too); better conditioned in float32 than the discrete form at small dt."""
+    process too); better conditioned in float32 than the discrete form ``(I - A_d (x)
+    A_d) vec P = vec Q_d``, nearly singular at small dt."""
     n = a.shape[0]
     eye = jnp.eye(n, dtype=a.dtype)
     lhs = jnp.kron(eye, a) + jnp.kron(a, eye)
