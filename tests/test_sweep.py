@@ -59,8 +59,9 @@ def test_factors_cover_the_spread():
 
 def test_draws_are_their_definition_whatever_the_batch():
     """Trajectory i's keys and factors are fold_in(key(BASE), i) and, from its factor key,
-    1 + F (2 r - 1) with four float32 uniforms r, computed one trajectory at a time here;
-    the batched (compiled) draws give the same bits for any set of indices."""
+    1 + F (2 r - 1) with four float32 uniforms r, computed one trajectory at a time here
+    by jax.random; the batched draws (hashed in NumPy) give the same bits for any set of
+    indices and seeds, and in jax.random's other counter layout."""
     idx = np.array([0, 5, 17, 2**31 + 3, 2**32 - 1])
     for seed in (0, 42, 2**31 - 1):
         _draws_are_jax_randoms(seed, idx)
