@@ -39,6 +39,7 @@ def _run(label, sc, **kw):
     t0 = time.perf_counter()
     r = R.failure_probability(sc, R.FailureSpec(seed=HELD_OUT_SEED, **kw))
     r.pop("design_point", None)
+    r.pop("trace", None)  # every flight's flag and weight: not for the JSON
     r["label"] = label
     ci = f"[{r['ci_low']:.3g}, {r['ci_high']:.3g}]" if r["ci_low"] is not None else "(none)"
     extra = f", beta {r['beta']:.3f}" if "beta" in r else ""
