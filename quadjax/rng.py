@@ -74,7 +74,7 @@ def random_words(k1, k2, n: int, wide: bool = False):
     xor-ed (``wide``: joined). NumPy or JAX arrays."""
     xp = np if isinstance(k1, np.ndarray | np.generic) else jnp
     i = xp.arange(n, dtype=np.uint32).reshape((n,) + (1,) * np.ndim(k1))
-    h1, h2 = threefry2x32(k1, k2, 0 * i, i + 0 * k1)
+    h1, h2 = threefry2x32(k1, k2, 0 * i, i)
     if wide:
         return (h1.astype(np.uint64) << np.uint64(32)) | h2.astype(np.uint64)
     return h1 ^ h2
@@ -86,9 +86,10 @@ def fold_in(keys, data):
     shape = jnp.broadcast_shapes(jnp.shape(data), keys.shape)
     if written_out(keys):  # one fused hash (jax.random's is a loop of rounds per key)
         words = jax.random.key_data(keys)
-        k1, k2 = (jnp.broadcast_to(words[..., i], shape) for i in (0, 1))
-        d = jnp.broadcast_to(jnp.asarray(data).astype(jnp.uint32), shape)
-        return jax.random.wrap_key_data(jnp.stack(fold_in_words(k1, k2, d), axis=-1))
+        d = jnp.asarray(data).astype(jnp.uint32)
+        return jax.random.wrap_key_data(
+            jnp.stack(fold_in_words(words[..., 0], words[..., 1], d), axis=-1)
+        )
     flat_k = jnp.broadcast_to(keys, shape).reshape(-1)
     flat_d = jnp.broadcast_to(jnp.asarray(data), shape).reshape(-1)
     return jax.vmap(jax.random.fold_in)(flat_k, flat_d).reshape(shape)

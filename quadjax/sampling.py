@@ -60,12 +60,9 @@ def _u32(indices):
 def _key_words(base_seed: int, indices):
     """The words (n, 2) of ``fold_in(fold_in(key(base_seed), i), j)`` for j = 0 (gust) and
     1 (factors), of every index i."""
-    s = int(base_seed)
-    # key(s): the seed's two 32-bit words, high first (JAX's threefry_seed)
-    root = [s >> 32, s & 0xFFFFFFFF] if 0 <= s < 2**63 else jax.random.key_data(jax.random.key(s))
-    i = _u32(indices)
-    k1, k2 = rng.fold_in_words(np.full_like(i, root[0]), np.full_like(i, root[1]), i)
-    return tuple(np.stack(rng.fold_in_words(k1, k2, np.full_like(i, j)), axis=-1) for j in (0, 1))
+    root = np.asarray(jax.random.key_data(jax.random.key(base_seed)), np.uint32)
+    k1, k2 = rng.fold_in_words(root[0], root[1], _u32(indices))
+    return tuple(np.stack(rng.fold_in_words(k1, k2, np.uint32(j)), axis=-1) for j in (0, 1))
 
 
 def _uniforms(words):
