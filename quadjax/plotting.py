@@ -12,16 +12,30 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
+#: Fixed margins (figure fractions) for the figures a sweep writes, in place of
+#: ``tight_layout``: that measures every tick label by drawing the figure once more, and
+#: took 0.6-0.8 s of the 1-1.4 s that the sweep's three figures cost (docs/results.md).
+#: They fit the sizes and labels those figures have; the others keep ``tight_layout``.
+SINGLE_PANEL = {"left": 0.12, "right": 0.97, "bottom": 0.14, "top": 0.90}
+GRID_2X3 = {"left": 0.06, "right": 0.98, "bottom": 0.06, "top": 0.88, "wspace": 0.28,
+            "hspace": 0.38}  # fmt: skip
 
-def _finish(fig, ax, xlabel, ylabel, title, legend=True):
-    """The labels, legend, grid and layout every single-panel figure here ends with."""
+
+def _finish(fig, ax, xlabel, ylabel, title, legend=True, margins=None):
+    """The labels, legend, grid and layout every single-panel figure here ends with:
+    ``margins`` (``subplots_adjust``'s) if given, else ``tight_layout``."""
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
-    ax.set_title(title)
+    # a fixed layout also fixes the title's height: matplotlib otherwise measures the
+    # axes' tick labels to lift it above them, at every draw
+    ax.set_title(title, **({} if margins is None else {"y": 1.0}))
     if legend:
         ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
+    if margins is None:
+        fig.tight_layout()
+    else:
+        fig.subplots_adjust(**margins)
     return fig
 
 
@@ -115,10 +129,10 @@ def sweep_figures(table, columns, envelope=None) -> dict:
         axes.flat, ("rms_x", "rms_y", "rms_z", "rms_yaw", "max_pos_err", "energy_j"), strict=True
     ):
         ax.hist(ok[:, col[name]], bins=30, color="tab:blue", alpha=0.8, histtype="stepfilled")
-        ax.set_title(name)
+        ax.set_title(name, y=1.0)  # a fixed height (see _finish)
         ax.grid(alpha=0.3)
     fig.suptitle(f"{len(ok)} trajectories ({len(table) - len(ok)} diverged)")
-    fig.tight_layout()
+    fig.subplots_adjust(**GRID_2X3)
     figs["distributions"] = fig
     if envelope is not None and len(envelope["pos_err"]):
         t, e = envelope["t"], envelope["pos_err"]
@@ -129,7 +143,8 @@ def sweep_figures(table, columns, envelope=None) -> dict:
         ax.plot(t, p50, "b", lw=1.2, label="median")
         ax.set_yscale("log")
         figs["envelope"] = _finish(fig, ax, "t [s]", "|position error| [m]",
-                                   f"Error envelope over the first {e.shape[0]} trajectories")  # fmt: skip
+                                   f"Error envelope over the first {e.shape[0]} trajectories",
+                                   margins=SINGLE_PANEL)  # fmt: skip
     if "endurance_min" in col:
         v = ok[:, col["endurance_min"]]
         v = v[np.isfinite(v)]
@@ -140,7 +155,8 @@ def sweep_figures(table, columns, envelope=None) -> dict:
                 x = np.percentile(v, q)
                 ax.axvline(x, color="k", ls=ls, lw=1, label=f"p{q} {x:.1f} min")
             figs["endurance"] = _finish(fig, ax, "endurance at the flight's mean power [min]",
-                                        "flights", "Endurance to the battery cut-off")  # fmt: skip
+                                        "flights", "Endurance to the battery cut-off",
+                                        margins=SINGLE_PANEL)  # fmt: skip
     return figs
 
 

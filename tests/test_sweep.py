@@ -276,3 +276,30 @@ def test_envelope_is_probed_inside_the_chunk_and_equals_a_recorded_flight(sc2):
     np.testing.assert_allclose(env["pos_err"], err, rtol=1e-5, atol=1e-6)
     apart = sweep.envelope_series(sc2, as_arrays(sc2.params), spec)
     np.testing.assert_allclose(apart["pos_err"], env["pos_err"], rtol=1e-5, atol=1e-6)
+
+
+def test_sweep_figures_fixed_margins_keep_every_label_on_the_canvas():
+    """The sweep's figures have fixed margins, not tight_layout: every axes' ticks, labels
+    and title stay inside the figure, down to five-digit histogram counts (200,000
+    flights) and a log axis."""
+    import matplotlib.pyplot as plt
+
+    from quadjax import plotting
+
+    rng = np.random.default_rng(0)
+    table = rng.lognormal(-2.0, 0.5, (200_000, len(sweep.COLUMNS)))
+    table[:, sweep.COLUMNS.index("diverged")] = 0.0
+    table[:, sweep.COLUMNS.index("energy_j")] *= 5000.0  # labels like 102.5
+    t = np.linspace(0.0, 60.0, 601)
+    envelope = {"t": t, "pos_err": rng.lognormal(-2.0, 1.0, (32, 601))}
+    figs = plotting.sweep_figures(table, sweep.COLUMNS, envelope)
+    assert set(figs) == {"distributions", "envelope", "endurance"}
+    for name, fig in figs.items():
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        box = fig.bbox
+        for ax in fig.axes:
+            tight = ax.get_tightbbox(renderer)
+            assert tight.x0 >= box.x0 - 1 and tight.x1 <= box.x1 + 1, (name, tight, box)
+            assert tight.y0 >= box.y0 - 1 and tight.y1 <= box.y1 + 1, (name, tight, box)
+        plt.close(fig)
