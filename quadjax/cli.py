@@ -13,10 +13,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import importlib
 import os
 import sys
-import threading
 import warnings
 from pathlib import Path
 
@@ -517,28 +515,11 @@ def cmd_sweep(a) -> int:
     return _sweep_run(a, sc, spec, out, writer)
 
 
-def _import_behind(module: str) -> threading.Thread:
-    """Import ``module`` in a background thread (returned, started). A command that writes
-    figures at its end starts matplotlib's import (about 0.5 s) this way before its compiled
-    work: XLA's compilation and run release the GIL, so the import costs the command next
-    to nothing. A failure is left to the command's own import, which reports it."""
-
-    def run():
-        with contextlib.suppress(Exception):
-            importlib.import_module(module)
-
-    thread = threading.Thread(target=run, name=f"import {module}", daemon=True)
-    thread.start()
-    return thread
-
-
 def _sweep_run(a, sc, spec, out: Path, writer: bool) -> int:
     if not writer:
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - the other processes stay quiet
     print(f"quadjax sweep: scenario {a.scenario}, {a.controller}, {spec.count} trajectories, "
           f"inertia spread {spec.inertia_spread:g}, {sc.config.duration:g} s -> {out}")  # fmt: skip
-    if writer:
-        _import_behind("quadjax.plotting")
     try:
         result = sweep.run_sweep(sc, spec, chunk=a.chunk, out=out, resume=a.resume,
                                  progress=writer)  # fmt: skip

@@ -14,9 +14,9 @@ import numpy as np
 
 #: Fixed margins (figure fractions) for the figures a sweep writes, in place of
 #: ``tight_layout``, which measures every tick label by drawing the figure once more. With
-#: them, the titles' fixed height and matplotlib imported behind the run, a sweep's report
-#: took 0.8-1.2 s of the README's command instead of 2.4-2.5 s (docs/results.md). They fit
-#: those figures' sizes and labels (tested); the other figures keep ``tight_layout``.
+#: them and the titles' fixed height, a sweep's report took 0.98-1.10 s of the README's
+#: command instead of 1.29-1.48 s (docs/results.md). They fit those figures' sizes and
+#: labels (tested); the other figures keep ``tight_layout``.
 SINGLE_PANEL = {"left": 0.12, "right": 0.97, "bottom": 0.14, "top": 0.90}
 GRID_2X3 = {"left": 0.06, "right": 0.98, "bottom": 0.06, "top": 0.88, "wspace": 0.28,
             "hspace": 0.38}  # fmt: skip

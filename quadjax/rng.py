@@ -83,13 +83,13 @@ def random_words(k1, k2, n: int, wide: bool = False):
 def fold_in(keys, data):
     """``jax.random.fold_in(key, d)`` for every key of ``keys`` and integer ``d`` of ``data``,
     broadcast together (``data`` of shape ``(n, 1)`` and keys ``(B,)`` give ``(n, B)``)."""
-    shape = jnp.broadcast_shapes(jnp.shape(data), keys.shape)
     if written_out(keys):  # one fused hash (jax.random's is a loop of rounds per key)
         words = jax.random.key_data(keys)
         d = jnp.asarray(data).astype(jnp.uint32)
         return jax.random.wrap_key_data(
             jnp.stack(fold_in_words(words[..., 0], words[..., 1], d), axis=-1)
         )
+    shape = jnp.broadcast_shapes(jnp.shape(data), keys.shape)
     flat_k = jnp.broadcast_to(keys, shape).reshape(-1)
     flat_d = jnp.broadcast_to(jnp.asarray(data), shape).reshape(-1)
     return jax.vmap(jax.random.fold_in)(flat_k, flat_d).reshape(shape)

@@ -123,10 +123,3 @@ def test_the_cli_keeps_compiled_flights_in_the_users_cache(tmp_path, monkeypatch
         assert cli._compilation_cache() is None  # JAX reads the user's own folder itself
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
-
-
-def test_import_behind_loads_a_module_and_is_silent_when_it_cannot(capsys):
-    cli._import_behind("quadjax.plotting").join()
-    assert "quadjax.plotting" in sys.modules
-    cli._import_behind("quadjax.no_such_module").join()  # the command's own import reports it
-    assert capsys.readouterr().err == ""
