@@ -12,8 +12,9 @@ one-sided spectrum is exactly :math:`\Phi(\omega) = |H(j\omega)|^2` of the stand
 variance is :math:`\sigma^2`.
 
 Each filter is realised as :math:`(A, B, C)`, stacked block-diagonally into a 5-state
-system (u: 1 state, v: 2, w: 2). Exact discretisation (Van Loan):
-:math:`A_d = e^{A\,dt}`, :math:`Q_d = \int_0^{dt} e^{At} B q B^\top e^{A^\top t} dt`, and
+system (u: 1 state, v: 2, w: 2). Exact discretisation, in closed form filter by filter
+(:func:`discretise`): :math:`A_d = e^{A\,dt}`,
+:math:`Q_d = \int_0^{dt} e^{At} B q B^\top e^{A^\top t} dt`, and
 :math:`x_{k+1} = A_d x_k + \mathrm{chol}(Q_d)\,n_k`, :math:`n_k \sim N(0, I)`. The initial
 state is drawn from the stationary covariance :math:`P = A_d P A_d^\top + Q_d`, so there is
 no start-up transient. Axes: (u, v, w) map to (x, y, z).
@@ -38,7 +39,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import expm
 
 from quadjax import rng
 from quadjax.compiling import jit
@@ -67,70 +67,109 @@ class WindModel(NamedTuple):
     c: jax.Array  # (3, 5) output map to gust (x, y, z) [m/s], gust scale included
 
 
-def continuous_system(wp: WindParams, dtype=None):
-    """Continuous (A (5,5), B (5,3), C (3,5)) of the three forming filters (unit gust scale)."""
-    f = lambda x: jnp.asarray(x, dtype or jnp.result_type(float))  # noqa: E731
+def _filters(wp: WindParams, dtype):
+    """Each forming filter's pole p = V / L [1/s] and gain k (the printed one, unit gust
+    scale): u first, then v and w."""
+    f = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     v = f(wp.airspeed)
-    a = jnp.zeros((N_STATES, N_STATES), v.dtype)
-    b = jnp.zeros((N_STATES, 3), v.dtype)
-    c = jnp.zeros((3, N_STATES), v.dtype)
-    tu = f(wp.l_u) / v
     ku = f(wp.sigma_u) * jnp.sqrt(2 * f(wp.l_u) / (math.pi * v))
-    a = a.at[0, 0].set(-1 / tu)
-    b = b.at[0, 0].set(1.0)
-    c = c.at[0, 0].set(ku / tu)
-    for axis, (length, sigma) in enumerate(((wp.l_v, wp.sigma_v), (wp.l_w, wp.sigma_w)), 1):
+    lateral = [(v / f(ln), f(sg) * jnp.sqrt(f(ln) / (math.pi * v)))
+               for ln, sg in ((wp.l_v, wp.sigma_v), (wp.l_w, wp.sigma_w))]  # fmt: skip
+    return [(v / f(wp.l_u), ku)] + lateral
+
+
+def _output_map(filters) -> list:
+    """C (3, 5) as rows of entries: u reads ``k p x0``; v and w read ``k p^2 x_i + k sqrt(3)
+    p x_{i+1}`` (the numerators ``k`` and ``k (1 + sqrt(3) T s)`` over ``T``'s powers)."""
+    (pu, ku), *lateral = filters
+    zero = jnp.zeros((), pu.dtype)
+    rows = [[ku * pu] + [zero] * 4]
+    for axis, (p, k) in enumerate(lateral, 1):
+        row = [zero] * N_STATES
+        row[2 * axis - 1], row[2 * axis] = k * p**2, k * math.sqrt(3) * p
+        rows.append(row)
+    return rows
+
+
+def continuous_system(wp: WindParams, dtype=None):
+    """Continuous (A (5,5), B (5,3), C (3,5)) of the three forming filters (unit gust scale):
+    u is ``dx0 = -p x0 + n``, v and w the critically damped pair ``dx_i = x_{i+1}``,
+    ``dx_{i+1} = -p^2 x_i - 2 p x_{i+1} + n``."""
+    filters = _filters(wp, dtype or jnp.result_type(float))
+    dt_ = filters[0][0].dtype
+    a = jnp.zeros((N_STATES, N_STATES), dt_).at[0, 0].set(-filters[0][0])
+    b = jnp.zeros((N_STATES, 3), dt_).at[0, 0].set(1.0)
+    for axis, (p, _) in enumerate(filters[1:], 1):
         i = 2 * axis - 1  # states 1-2 (v) and 3-4 (w)
-        t = f(length) / v
-        k = f(sigma) * jnp.sqrt(f(length) / (math.pi * v))
-        p = 1 / t
         a = a.at[i, i + 1].set(1.0).at[i + 1, i].set(-(p**2)).at[i + 1, i + 1].set(-2 * p)
         b = b.at[i + 1, axis].set(1.0)
-        c = c.at[axis, i].set(k / t**2).at[axis, i + 1].set(k * math.sqrt(3) / t)
-    return a, b, c
+    return a, b, jnp.stack([jnp.stack(r) for r in _output_map(filters)])
 
 
-def van_loan(a, bqb, dt):
-    """Exact discretisation: (A_d, Q_d) for dx = A x dt + noise of intensity ``bqb``."""
-    n = a.shape[0]
-    m = jnp.block([[-a, bqb], [jnp.zeros_like(a), a.T]]) * dt
-    e = expm(m)
-    a_d = e[n:, n:].T
-    q_d = a_d @ e[:n, n:]
-    return a_d, 0.5 * (q_d + q_d.T)
+_SERIES_TERMS = 18  # the series' remainder at s = 1 is below 1 / 18! ~ 2e-16
 
 
-def continuous_lyapunov(a, bqb):
-    """Solve A P + P A^T + BqB^T = 0 (the stationary covariance, exact for the discretised
-    process too); better conditioned in float32 than the discrete form ``(I - A_d (x)
-    A_d) vec P = vec Q_d``, nearly singular at small dt."""
-    n = a.shape[0]
-    eye = jnp.eye(n, dtype=a.dtype)
-    lhs = jnp.kron(eye, a) + jnp.kron(a, eye)
-    p = jnp.linalg.solve(lhs, -bqb.reshape(-1)).reshape(n, n)
-    return 0.5 * (p + p.T)
-
-
-def _chol(m):
-    # Q_d is ill-conditioned at small dt (eigenvalues ~dt and ~dt^3, though the correlation
-    # of a filter's two states is only sqrt(3)/2), and the stationary covariance's states
-    # differ in scale by the cube of a time constant (1e8 for a 500 m length at 1 m/s). A
-    # jitter of 10 float eps of each diagonal entry keeps the factor finite in float32
-    # whatever the scales, and is invisible in float64. (One of 10 eps of the trace on
-    # every diagonal entry made, in float32, the per-step noise of the v and w filters'
-    # first states 11x too large at dt = 1 ms, and a w state's stationary variance 12x too
-    # large at that length: tests/test_wind.py.)
-    eps = jnp.finfo(m.dtype).eps
-    return jnp.linalg.cholesky(m + 10 * eps * jnp.diag(jnp.diag(m)))
+def _moments(s):
+    """``g_n(s) = int_0^1 u^n exp(-s u) du`` for n = 0, 1, 2 (s >= 0): the alternating
+    series below s = 1, the recurrence ``g_n = (n g_{n-1} - exp(-s)) / s`` from ``g_0 =
+    -expm1(-s) / s`` above (stable there: it amplifies errors by n / s <= 2). Each branch
+    is evaluated on its own range only, so both are finite and so are their gradients."""
+    small = s < 1
+    x = jnp.minimum(s, 1.0)
+    term, series = jnp.ones_like(x), [jnp.zeros_like(x)] * 3
+    for k in range(_SERIES_TERMS):
+        series = [g + term / (n + k + 1) for n, g in enumerate(series)]
+        term = -term * x / (k + 1)
+    y = jnp.maximum(s, 1.0)
+    e = jnp.exp(-y)
+    g0 = -jnp.expm1(-y) / y
+    g1 = (g0 - e) / y
+    g2 = (2 * g1 - e) / y
+    return [jnp.where(small, a, b) for a, b in zip(series, (g0, g1, g2), strict=True)]
 
 
 def discretise(wp: WindParams, dt, intensity=math.pi) -> WindModel:
-    """The gust filter discretised exactly at step ``dt``; ``intensity`` is the noise's q."""
-    a, b, c = continuous_system(wp)
-    bqb = intensity * b @ b.T
-    a_d, q_d = van_loan(a, bqb, dt)
-    p = continuous_lyapunov(a, bqb)
-    return WindModel(a_d, _chol(q_d), _chol(p), jnp.asarray(wp.scale, a.dtype) * c)
+    """The gust filter discretised exactly at step ``dt``; ``intensity`` is the noise's q.
+
+    Closed form, filter by filter (the system is block diagonal). With ``s = 2 p dt``:
+
+    - u: ``A_d = exp(-p dt)``, ``Q_d = q dt g0(s)``, stationary variance ``q / 2p``;
+    - v, w: ``A_d = exp(-p dt) [[1 + p dt, dt], [-p^2 dt, 1 - p dt]]`` (the double pole's
+      ``exp(At) = exp(-pt) (I + (A + pI) t)``), ``Q_d = q int_0^dt h h^T`` with ``h(t) =
+      exp(-pt) (t, 1 - pt)``, that is ``q (dt^3 g2, dt^2 (g1 - s g2 / 2), dt (g0 - s g1 +
+      s^2 g2 / 4))``, and the stationary covariance ``diag(q / 4p^3, q / 4p)``;
+
+    in terms of :func:`_moments`. The 2 x 2 Cholesky factors are written out, the second
+    pivot as ``q dt (g0 g2 - g1^2) / g2`` (Q_d's determinant over its first entry,
+    positive by Cauchy-Schwarz), so that no difference of nearly equal numbers is taken:
+    the factors are exact to rounding in float32 too, where each state's scale differs
+    by up to the cube of a time constant. tests/test_wind.py holds them to Van Loan's
+    matrix exponential and the Lyapunov equation (SciPy, float64).
+    """
+    filters = _filters(wp, jnp.result_type(float))
+    q = jnp.asarray(intensity, filters[0][0].dtype)
+    zero = jnp.zeros((), q.dtype)
+    a_d, chol_q, chol_p = ([[zero] * N_STATES for _ in range(N_STATES)] for _ in range(3))
+    p, _ = filters[0]
+    g0, _, _ = _moments(2 * p * dt)
+    a_d[0][0] = jnp.exp(-p * dt)
+    chol_q[0][0] = jnp.sqrt(q * dt * g0)
+    chol_p[0][0] = jnp.sqrt(q / (2 * p))
+    for axis, (p, _) in enumerate(filters[1:], 1):
+        i, j = 2 * axis - 1, 2 * axis
+        s = 2 * p * dt
+        g0, g1, g2 = _moments(s)
+        decay = jnp.exp(-p * dt)
+        a_d[i][i], a_d[i][j] = decay * (1 + p * dt), decay * dt
+        a_d[j][i], a_d[j][j] = -decay * p**2 * dt, decay * (1 - p * dt)
+        l11 = jnp.sqrt(q * dt**3 * g2)
+        chol_q[i][i] = l11
+        chol_q[j][i] = q * dt**2 * (g1 - s * g2 / 2) / l11
+        chol_q[j][j] = jnp.sqrt(q * dt * (g0 * g2 - g1**2) / g2)
+        chol_p[i][i], chol_p[j][j] = jnp.sqrt(q / (4 * p**3)), jnp.sqrt(q / (4 * p))
+    c = jnp.asarray(wp.scale, q.dtype) * jnp.stack([jnp.stack(r) for r in _output_map(filters)])
+    a_d, chol_q, chol_p = (jnp.stack([jnp.stack(r) for r in m]) for m in (a_d, chol_q, chol_p))
+    return WindModel(a_d, chol_q, chol_p, c)
 
 
 def init(model: WindModel, key) -> jax.Array:

@@ -18,26 +18,97 @@ from quadjax.params import WindParams, as_arrays
 SIGMA = np.array([0.68, 0.68, 0.34])
 
 
+def van_loan(a, bqb, dt):
+    """The reference discretisation (SciPy, float64): (A_d, Q_d) of dx = A x dt + noise of
+    intensity ``bqb``, from the matrix exponential of Van Loan's block matrix."""
+    a, bqb = np.asarray(a, np.float64), np.asarray(bqb, np.float64)
+    n = a.shape[0]
+    e = scipy.linalg.expm(np.block([[-a, bqb], [np.zeros_like(a), a.T]]) * dt)
+    a_d = e[n:, n:].T
+    return a_d, a_d @ e[:n, n:]
+
+
 def test_discrete_stationary_variance_is_sigma_squared_float64():
     with jax.enable_x64(True):
         wp = WindParams()
-        a, b, c = wind.continuous_system(wp)
+        a, b, c = (np.asarray(x) for x in wind.continuous_system(wp))
         for dt in (1e-3, 0.05):
-            a_d, q_d = wind.van_loan(a, math.pi * b @ b.T, dt)
-            p = scipy.linalg.solve_discrete_lyapunov(np.asarray(a_d), np.asarray(q_d))
-            np.testing.assert_allclose(
-                np.diag(np.asarray(c) @ p @ np.asarray(c).T), SIGMA**2, rtol=1e-9
-            )
+            a_d, q_d = van_loan(a, math.pi * b @ b.T, dt)
+            p = scipy.linalg.solve_discrete_lyapunov(a_d, q_d)
+            np.testing.assert_allclose(np.diag(c @ p @ c.T), SIGMA**2, rtol=1e-9)
             # the variance trap: unit intensity gives sigma^2 / pi
-            a_d1, q_d1 = wind.van_loan(a, b @ b.T, dt)
-            p1 = scipy.linalg.solve_discrete_lyapunov(np.asarray(a_d1), np.asarray(q_d1))
-            np.testing.assert_allclose(
-                np.diag(np.asarray(c) @ p1 @ np.asarray(c).T), SIGMA**2 / math.pi, rtol=1e-9
-            )
+            a_d1, q_d1 = van_loan(a, b @ b.T, dt)
+            p1 = scipy.linalg.solve_discrete_lyapunov(a_d1, q_d1)
+            np.testing.assert_allclose(np.diag(c @ p1 @ c.T), SIGMA**2 / math.pi, rtol=1e-9)
         # the model's stationary factor is the same covariance
         m = wind.discretise(wp, 1e-3)
         p_model = m.stationary_chol @ m.stationary_chol.T
         np.testing.assert_allclose(np.diag(m.c @ p_model @ m.c.T), SIGMA**2, rtol=1e-8)
+
+
+WINDS = {
+    "paper": WindParams(),
+    "long": WindParams(l_u=500.0, l_v=300.0, airspeed=1.0),
+    "short": WindParams(l_u=1.0, l_v=0.5, l_w=0.2, airspeed=30.0),
+}
+
+
+@pytest.mark.parametrize("name", WINDS)
+def test_closed_form_discretisation_is_van_loans(name):
+    """The closed form against SciPy in float64, at steps whose s = 2 p dt spans both of the
+    moments' branches (2e-4 to 900): A_d against the matrix exponential, the stationary
+    covariance P against the Lyapunov equation, and Q_d, filter by filter, against Van
+    Loan's exponential where s <= 2 (it grows as exp(s) inside) and against the identity
+    Q_d = P - A_d P A_d^T above (which cancels as s -> 0). Each entry to 1e-12 of its
+    row's or its diagonal's scale."""
+    with jax.enable_x64(True):
+        wp = WINDS[name]
+        a, b, _ = (np.asarray(x) for x in wind.continuous_system(wp))
+        bqb = math.pi * b @ b.T
+        p_ref = scipy.linalg.solve_continuous_lyapunov(a, -bqb)
+        poles = [-a[0, 0], -a[2, 2] / 2, -a[4, 4] / 2]
+        for dt in (1e-4, 1e-3, 0.01, 0.05, 0.3, 1.0, 3.0):
+            m = wind.discretise(wp, dt)
+            a_ref = scipy.linalg.expm(a * dt)
+            q_ref = van_loan(a, bqb, dt)[1]
+            q_far = p_ref - a_ref @ p_ref @ a_ref.T
+            for i, block in enumerate(wind._BLOCKS):
+                if 2 * poles[i] * dt > 2:
+                    q_ref[np.ix_(block, block)] = q_far[np.ix_(block, block)]
+            scale = np.max(np.abs(a_ref), axis=1, keepdims=True)
+            np.testing.assert_allclose(np.asarray(m.a_d) / scale, a_ref / scale, atol=1e-12)
+            for f, ref in ((m.noise_chol, q_ref), (m.stationary_chol, p_ref)):
+                cov = np.asarray(f) @ np.asarray(f).T
+                d = np.sqrt(np.outer(np.diag(ref), np.diag(ref)))
+                np.testing.assert_allclose(cov / d, ref / d, atol=1e-12, err_msg=f"dt={dt}")
+
+
+def test_moments_are_the_integrals_and_smooth_across_their_branches():
+    """g_n(s) = int_0^1 u^n exp(-su) du against quadrature, and the derivative of the
+    discretisation in the airspeed against central differences (float64) on both sides
+    of the branch at s = 1 and far from it."""
+    with jax.enable_x64(True):
+        u, w = np.polynomial.legendre.leggauss(40)
+        u, w = (u + 1) / 2, w / 2
+        for s in (0.0, 1e-6, 0.3, 1 - 1e-9, 1.0, 1 + 1e-9, 2.5, 40.0):
+            g = np.asarray(wind._moments(jnp.asarray(s)))
+            ref = [np.sum(w * u**n * np.exp(-s * u)) for n in range(3)]
+            np.testing.assert_allclose(g, ref, rtol=1e-13)
+        wp = WINDS["paper"]
+        p_v = wp.airspeed / wp.l_v
+
+        def entries(v, dt):
+            m = wind.discretise(wp._replace(airspeed=v), dt)
+            return jnp.concatenate([m.a_d.ravel(), m.noise_chol.ravel()])
+
+        for s in (0.01, 1 - 1e-3, 1 + 1e-3, 5.0):
+            dt = s / (2 * p_v)
+            jac = np.asarray(jax.jacfwd(entries)(wp.airspeed, dt))
+            h = 1e-5 * wp.airspeed
+            fd = (
+                np.asarray(entries(wp.airspeed + h, dt)) - np.asarray(entries(wp.airspeed - h, dt))
+            ) / (2 * h)
+            np.testing.assert_allclose(jac, fd, rtol=1e-6, atol=1e-8 * np.max(np.abs(fd)))
 
 
 def test_u_axis_closed_form():
