@@ -78,6 +78,11 @@ def _filters(wp: WindParams, dtype):
     return [(v / f(wp.l_u), ku)] + lateral
 
 
+def _matrix(rows) -> jax.Array:
+    """The array of a list of rows of scalar entries."""
+    return jnp.stack([jnp.stack(r) for r in rows])
+
+
 def _output_map(filters) -> list:
     """C (3, 5) as rows of entries: u reads ``k p x0``; v and w read ``k p^2 x_i + k sqrt(3)
     p x_{i+1}`` (the numerators ``k`` and ``k (1 + sqrt(3) T s)`` over ``T``'s powers)."""
@@ -103,7 +108,7 @@ def continuous_system(wp: WindParams, dtype=None):
         i = 2 * axis - 1  # states 1-2 (v) and 3-4 (w)
         a = a.at[i, i + 1].set(1.0).at[i + 1, i].set(-(p**2)).at[i + 1, i + 1].set(-2 * p)
         b = b.at[i + 1, axis].set(1.0)
-    return a, b, jnp.stack([jnp.stack(r) for r in _output_map(filters)])
+    return a, b, _matrix(_output_map(filters))
 
 
 _SERIES_TERMS = 18  # the series' remainder at s = 1 is below 1 / 18! ~ 2e-16
@@ -167,9 +172,8 @@ def discretise(wp: WindParams, dt, intensity=math.pi) -> WindModel:
         chol_q[j][i] = q * dt**2 * (g1 - s * g2 / 2) / l11
         chol_q[j][j] = jnp.sqrt(q * dt * (g0 * g2 - g1**2) / g2)
         chol_p[i][i], chol_p[j][j] = jnp.sqrt(q / (4 * p**3)), jnp.sqrt(q / (4 * p))
-    c = jnp.asarray(wp.scale, q.dtype) * jnp.stack([jnp.stack(r) for r in _output_map(filters)])
-    a_d, chol_q, chol_p = (jnp.stack([jnp.stack(r) for r in m]) for m in (a_d, chol_q, chol_p))
-    return WindModel(a_d, chol_q, chol_p, c)
+    c = jnp.asarray(wp.scale, q.dtype) * _matrix(_output_map(filters))
+    return WindModel(_matrix(a_d), _matrix(chol_q), _matrix(chol_p), c)
 
 
 def init(model: WindModel, key) -> jax.Array:
