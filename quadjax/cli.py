@@ -614,7 +614,9 @@ def cmd_tune(a) -> int:
     best = result.best_score
     print(f"  validation score (mean position rms [m]): starting gains {first:.4f}, best "
           f"{best:.4f} at step {result.best_step}")  # fmt: skip
-    print(f"  first step (compile) {result.compile_s:.1f} s, then {result.step_s:.2f} s per step")
+    how = ", LLVM -O1 for a short run" if result.quick_compile else ""
+    print(f"  first step (compile{how}) {result.compile_s:.1f} s, then {result.step_s:.2f} s "
+          "per step")  # fmt: skip
     for n in result.names:
         print(f"  {n}: {np.round(getattr(result.gains, n), 4).tolist()}")
     if result.order:

@@ -13,6 +13,11 @@ One more option cannot be given per compilation, only to the whole process befor
 backend starts (:func:`whole_loops`): XLA's CPU runtime compiles a small loop as one
 function instead of dispatching its body's kernels one by one. The sweep commands turn
 it on for large sweeps (:mod:`quadjax.cli`); a notebook can too.
+
+A function may add options of its own (``jit(f, options=...)``): the tuning step of a
+short run compiles with :data:`QUICK_COMPILE_OPTIONS`, LLVM's cheaper optimisation, since
+it runs too little for the faster code to pay back the compilation
+(:func:`quick_compile_pays`).
 """
 
 from __future__ import annotations
@@ -36,23 +41,45 @@ import jax
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
 
 
+#: Options for a program that runs little after it compiles: LLVM at -O1 instead of -O3.
+#: Measured on the tuning gradient (2 cores, four alternated pairs, docs/results.md,
+#: Performance): XLA compiled it in 5.7-6.4 s against 6.8-7.6 s, and its steps ran 7 %
+#: slower (0.78-0.82 s against 0.72-0.75 s at 64 flights of 10 s). A sweep's chunk gains
+#: nothing from it (it compiled 0.3 s faster and ran 2.6x slower), so only the tuning
+#: step takes it, and only for a short run (:func:`quick_compile_pays`).
+QUICK_COMPILE_OPTIONS = {"xla_backend_optimization_level": 1}
+
+#: The gradient flight-steps of a run (steps x flights x steps a flight) below which
+#: :data:`QUICK_COMPILE_OPTIONS` pay: the 1.0 s they save in compilation, over the 7 % they
+#: add to a step (8.3e-8 s a flight-step on two cores), breaks even near 12 M.
+QUICK_COMPILE_MAX_FLIGHT_STEPS = 12_000_000
+
+
+def quick_compile_pays(flight_steps: int) -> bool:
+    """Whether a run of ``flight_steps`` gradient flight-steps in all is short enough for
+    :data:`QUICK_COMPILE_OPTIONS` (the tuning command: ``steps x batch x`` steps a flight)."""
+    return flight_steps < QUICK_COMPILE_MAX_FLIGHT_STEPS
+
+
 @functools.cache
-def _known(backend: str) -> bool:
-    """Whether the XLA of ``backend`` (the default one) accepts :data:`CPU_COMPILER_OPTIONS`
-    (one tiny compile)."""
+def _known(backend: str, options: frozenset) -> bool:
+    """Whether the XLA of ``backend`` (the default one) accepts ``options`` (one tiny
+    compile)."""
     try:
-        jax.jit(lambda x: x + 1).lower(1.0).compile(CPU_COMPILER_OPTIONS)
+        jax.jit(lambda x: x + 1).lower(1.0).compile(dict(options))
     except Exception:  # noqa: BLE001 - an XLA that renamed or dropped an option
         return False
     return True
 
 
-def compiler_options() -> dict | None:
-    """The options for the default backend's compilations: :data:`CPU_COMPILER_OPTIONS` on a
-    CPU whose XLA knows them, else None (XLA's defaults)."""
+def compiler_options(extra: dict | None = None) -> dict | None:
+    """The options for the default backend's compilations: :data:`CPU_COMPILER_OPTIONS`,
+    with ``extra`` over them, on a CPU whose XLA knows them all, else None (XLA's
+    defaults)."""
     backend = jax.default_backend()
-    if backend == "cpu" and _known(backend):
-        return dict(CPU_COMPILER_OPTIONS)
+    options = {**CPU_COMPILER_OPTIONS, **(extra or {})}
+    if backend == "cpu" and _known(backend, frozenset(options.items())):
+        return options
     return None
 
 
@@ -68,18 +95,20 @@ def _top_level() -> bool:
 
 
 class _Jit:
-    """``jax.jit(fun, compiler_options=compiler_options(), **kwargs)``, made at the first
-    use, when the backend is known; called inside another function's trace, the same
+    """``jax.jit(fun, compiler_options=compiler_options(options), **kwargs)``, made at the
+    first use, when the backend is known; called inside another function's trace, the same
     ``jax.jit(fun, **kwargs)`` without options. It is that jitted function in every other
     respect (``lower``, ``trace``, ``eval_shape``, ``clear_cache`` ...)."""
 
-    def __init__(self, fun, kwargs):
+    def __init__(self, fun, kwargs, options=None):
         functools.update_wrapper(self, fun)
         self._fun, self._kwargs, self._jitted, self._nested = fun, kwargs, None, None
+        self._options = options
 
     def _get(self):
         if self._jitted is None:
-            self._jitted = jax.jit(self._fun, compiler_options=compiler_options(), **self._kwargs)
+            self._jitted = jax.jit(self._fun, compiler_options=compiler_options(self._options),
+                                   **self._kwargs)  # fmt: skip
         return self._jitted
 
     def __call__(self, *args, **kwargs):
@@ -90,17 +119,19 @@ class _Jit:
         return self._nested(*args, **kwargs)
 
     def __getattr__(self, name):
-        if name.startswith("__") or name in ("_fun", "_kwargs", "_jitted", "_nested"):
+        if name.startswith("__") or name in ("_fun", "_kwargs", "_jitted", "_nested", "_options"):
             raise AttributeError(name)
         return getattr(self._get(), name)
 
 
-def jit(fun=None, **kwargs):
+def jit(fun=None, *, options: dict | None = None, **kwargs):
     """``jax.jit`` with the package's compiler options: ``jit(f, static_argnames=...)``, or
-    as a decorator, ``@jit`` and ``@jit(static_argnames=...)``."""
+    as a decorator, ``@jit`` and ``@jit(static_argnames=...)``. ``options``: XLA options
+    over :data:`CPU_COMPILER_OPTIONS` for this function (on CPU, as those are), such as
+    :data:`QUICK_COMPILE_OPTIONS`."""
     if fun is None:
-        return lambda f: _Jit(f, kwargs)
-    return _Jit(fun, kwargs)
+        return lambda f: _Jit(f, kwargs, options)
+    return _Jit(fun, kwargs, options)
 
 
 def compile_importing(lowered, modules=()):

@@ -36,6 +36,33 @@ def test_a_flight_compiles_with_the_cpu_options():
     assert ours != fusions(plain.compile())
 
 
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the options are CPU's")
+def test_a_function_with_options_of_its_own_compiles_with_them():
+    """``jit(f, options=QUICK_COMPILE_OPTIONS)`` is XLA's program for the package's options
+    with those over them, not the package's own: LLVM at -O1 emits other machine code (the
+    serialised executable's length). In float64 its flight is the default program's to
+    rounding."""
+    with jax.enable_x64(True):
+        sc = quadjax.build(1, duration=0.1)
+        p = as_arrays(sc.params)
+        gk, _ = trajectory_keys(0, np.arange(3))
+
+        def flight(p, k):  # one name for both programs: the module's name is in the bytes
+            return rollout(p, k, sc.ref_fn, sc.config)
+
+        quick = compiling.jit(flight, options=compiling.QUICK_COMPILE_OPTIONS)
+        size = lambda c: len(c.runtime_executable().serialize())  # noqa: E731
+        got = quick.lower(p, gk).compile()
+        plain = jax.jit(flight).lower(p, gk)
+        opts = compiling.CPU_COMPILER_OPTIONS
+        assert size(got) == size(plain.compile({**opts, **compiling.QUICK_COMPILE_OPTIONS}))
+        assert size(got) != size(plain.compile(opts))
+        want = compiling.jit(flight)(p, gk)
+        for a, b in zip(jax.tree_util.tree_leaves(got(p, gk)), jax.tree_util.tree_leaves(want),
+                        strict=True):  # fmt: skip
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-11, atol=1e-12)
+
+
 def test_inside_jit_grad_and_vmap_it_is_the_plain_function():
     f = compiling.jit(lambda x: jnp.sin(x) * x)
     x = jnp.linspace(0.1, 1.0, 5)

@@ -13,7 +13,7 @@ import optax
 import pytest
 
 import quadjax
-from quadjax import disturbance, inputs, reports, sampling
+from quadjax import compiling, disturbance, inputs, reports, sampling
 from quadjax import tuning as tune
 from quadjax.compiling import jit
 from quadjax.params import Saturation, as_arrays
@@ -73,7 +73,7 @@ def test_loss_falls_on_a_small_problem():
 def test_tune_end_to_end_small_lowers_the_validation_loss(tmp_path):
     sc = quadjax.build(2, duration=1.0)
     spec = tune.TuneSpec(steps=4, batch=4, val_every=2, val_count=8, val_duration=1.0)
-    compiled = jit_cache_size(tune.methods._adam_step)
+    compiled = jit_cache_size(tune.methods._adam_step_quick)
     res = quadjax.tune(sc, spec)
     start, best = res.history[0]["val_loss"], min(v for v in res.val_loss if np.isfinite(v))
     assert res.best_step > 0 and best < 0.97 * start  # adam's steps beat the paper's gains
@@ -83,7 +83,7 @@ def test_tune_end_to_end_small_lowers_the_validation_loss(tmp_path):
         v = np.asarray(getattr(res.gains, n))
         assert v.shape == (6,) and np.all(np.isfinite(v)) and np.all(v > 0)
     assert [r["step"] for r in res.history] == [0, 1, 2, 3, 4]
-    assert jit_cache_size(tune.methods._adam_step) <= compiled + 1  # one compile for 4 steps
+    assert jit_cache_size(tune.methods._adam_step_quick) <= compiled + 1  # one compile for 4 steps
     reports.write_tune(tmp_path, res, spec, sc)
     back = quadjax.load_gains(tmp_path / "gains.json")
     for n in quadjax.params.GAIN_NAMES:
@@ -98,6 +98,7 @@ def test_tune_end_to_end_small_lowers_the_validation_loss(tmp_path):
     assert (tmp_path / "loss.png").exists()
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["observer_xy"] == "virtual" and summary["steps"] == 4
+    assert res.quick_compile and summary["quick_compile"]  # a short run (test_a_short_run_...)
 
 
 @pytest.mark.slow  # two float64 gradient compiles; the float64 central-difference test is the default check
@@ -184,13 +185,13 @@ def test_resume_after_an_interrupt_gives_the_uninterrupted_result(method, tmp_pa
         steps=4, batch=4, val_every=2, val_count=4, method=method, val_duration=0.5, **adv
     )
     whole = tune.tune(sc, spec)
-    traced = jit_cache_size(tune.methods._adam_step)
+    traced = jit_cache_size(tune.methods._adam_step_quick)
     ck = tmp_path / tune.CHECKPOINT
     with pytest.raises(KeyboardInterrupt):
         tune.tune(sc, spec, checkpoint=ck, on_step=_interrupt_at(2))
     resumed = tune.tune(sc, spec, checkpoint=ck, resume=True)
     # the later runs reuse the first one's traced step (one optax chain per learning rate)
-    assert jit_cache_size(tune.methods._adam_step) == traced
+    assert jit_cache_size(tune.methods._adam_step_quick) == traced
     for n in quadjax.params.GAIN_NAMES:
         np.testing.assert_array_equal(getattr(resumed.gains, n), getattr(whole.gains, n))
     assert resumed.best_step == whole.best_step
@@ -219,6 +220,25 @@ def test_a_mixture_of_scenarios_tunes_on_both():
     spec = tune.TuneSpec(steps=1, batch=4, val_every=1, val_count=2, val_duration=0.3)
     res = tune.tune([s2, s3], spec)
     assert res.scenarios == (2, 3) and res.history[1]["flights"] == 4
+
+
+def test_a_short_run_compiles_its_step_for_less():
+    """The tuning step compiles with LLVM -O1 for a run of fewer gradient flight-steps than
+    the break-even (steps x flights, the hardened ones included, x steps a flight), and at
+    -O3 for a longer one; CMA-ES and random search have no gradient step."""
+    cfg = tune.training_config(quadjax.build(2, duration=10).config)  # 10,000 steps
+    limit = compiling.QUICK_COMPILE_MAX_FLIGHT_STEPS
+    per_step = limit // cfg.n_steps  # flights a step at which one step reaches it
+    assert tune.driver.short_run(tune.TuneSpec(steps=4, batch=64), (cfg,))  # the issue's run
+    assert tune.driver.short_run(tune.TuneSpec(steps=1, batch=per_step - 1), (cfg,))
+    assert not tune.driver.short_run(tune.TuneSpec(steps=1, batch=per_step), (cfg,))
+    assert not tune.driver.short_run(tune.TuneSpec(steps=2, batch=per_step // 2), (cfg,))
+    hard = tune.TuneSpec(steps=1, batch=per_step - 1, adversary=tune.Adversary(count=1))
+    assert not tune.driver.short_run(hard, (cfg,))  # its hardened flight tips it over
+    two = tune.TuneSpec(steps=1, batch=per_step - 1)  # the same flights over two legs
+    assert tune.driver.short_run(two, (cfg, cfg))
+    assert not tune.driver.short_run(two, (cfg, tune.training_config(
+        quadjax.build(2, duration=20).config)))  # fmt: skip
 
 
 def test_bad_method_settings_are_refused_before_anything_flies():
@@ -396,7 +416,7 @@ for a, b in zip(jax.tree_util.tree_leaves(split), jax.tree_util.tree_leaves(whol
 spec = tune.TuneSpec(steps=3, batch=4, names=("c1",), val_every=100, val_count=4,
                      val_duration=0.2)
 tune.tune(sc, spec)
-assert methods._adam_step._cache_size() == 1, methods._adam_step._cache_size()
+assert methods._adam_step_quick._cache_size() == 1, methods._adam_step_quick._cache_size()
 print("OK")
 """
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")

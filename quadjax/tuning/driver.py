@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax import disturbance as dist
+from quadjax.compiling import quick_compile_pays
 from quadjax.controllers import get_controller
 from quadjax.params import SUBSYSTEMS, as_arrays
 from quadjax.progress import Progress
@@ -136,9 +137,10 @@ class TuneSpec:
         candidate flies (cmaes, random)."""
         return self.batch if self.method == "adam" else self.batch // self.population_size
 
-    def make_method(self, template: dict) -> methods.Method:
+    def make_method(self, template: dict, quick: bool = False) -> methods.Method:
+        """The method's functions; ``quick``: adam's step compiled for a short run."""
         if self.method == "adam":
-            return methods.adam(self.lr)
+            return methods.adam(self.lr, quick)
         if self.method == "cmaes":
             return methods.cmaes(template, self.population_size, self.sigma)
         return methods.random_search(self.population_size, self.sigma)
@@ -161,6 +163,7 @@ class TuneResult:
     wall_s: float = 0.0
     val_flights: int = 0  # validation and tail-screen flights (at the validation length)
     best_score: float | None = None  # the returned gains' validation score
+    quick_compile: bool = False  # the step compiled for a short run (compiling.quick_compile_pays)
 
     @property
     def val_loss(self) -> np.ndarray:
@@ -240,15 +243,16 @@ def tune(
     configs = tuple(training_config(s.config) for s in scs)
     ref_fns = tuple(s.ref_fn for s in scs)
     log_gains0 = {n: jnp.log(getattr(legs_params[0].gains, n)) for n in names}
-    method = spec.make_method(log_gains0)
+    draws = _split(spec.draws_per_step, len(scs))
+    adv = spec.adversary
+    quick = short_run(spec, configs)
+    method = spec.make_method(log_gains0, quick)
     state = method.init(log_gains0, jax.random.key(spec.base_seed))
     bound = order_bound(as_arrays(user_gains))
     dtype = jnp.result_type(float)
-    draws = _split(spec.draws_per_step, len(scs))
     train_seeds = [stream_seed(spec.base_seed, TRAIN_STREAM + j) for j in range(len(scs))]
     validator = Validator.of(scs, spec.base_seed, spec.val_count, spec.tail_count,
                              spec.inertia_spread, spec.val_duration)  # fmt: skip
-    adv = spec.adversary
     spreads = jnp.asarray([spec.inertia_spread] * 3 + [0.0], dtype)
 
     def current_gains(lg):
@@ -358,7 +362,19 @@ def tune(
         float(np.mean(t_steps)) if t_steps else float("nan"), spec.method,
         tuple(s.number for s in scs), order, flights,
         wall0 + time.perf_counter() - t_run, val_flights, best.score,
+        quick and spec.method == "adam",
     )  # fmt: skip
+
+
+def short_run(spec: TuneSpec, configs: Sequence) -> bool:
+    """Whether a run of ``spec`` on legs of these training ``configs`` is short enough for
+    its step to compile with :data:`~quadjax.compiling.QUICK_COMPILE_OPTIONS`: its gradient's
+    flight-steps over the run, the hardened flights (which join each leg's batch) included,
+    against :func:`~quadjax.compiling.quick_compile_pays`."""
+    hardened = 0 if spec.adversary is None else spec.adversary.count
+    draws = _split(spec.draws_per_step, len(configs))
+    return quick_compile_pays(spec.steps * sum(
+        (d + hardened) * c.n_steps for d, c in zip(draws, configs, strict=True)))  # fmt: skip
 
 
 def _first(d, k: int):

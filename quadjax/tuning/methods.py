@@ -39,7 +39,7 @@ import optax
 
 from quadjax import disturbance as dist
 from quadjax import layout
-from quadjax.compiling import jit
+from quadjax.compiling import QUICK_COMPILE_OPTIONS, jit
 from quadjax.sweep import device_mesh
 from quadjax.tuning.loss import aggregate_weights, flight_costs, global_norm, with_log_gains
 from quadjax.tuning.ordering import order_penalty
@@ -180,8 +180,8 @@ def _replicated(tree, legs):
 flight_gradients = jit(_flight_gradients_split, static_argnames=("ref_fns", "configs", "weights"))
 
 
-@jit(static_argnames=("ref_fns", "configs", "weights", "cvar", "opt"))
-def _adam_step(log_gains, opt_state, legs, bound, *, ref_fns, configs, weights, cvar, opt):
+def _adam_update(log_gains, opt_state, legs, bound, *, ref_fns, configs, weights, cvar, opt):
+    """One adam step on the batch's loss, from the flights' own gradients."""
     grads, costs, diverged, usable = _flight_gradients_split(
         log_gains, legs, ref_fns=ref_fns, configs=configs, weights=weights
     )
@@ -198,6 +198,13 @@ def _adam_step(log_gains, opt_state, legs, bound, *, ref_fns, configs, weights, 
             jnp.sum(diverged), jnp.where(usable, costs, jnp.nan))  # fmt: skip
 
 
+_ADAM_STATIC = ("ref_fns", "configs", "weights", "cvar", "opt")
+#: The adam step compiled, as a long run needs it, and as a short one does (LLVM -O1, which
+#: compiles a second faster and runs 7 % slower: :func:`quadjax.compiling.quick_compile_pays`).
+_adam_step = jit(_adam_update, static_argnames=_ADAM_STATIC)
+_adam_step_quick = jit(_adam_update, options=QUICK_COMPILE_OPTIONS, static_argnames=_ADAM_STATIC)
+
+
 @functools.lru_cache(maxsize=16)
 def _optimizer(lr: float) -> optax.GradientTransformation:
     """The optax chain of :func:`adam`, one object per learning rate: ``_adam_step`` takes it
@@ -206,16 +213,18 @@ def _optimizer(lr: float) -> optax.GradientTransformation:
     return optax.chain(optax.zero_nans(), optax.clip_by_global_norm(1.0), optax.adam(lr))
 
 
-def adam(lr: float = 0.05) -> Method:
-    """One optax adam step per tuning step (clipped at global norm 1, NaNs zeroed)."""
+def adam(lr: float = 0.05, quick: bool = False) -> Method:
+    """One optax adam step per tuning step (clipped at global norm 1, NaNs zeroed).
+    ``quick``: the step compiled for a short run (:data:`_adam_step_quick`)."""
     opt = _optimizer(float(lr))
+    adam_step = _adam_step_quick if quick else _adam_step
 
     def init(x0, key=None):
         return (x0, opt.init(x0))
 
     def step(state, key, problem: Problem):
         lg, os = _replicated(state, problem.legs)  # the same placement every step
-        lg, os, loss, gnorm, n_div, costs = _adam_step(
+        lg, os, loss, gnorm, n_div, costs = adam_step(
             lg, os, problem.legs, problem.bound, opt=opt, **problem.static
         )
         return (lg, os), StepInfo(float(loss), float(gnorm), int(n_div), np.asarray(costs))
