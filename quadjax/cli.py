@@ -544,10 +544,10 @@ def _sweep_run(a, sc, spec, out: Path, writer: bool) -> int:
     print(f"quadjax sweep: scenario {a.scenario}, {a.controller}, {spec.count} trajectories, "
           f"inertia spread {spec.inertia_spread:g}, {sc.config.duration:g} s -> {out}")  # fmt: skip
     try:
-        # the report's figures are loaded while the chunk compiles (compile_importing)
+        # the report's figures are loaded while the chunk compiles (compiling.compile_beside)
         result = sweep.run_sweep(sc, spec, chunk=a.chunk, out=out, resume=a.resume,
-                                 progress=writer,
-                                 import_while_compiling=("quadjax.plotting",) if writer else ())  # fmt: skip
+                                 progress=writer, while_compiling=compiling.importer(
+                                     "quadjax.plotting") if writer else None)  # fmt: skip
     except KeyboardInterrupt:
         sys.stderr.write(
             f"\nquadjax sweep: interrupted; finished chunks are saved in {out}/chunks. "
@@ -615,8 +615,13 @@ def cmd_tune(a) -> int:
     print(f"  validation score (mean position rms [m]): starting gains {first:.4f}, best "
           f"{best:.4f} at step {result.best_step}")  # fmt: skip
     how = ", LLVM -O1 for a short run" if result.quick_compile else ""
-    print(f"  first step (compile{how}) {result.compile_s:.1f} s, then {result.step_s:.2f} s "
-          "per step")  # fmt: skip
+    ahead = (
+        ""
+        if result.traced_s is None
+        else f" (traced beforehand, beside the validation's compilation: {result.traced_s:.1f} s)"
+    )
+    print(f"  first step (compile{how}) {result.compile_s:.1f} s{ahead}, then "
+          f"{result.step_s:.2f} s per step")  # fmt: skip
     for n in result.names:
         print(f"  {n}: {np.round(getattr(result.gains, n), 4).tolist()}")
     if result.order:

@@ -134,18 +134,45 @@ def jit(fun=None, *, options: dict | None = None, **kwargs):
     return _Jit(fun, kwargs, options)
 
 
-def compile_importing(lowered, modules=()):
-    """``lowered.compile()``, with ``modules`` (names) imported in a thread meanwhile, and
-    that thread joined before it returns.
+def compile_beside(lowered, task=None):
+    """``lowered.compile()``, with ``task()`` run in a thread meanwhile, and that thread
+    joined before it returns.
 
     XLA compiles without holding Python's lock and, on two cores, leaves part of one idle,
-    so a command can load there what it will need only after the run: the sweep command
-    imports its figures' code (matplotlib, 0.5 s) while its chunk compiles, which took
-    0.2-1.3 s (0.7 s on average) off the README's cold sweep (docs/results.md,
-    Performance). The run itself
-    gains nothing from this: importing during the run or the tracing competes with them
-    for the cores and for the lock (measured, not kept). An import that fails here is
-    left to fail again where the module is used, with that caller's own error."""
+    so a command can do there what it needs only after the compilation:
+
+    - the sweep command imports its figures' code (matplotlib, 0.5 s) while its chunk
+      compiles (:func:`importer`), which took 0.2-1.3 s (0.7 s on average) off the README's
+      cold sweep;
+    - the tuning command traces and lowers its first step's gradient while the starting
+      gains' validation sweep compiles (:mod:`quadjax.tuning.driver`).
+
+    The flights gain nothing from this: work beside the run or the tracing competes with
+    them for the cores and for the lock (measured, not kept; docs/results.md, Performance).
+    The task runs with the caller's float64 setting (JAX keeps it per thread). A task that
+    fails is left to fail again where its work is needed, with that caller's own error."""
+    if task is None:
+        return lowered.compile()
+    x64 = jax.config.read("jax_enable_x64")
+
+    def run():
+        try:
+            with jax.enable_x64(x64):
+                task()
+        except Exception:  # noqa: BLE001 - raised again where the work is needed
+            pass
+
+    thread = threading.Thread(target=run, name="quadjax-beside", daemon=True)
+    thread.start()
+    try:
+        return lowered.compile()
+    finally:
+        thread.join()
+
+
+def importer(*modules):
+    """A task for :func:`compile_beside` that imports ``modules`` (names), each that fails
+    left to fail again where it is imported."""
 
     def load():
         for name in modules:
@@ -154,14 +181,7 @@ def compile_importing(lowered, modules=()):
             except Exception:  # noqa: BLE001 - raised again where the module is used
                 continue
 
-    thread = threading.Thread(target=load, name="quadjax-import", daemon=True)
-    if modules:
-        thread.start()
-    try:
-        return lowered.compile()
-    finally:
-        if modules:
-            thread.join()
+    return load
 
 
 #: XLA's CPU runtime runs a loop's body as a sequence of kernels and dispatches each one

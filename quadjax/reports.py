@@ -129,7 +129,7 @@ def write_tune(out: Path, result, spec, sc, command: str | None = None):
         "validation_paper_gains": result.history[0]["val_loss"],
         "validation_best": provenance["validation_score_best"],
         "compile_s": result.compile_s, "step_s": result.step_s, "wall_s": result.wall_s,
-        "quick_compile": result.quick_compile,
+        "quick_compile": result.quick_compile, "traced_s": result.traced_s,
         "train_flights": result.flights, "val_flights": result.val_flights,
     })  # fmt: skip
     save_figures({"loss": plotting.loss_figure(result.history)}, out)

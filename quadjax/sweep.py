@@ -35,7 +35,9 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -44,7 +46,7 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from quadjax import files, metrics, statistics
-from quadjax.compiling import compile_importing, jit, whole_loops_active
+from quadjax.compiling import compile_beside, jit, whole_loops_active
 from quadjax.params import as_arrays
 from quadjax.progress import Progress
 from quadjax.sampling import perturb, sample_factors, trajectory_keys
@@ -283,15 +285,15 @@ def run_sweep(
     out: Path | None = None,
     resume: bool = False,
     progress: bool = False,
-    import_while_compiling: tuple = (),
+    while_compiling: Callable[[], Any] | None = None,
 ) -> SweepResult:
     """Run ``spec`` on ``sc``; returns a :class:`SweepResult` (with the envelope's time
     series if ``spec.envelope``).
 
     With ``out``, finished chunks are saved under ``out/chunks`` as they complete (and reused
-    with ``resume``). ``import_while_compiling`` names modules that the caller needs after
-    the sweep, imported while the chunk compiles (:func:`quadjax.compiling.compile_importing`;
-    the sweep command's figures).
+    with ``resume``). ``while_compiling``: a task that the caller needs done after the
+    chunk's compilation, run beside it (:func:`quadjax.compiling.compile_beside`: the sweep
+    command's figures' imports, the tuning command's first gradient).
     """
     if not isinstance(spec, SweepSpec):
         fail("spec", spec, "a quadjax.sweep.SweepSpec")
@@ -341,7 +343,7 @@ def run_sweep(
         if compile_s is None:
             lowered = batch_rollout.lower(params, gkeys, f_dev, sc.ref_fn, cfg,
                                           probe_count=probe_count)  # fmt: skip
-            compiled = compile_importing(lowered, import_while_compiling)
+            compiled = compile_beside(lowered, while_compiling)
             compile_s = time.perf_counter() - t0
             t0 = time.perf_counter()
         probed, m = compiled(params, gkeys, f_dev)

@@ -104,7 +104,7 @@ def _module(folder: Path, name: str, body: str) -> str:
     return name
 
 
-def test_compile_importing_loads_the_modules_beside_the_compilation(tmp_path, monkeypatch):
+def test_compile_beside_imports_the_modules_beside_the_compilation(tmp_path, monkeypatch):
     """The program is the one ``compile()`` gives; the module was imported in the helper's
     own thread, and is loaded when the call returns (the thread is joined); a module that
     fails to import leaves the compilation alone and fails again where it is imported."""
@@ -115,14 +115,31 @@ def test_compile_importing_loads_the_modules_beside_the_compilation(tmp_path, mo
                    "import threading\nTHREAD = threading.current_thread().name\n")  # fmt: skip
     bad = _module(tmp_path, "qj_prefetch_bad", "raise RuntimeError('no such backend')\n")
     lowered = jax.jit(lambda x: jnp.sin(x) * 2.0).lower(jnp.arange(3.0))
-    compiled = compiling.compile_importing(lowered, (bad, good))
-    assert good in sys.modules and sys.modules[good].THREAD == "quadjax-import"
+    compiled = compiling.compile_beside(lowered, compiling.importer(bad, good))
+    assert good in sys.modules and sys.modules[good].THREAD == "quadjax-beside"
     assert bad not in sys.modules
     np.testing.assert_array_equal(compiled(jnp.arange(3.0)), lowered.compile()(jnp.arange(3.0)))
     with pytest.raises(RuntimeError, match="no such backend"):
         __import__(bad)
     for name in (good, bad):
         sys.modules.pop(name, None)
+
+
+def test_a_task_beside_a_compilation_keeps_the_callers_float64_and_its_failure_is_its_own():
+    """The task runs in float64 where the caller does (JAX keeps the setting per thread),
+    and a task that raises leaves the compilation to return its program."""
+    seen = []
+    lowered = jax.jit(lambda x: x * 2.0).lower(1.0)
+    with jax.enable_x64(True):
+        compiling.compile_beside(lowered, lambda: seen.append(jnp.zeros(()).dtype))
+    compiling.compile_beside(lowered, lambda: seen.append(jnp.zeros(()).dtype))
+    outside = jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32
+    assert seen == [jnp.float64, outside]
+
+    def fails():
+        raise RuntimeError("traced too soon")
+
+    assert float(compiling.compile_beside(lowered, fails)(1.0)) == 2.0
 
 
 def test_whole_loops_adds_its_flag_once_and_keeps_the_users_options(monkeypatch):

@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -220,6 +221,25 @@ def test_a_mixture_of_scenarios_tunes_on_both():
     spec = tune.TuneSpec(steps=1, batch=4, val_every=1, val_count=2, val_duration=0.3)
     res = tune.tune([s2, s3], spec)
     assert res.scenarios == (2, 3) and res.history[1]["flights"] == 4
+
+
+def test_the_first_step_finds_its_gradient_traced_beside_the_validation(monkeypatch):
+    """The first step's gradient is traced once, in the thread beside the starting gains'
+    validation sweep's compilation, and the step reuses that trace (its arguments are the
+    step's own); a run's later steps trace nothing either."""
+    threads = []
+    inner = tune.methods._flight_gradients_split
+
+    def counted(*args, **kwargs):  # runs when the step is traced, not when it runs
+        threads.append(threading.current_thread().name)
+        return inner(*args, **kwargs)
+
+    monkeypatch.setattr(tune.methods, "_flight_gradients_split", counted)
+    sc = quadjax.build(2, duration=0.3)  # a length no other test traces the step for
+    spec = tune.TuneSpec(steps=3, batch=4, val_every=100, val_count=4, val_duration=0.3)
+    res = quadjax.tune(sc, spec)
+    assert threads == ["quadjax-beside"], threads
+    assert res.traced_s is not None and res.traced_s > 0 and res.quick_compile
 
 
 def test_a_short_run_compiles_its_step_for_less():

@@ -154,7 +154,7 @@ class TuneResult:
     names: tuple  # the gains tuned
     history: list  # one dict per optimisation step (see history_frame)
     best_step: int  # the step whose gains were returned (0: the start)
-    compile_s: float  # the first step's seconds (compilation included)
+    compile_s: float  # the first step's seconds (its compilation included, see traced_s)
     step_s: float  # mean seconds per optimisation step after the first
     method: str = "adam"
     scenarios: tuple = ()  # the scenario numbers tuned on
@@ -164,6 +164,9 @@ class TuneResult:
     val_flights: int = 0  # validation and tail-screen flights (at the validation length)
     best_score: float | None = None  # the returned gains' validation score
     quick_compile: bool = False  # the step compiled for a short run (compiling.quick_compile_pays)
+    # the first step's tracing and lowering [s], done beside the starting gains' validation
+    # (then not in compile_s); None where the first step traced it itself
+    traced_s: float | None = None
 
     @property
     def val_loss(self) -> np.ndarray:
@@ -270,11 +273,15 @@ def tune(
             for j, (d, seed) in enumerate(zip(draws, train_seeds, strict=True))
         ]  # fmt: skip
 
+    def problem_of(fresh):
+        legs = tuple(methods.Leg(p, f) for p, f in zip(legs_params, fresh, strict=True))
+        return methods.Problem(legs, bound, ref_fns, configs, spec.weights, spec.cvar)
+
     fp = ckpt.fingerprint(spec, scs, names)
     path = None if checkpoint is None else Path(checkpoint)
     # an adversarial run's hardened flights grow from the previous step's worst flights;
     # step 1 has no ranking yet and starts from its first draws
-    starts = None
+    starts, drawn, traced = None, {}, {}
     if resume:
         template = None if adv is None else [_first(d, adv.count) for d in step_draws(1)]
         state, meta, starts = ckpt.load(path, state, fp, template)
@@ -285,7 +292,19 @@ def tune(
         first, flights, val_flights = meta["step"] + 1, meta["flights"], meta["val_flights"]
     else:
         g0 = current_gains(log_gains0)
-        start_vals = validator.sweeps(g0)
+        ahead = None
+        if method.prepare is not None and adv is None:
+            # the first step's gradient is traced and lowered while the starting gains'
+            # validation sweep compiles, on the core XLA leaves idle for most of it
+            # (compiling.compile_beside); the step then finds it done
+            drawn[1] = step_draws(1)
+
+            def ahead():
+                t = time.perf_counter()
+                method.prepare(state, problem_of(drawn[1]))
+                traced["s"] = time.perf_counter() - t
+
+        start_vals = validator.sweeps(g0, while_compiling=ahead)
         refs = energy_refs(start_vals)
         best = Best(mean_score(start_vals, refs), 0, g0)
         history = [_row(0, None, best.score, g0, names)]
@@ -298,7 +317,7 @@ def tune(
     bar.update(first - 1)
     t_run = time.perf_counter()
     for step in range(first, spec.steps + 1):
-        fresh = step_draws(step)
+        fresh = drawn.pop(step) if step in drawn else step_draws(step)
         t0 = time.perf_counter()
         if adv is not None:
             if starts is None:
@@ -308,10 +327,8 @@ def tune(
             hard = [harden(p, st, spreads, adv, ref_fn=r, config=c)[0]
                     for p, st, r, c in zip(p_now, starts, ref_fns, configs, strict=True)]  # fmt: skip
             fresh = [concat(f, h) for f, h in zip(fresh, hard, strict=True)]
-        legs = tuple(methods.Leg(p, f) for p, f in zip(legs_params, fresh, strict=True))
-        problem = methods.Problem(legs, bound, ref_fns, configs, spec.weights, spec.cvar)
         state, info = method.step(state, jax.random.fold_in(jax.random.key(spec.base_seed),
-                                                            step), problem)  # fmt: skip
+                                                            step), problem_of(fresh))  # fmt: skip
         dt_step = time.perf_counter() - t0
         flights += spec.batch
         if adv is not None:  # the hardened flights, and the ascent's gradient flights
@@ -362,7 +379,7 @@ def tune(
         float(np.mean(t_steps)) if t_steps else float("nan"), spec.method,
         tuple(s.number for s in scs), order, flights,
         wall0 + time.perf_counter() - t_run, val_flights, best.score,
-        quick and spec.method == "adam",
+        quick and spec.method == "adam", traced.get("s"),
     )  # fmt: skip
 
 

@@ -84,6 +84,9 @@ class Method(NamedTuple):
     init: Callable  # init(x0, key) -> state
     step: Callable  # step(state, key, problem) -> (state, StepInfo)
     current: Callable  # current(state) -> log-gains dict
+    # prepare(state, problem): trace and lower the program of a step from ``state`` on
+    # ``problem``, flying nothing, so that the step finds it traced (adam); or None
+    prepare: Callable | None = None
 
 
 def _costs(per_flight, legs, *, ref_fns, configs, weights):
@@ -229,7 +232,12 @@ def adam(lr: float = 0.05, quick: bool = False) -> Method:
         )
         return (lg, os), StepInfo(float(loss), float(gnorm), int(n_div), np.asarray(costs))
 
-    return Method("adam", init, step, lambda state: state[0])
+    def prepare(state, problem: Problem):
+        # the step's own arguments: jax keeps the trace and the lowering for its call
+        lg, os = _replicated(state, problem.legs)
+        adam_step.lower(lg, os, problem.legs, problem.bound, opt=opt, **problem.static)
+
+    return Method("adam", init, step, lambda state: state[0], prepare)
 
 
 @jit(static_argnames=("ref_fns", "configs", "weights", "cvar"))

@@ -64,16 +64,19 @@ class Validator(NamedTuple):
         tails = tuple(stream_seed(base_seed, TAIL_STREAM + j) for j in range(len(scs)))
         return cls(scs, seeds, tails, count, tail_count, inertia_spread)
 
-    def _fly(self, gains, seeds, count) -> list:
+    def _fly(self, gains, seeds, count, while_compiling=None) -> list:
         out = []
         for s, seed in zip(self.scenarios, seeds, strict=True):
             spec = SweepSpec(count, self.inertia_spread, base_seed=seed)
-            out.append(run_sweep(_with_gains(s, gains), spec, chunk=min(count, 1024)))
+            out.append(run_sweep(_with_gains(s, gains), spec, chunk=min(count, 1024),
+                                 while_compiling=while_compiling))  # fmt: skip
+            while_compiling = None  # beside the first compilation only
         return out
 
-    def sweeps(self, gains) -> list:
-        """The validation sweeps of ``gains``, one per scenario."""
-        return self._fly(gains, self.seeds, self.count)
+    def sweeps(self, gains, while_compiling=None) -> list:
+        """The validation sweeps of ``gains``, one per scenario; ``while_compiling``: a task
+        run beside the first one's compilation (:func:`quadjax.sweep.run_sweep`)."""
+        return self._fly(gains, self.seeds, self.count, while_compiling)
 
     def score(self, gains, energy_refs) -> float:
         return mean_score(self.sweeps(gains), energy_refs)
