@@ -110,11 +110,13 @@ def _gradient_row(batch, duration):
     r = tune(quadjax.build(2, duration=duration), spec)
     fwd = _forward_s(batch, duration)
     row = {"batch": batch, "duration": duration, "tune_step_s": r.step_s,
-           "tune_first_step_s": r.compile_s, "forward_s": fwd,
+           "tune_first_step_s": r.compile_s, "tune_traced_s": r.traced_s,
+           "quick_compile": r.quick_compile, "forward_s": fwd,
            "gradient_vs_forward": r.step_s / fwd}  # fmt: skip
-    print(f"  tuning step, {batch} x {duration:g} s: {r.step_s:.2f} s (first {r.compile_s:.1f} s) "
-          f"against {row['forward_s']:.2f} s forward: {row['gradient_vs_forward']:.1f} x per flight-step",
-          flush=True)  # fmt: skip
+    ahead = "" if r.traced_s is None else f", traced beforehand in {r.traced_s:.1f} s"
+    print(f"  tuning step, {batch} x {duration:g} s: {r.step_s:.2f} s (first {r.compile_s:.1f} s"
+          f"{ahead}) against {row['forward_s']:.2f} s forward: "
+          f"{row['gradient_vs_forward']:.1f} x per flight-step", flush=True)  # fmt: skip
     return row
 
 
