@@ -248,7 +248,7 @@ def tune(
     log_gains0 = {n: jnp.log(getattr(legs_params[0].gains, n)) for n in names}
     draws = _split(spec.draws_per_step, len(scs))
     adv = spec.adversary
-    quick = short_run(spec, configs)
+    quick = spec.method == "adam" and short_run(spec, configs)  # only adam has a gradient step
     method = spec.make_method(log_gains0, quick)
     state = method.init(log_gains0, jax.random.key(spec.base_seed))
     bound = order_bound(as_arrays(user_gains))
@@ -379,7 +379,7 @@ def tune(
         float(np.mean(t_steps)) if t_steps else float("nan"), spec.method,
         tuple(s.number for s in scs), order, flights,
         wall0 + time.perf_counter() - t_run, val_flights, best.score,
-        quick and spec.method == "adam", traced.get("s"),
+        quick, traced.get("s"),
     )  # fmt: skip
 
 
