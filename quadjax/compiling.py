@@ -43,18 +43,23 @@ import jax
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
 
 
-#: Options for a program that runs little after it compiles: LLVM at -O1 instead of -O3.
-#: Measured on the tuning gradient (2 cores, four alternated pairs, docs/results.md,
-#: Performance): XLA compiled it in 5.7-6.4 s against 6.8-7.6 s, and its steps ran 7 %
-#: slower (0.78-0.82 s against 0.72-0.75 s at 64 flights of 10 s). A sweep's chunk gains
-#: nothing from it (it compiled 0.3 s faster and ran 2.6x slower), so only the tuning
-#: step takes it, and only for a short run (:func:`quick_compile_pays`).
+#: Options for a program that runs little after it compiles: LLVM at -O1 instead of -O3
+#: (no loop vectoriser). Measured on the tuning gradient (2 cores, docs/results.md,
+#: Performance): it compiles about a second sooner and its steps run 8 % slower. A sweep's
+#: chunk gains nothing from it (it compiled 0.3 s faster and ran 2.6x slower), so only the
+#: tuning step takes it, and only for a short run (:func:`quick_compile_pays`).
 QUICK_COMPILE_OPTIONS = {"xla_backend_optimization_level": 1}
 
-#: The gradient flight-steps of a run (steps x flights x steps a flight) below which
-#: :data:`QUICK_COMPILE_OPTIONS` pay: the 1.0 s they save in compilation, over the 7 % they
-#: add to a step (8.3e-8 s a flight-step on two cores), breaks even near 12 M.
-QUICK_COMPILE_MAX_FLIGHT_STEPS = 12_000_000
+#: The gradient flight-steps of a run (steps x flights x steps a flight) below which the
+#: tuning step takes :data:`QUICK_COMPILE_OPTIONS`: smoke runs and tests, whose compilation
+#: is most of their time. Above it the step's own cost rules: it is what every step of a
+#: run pays, and the tuning goal is a step of at most 6 forward steps at 64 flights with
+#: a first step of at most 10 s. Measured on the CLI's run of 4 x 64 x 10 s (2 cores, three
+#: alternated pairs, cold caches, docs/results.md, Performance): steps of 0.75-0.80 s at
+#: -O3 against 0.82-0.87 s at -O1 (8 % dearer), a first step of 8.8-9.0 s against 7.6-8.4 s.
+#: In wall time alone -O1 would break even near 15 M flight-steps; up to that a run pays at
+#: most a second more for the cheaper steps.
+QUICK_COMPILE_MAX_FLIGHT_STEPS = 1_000_000
 
 
 def quick_compile_pays(flight_steps: int) -> bool:

@@ -389,8 +389,13 @@ def rollout(
         w0 = wind.init_from_normals(models.wind, d.gust_init)
     else:
         w0 = wind.init(models.wind, key)
-    state = _with_tangents(init_state(params, models, w0, batch, config),
-                           (params, d if given else None), batch)  # fmt: skip
+    state = init_state(params, models, w0, batch, config)
+    # The gust filter is seeded from a given disturbance alone: nothing else reaches it (its
+    # model is no function of a gain), and a zero tangent seeded from the gains would carry
+    # its cotangent back through every step of a tuning gradient (4-5 % of its time).
+    w0 = state.wind
+    state = _with_tangents(state._replace(wind=None), (params, d if given else None), batch)
+    state = state._replace(wind=_with_tangents(w0, d, batch) if given else w0)
     n = config.n_steps
     rec = config.record_every
     if stop is not None and rec > 0:

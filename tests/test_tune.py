@@ -244,12 +244,14 @@ def test_the_first_step_finds_its_gradient_traced_beside_the_validation(monkeypa
 
 def test_a_short_run_compiles_its_step_for_less():
     """The tuning step compiles with LLVM -O1 for a run of fewer gradient flight-steps than
-    the break-even (steps x flights, the hardened ones included, x steps a flight), and at
+    the threshold (steps x flights, the hardened ones included, x steps a flight), and at
     -O3 for a longer one; CMA-ES and random search have no gradient step."""
     cfg = tune.training_config(quadjax.build(2, duration=10).config)  # 10,000 steps
     limit = compiling.QUICK_COMPILE_MAX_FLIGHT_STEPS
     per_step = limit // cfg.n_steps  # flights a step at which one step reaches it
-    assert tune.driver.short_run(tune.TuneSpec(steps=4, batch=64), (cfg,))  # the issue's run
+    assert not tune.driver.short_run(tune.TuneSpec(steps=4, batch=64), (cfg,))  # the issue's
+    smoke = tune.training_config(quadjax.build(2, duration=0.3).config)
+    assert tune.driver.short_run(tune.TuneSpec(steps=3, batch=64), (smoke,))
     assert tune.driver.short_run(tune.TuneSpec(steps=1, batch=per_step - 1), (cfg,))
     assert not tune.driver.short_run(tune.TuneSpec(steps=1, batch=per_step), (cfg,))
     assert not tune.driver.short_run(tune.TuneSpec(steps=2, batch=per_step // 2), (cfg,))

@@ -206,8 +206,8 @@ def _adam_update(log_gains, opt_state, legs, bound, *, ref_fns, configs, weights
 
 
 _ADAM_STATIC = ("ref_fns", "configs", "weights", "cvar", "opt")
-#: The adam step compiled, as a long run needs it, and as a short one does (LLVM -O1, which
-#: compiles a second faster and runs 7 % slower: :func:`quadjax.compiling.quick_compile_pays`).
+#: The adam step compiled, as a run needs it, and as a smoke run does (LLVM -O1, which
+#: compiles a second faster and runs 8 % slower: :func:`quadjax.compiling.quick_compile_pays`).
 _adam_step = jit(_adam_update, static_argnames=_ADAM_STATIC)
 _adam_step_quick = jit(_adam_update, options=QUICK_COMPILE_OPTIONS, static_argnames=_ADAM_STATIC)
 
