@@ -15,6 +15,7 @@ import contextlib
 import dataclasses
 import gc
 import os
+import re
 import sys
 import warnings
 from pathlib import Path
@@ -575,8 +576,8 @@ def _sweep_run(a, sc, spec, out: Path, writer: bool) -> int:
     return 0
 
 
-def cmd_tune(a) -> int:
-    scs = [_build(a, n) for n in a.scenario]
+def _tune_spec(a) -> tuning.TuneSpec:
+    """The :class:`~quadjax.tuning.TuneSpec` of a parsed tuning command."""
     kw = _spec_kwargs(a, *TUNE_FIELDS)
     kw["names"] = tuple(n.strip() for n in a.names.split(",") if n.strip()) if a.names else None
     if a.adversarial:
@@ -584,7 +585,36 @@ def cmd_tune(a) -> int:
                                                            prefix="adversary_"))  # fmt: skip
     if kw["tail_count"] is None:
         kw["tail_count"] = tuning.TAIL_COUNT if a.adversarial else 0
-    spec = tuning.TuneSpec(**kw)
+    return tuning.TuneSpec(**kw)
+
+
+def _tune_loops_flag(a) -> str | None:
+    """For a tuning command by adam on the CPU (parsed, not yet validated): the XLA flag that
+    compiles its gradient's loops of steps whole for the flights each device differentiates
+    (:func:`quadjax.compiling.step_loops_flag`, with the devices :func:`_expose_cpu_cores`
+    gives); None for other commands, and for an adversarial run, whose ascent
+    differentiates a few flights (at the batch's threshold their loops of blocks would
+    compile whole too, for LLVM's 15-20 s). Bad values say None here and fail in the
+    command's own checks."""
+    if a.command != "tune" or a.method != "adam" or a.adversarial:
+        return None
+    if os.environ.get("JAX_PLATFORMS", "cpu") != "cpu":
+        return None
+    try:
+        spec = _tune_spec(a)
+    except (TypeError, ValueError, ValidationError):
+        return None
+    found = re.search(
+        r"xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", "")
+    )
+    n_devices = int(found.group(1)) if found else 1
+    flights = tuning.driver.step_flights_per_device(spec, len(a.scenario), n_devices)
+    return compiling.step_loops_flag(flights, 8 if jax.config.read("jax_enable_x64") else 4)
+
+
+def cmd_tune(a) -> int:
+    scs = [_build(a, n) for n in a.scenario]
+    spec = _tune_spec(a)
     if a.resume and a.out is None:
         raise ValidationError("resume needs out (the folder of the interrupted run)", "out")
     label = ",".join(map(str, a.scenario))
@@ -618,11 +648,11 @@ def cmd_tune(a) -> int:
           f"{best:.4f} at step {result.best_step}")  # fmt: skip
     how = ", LLVM -O1 for a short run" if result.quick_compile else ""
     ahead = (
-        ""
+        f" (compiled in it{how})"
         if result.traced_s is None
-        else f" (traced beforehand, beside the validation's compilation: {result.traced_s:.1f} s)"
+        else f" (traced and compiled beside the validation, in {result.traced_s:.1f} s{how})"
     )
-    print(f"  first step (compile{how}) {result.compile_s:.1f} s{ahead}, then "
+    print(f"  first step {result.compile_s:.1f} s{ahead}, then "
           f"{result.step_s:.2f} s per step")  # fmt: skip
     for n in result.names:
         print(f"  {n}: {np.round(getattr(result.gains, n), 4).tolist()}")
@@ -827,6 +857,8 @@ def main(argv=None) -> int:
         _expose_cpu_cores()
     if _whole_loops_pay(a):
         compiling.whole_loops()
+    elif (flag := _tune_loops_flag(a)) is not None:
+        compiling.whole_loops(flag)
     os.environ.setdefault("MPLBACKEND", "Agg")  # headless figures
     _compilation_cache()
     sub = parser._subparsers._group_actions[0].choices[a.command]

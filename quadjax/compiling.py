@@ -61,11 +61,24 @@ QUICK_COMPILE_OPTIONS = {"xla_backend_optimization_level": 1}
 #: most a second more for the cheaper steps.
 QUICK_COMPILE_MAX_FLIGHT_STEPS = 1_000_000
 
+#: ... and where the process compiles the gradient's loops of steps whole (the tuning
+#: command, :func:`step_loops_flag`). Whole, those loops are three large functions for
+#: LLVM, and -O3 costs more: measured on the CLI's run of 4 x 64 x 10 s (2 cores, cold
+#: caches), steps of 0.37 s at -O3 against 0.40 s at -O1, 3.7 s more compilation. -O1
+#: breaks even near 80 M flight-steps.
+QUICK_COMPILE_MAX_FLIGHT_STEPS_WHOLE = 64_000_000
+
 
 def quick_compile_pays(flight_steps: int) -> bool:
     """Whether a run of ``flight_steps`` gradient flight-steps in all is short enough for
-    :data:`QUICK_COMPILE_OPTIONS` (the tuning command: ``steps x batch x`` steps a flight)."""
-    return flight_steps < QUICK_COMPILE_MAX_FLIGHT_STEPS
+    :data:`QUICK_COMPILE_OPTIONS` (the tuning command: ``steps x batch x`` steps a flight):
+    below :data:`QUICK_COMPILE_MAX_FLIGHT_STEPS`, or
+    :data:`QUICK_COMPILE_MAX_FLIGHT_STEPS_WHOLE` where this process compiles small loops
+    whole (:func:`loops_whole`)."""
+    limit = (
+        QUICK_COMPILE_MAX_FLIGHT_STEPS_WHOLE if loops_whole() else QUICK_COMPILE_MAX_FLIGHT_STEPS
+    )
+    return flight_steps < limit
 
 
 @functools.cache
@@ -220,19 +233,47 @@ def backend_started() -> bool:
     return backends_are_initialized()
 
 
-def whole_loops() -> bool:
-    """Compile small loops whole in this process (:data:`WHOLE_LOOPS_FLAG`, added to
-    ``XLA_FLAGS``): call it before JAX's first computation, as the sweep command does.
-    Returns whether the process has the option: False once JAX's backend has started (the
-    option would no longer take effect, and XLA_FLAGS is left alone), and where the user's
-    own XLA_FLAGS give XLA's backend options already (they are kept as they are)."""
+#: The bytes one pass of a tuning gradient's loop of steps reads and writes, per flight a
+#: device differentiates, below which :func:`step_loops_flag` takes it whole: about twice
+#: what those loops (the forward, the forward with its residuals, the backward) measure,
+#: and a sixth of the loops of blocks around them, which compiled whole take LLVM 15-20 s.
+#: Measured (scenario 2, -O1, one device): at 32 flights the steps' loops go whole between
+#: 400 and 500 kB, the blocks' loops between 5 and 20 MB; 16 and 128 flights at this rate
+#: took their steps' loops alone (32 against 68 us a step, and 312 against 376).
+STEP_LOOP_BYTES_PER_FLIGHT = 25_000
+
+
+def step_loops_flag(flights_per_device: int, itemsize: int = 4) -> str:
+    """The XLA flag that compiles a tuning gradient's loops of steps whole, and not the
+    loops of blocks around them, for ``flights_per_device`` flights on each device in
+    floats of ``itemsize`` bytes (:data:`STEP_LOOP_BYTES_PER_FLIGHT`, for float32): for
+    :func:`whole_loops`, as the tuning command gives it. Measured on the CLI's run of 4 x 64 x 10 s (2 cores, -O1 either way, three
+    alternated pairs): steps of 0.40-0.43 s against 0.69-0.78 s (docs/results.md,
+    Performance). Its kernels no longer go one by one through the thunk executor."""
+    threshold = STEP_LOOP_BYTES_PER_FLIGHT * max(1, int(flights_per_device)) * itemsize // 4
+    return f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={threshold}"
+
+
+def whole_loops(flag: str = WHOLE_LOOPS_FLAG) -> bool:
+    """Compile small loops whole in this process (``flag``, by default
+    :data:`WHOLE_LOOPS_FLAG`, added to ``XLA_FLAGS``): call it before JAX's first
+    computation, as the sweep and tuning commands do. Returns whether the process has the
+    option: False once JAX's backend has started (the option would no longer take effect,
+    and XLA_FLAGS is left alone), and where the user's own XLA_FLAGS give XLA's backend
+    options already (they are kept as they are)."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if WHOLE_LOOPS_FLAG in flags.split():
+    if flag in flags.split():
         return True
     if backend_started() or "xla_backend_extra_options" in flags:
         return False
-    os.environ["XLA_FLAGS"] = f"{flags} {WHOLE_LOOPS_FLAG}".strip()
+    os.environ["XLA_FLAGS"] = f"{flags} {flag}".strip()
     return True
+
+
+def loops_whole() -> bool:
+    """Whether this process's XLA_FLAGS compile small loops whole, by either flag
+    (:data:`WHOLE_LOOPS_FLAG`, :func:`step_loops_flag`) or the user's own."""
+    return "xla_cpu_small_while_loop_byte_threshold" in os.environ.get("XLA_FLAGS", "")
 
 
 def whole_loops_active() -> bool:

@@ -3,6 +3,7 @@ import os
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
@@ -156,3 +157,27 @@ def test_compare_runs_from_the_command_line(tmp_path):
     assert r.returncode == 0, r.stderr
     assert (out / "compare.csv").read_text().count("\n") == 3  # a header, scenarios 2 and 3
     assert "Traceback" not in r.stderr
+
+
+def test_the_tuning_command_compiles_its_gradients_loops_of_steps_whole(monkeypatch):
+    """The rule of cli._tune_loops_flag: a tuning run by adam on the CPU gets the flag sized
+    for the flights each device differentiates (two devices here), in float32 bytes; an
+    adversarial run, another method or another platform gets none."""
+    from quadjax import compiling
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    monkeypatch.delenv("JAX_PLATFORMS", raising=False)
+
+    def flag(*argv):
+        return cli._tune_loops_flag(cli._parser().parse_args(["tune", *argv]))
+
+    with jax.enable_x64(False):
+        assert flag("--batch", "64") == compiling.step_loops_flag(32)
+        assert flag("--batch", "16") == compiling.step_loops_flag(16)
+        assert flag("--batch", "64", "--adversarial") is None
+        assert flag("--method", "cmaes") is None
+        assert flag("--batch", "-3") is None  # refused by the command's own checks
+        monkeypatch.setenv("JAX_PLATFORMS", "cuda")
+        assert flag("--batch", "64") is None
+    assert compiling.step_loops_flag(32).endswith("=800000")
+    assert compiling.step_loops_flag(32, itemsize=8).endswith("=1600000")

@@ -227,3 +227,63 @@ def test_a_sweep_with_its_loops_compiled_whole_flies_the_same_flights():
     a, b = np.asarray(on["table"]), np.asarray(off["table"])
     assert np.all(np.isfinite(a)) and a.shape == b.shape
     np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
+
+
+_GRADIENT_IN_A_FRESH_PROCESS = r"""
+import json, sys
+from quadjax import compiling
+flights = 8
+if sys.argv[1] == "on":
+    assert compiling.whole_loops(compiling.step_loops_flag(flights, itemsize=8))
+import jax, jax.numpy as jnp, numpy as np, quadjax
+from quadjax import layout
+from quadjax.tuning.loss import LossWeights, flight_costs, training_config
+sc = quadjax.build(2, duration=0.3)
+config = training_config(sc.config)
+keys = jax.random.split(jax.random.key(0), flights)
+factors = jnp.asarray(np.random.default_rng(0).uniform(0.6, 1.4, (flights, 4)))
+lg = {k: jnp.log(layout.broadcast(getattr(sc.params.gains, k), (flights,)))
+      for k in ("c1", "c2", "gamma")}
+def grad(lg):
+    costs = flight_costs(lg, sc.params, keys, factors, ref_fn=sc.ref_fn, config=config,
+                         weights=LossWeights())[0]
+    return jnp.sum(costs)
+compiled = compiling.jit(jax.grad(grad)).lower(lg).compile()
+hlo = compiled.as_text()
+g = compiled(lg)
+import re
+trips = []  # the trip counts of the loops compiled whole (each in its own computation)
+for name in re.findall(r"to_apply=%([\w.\-]+)[^\n]*xla_cpu_small_call", hlo):
+    body = hlo.split("%" + name + " ", 1)[1].split("\n}", 1)[0]
+    trips += [int(n) for n in re.findall(r'known_trip_count":\{"n":"(\d+)"', body)]
+blocks = len(re.findall(r'known_trip_count":\{"n":"3"', hlo))  # the loops of 3 blocks
+print(json.dumps({"trips": trips, "blocks": blocks,
+                  "grad": {k: np.asarray(v).tolist() for k, v in g.items()}}))
+"""
+
+
+def test_a_gradient_with_its_loops_of_steps_compiled_whole_is_the_same():
+    """In float64, a tuning gradient compiled with the tuning command's flag
+    (``step_loops_flag``) takes its loops of steps whole (the forward, the forward with
+    its residuals, the backward) and leaves the backward's loop of blocks a loop; its
+    gradient equals that of a process without the flag, to rounding."""
+    import json
+    import subprocess
+    import sys
+
+    def run(mode):
+        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+        env["JAX_ENABLE_X64"] = "1"
+        out = subprocess.run([sys.executable, "-c", _GRADIENT_IN_A_FRESH_PROCESS, mode], env=env,
+                             capture_output=True, text=True, timeout=300, check=True)  # fmt: skip
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    on, off = run("on"), run("off")
+    # the loops of 100 steps compiled whole; of the loops of 3 blocks, the forward's may be
+    # too (a sweep's are), but not the backward's, which holds two loops of steps
+    assert on["trips"].count(100) >= 3 and set(on["trips"]) <= {3, 100} and off["trips"] == []
+    assert on["trips"].count(3) < on["blocks"] == off["blocks"]
+    for k, g in off["grad"].items():
+        g, h = np.asarray(g), np.asarray(on["grad"][k])
+        assert np.all(np.isfinite(g)) and np.any(g != 0)
+        np.testing.assert_allclose(h, g, rtol=1e-9, atol=1e-12)

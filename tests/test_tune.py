@@ -446,3 +446,22 @@ print("OK")
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                        timeout=900)  # fmt: skip
     assert r.returncode == 0 and r.stdout.strip().endswith("OK"), r.stderr[-3000:]
+
+
+def test_the_flights_a_device_differentiates_in_a_step(monkeypatch):
+    """A step's flights per device: split over the devices where every leg's batch divides
+    into shares of at least SPLIT_MIN_FLIGHTS, the hardened flights included; and the
+    threshold of the quick compilation where the process compiles its loops whole."""
+    per = tune.driver.step_flights_per_device
+    assert per(tune.TuneSpec(batch=64), 1, 2) == 32  # the issue's run on two cores
+    assert per(tune.TuneSpec(batch=16), 1, 2) == 16  # too small to split
+    assert per(tune.TuneSpec(batch=64), 2, 2) == 32  # two legs of 32: not split
+    assert per(tune.TuneSpec(batch=128), 2, 2) == 32
+    assert per(tune.TuneSpec(batch=62, adversary=tune.Adversary(count=2)), 1, 2) == 32
+    assert per(tune.TuneSpec(batch=65), 1, 2) == 65
+    monkeypatch.setenv("XLA_FLAGS", "")
+    assert not compiling.quick_compile_pays(compiling.QUICK_COMPILE_MAX_FLIGHT_STEPS)
+    monkeypatch.setenv("XLA_FLAGS", compiling.step_loops_flag(32))
+    assert compiling.loops_whole()
+    assert compiling.quick_compile_pays(compiling.QUICK_COMPILE_MAX_FLIGHT_STEPS_WHOLE - 1)
+    assert not compiling.quick_compile_pays(compiling.QUICK_COMPILE_MAX_FLIGHT_STEPS_WHOLE)

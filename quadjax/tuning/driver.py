@@ -154,7 +154,7 @@ class TuneResult:
     names: tuple  # the gains tuned
     history: list  # one dict per optimisation step (see history_frame)
     best_step: int  # the step whose gains were returned (0: the start)
-    compile_s: float  # the first step's seconds (its compilation included, see traced_s)
+    compile_s: float  # the first step's seconds (its compilation included, unless traced_s)
     step_s: float  # mean seconds per optimisation step after the first
     method: str = "adam"
     scenarios: tuple = ()  # the scenario numbers tuned on
@@ -164,8 +164,8 @@ class TuneResult:
     val_flights: int = 0  # validation and tail-screen flights (at the validation length)
     best_score: float | None = None  # the returned gains' validation score
     quick_compile: bool = False  # the step compiled for a short run (compiling.quick_compile_pays)
-    # the first step's tracing and lowering [s], done beside the starting gains' validation
-    # (then not in compile_s); None where the first step traced it itself
+    # the first step's tracing, lowering and compilation [s], done beside the starting
+    # gains' validation (then not in compile_s); None where the first step did them itself
     traced_s: float | None = None
 
     @property
@@ -294,9 +294,9 @@ def tune(
         g0 = current_gains(log_gains0)
         ahead = None
         if method.prepare is not None and adv is None:
-            # the first step's gradient is traced and lowered while the starting gains'
-            # validation sweep compiles, on the core XLA leaves idle for most of it
-            # (compiling.compile_beside); the step then finds it done
+            # the first step's gradient is traced, lowered and compiled while the starting
+            # gains' validation sweep compiles, on the core XLA leaves idle for most of it
+            # (compiling.compile_beside); the step then finds it ready
             drawn[1] = step_draws(1)
 
             def ahead():
@@ -392,6 +392,16 @@ def short_run(spec: TuneSpec, configs: Sequence) -> bool:
     draws = _split(spec.draws_per_step, len(configs))
     return quick_compile_pays(spec.steps * sum(
         (d + hardened) * c.n_steps for d, c in zip(draws, configs, strict=True)))  # fmt: skip
+
+
+def step_flights_per_device(spec: TuneSpec, n_legs: int, n_devices: int) -> int:
+    """The most flights one device differentiates in a step of ``spec`` on ``n_legs``
+    scenarios: a leg's draws and its hardened flights, divided over the devices where the
+    step is split over them (:func:`quadjax.tuning.methods.splits_over`). The tuning
+    command sizes its loops' compilation from it (:func:`quadjax.compiling.step_loops_flag`)."""
+    hardened = 0 if spec.adversary is None else spec.adversary.count
+    sizes = [d + hardened for d in _split(spec.draws_per_step, n_legs)]
+    return max(sizes) // n_devices if methods.splits_over(sizes, n_devices) else max(sizes)
 
 
 def _first(d, k: int):

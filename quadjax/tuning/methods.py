@@ -86,8 +86,9 @@ class Method(NamedTuple):
     init: Callable  # init(x0, key) -> state
     step: Callable  # step(state, key, problem) -> (state, StepInfo)
     current: Callable  # current(state) -> log-gains dict
-    # prepare(state, problem): trace and lower the program of a step from ``state`` on
-    # ``problem``, flying nothing, so that the step finds it traced (adam); or None
+    # prepare(state, problem): trace, lower and compile the program of a step from
+    # ``state`` on ``problem``, flying nothing, so that the step finds it ready (adam); or
+    # None
     prepare: Callable | None = None
 
 
@@ -129,15 +130,20 @@ def _flight_gradients(log_gains, legs, *, ref_fns, configs, weights):
 SPLIT_MIN_FLIGHTS = 32
 
 
+def splits_over(sizes, n_devices: int) -> bool:
+    """Whether a step whose legs fly ``sizes`` flights is split over ``n_devices``: each
+    leg's batch divides into shares of at least :data:`SPLIT_MIN_FLIGHTS`."""
+    return n_devices > 1 and all(
+        b % n_devices == 0 and b // n_devices >= SPLIT_MIN_FLIGHTS for b in sizes
+    )
+
+
 def _split_devices(legs):
     """The local devices a step over ``legs`` is split over, or None (see
     :func:`_flight_gradients_split`)."""
     devices = jax.local_devices()
-    n = len(devices)
     sizes = [leg.flights.batch_shape[-1] for leg in legs]
-    if n == 1 or any(b % n or b // n < SPLIT_MIN_FLIGHTS for b in sizes):
-        return None
-    return devices
+    return devices if splits_over(sizes, len(devices)) else None
 
 
 def _flight_gradients_split(log_gains, legs, *, ref_fns, configs, weights):
@@ -240,9 +246,10 @@ def adam(lr: float = 0.05, quick: bool = False) -> Method:
         return (lg, os), StepInfo(float(loss), float(gnorm), int(n_div), np.asarray(costs))
 
     def prepare(state, problem: Problem):
-        # the step's own arguments: jax keeps the trace and the lowering for its call
+        # the step's own arguments: jax keeps the trace, the lowering and the executable
+        # for its call
         lg, os = _replicated(state, problem.legs)
-        adam_step.lower(lg, os, problem.legs, problem.bound, opt=opt, **problem.static)
+        adam_step.lower(lg, os, problem.legs, problem.bound, opt=opt, **problem.static).compile()
 
     return Method("adam", init, step, lambda state: state[0], prepare)
 
