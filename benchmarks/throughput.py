@@ -15,9 +15,9 @@ Writes ``benchmarks/results/throughput_<full|quick>.json`` and ``.png``. Every C
 exposed as a JAX device (as the CLI does) unless XLA_FLAGS is set. The goal rows run as
 the sweep command runs sweeps that large: its default chunk, and its loops of steps
 compiled whole (``quadjax.compiling.whole_loops``, from ``cli.WHOLE_LOOPS_MIN_FLIGHT_STEPS``);
-the per-batch rows, the tuning step and its 64-flight forward as the library, the tuning
-command and a sweep that small compile them. The tuning step is also set against the same
-forward compiled whole.
+the per-batch rows and the tuning step's 64-flight forward as the library and a sweep that
+small compile them; the tuning step is the tuning command's, run in its own process as a
+user runs it. The tuning step is also set against the same forward compiled whole.
 """
 
 from __future__ import annotations
@@ -102,20 +102,35 @@ def _end_to_end(seeds, duration):
 
 def _gradient_row(batch, duration):
     """A tuning step's cost per flight-step against a forward sweep's, same flights: the
-    README's tuning command's settings (scenario 2, adam)."""
-    import quadjax
-    from quadjax.tuning import TuneSpec, tune
+    tuning command as a user runs it (``quadjax tune --scenario 2 --steps 4``, adam), in a
+    fresh process with a cold compilation cache, its steps' mean from its summary; the
+    forward in this process."""
+    import tempfile
 
-    spec = TuneSpec(steps=4, batch=batch, val_every=100, tail_count=0)
-    r = tune(quadjax.build(2, duration=duration), spec)
+    tmp = Path(tempfile.mkdtemp())
+    env = {
+        k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")
+    }
+    env["XDG_CACHE_HOME"] = str(tmp / "cache")
+    env.pop("QUADJAX_CACHE", None)
+    cmd = [sys.executable, "-m", "quadjax", "tune", "--scenario", "2", "--steps", "4", "--batch",
+           str(batch), "--duration", str(duration), "--out", str(tmp / "tune")]  # fmt: skip
+    t0 = time.perf_counter()
+    subprocess.run(cmd, env=env, check=True, capture_output=True)
+    wall = time.perf_counter() - t0
+    r = json.loads((tmp / "tune" / "summary.json").read_text())
     fwd = _forward_s(batch, duration)
-    row = {"batch": batch, "duration": duration, "tune_step_s": r.step_s,
-           "tune_first_step_s": r.compile_s, "tune_traced_s": r.traced_s,
-           "quick_compile": r.quick_compile, "forward_s": fwd,
-           "gradient_vs_forward": r.step_s / fwd}  # fmt: skip
-    ahead = "" if r.traced_s is None else f", traced beforehand in {r.traced_s:.1f} s"
-    print(f"  tuning step, {batch} x {duration:g} s: {r.step_s:.2f} s (first {r.compile_s:.1f} s"
-          f"{ahead}) against {row['forward_s']:.2f} s forward: "
+    row = {"command": " ".join(["quadjax"] + cmd[3:-2]), "batch": batch, "duration": duration,
+           "tune_step_s": r["step_s"], "tune_first_step_s": r["compile_s"],
+           "tune_traced_s": r["traced_s"], "quick_compile": r["quick_compile"],
+           "command_wall_s": wall, "forward_s": fwd, "gradient_vs_forward": r["step_s"] / fwd}  # fmt: skip
+    ahead = (
+        ""
+        if r["traced_s"] is None
+        else f", its program made beside the validation in {r['traced_s']:.1f} s"
+    )
+    print(f"  `{row['command']}`: steps of {r['step_s']:.2f} s (the first {r['compile_s']:.1f} s"
+          f"{ahead}; the command {wall:.1f} s) against {fwd:.2f} s forward: "
           f"{row['gradient_vs_forward']:.1f} x per flight-step", flush=True)  # fmt: skip
     return row
 

@@ -139,12 +139,13 @@ def _spec_kwargs(a, *names, prefix: str = "") -> dict:
     return {n: getattr(a, prefix + n) for n in names}
 
 
-#: The commands whose loops of steps are compiled whole (compiling.WHOLE_LOOPS_FLAG): the
-#: sweeps. Gradients compile 2-2.5x slower with it, so the commands that differentiate
-#: flights go without: tuning's steps ran 1.8-2x faster, but the README's tuning run took
+#: The commands whose loops are compiled whole (compiling.WHOLE_LOOPS_FLAG, every loop
+#: below 1 GB): the sweeps. Gradients compile 2-2.5x slower with it, as their loops of
+#: blocks go whole too: tuning's steps ran 1.8-2x faster, but the README's tuning run took
 #: 46 s against 39 s (its first step 26 s against 10 s), and the searches (worst-case,
-#: failure-prob) 38 against 25 s and 26 against 18 s in small runs. A single flight
-#: (simulate) gained nothing (docs/results.md, Performance).
+#: failure-prob) 38 against 25 s and 26 against 18 s in small runs. So the searches go
+#: without, and the tuning command takes its loops of steps alone (:func:`_tune_loops_flag`).
+#: A single flight (simulate) gained nothing (docs/results.md, Performance).
 WHOLE_LOOP_COMMANDS = ("sweep", "compare")
 
 #: ... and only a sweep of at least this many flight-steps: whole loops compile 0.2-0.9 s

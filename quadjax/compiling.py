@@ -12,7 +12,9 @@ them never mix.
 One more option cannot be given per compilation, only to the whole process before JAX's
 backend starts (:func:`whole_loops`): XLA's CPU runtime compiles a small loop as one
 function instead of dispatching its body's kernels one by one. The sweep commands turn
-it on for large sweeps (:mod:`quadjax.cli`); a notebook can too.
+it on for large sweeps, every loop below a large threshold (:data:`WHOLE_LOOPS_FLAG`),
+and the tuning command for its gradient's loops of steps alone, a threshold sized for its
+flights (:func:`step_loops_flag`; :mod:`quadjax.cli`); a notebook can too.
 
 A function may add options of its own (``jit(f, options=...)``): the tuning step of a
 short run compiles with :data:`QUICK_COMPILE_OPTIONS`, LLVM's cheaper optimisation, since
