@@ -238,10 +238,11 @@ def backend_started() -> bool:
 #: The bytes one pass of a tuning gradient's loop of steps reads and writes, per flight a
 #: device differentiates, below which :func:`step_loops_flag` takes it whole: about twice
 #: what those loops (the forward, the forward with its residuals, the backward) measure,
-#: and a sixth of the loops of blocks around them, which compiled whole take LLVM 15-20 s.
-#: Measured (scenario 2, -O1, one device): at 32 flights the steps' loops go whole between
-#: 400 and 500 kB, the blocks' loops between 5 and 20 MB; 16 and 128 flights at this rate
-#: took their steps' loops alone (32 against 68 us a step, and 312 against 376).
+#: and a sixth of the backward's loop of blocks, which holds two of them and compiled
+#: whole takes LLVM 15-20 s (the forward's loop of blocks, smaller, may go whole, as a
+#: sweep's do). Measured (scenario 2, -O1, one device): at 32 flights the steps' loops go
+#: whole between 400 and 500 kB, the backward's loop of blocks between 5 and 20 MB; 16 and
+#: 128 flights at this rate ran faster (32 against 68 us a step, and 312 against 376).
 STEP_LOOP_BYTES_PER_FLIGHT = 25_000
 
 
@@ -249,9 +250,10 @@ def step_loops_flag(flights_per_device: int, itemsize: int = 4) -> str:
     """The XLA flag that compiles a tuning gradient's loops of steps whole, and not the
     loops of blocks around them, for ``flights_per_device`` flights on each device in
     floats of ``itemsize`` bytes (:data:`STEP_LOOP_BYTES_PER_FLIGHT`, for float32): for
-    :func:`whole_loops`, as the tuning command gives it. Measured on the CLI's run of 4 x 64 x 10 s (2 cores, -O1 either way, three
-    alternated pairs): steps of 0.40-0.43 s against 0.69-0.78 s (docs/results.md,
-    Performance). Its kernels no longer go one by one through the thunk executor."""
+    :func:`whole_loops`, as the tuning command gives it. Their kernels no longer go one by
+    one through the thunk executor. Measured on the command's run of 4 x 64 x 10 s (2
+    cores, -O1 either way, three alternated pairs): steps of 0.40-0.43 s against
+    0.69-0.78 s (docs/results.md, Performance)."""
     threshold = STEP_LOOP_BYTES_PER_FLIGHT * max(1, int(flights_per_device)) * itemsize // 4
     return f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={threshold}"
 

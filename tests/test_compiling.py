@@ -188,6 +188,20 @@ def test_whole_loops_adds_its_flag_once_and_keeps_the_users_options(monkeypatch)
     assert os.environ["XLA_FLAGS"] == "--xla_backend_extra_options=a=1"
 
 
+def _in_a_fresh_process(script: str, mode: str) -> dict:
+    """The JSON that ``script`` prints last, run with ``mode`` in a fresh float64 process
+    with no XLA_FLAGS of this session's."""
+    import json
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_ENABLE_X64"] = "1"
+    out = subprocess.run([sys.executable, "-c", script, mode], env=env, capture_output=True,
+                         text=True, timeout=300, check=True)  # fmt: skip
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 _SWEEP_IN_A_FRESH_PROCESS = """
 import json, sys
 from quadjax import compiling
@@ -210,18 +224,8 @@ def test_a_sweep_with_its_loops_compiled_whole_flies_the_same_flights():
     """In float64, the sweep of a process that compiles its loops whole (XLA's small-loop
     hoisting) equals that of one that does not, to rounding: the same computation in
     another code layout. Its summary says how it was compiled."""
-    import json
-    import subprocess
-    import sys
 
-    def run(mode):
-        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-        env["JAX_ENABLE_X64"] = "1"
-        out = subprocess.run([sys.executable, "-c", _SWEEP_IN_A_FRESH_PROCESS, mode], env=env,
-                             capture_output=True, text=True, timeout=300, check=True)  # fmt: skip
-        return json.loads(out.stdout.strip().splitlines()[-1])
-
-    on, off = run("on"), run("off")
+    on, off = (_in_a_fresh_process(_SWEEP_IN_A_FRESH_PROCESS, m) for m in ("on", "off"))
     assert on["active"] and on["summary_says"] and not off["summary_says"]
     assert on["whole"] >= 1 and off["whole"] == 0  # the steps' loop is one function
     a, b = np.asarray(on["table"]), np.asarray(off["table"])
@@ -267,18 +271,8 @@ def test_a_gradient_with_its_loops_of_steps_compiled_whole_is_the_same():
     (``step_loops_flag``) takes its loops of steps whole (the forward, the forward with
     its residuals, the backward) and leaves the backward's loop of blocks a loop; its
     gradient equals that of a process without the flag, to rounding."""
-    import json
-    import subprocess
-    import sys
 
-    def run(mode):
-        env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-        env["JAX_ENABLE_X64"] = "1"
-        out = subprocess.run([sys.executable, "-c", _GRADIENT_IN_A_FRESH_PROCESS, mode], env=env,
-                             capture_output=True, text=True, timeout=300, check=True)  # fmt: skip
-        return json.loads(out.stdout.strip().splitlines()[-1])
-
-    on, off = run("on"), run("off")
+    on, off = (_in_a_fresh_process(_GRADIENT_IN_A_FRESH_PROCESS, m) for m in ("on", "off"))
     # the loops of 100 steps compiled whole; of the loops of 3 blocks, the forward's may be
     # too (a sweep's are), but not the backward's, which holds two loops of steps
     assert on["trips"].count(100) >= 3 and set(on["trips"]) <= {3, 100} and off["trips"] == []
