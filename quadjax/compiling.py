@@ -252,8 +252,8 @@ def step_loops_flag(flights_per_device: int, itemsize: int = 4) -> str:
     floats of ``itemsize`` bytes (:data:`STEP_LOOP_BYTES_PER_FLIGHT`, for float32): for
     :func:`whole_loops`, as the tuning command gives it. Their kernels no longer go one by
     one through the thunk executor. Measured on the command's run of 4 x 64 x 10 s (2
-    cores, -O1 either way, three alternated pairs): steps of 0.40-0.43 s against
-    0.69-0.78 s (docs/results.md, Performance)."""
+    cores, three alternated pairs): steps of 0.40-0.43 s whole at -O1, against 0.69-0.78 s
+    not whole at -O3 (docs/results.md, Performance)."""
     threshold = STEP_LOOP_BYTES_PER_FLIGHT * max(1, int(flights_per_device)) * itemsize // 4
     return f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={threshold}"
 
