@@ -67,19 +67,25 @@ def _forward_s(batch, duration, repeats=3):
     return batch * round(duration / 1e-3) / max(rates)
 
 
+def _fresh_user():
+    """A temporary folder and the environment of a user who runs a command there for the
+    first time: this session's XLA_FLAGS and cache settings left out, a fresh user cache
+    folder (the CLI keeps its compilation cache there, ``quadjax.cli._compilation_cache``)."""
+    import tempfile
+
+    tmp = Path(tempfile.mkdtemp())
+    drop = ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR", "QUADJAX_CACHE")
+    env = {k: v for k, v in os.environ.items() if k not in drop}
+    env["XDG_CACHE_HOME"] = str(tmp / "cache")
+    return tmp, env
+
+
 def _end_to_end(seeds, duration):
     """The README's sweep command as a user runs it, in a fresh process (Python and JAX
     start-up, compilation, the envelope and the figures included): its wall time with a
     cold compilation cache (a fresh user cache folder), then run again with the cache the
     first run left (the CLI keeps it, ``quadjax.cli._compilation_cache``)."""
-    import tempfile
-
-    tmp = Path(tempfile.mkdtemp())
-    env = {
-        k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")
-    }
-    env["XDG_CACHE_HOME"] = str(tmp / "cache")
-    env.pop("QUADJAX_CACHE", None)
+    tmp, env = _fresh_user()
     runs = []
     for label in ("cold", "warm"):
         out = tmp / f"sweep-{label}"
@@ -105,14 +111,7 @@ def _gradient_row(batch, duration):
     tuning command as a user runs it (``quadjax tune --scenario 2 --steps 4``, adam), in a
     fresh process with a cold compilation cache, its steps' mean from its summary; the
     forward in this process."""
-    import tempfile
-
-    tmp = Path(tempfile.mkdtemp())
-    env = {
-        k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")
-    }
-    env["XDG_CACHE_HOME"] = str(tmp / "cache")
-    env.pop("QUADJAX_CACHE", None)
+    tmp, env = _fresh_user()
     cmd = [sys.executable, "-m", "quadjax", "tune", "--scenario", "2", "--steps", "4", "--batch",
            str(batch), "--duration", str(duration), "--out", str(tmp / "tune")]  # fmt: skip
     t0 = time.perf_counter()
