@@ -24,6 +24,7 @@ from quadjax.controllers import CONTROLLERS, get_controller
 from quadjax.discharge import discharge_to_cutoff
 from quadjax.disturbance import Disturbance
 from quadjax.elasticities import SensitivitySpec, sensitivity
+from quadjax.estimators import ProbabilityEstimate, estimate_probability
 from quadjax.explore import animate, explore
 from quadjax.falsification import WorstCaseSpec
 from quadjax.inputs import load_battery, load_gains, save_gains
@@ -57,7 +58,7 @@ __version__ = "0.1.0"
 __all__ = [
     "BATTERY_PRESETS", "BatteryExtraction", "BatteryParams", "CONTROLLERS", "Disturbance",
     "FailureSpec", "Flight", "Gains", "SensitivitySpec", "SweepResult", "animate", "explore",
-    "failure_probability", "load_sweep", "plot_sweep", "WorstCaseSpec", "sensitivity", "worst_case",
+    "failure_probability", "estimate_probability", "ProbabilityEstimate", "load_sweep", "plot_sweep", "WorstCaseSpec", "sensitivity", "worst_case",
     "GustCoupling", "InitialConditions", "Integrator", "Metrics", "ObserverXY", "Params",
     "PhysParams", "RefDerivative", "Sample", "Saturation", "Scenario", "SimConfig",
     "SweepSpec", "CompareResult", "compare", "TuneResult", "TuneSpec", "ValidationError", "tune", "WindParams", "build", "discharge_to_cutoff",

@@ -356,8 +356,9 @@ def _parser():
 
     fp = sub.add_parser(
         "failure-prob", help="the probability of a failure event under the sweep's "
-        "distribution, with a 95 %% interval: plain Monte Carlo, FORM or importance sampling "
-        "around the design point: summary.json, estimate.png", **kw,
+        "distribution, with a 95 %% interval: auto (plain Monte Carlo where a pilot sees "
+        "enough failures, subset simulation otherwise); form and is estimate only the "
+        "failure mode around the design point: summary.json, estimate.png, worst.npz", **kw,
     )  # fmt: skip
     _common(fp, 2)
     _flags(fp, reliability.FailureSpec, *FAILURE_FIELDS)
@@ -456,7 +457,9 @@ def cmd_simulate(a) -> int:
                              "recorded_margin": replayed["margin"],
                              "diverged": bool(flight.metrics.diverged)}  # fmt: skip
         files.write_json(out / "summary.json", summary)
-        print(f"  replay of {a.replay}: {name} {again:.6g} (recorded {replayed['margin']:.6g}), "
+        rec = replayed["margin"]
+        rec = "diverged" if rec is None else f"{rec:.6g}"
+        print(f"  replay of {a.replay}: {name} {again:.6g} (recorded {rec}), "
               f"diverged {bool(flight.metrics.diverged)}")  # fmt: skip
     if a.until_empty:
         print(f"  flight time to cut-off: {summary['flight_time_s'] / 60:.1f} min simulated, "
@@ -737,12 +740,18 @@ def cmd_failure_prob(a) -> int:
           f"{a.method} over {spec.flights} flights of {sc.config.duration:g} s -> {out}")  # fmt: skip
     r = reliability.failure_probability(sc, spec, progress=True, out=out, resume=a.resume)
     reports.write_failure_prob(out, r, sc, command=" ".join(["quadjax", *a.argv]))
+    if r.get("reason"):
+        print(f"  method {r['method']}: {r['reason']}")
     ci = ("no interval" if r["ci_high"] is None
           else f"95 % interval [{r['ci_low']:.3g}, {r['ci_high']:.3g}]")  # fmt: skip
     extra = f", beta {r['beta']:.3f}" if "beta" in r else ""
     extra += f", effective sample size {r['ess']:.0f}" if "ess" in r else ""
-    print(f"  p = {r['p']:.4g}, {ci}; {r['flights']} flights{extra}, {r['wall_s']:.1f} s")
-    print(f"  wrote {out}/summary.json and estimate.png")
+    if a.method in ("form", "is"):
+        extra += " (the failure mode around the design point, not p: docs/robustness.md)"
+    point = "no estimate" if r["p"] is None else f"p = {r['p']:.4g}"
+    print(f"  {point}, {ci}; {r['flights']} flights{extra}, {r['wall_s']:.1f} s")
+    also = ", worst.npz and worst.json" if r.get("worst") is not None else ""
+    print(f"  wrote {out}/summary.json, estimate.png{also}")
     return 0
 
 

@@ -1,5 +1,6 @@
-r"""Failure probabilities that a sweep cannot measure: plain Monte Carlo, FORM and
-importance sampling around the design point.
+r"""Failure probabilities of flights: subset simulation and plain Monte Carlo
+(:mod:`quadjax.estimators`, chosen by ``auto``), and, for experts, FORM and importance
+sampling around the design point.
 
 The space is the standard-normal one of :mod:`quadjax.disturbance`: the normals ``u``
 that drive the gusts and the sensor noise, and one normal ``z_f`` per perturbation factor,
@@ -14,9 +15,23 @@ region where a limit state :math:`g(z) \ge 0`:
 
 The estimators, each with a 95 % interval and the flights it simulated:
 
+- **auto** (the default) and **subset**: :func:`quadjax.estimators.estimate_probability`
+  on the flight's own standard-normal point (some 50,000 coordinates for a 10 s flight):
+  a pilot of plain Monte Carlo, continued as Monte Carlo where it extrapolates to 30 or
+  more failures in the budget, as subset simulation otherwise. Its margin is continuous,
+  so intermediate levels exist: ``tilt:DEG`` is the max tilt minus DEG, ``error:M`` the
+  max position error minus M, ``diverged`` is ``flip_index - 1``, and a diverged flight's
+  margin is :math:`+\infty`. This is the estimate to read: it does not assume that
+  failures sit near one point. Each level is one batched rollout per move of its chains.
+
 - **mc**, plain Monte Carlo on the sweep's flights (:func:`quadjax.sweep.run_sweep`:
   chunks, devices, processes): :math:`\hat p = k / N`, Wilson's score interval. It needs
   about :math:`10 / p` flights for a usable estimate.
+The two below estimate **the failure mode around the design point**, not p: where failures
+come from the aggregate of a typical draw (this loop's tilt events, whose failing flights
+have the norm of any draw, about 224), they can be orders of magnitude low with a tight
+interval.
+
 - **form**, the first-order reliability method: the design point :math:`z^*` is the most
   likely failing point, the one nearest the origin on :math:`g = 0`, found by the
   Hasofer-Lind-Rackwitz-Fiessler iteration (a damped step to the linearised surface,
@@ -54,7 +69,9 @@ import numpy as np
 from jax.scipy.special import ndtr, ndtri
 
 from quadjax import disturbance as dist
+from quadjax import estimators
 from quadjax.compiling import jit
+from quadjax.estimators import Z95, wilson
 from quadjax.metrics import Metrics
 from quadjax.params import as_arrays
 from quadjax.progress import Progress
@@ -73,8 +90,7 @@ from quadjax.validation import (
     spec_field,
 )
 
-METHODS = ("mc", "form", "is")
-Z95 = 1.959963984540054
+METHODS = ("auto", "subset", "mc", "form", "is")
 
 
 def parse_event(text: str) -> tuple:
@@ -113,41 +129,42 @@ class FailureSpec:
         "position error after the transient above M)",
     )
     method: str = spec_field(
-        "is",
-        "mc (plain Monte Carlo), form (Phi(-beta) at the design point) "
-        "or is (importance sampling around it)",
+        "auto",
+        "auto (plain Monte Carlo where a pilot sees enough failures, subset "
+        "simulation otherwise), subset, mc; for experts, the failure mode around the "
+        "design point only: form (Phi(-beta)) or is (importance sampling around it)",
         choices=METHODS,
     )
-    flights: int = spec_field(2000, "flights of the estimate (FORM's search is counted on top)")
+    flights: int = spec_field(
+        10_000,
+        "flights of the estimate: auto and subset's whole budget, every level "
+        "and move included (form and is: their search is counted on top)",
+    )
     inertia_spread: float = inertia_spread_field()
     mass_spread: float = mass_spread_field()
     seed: int = seed_field()
     form_starts: int = 8  # HL-RF iterations run in one batch from this many starts
     form_iterations: int = 8
+    p0: float = 0.1  # subset simulation's conditional probability per level
+    levels: int = 7  # subset simulation's level size is planned for this many levels
 
     def __post_init__(self):
         parse_event(self.event)
         if self.method not in METHODS:
             fail("method", self.method, f"one of {', '.join(METHODS)}")
-        for name in ("flights", "form_starts", "form_iterations"):
+        for name in ("flights", "form_starts", "form_iterations", "levels"):
             object.__setattr__(self, name, check_count(name, getattr(self, name)))
         for name in ("inertia_spread", "mass_spread"):
             object.__setattr__(self, name, check_range(name, getattr(self, name), 0.0, 1.0))
         object.__setattr__(self, "seed", check_seed(self.seed))
+        object.__setattr__(self, "p0", check_range("p0", self.p0, 0.01, 0.5))
+        if self.method in ("auto", "subset") and self.flights < 100:
+            fail("flights", self.flights, "at least 100 for auto and subset (a level of "
+                 "10 chains of 10 flights)")  # fmt: skip
 
     @property
     def spreads(self) -> np.ndarray:
         return np.asarray([self.inertia_spread] * 3 + [self.mass_spread])
-
-
-def wilson(k: int, n: int, z: float = Z95) -> tuple:
-    """Wilson's score interval for k successes in n trials."""
-    if n == 0:
-        return 0.0, 1.0
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def is_estimate(failed, log_w, z: float = Z95) -> dict:
@@ -173,6 +190,14 @@ def is_estimate(failed, log_w, z: float = Z95) -> dict:
 def running(result: dict, points: int = 40) -> list:
     """The estimate and interval after each of ``points`` prefixes of the estimate's
     flights: ``[(flights simulated, p, lo, hi)]`` (the figure's curve)."""
+    if result.get("levels") and result["method"] == "subset":  # one point per level
+        rows, p = [], 1.0
+        for lv in result["levels"][:-1]:
+            p *= lv["p_conditional"]
+            rows.append((lv["flights"], p, np.nan, np.nan))
+        if result["p"] is not None:
+            rows.append((result["flights"], result["p"], result["ci_low"], result["ci_high"]))
+        return rows
     tr = result.get("trace")
     if tr is None:  # FORM: one point
         return [(result["flights"], result["p"], result["p"], result["p"])]
@@ -261,6 +286,67 @@ def _draws(sc, spec, start, count, params, cfg):
     return d, _flatten(d, _unit_factors(d.factors, spreads))
 
 
+def margin(m: Metrics, event: tuple):
+    """The continuous margin of subset simulation: the limit state, +inf where the flight
+    diverged (its tilt or error may be NaN there)."""
+    g, _ = limit_state(m, event)
+    return jnp.where(m.diverged | jnp.isnan(g), jnp.inf, g)
+
+
+@jit(static_argnames=("ref_fn", "config", "event"))
+def _margin(params, z, template, spreads, *, ref_fn, config, event):
+    _, _, m = rollout(params, _unflatten(z, template, spreads), ref_fn, config)
+    return margin(m, event)
+
+
+def flight_limit_state(sc: Scenario, spec: FailureSpec, chunk: int):
+    """``(g, dim, unflatten)``: the flights' margin as a batch-last function of standard
+    normals ``u (dim, B)`` (flown ``chunk`` at a time, the last chunk padded, so one program
+    serves every batch size), the dimension, and the map of one point to its
+    :class:`~quadjax.disturbance.Disturbance`."""
+    params = as_arrays(sc.params)
+    cfg = sc.config.replace(record_every=0)
+    event = parse_event(spec.event)
+    template = dist.zeros(params, cfg, (chunk,))
+    spreads = jnp.asarray(spec.spreads, template.factors.dtype)
+    dim = int(_flatten(template, template.factors).shape[0])
+    static = {"ref_fn": sc.ref_fn, "config": cfg, "event": event}
+
+    def g(u):
+        out = []
+        for s in range(0, u.shape[1], chunk):
+            z = u[:, s : s + chunk]
+            n = z.shape[1]
+            z = jnp.pad(z, ((0, 0), (0, chunk - n))) if n < chunk else z
+            out.append(np.asarray(_margin(params, shard_last(z), template, spreads, **static))[:n])
+        return np.concatenate(out)
+
+    def unflatten(u):
+        one = dist.zeros(params, cfg, (1,))
+        return dist.take(_unflatten(jnp.asarray(u)[:, None], one, spreads), 0)
+
+    return g, dim, unflatten
+
+
+def _rare_event(sc: Scenario, spec: FailureSpec, progress: bool) -> dict:
+    """auto and subset: :func:`quadjax.estimators.estimate_probability` on the flights."""
+    ns = int(round(1 / spec.p0))
+    nc = estimators.level_size(spec.flights, spec.p0, spec.levels) // ns
+    devices = jax.device_count()
+    chunk = max(devices, nc - nc % devices)
+    g, dim, unflatten = flight_limit_state(sc, spec, chunk)
+    say = (lambda text: print(f"  {text}", flush=True)) if progress else None
+    est = estimators.estimate_probability(
+        g, dim, method=spec.method, flights=spec.flights, seed=spec.seed, p0=spec.p0,
+        levels=spec.levels, progress=say,
+    )  # fmt: skip
+    out = est.to_dict()
+    out["worst"] = None if est.worst_u is None else unflatten(est.worst_u)
+    if est.trace is not None:
+        out["trace"] = {"failed": est.trace}
+    return out
+
+
 def design_point(sc: Scenario, spec: FailureSpec, progress: bool = False) -> dict:
     """FORM's design point by batched HL-RF: ``{"z": (n,), "beta", "g", "flights",
     "history"}``. Starts: the origin, and the sweep's first flights scaled to norm 3."""
@@ -310,6 +396,10 @@ def failure_probability(sc: Scenario, spec: FailureSpec | None = None, *,
     event = parse_event(spec.event)
     t0 = time.perf_counter()
     base = {"method": spec.method, "event": spec.event}
+    if spec.method in ("auto", "subset"):
+        r = _rare_event(sc, spec, progress)
+        return {**r, "event": spec.event, "requested": spec.method,
+                "wall_s": time.perf_counter() - t0}  # fmt: skip
     if spec.method == "mc":
         r = run_sweep(sc, SweepSpec(spec.flights, spec.inertia_spread, spec.mass_spread,
                                     base_seed=spec.seed), progress=progress, out=out,

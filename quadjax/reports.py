@@ -200,13 +200,45 @@ def write_sensitivity(out: Path, result: dict, sc, command: str | None = None):
     save_figures({"tornado": plotting.tornado_figure(result)}, out)
 
 
+def _finite(x):
+    """A float for JSON: None where it is not finite (JSON has no inf or NaN)."""
+    return float(x) if x is not None and np.isfinite(x) else None
+
+
+def _event_margin(event: str, g) -> dict:
+    """The worst-case margin (:data:`quadjax.falsification.MARGINS`) an event's limit state
+    ``g`` reads: its name and value (None where the flight diverged)."""
+    from quadjax.reliability import parse_event
+
+    kind, x = parse_event(event)
+    name, offset = {"tilt": ("max_tilt", x), "error": ("max_pos_err", x)}.get(
+        kind, ("divergence", 1.0))  # fmt: skip
+    value = _finite(g)
+    return {"margin_name": name, "margin": None if value is None else value + offset}
+
+
 def write_failure_prob(out: Path, result: dict, sc, command: str | None = None):
     """A failure-probability estimate's summary.json (p, ci_low, ci_high, flights, method,
-    and what it rests on) and estimate.png (the estimate against flights simulated)."""
+    and what it rests on), estimate.png (the estimate against flights simulated) and, for
+    auto and subset, worst.npz and worst.json (the flight of the largest margin seen:
+    ``quadjax simulate --replay`` flies it)."""
     from quadjax import plotting  # deferred: matplotlib loads only when figures are written
     from quadjax.reliability import running
 
-    keep = {k: v for k, v in result.items() if k not in ("trace", "design_point", "spec")}
+    keep = {k: v for k, v in result.items()
+            if k not in ("trace", "design_point", "spec", "worst")}  # fmt: skip
+    if "worst_g" in keep:
+        keep["worst_g"] = _finite(keep["worst_g"])
+    worst = result.get("worst")
+    if worst is not None:  # the largest margin seen: a flight `simulate --replay` flies
+        write_npz(out / "worst.npz", **{k: v for k, v in worst._asdict().items() if v is not None})
+        write_json(out / "worst.json", {
+            **_event_margin(result["event"], result.get("worst_g")), "event": result["event"],
+            "diverged": not np.isfinite(result.get("worst_g")),
+            "source": f"failure-prob ({result['method']}): the largest margin seen",
+            "factors": np.asarray(worst.factors, np.float64).tolist(),
+            "flight": flight_settings(sc), "command": command,
+        })  # fmt: skip
     dp = result.get("design_point")
     if dp is not None:
         keep["design_point"] = {"beta": dp["beta"], "g": dp["g"], "flights": dp["flights"]}

@@ -93,7 +93,9 @@ def test_events_parse_and_name_the_field():
         with pytest.raises(quadjax.ValidationError, match="event"):
             R.parse_event(bad)
     with pytest.raises(quadjax.ValidationError, match="method"):
-        R.FailureSpec(method="subset")
+        R.FailureSpec(method="sus")
+    with pytest.raises(quadjax.ValidationError, match="flights"):
+        R.FailureSpec(flights=50)
 
 
 @pytest.mark.parametrize("method", ["mc", pytest.param("is", marks=pytest.mark.slow)])
@@ -106,3 +108,27 @@ def test_cli_failure_prob_writes_its_summary(method, tmp_path):
     assert s["method"] == method and set(s) >= {"p", "ci_low", "ci_high", "flights"}
     assert 0 <= s["ci_low"] <= s["p"] <= s["ci_high"] <= 1
     assert s["flights"] >= 128 and (out / "estimate.png").exists()
+
+
+def test_cli_failure_prob_auto_runs_subset_simulation_and_its_worst_replays(tmp_path, capsys):
+    """The default method on a rare event of short flights: subset simulation (the pilot sees
+    too few failures), its levels' thresholds rising to 0, a positive point inside its
+    interval, every flight of the budget counted; the worst flight it saw replays to the
+    margin it recorded."""
+    out = tmp_path / "auto"
+    args = ["failure-prob", "--scenario", "2", "--duration", "0.5", "--event", "tilt:12",
+            "--flights", "400", "--seed", "3", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["method"] == "subset" and s["requested"] == "auto" and "pilot" in s["reason"]
+    thresholds = [lv["threshold"] for lv in s["levels"]]
+    assert thresholds == sorted(thresholds) and thresholds[-1] == 0.0
+    assert s["flights"] <= 400
+    if s["p"] is not None:
+        assert 0 < s["ci_low"] <= s["p"] <= s["ci_high"] < 1
+    w = json.loads((out / "worst.json").read_text())
+    assert w["margin_name"] == "max_tilt"
+    capsys.readouterr()
+    assert main(["simulate", "--replay", str(out / "worst.npz"), "--out", str(tmp_path / "r")]) == 0
+    replay = json.loads((tmp_path / "r" / "summary.json").read_text())["replay"]
+    assert replay["margin"] == pytest.approx(w["margin"], rel=1e-4, abs=1e-3)
