@@ -53,7 +53,7 @@ def _search(label, sc, spec, multiples=(1, 4)):
     found = api.worst_case(sc, spec)
     first = next((h["flights"] for h in found.history if h["diverged_found"]), None)
     row = {"label": label, "margin_name": spec.margin, "beta": spec.beta,
-           "phi_minus_beta": W.phi_minus(spec.beta), "margin": found.margin,
+           "margin": found.margin,
            "diverged": found.diverged, "flights": found.flights, "wall_s": found.wall_s,
            "compile_s": found.compile_s, "norm": found.norm,
            "factors": np.asarray(found.disturbance.factors).tolist(),

@@ -70,7 +70,8 @@ def _values(enum_type) -> tuple:
 # the spec fields each command takes from its flags
 SWEEP_FIELDS = ("count", "inertia_spread", "mass_spread", "base_seed", "envelope")
 ADVERSARY_FIELDS = ("count", "steps", "radius", "margin")
-WORST_CASE_FIELDS = ("margin", "beta", "inertia_spread", "mass_spread", "budget", "starts", "seed")
+WORST_CASE_FIELDS = ("margin", "beta", "around", "radius", "inertia_spread", "mass_spread",
+                     "budget", "starts", "seed")  # fmt: skip
 SENSITIVITY_FIELDS = ("metric", "count", "inertia_spread", "mass_spread", "seed")
 FAILURE_FIELDS = ("event", "method", "flights", "inertia_spread", "mass_spread", "seed")
 TUNE_FIELDS = (
@@ -687,10 +688,12 @@ def cmd_worst_case(a) -> int:
     _hold(a, out, {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc),
                    "random": multiples})  # fmt: skip
     unit = falsification.MARGINS[a.margin].unit
+    ball = (f"the ball ||u|| <= {spec.beta:g}" if spec.around == "origin" else
+            f"||u - u_start|| <= {spec.radius:g} around the random batch's worst flights")  # fmt: skip
     print(f"quadjax worst-case: scenario {sc.number}, {sc.config.controller}, "
           f"{sc.config.duration:g} s flights, max {a.margin} inside the box (spread "
-          f"{spec.inertia_spread:g}) and the ball ||u|| <= {spec.beta:g} (Phi(-beta) = "
-          f"{falsification.phi_minus(spec.beta):.2g}), {spec.budget} flights -> {out}")  # fmt: skip
+          f"{spec.inertia_spread:g}) and {ball}; the worst flight found, no probability "
+          f"(quadjax failure-prob gives that), {spec.budget} flights -> {out}")  # fmt: skip
     found = api.worst_case(sc, spec, progress=True)
     baselines = []
     for m in multiples:
@@ -701,7 +704,7 @@ def cmd_worst_case(a) -> int:
         out, found, spec, flight, baselines, command=" ".join(["quadjax", *a.argv])
     )
     print(f"  worst {a.margin}: {found.margin:.5g} {unit}{' (diverged)' if found.diverged else ''}"
-          f" at ||u|| = {found.norm:.3g}, factors "
+          f" at ||u|| = {found.norm:.3g} (push {found.push:.3g}), factors "
           f"{np.round(np.asarray(found.disturbance.factors), 3).tolist()}; {found.flights} flights "
           f"in {found.wall_s:.1f} s (compile {found.compile_s:.1f} s)")  # fmt: skip
     for b in baselines:

@@ -7,15 +7,20 @@ The search space is the sweep's, made explicit (:class:`~quadjax.disturbance.Dis
 - every standard normal that drives the gust filters and the sensor noise, stacked in one
   vector :math:`u`, inside the ball :math:`\lVert u \rVert \le \beta`.
 
-Why a ball: under the sweep's distribution :math:`u \sim N(0, I)`, and the probability that
-a standard-normal vector of any dimension crosses a hyperplane at distance :math:`\beta`
-from the origin is :math:`\Phi(-\beta)`. So "no failure inside the ball of radius
-:math:`\beta`" is the first-order reliability statement "failure probability below
-:math:`\Phi(-\beta)`" (:math:`\beta = 3, 4, 4.75` for :math:`1.3 \cdot 10^{-3}, 3.2 \cdot
-10^{-5}, 10^{-6}`). A random flight of 10 s has :math:`\lVert u \rVert \approx 224` (50,000
-normals), far outside the ball: inside it the worst gust is not an arbitrary force but a
-coherent gust of at most about :math:`\beta` standard deviations, shaped in time and
-direction to hurt this controller most.
+What the ball means: a flight's normals inside :math:`\lVert u \rVert \le \beta` add up
+to a coherent push of at most :math:`\beta` standard deviations, shaped in time and
+direction to hurt this controller most. A random flight of 10 s has :math:`\lVert u
+\rVert \approx 224` (50,000 normals), far outside the ball. The result is *the worst flight
+found* and the ball's radius; it is no probability bound. "No failure inside the ball"
+would bound p by :math:`\Phi(-\beta)` only if the failure region were a half-space, and
+this loop's failures come from the aggregate of a typical draw instead (docs/robustness.md
+measures it: tilt above the ball's worst in 6 of 100,000 random flights). For the
+probability, use :func:`quadjax.failure_probability`.
+
+``around="draws"`` searches near typical flights instead: the starts are the worst flights
+of the random batch, not scaled, and each stays within :math:`\lVert u - u_{start} \rVert
+\le R` (``radius``) and the factors' box: a random flight plus a coherent push of R
+standard deviations.
 
 The margins (:data:`MARGINS`) are in the metrics table's units: ``max_tilt`` [deg],
 ``max_pos_err`` [m] (after the transient), ``pos_rms`` [m], and ``divergence``, the smooth
@@ -26,7 +31,8 @@ The method: multi-start, batch-parallel projected gradient ascent.
 
 1. A random batch (``explore`` of the budget) from the sweep's distribution; the starts
    are the factors of its worst flights with their normals scaled into the ball, plus the
-   gradient's direction at the origin (no gust, nominal plant) taken to the ball's surface.
+   gradient's direction at the origin (no gust, nominal plant) taken to the ball's surface
+   (``around="draws"``: its worst flights as they are, the centres of their balls).
 2. Every start climbs at once (one batch-last rollout and its gradient per step): the
    gradient of the normals and of the factors, each normalised per start, a step of
    ``lr`` times the ball's radius (and of the box's half-width) decaying on a cosine
@@ -42,7 +48,6 @@ beside it, and a gradient flight costs several forward ones).
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -101,11 +106,7 @@ MARGINS = {
 #: Random draws of the search's exploration batch use this stream of the seed, so they
 #: never repeat the sweep's flights with the same seed.
 EXPLORE_STREAM = 0xBAD
-
-
-def phi_minus(beta: float) -> float:
-    r""":math:`\Phi(-\beta)`: the first-order failure probability of a ball of radius beta."""
-    return 0.5 * math.erfc(beta / math.sqrt(2.0))
+AROUND = ("origin", "draws")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,10 +120,16 @@ class WorstCaseSpec:
     )
     beta: float = spec_field(
         4.75,
-        "radius of the ball of the driving standard normals: no failure "
-        "inside it means a first-order failure probability below "
-        "Phi(-beta) (4.75: 1e-6)",
+        "radius of the ball of the driving standard normals around the origin "
+        "(a coherent push of at most beta standard deviations; no probability bound)",
     )
+    around: str = spec_field(
+        "origin",
+        "origin (the ball ||u|| <= beta) or draws (the worst flights of the random "
+        "batch, each within ||u - u_start|| <= radius)",
+        choices=AROUND,
+    )
+    radius: float = spec_field(3.0, "around draws: the push's radius R around each start")
     inertia_spread: float = inertia_spread_field()
     mass_spread: float = mass_spread_field()
     budget: int = spec_field(
@@ -137,6 +144,9 @@ class WorstCaseSpec:
         if self.margin not in MARGINS:
             fail("margin", self.margin, f"one of {', '.join(MARGINS)}")
         object.__setattr__(self, "beta", check_range("beta", self.beta, 0.0, 40.0))
+        object.__setattr__(self, "radius", check_range("radius", self.radius, 0.0, 40.0))
+        if self.around not in AROUND:
+            fail("around", self.around, f"one of {', '.join(AROUND)}")
         for name in ("inertia_spread", "mass_spread"):
             object.__setattr__(self, name, check_range(name, getattr(self, name), 0.0, 1.0))
         for name in ("budget", "starts"):
@@ -177,7 +187,8 @@ class WorstCase(NamedTuple):
     compile_s: float
     history: list  # per step: the best margin so far, the flights so far
     explore_worst: float  # the worst margin of the exploration batch
-    norm: float  # ||u|| of the worst point (<= beta)
+    norm: float  # ||u|| of the worst point (<= beta around the origin)
+    push: float  # ||u - u_start|| of the worst point (around draws: <= radius; else = norm)
 
 
 def _margin_and_flag(metrics: Metrics, name: str):
@@ -189,15 +200,14 @@ def _rank(margin, diverged):
     return jnp.where(diverged, jnp.inf, margin)
 
 
-def project(d: dist.Disturbance, s, beta, spreads):
-    """Normals onto the ball ||u|| <= beta (per flight), box coordinates into [-1, 1]; the
-    factors follow from the coordinates."""
-    scale = jnp.minimum(1.0, beta / jnp.maximum(dist.norm(d), 1e-30))
-    d = d._replace(
-        gust_init=None if d.gust_init is None else d.gust_init * scale,
-        gust=None if d.gust is None else d.gust * scale,
-        sensor=None if d.sensor is None else d.sensor * scale,
-    )
+def project(d: dist.Disturbance, s, beta, spreads, centre: dist.Disturbance | None = None):
+    """Normals onto the ball ||u - centre|| <= beta (per flight; no centre: the origin),
+    box coordinates into [-1, 1]; the factors follow from the coordinates."""
+    names = leaf_names(d)
+    at = (lambda n: 0.0) if centre is None else (lambda n: getattr(centre, n))  # noqa: E731
+    offset = d._replace(**{n: getattr(d, n) - at(n) for n in names})
+    scale = jnp.minimum(1.0, beta / jnp.maximum(dist.norm(offset), 1e-30))
+    d = d._replace(**{n: at(n) + getattr(offset, n) * scale for n in names})
     s = jnp.clip(s, -1.0, 1.0)
     return d._replace(factors=1.0 + spreads[:, None] * s), s
 
@@ -259,19 +269,26 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     margins, div = jax.block_until_ready(_margins(params, explore_d, **static))
     bar.update(len(idx))
     explore_worst = float(np.max(np.asarray(margins)))
-    top = np.argsort(-np.asarray(_rank(margins, div)), kind="stable")[: k - 1]
+    draws = spec.around == "draws"
+    top = np.argsort(-np.asarray(_rank(margins, div)), kind="stable")[: k if draws else k - 1]
 
     # 2. the starts: the origin (its first step goes to the ball's surface along the
-    # gradient), and the worst flights' factors with their normals scaled into the ball
+    # gradient), and the worst flights' factors with their normals scaled into the ball;
+    # around draws, the worst flights as they are, each the centre of its own ball
     origin = dist.zeros(params, cfg, (k,))
     leaves = leaf_names(origin)
     picked = dist.take(explore_d, jnp.asarray(top))
-    u = {n: jnp.concatenate([getattr(origin, n)[..., :1], getattr(picked, n)], axis=-1)
-         for n in leaves}  # fmt: skip
     half = jnp.maximum(spreads[:, None], 1e-30)
     box = jnp.where(spreads[:, None] > 0, (picked.factors - 1.0) / half, 0.0)
-    s = jnp.concatenate([jnp.zeros((4, 1), dtype), box], axis=-1)
-    d, s = project(origin._replace(**u), s, spec.beta, spreads)
+    if draws:
+        centre = shard_last(picked)
+        u, s, radius = {n: getattr(picked, n) for n in leaves}, box, spec.radius
+    else:
+        centre, radius = None, spec.beta
+        u = {n: jnp.concatenate([getattr(origin, n)[..., :1], getattr(picked, n)], axis=-1)
+             for n in leaves}  # fmt: skip
+        s = jnp.concatenate([jnp.zeros((4, 1), dtype), box], axis=-1)
+    d, s = project(origin._replace(**u), s, radius, spreads, centre)
     u, s = shard_last(({n: getattr(d, n) for n in leaves}, s))
 
     def grad_fn(u, s):
@@ -294,7 +311,7 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
         if r[j] > best_rank:
             best_rank = r[j]
             best = ({n: u[n][..., j] for n in leaves}, s[:, j], float(margin[j]),
-                    bool(diverged[j]))  # fmt: skip
+                    bool(diverged[j]), j)  # fmt: skip
         flights += k
         history.append({"step": step, "flights": flights, "best_margin": max(
             float(np.max(np.asarray(margin))), history[-1]["best_margin"] if history else -np.inf),
@@ -307,22 +324,30 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
         unit_u = normalised(g_u)
         unit_s = g_s / jnp.maximum(jnp.max(jnp.abs(g_s), axis=0, keepdims=True), 1e-30)
         updates, state = opt.update(
-            (jax.tree_util.tree_map(lambda x: -spec.beta * x, unit_u), -2.0 * unit_s), state
+            (jax.tree_util.tree_map(lambda x: -radius * x, unit_u), -2.0 * unit_s), state
         )
         u, s = optax.apply_updates((u, s), updates)
-        if step == 0:
+        if step == 0 and not draws:
             u = {n: u[n].at[..., 0].set(spec.beta * unit_u[n][..., 0]) for n in leaves}
             s = s.at[:, 0].set(jnp.sign(g_s[:, 0]))
-        d, s = project(origin._replace(**u), s, spec.beta, spreads)
+        d, s = project(origin._replace(**u), s, radius, spreads, centre)
         u = {n: getattr(d, n) for n in leaves}
     bar.close()
-    best_u, best_s, margin, diverged = best
+    best_u, best_s, margin, diverged, j = best
     worst = dist.Disturbance(*(best_u.get(n) for n in ("gust_init", "gust", "sensor")),
                              1.0 + spreads * best_s)  # fmt: skip
+    norm = float(dist.norm(worst))
+    push = norm if centre is None else float(_push(worst, dist.take(centre, j)))
     return WorstCase(
         worst, margin, name, diverged, None, flights, time.perf_counter() - t_start, compile_s,
-        history, explore_worst, float(dist.norm(worst)),
+        history, explore_worst, norm, push,
     )  # fmt: skip
+
+
+def _push(d: dist.Disturbance, centre: dist.Disturbance):
+    """||u - u_centre|| of one flight's normals."""
+    diff = [a - b for a, b in zip(dist.normals(d), dist.normals(centre), strict=True)]
+    return jnp.sqrt(sum(jnp.sum(x * x) for x in diff))
 
 
 def random_worst(sc: Scenario, spec: WorstCaseSpec, count: int, seed: int) -> dict:

@@ -152,7 +152,7 @@ def write_worst_case(out: Path, found, spec, flight, baselines: list, command: s
     flight's settings, the baselines), comparison.csv, the figures of ``flight`` (the worst
     case flown again with recording) and search.png."""
     from quadjax import plotting  # deferred: matplotlib loads only when figures are written
-    from quadjax.falsification import MARGINS, phi_minus
+    from quadjax.falsification import MARGINS
 
     d = found.disturbance
     write_npz(out / "worst.npz", **{k: v for k, v in d._asdict().items() if v is not None})
@@ -160,8 +160,9 @@ def write_worst_case(out: Path, found, spec, flight, baselines: list, command: s
     summary = {
         "margin": found.margin, "margin_name": found.margin_name, "unit": unit,
         "diverged": found.diverged, "flights": found.flights, "wall_s": found.wall_s,
-        "compile_s": found.compile_s, "beta": spec.beta, "phi_minus_beta": phi_minus(spec.beta),
-        "norm": found.norm, "factors": np.asarray(d.factors, np.float64).tolist(),
+        "compile_s": found.compile_s, "beta": spec.beta, "around": spec.around,
+        "radius": spec.radius if spec.around == "draws" else None, "norm": found.norm,
+        "push": found.push, "factors": np.asarray(d.factors, np.float64).tolist(),
         "spec": dataclasses.asdict(spec), "flight": flight_settings(flight.scenario),
         "metrics": found.metrics, "random": baselines, "history": found.history,
         "explore_worst": found.explore_worst, "command": command,

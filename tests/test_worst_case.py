@@ -97,12 +97,6 @@ def test_margin_gradients_match_central_differences_float64():
             assert np.all(np.abs(ad) > 0), leaf  # every leaf moves every margin
 
 
-def test_phi_minus_beta_is_the_normal_tail():
-    assert falsification.phi_minus(4.75) == pytest.approx(1.017e-6, rel=1e-3)
-    assert falsification.phi_minus(3.0) == pytest.approx(1.3499e-3, rel=1e-4)
-    assert falsification.phi_minus(0.0) == 0.5
-
-
 def test_bad_worst_case_settings_name_the_field():
     for kw, field in (({"margin": "loss"}, "margin"), ({"beta": -1.0}, "beta"),
                       ({"budget": 10, "starts": 16}, "budget"), ({"starts": 0}, "starts"),
@@ -216,3 +210,22 @@ def test_a_new_beta_gain_or_seed_does_not_recompile_the_search(small_worst_case)
         found = quadjax.worst_case(quadjax.build(sc, gains=gains), spec)
         assert found.norm <= beta * (1 + 1e-5) and found.flights <= 24
     assert before >= 1 and jit_cache_size(falsification.margin_and_grad) == before
+
+
+@pytest.mark.xdist_group("small_worst_case")
+def test_around_draws_starts_at_the_random_batchs_worst_and_stays_within_the_radius(
+    small_worst_case,
+):
+    """Around draws: the search never does worse than the worst flight of its random batch
+    (its starts are those flights as drawn), and its worst point lies within ``radius`` of
+    the start it climbed from, inside the factors' box."""
+    sc = quadjax.build(2, duration=0.5)
+    spec = falsification.WorstCaseSpec(around="draws", radius=2.0, budget=24, starts=8, seed=2)
+    found = quadjax.worst_case(sc, spec)
+    assert found.push <= 2.0 * (1 + 1e-5)
+    assert found.norm > 5.0  # a typical draw's norm, not a point in a small ball
+    assert found.margin >= found.explore_worst - 1e-6
+    f = np.asarray(found.disturbance.factors)
+    assert np.all(f[:3] >= 0.6 - 1e-6) and np.all(f[:3] <= 1.4 + 1e-6)
+    with pytest.raises(quadjax.ValidationError, match="around"):
+        falsification.WorstCaseSpec(around="ball")
