@@ -28,9 +28,9 @@ os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.
 import jax  # noqa: E402
 
 import quadjax  # noqa: E402
-from quadjax import files  # noqa: E402
-from quadjax import reliability as R  # noqa: E402
-from quadjax.tuning_report import HELD_OUT_SEED, scenario_at  # noqa: E402
+from quadjax._base import files  # noqa: E402
+from quadjax.analysis import reliability as R  # noqa: E402
+from quadjax.analysis.tuning_report import HELD_OUT_SEED, scenario_at  # noqa: E402
 
 HERE = Path(__file__).parent / "results"
 

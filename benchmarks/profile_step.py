@@ -44,9 +44,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import quadjax  # noqa: E402
+from quadjax.analysis.sampling import sample_factors, trajectory_keys  # noqa: E402
+from quadjax.loop.closed_loop import perturb, rollout_jit  # noqa: E402
 from quadjax.params import as_arrays  # noqa: E402
-from quadjax.sampling import sample_factors, trajectory_keys  # noqa: E402
-from quadjax.simulate import perturb, rollout_jit  # noqa: E402
 
 HERE = Path(__file__).parent / "results"
 
@@ -68,7 +68,7 @@ def _batch(sc, b):
 
 
 def _compiled(sc, p, k):
-    """The flight compiled as a sweep's chunks are (``quadjax.compiling``'s options)."""
+    """The flight compiled as a sweep's chunks are (``quadjax._base.compiling``'s options)."""
     return rollout_jit.lower(p, k, sc.ref_fn, sc.config).compile()
 
 

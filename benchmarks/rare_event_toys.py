@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from test_estimators import TOYS  # noqa: E402
 
 import quadjax  # noqa: E402
-from quadjax.files import write_json  # noqa: E402
+from quadjax._base.files import write_json  # noqa: E402
 
 
 def main(argv=None):

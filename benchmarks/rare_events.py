@@ -26,10 +26,10 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import quadjax  # noqa: E402
-from quadjax import files  # noqa: E402
-from quadjax import reliability as R  # noqa: E402
-from quadjax.estimators import wilson  # noqa: E402
-from quadjax.sampling import HELD_OUT_SEED  # noqa: E402
+from quadjax._base import files  # noqa: E402
+from quadjax.analysis import reliability as R  # noqa: E402
+from quadjax.analysis.estimators import wilson  # noqa: E402
+from quadjax.analysis.sampling import HELD_OUT_SEED  # noqa: E402
 
 HERE = Path(__file__).parent / "results"
 ROOT = Path(__file__).resolve().parents[1]
@@ -78,7 +78,11 @@ def main(argv=None) -> int:
             row["meets_truth"] = (r["ci_low"] is not None and r["ci_high"] is not None
                                   and r["ci_low"] <= hi and lo <= r["ci_high"])  # fmt: skip
             rows.append(row)
-            ci = "no interval" if r["ci_high"] is None else f"[{r['ci_low']:.3g}, {r['ci_high']:.3g}]"
+            ci = (
+                "no interval"
+                if r["ci_high"] is None
+                else f"[{r['ci_low']:.3g}, {r['ci_high']:.3g}]"
+            )
             pt = "none" if r["p"] is None else f"{r['p']:.3g}"
             print(f"  {method:>4} seed {seed}: {r['method']} p {pt} {ci}, {r['flights']} flights, "
                   f"{r['wall_s']:.0f} s; meets the truth: {row['meets_truth']}", flush=True)  # fmt: skip

@@ -32,9 +32,12 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import quadjax  # noqa: E402
-from quadjax import api, checks, files, inputs, sweep  # noqa: E402
-from quadjax import falsification as W  # noqa: E402
-from quadjax.tuning_report import HELD_OUT_SEED, scenario_at  # noqa: E402
+from quadjax._base import files
+from quadjax.analysis import falsification as W  # noqa: E402
+from quadjax.analysis import sweep  # noqa: E402
+from quadjax.analysis.tuning_report import HELD_OUT_SEED, scenario_at  # noqa: E402
+from quadjax.app import api, inputs
+from quadjax.loop import checks
 
 HERE = Path(__file__).parent / "results"
 

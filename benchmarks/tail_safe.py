@@ -28,8 +28,9 @@ import jax
 import numpy as np
 
 import quadjax
-from quadjax import files, tuning
-from quadjax.tuning_report import HELD_OUT_SEED, held_out, scenario_at
+from quadjax._base import files
+from quadjax.analysis import tuning
+from quadjax.analysis.tuning_report import HELD_OUT_SEED, held_out, scenario_at
 
 HERE = Path(__file__).parent / "results" / "tail_safe"
 

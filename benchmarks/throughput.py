@@ -14,7 +14,7 @@ NumPy baseline; and a GPU row where JAX finds a GPU.
 Writes ``benchmarks/results/throughput_<full|quick>.json`` and ``.png``. Every CPU core is
 exposed as a JAX device (as the CLI does) unless XLA_FLAGS is set. The goal rows run as
 the sweep command runs sweeps that large: its default chunk, and its loops of steps
-compiled whole (``quadjax.compiling.whole_loops``, from ``cli.WHOLE_LOOPS_MIN_FLIGHT_STEPS``);
+compiled whole (``quadjax._base.compiling.whole_loops``, from ``cli.WHOLE_LOOPS_MIN_FLIGHT_STEPS``);
 the per-batch rows and the tuning step's 64-flight forward as the library and a sweep that
 small compile them; the tuning step is the tuning command's, run in its own process as a
 user runs it. The tuning step is also set against the same forward compiled whole.
@@ -38,9 +38,9 @@ RESULTS = HERE / "results"
 def _goal_rows(goal_batch, goal_duration):
     """The goal measurements: a ``goal_batch``-seed sweep (spread 0.4) of each scenario, as
     the sweep command runs it (its default chunk; the process compiles its loops whole,
-    ``quadjax.compiling.whole_loops``, set by the parent)."""
+    ``quadjax._base.compiling.whole_loops``, set by the parent)."""
     import quadjax
-    from quadjax.sweep import SweepSpec, run_sweep
+    from quadjax.analysis.sweep import SweepSpec, run_sweep
 
     rows = []
     for scenario in (1, 2):
@@ -59,7 +59,7 @@ def _forward_s(batch, duration, repeats=3):
     """Seconds of one ``batch``-flight forward sweep of scenario 2 (steady state, the best
     of ``repeats`` after the compiling one), in this process's compilation."""
     import quadjax
-    from quadjax.sweep import SweepSpec, run_sweep
+    from quadjax.analysis.sweep import SweepSpec, run_sweep
 
     sc = quadjax.build(2, duration=duration)
     rates = [run_sweep(sc, SweepSpec(batch, 0.4)).summary["performance"]["traj_steps_per_s"]
@@ -70,7 +70,7 @@ def _forward_s(batch, duration, repeats=3):
 def _fresh_user():
     """A temporary folder and the environment of a user who runs a command there for the
     first time: this session's XLA_FLAGS and cache settings left out, a fresh user cache
-    folder (the CLI keeps its compilation cache there, ``quadjax.cli._compilation_cache``)."""
+    folder (the CLI keeps its compilation cache there, ``quadjax.app.cli._compilation_cache``)."""
     import tempfile
 
     tmp = Path(tempfile.mkdtemp())
@@ -84,7 +84,7 @@ def _end_to_end(seeds, duration):
     """The README's sweep command as a user runs it, in a fresh process (Python and JAX
     start-up, compilation, the envelope and the figures included): its wall time with a
     cold compilation cache (a fresh user cache folder), then run again with the cache the
-    first run left (the CLI keeps it, ``quadjax.cli._compilation_cache``)."""
+    first run left (the CLI keeps it, ``quadjax.app.cli._compilation_cache``)."""
     tmp, env = _fresh_user()
     runs = []
     for label in ("cold", "warm"):
@@ -150,7 +150,7 @@ def _measure(dtype_name, batches, scenarios, duration):
     import jax
 
     import quadjax
-    from quadjax.sweep import SweepSpec, run_sweep
+    from quadjax.analysis.sweep import SweepSpec, run_sweep
 
     rows = []
     for scenario in scenarios:
@@ -215,7 +215,7 @@ def main():
     c_flights, c_steps = (64, 2000) if a.quick else (256, 10_000)
     c_runs = [c_reference.run(exe, c_flights, c_steps)] if exe else []
     print("goal rows (float32):", flush=True)
-    from quadjax.compiling import WHOLE_LOOPS_FLAG
+    from quadjax._base.compiling import WHOLE_LOOPS_FLAG
 
     # the sweep command's own compilation: its loops of steps compiled whole (cli)
     goal_env = dict(env, JAX_ENABLE_X64="0", XLA_FLAGS=f"{env['XLA_FLAGS']} {WHOLE_LOOPS_FLAG}")

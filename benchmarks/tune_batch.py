@@ -1,6 +1,6 @@
 """The tuning batch from measurement: the gradient noise scale of the README's tuning
 problem and the step's cost against its batch, and the batch that reaches a given loss in
-the least wall time (:mod:`quadjax.tuning.noise`).
+the least wall time (:mod:`quadjax.analysis.tuning.noise`).
 
     python benchmarks/tune_batch.py [--duration 10] [--count 128] [--batches 16,64,128]
 
@@ -33,9 +33,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import quadjax  # noqa: E402
-from quadjax import tuning as tune  # noqa: E402
-from quadjax.tuning import methods  # noqa: E402
-from quadjax.tuning.methods import flight_gradients  # noqa: E402
+from quadjax.analysis import tuning as tune  # noqa: E402
+from quadjax.analysis.tuning import methods  # noqa: E402
+from quadjax.analysis.tuning.methods import flight_gradients  # noqa: E402
 
 HERE = Path(__file__).parent / "results"
 

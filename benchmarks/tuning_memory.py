@@ -23,11 +23,11 @@ import numpy as np
 import optax
 
 import quadjax
-from quadjax import tuning as tune
-from quadjax.compiling import jit
+from quadjax._base.compiling import jit
+from quadjax.analysis import tuning as tune
+from quadjax.analysis.sampling import perturb, sample_factors, trajectory_keys
+from quadjax.loop.closed_loop import rollout
 from quadjax.params import Saturation, as_arrays
-from quadjax.sampling import perturb, sample_factors, trajectory_keys
-from quadjax.simulate import rollout
 
 
 def measure(duration, batch, remat):

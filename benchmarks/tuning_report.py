@@ -11,7 +11,7 @@ check's size is the default: 30 x 16 x 10 s), with the same seeds:
 - adam on the mixture of scenarios 2 and 3.
 
 Every tuned set and the paper's gains fly the same ``--held-out`` flights (seed 4242,
-spread 0.4) at every realism level (quadjax.tuning_report.REALISM), and scenarios 1-3 at
+spread 0.4) at every realism level (quadjax.analysis.tuning_report.REALISM), and scenarios 1-3 at
 full length (``--across`` held-out flights of scenario 2, 60 s). Writes results/tuning_report.json, .png and prints a
 table. ``python benchmarks/tuning_report.py`` (about 30 min on 2 cores).
 """
@@ -27,8 +27,9 @@ from pathlib import Path
 
 import jax
 
-from quadjax import files, plotting
-from quadjax.tuning_report import Run, run_report
+from quadjax._base import files
+from quadjax.analysis.tuning_report import Run, run_report
+from quadjax.app import plotting
 
 C_ONLY = ("c1", "c2", "gamma")
 BIG = ("c1", "c2", "gamma", "k1", "k2", "eta")

@@ -9,26 +9,34 @@ Curated API::
     gust = quadjax.dryden_gust(key, 1000, 1e-3)  # (1000, 3) gust velocities [m/s]
     worst = quadjax.worst_case(2, quadjax.WorstCaseSpec(beta=4.75))  # the worst gust, by gradient
 
-``import quadjax`` does not import matplotlib: :mod:`quadjax.plotting` loads when a figure
-is asked for (``quadjax.plotting`` as an attribute imports it too). The module map is in
+``import quadjax`` does not import matplotlib: :mod:`quadjax.app.plotting` loads when a figure
+is asked for (``quadjax.app.plotting`` as an attribute imports it too). The module map is in
 ``docs/architecture.md``.
 """
 
 import importlib
 
-from quadjax.api import Flight, build, plot_flight, simulate, worst_case
-from quadjax.battery_flight import flight_time
-from quadjax.battery_presets import PRESETS as BATTERY_PRESETS
-from quadjax.comparison import CompareResult, compare
-from quadjax.controllers import CONTROLLERS, get_controller
-from quadjax.discharge import discharge_to_cutoff
-from quadjax.disturbance import Disturbance
-from quadjax.elasticities import SensitivitySpec, sensitivity
-from quadjax.estimators import ProbabilityEstimate, estimate_probability
-from quadjax.explore import animate, explore
-from quadjax.falsification import WorstCaseSpec
-from quadjax.inputs import load_battery, load_gains, save_gains
-from quadjax.metrics import Metrics
+from quadjax._base.validation import ValidationError
+from quadjax.analysis.battery_flight import flight_time
+from quadjax.analysis.comparison import CompareResult, compare
+from quadjax.analysis.elasticities import SensitivitySpec, sensitivity
+from quadjax.analysis.estimators import ProbabilityEstimate, estimate_probability
+from quadjax.analysis.falsification import WorstCaseSpec
+from quadjax.analysis.reliability import FailureSpec, failure_probability
+from quadjax.analysis.sweep import SweepResult, SweepSpec, run_sweep
+from quadjax.analysis.tuning import TuneResult, TuneSpec, tune
+from quadjax.app.api import Flight, build, plot_flight, simulate, worst_case
+from quadjax.app.explorer import animate, explore
+from quadjax.app.inputs import load_battery, load_gains, save_gains
+from quadjax.app.reports import load_sweep
+from quadjax.loop.closed_loop import Sample, rollout, rollout_jit
+from quadjax.loop.disturbance import Disturbance
+from quadjax.loop.metrics import Metrics
+from quadjax.loop.scenarios import Scenario, get_scenario
+from quadjax.models.battery_presets import PRESETS as BATTERY_PRESETS
+from quadjax.models.controllers import CONTROLLERS, get_controller
+from quadjax.models.discharge import discharge_to_cutoff
+from quadjax.models.wind import dryden_gust, wind_params_from_altitude
 from quadjax.params import (
     BatteryExtraction,
     BatteryParams,
@@ -44,14 +52,6 @@ from quadjax.params import (
     SimConfig,
     WindParams,
 )
-from quadjax.reliability import FailureSpec, failure_probability
-from quadjax.reports import load_sweep
-from quadjax.scenarios import Scenario, get_scenario
-from quadjax.simulate import Sample, rollout, rollout_jit
-from quadjax.sweep import SweepResult, SweepSpec, run_sweep
-from quadjax.tuning import TuneResult, TuneSpec, tune
-from quadjax.validation import ValidationError
-from quadjax.wind import dryden_gust, wind_params_from_altitude
 
 __version__ = "0.1.0"
 
@@ -68,9 +68,9 @@ __all__ = [
 ]  # fmt: skip
 
 
-def __getattr__(name):  # quadjax.plotting without importing matplotlib up front
+def __getattr__(name):  # quadjax.app.plotting without importing matplotlib up front
     if name == "plotting":
-        return importlib.import_module("quadjax.plotting")
+        return importlib.import_module("quadjax.app.plotting")
     if name == "plot_sweep":
-        return importlib.import_module("quadjax.plotting").plot_sweep
+        return importlib.import_module("quadjax.app.plotting").plot_sweep
     raise AttributeError(f"module 'quadjax' has no attribute {name!r}")

@@ -1,7 +1,7 @@
-"""``python -m quadjax``: the command line (:mod:`quadjax.cli`)."""
+"""``python -m quadjax``: the command line (:mod:`quadjax.app.cli`)."""
 
 import sys
 
-from quadjax.cli import main
+from quadjax.app.cli import main
 
 sys.exit(main())

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax import validation as v
+from quadjax._base import validation as v
 
 SUBSYSTEMS = ("phi", "theta", "psi", "z", "x", "y")
 
@@ -62,7 +62,7 @@ OBSERVER_K2 = readonly(16.0, 16.0, 10.0, 16.0, 16.0, 16.0)
 
 
 class Gains(NamedTuple):
-    """The AFBC's gains (docs/modelling.md §2, :mod:`quadjax.controllers.afbc`) and the shared observer's
+    """The AFBC's gains (docs/modelling.md §2, :mod:`quadjax.models.controllers.afbc`) and the shared observer's
     (docs/modelling.md §3, k1 and k2), each an array of 6, one per subsystem."""
 
     c1: np.ndarray = readonly(0.3, 0.4, 1.0, 3.0, 5.0, 3.0)  # (6,) backstepping, position error
@@ -83,7 +83,7 @@ class WindParams(NamedTuple):
     """Dryden gust (docs/modelling.md §4). Lengths [m], intensities [m/s], airspeed [m/s].
 
     Defaults are the paper's numbers (h = 3 put straight into the feet formulas); use
-    :func:`quadjax.wind.wind_params_from_altitude` for the formulas with units handled.
+    :func:`quadjax.models.wind.wind_params_from_altitude` for the formulas with units handled.
     """
 
     l_u: float = 23.568
@@ -98,13 +98,13 @@ class WindParams(NamedTuple):
 
 
 # the paper's pack, from MATLAB's Li-ion default ratios on a 3.6 V, 1.55 Ah cell (see
-# quadjax.battery_presets.PRESETS, which cites every preset)
+# quadjax.models.battery_presets.PRESETS, which cites every preset)
 _CELL_V, _CELL_Q = 3.6, 1.55
 
 
 class BatteryParams(NamedTuple):
     """Li-ion pack from datasheet values **per cell**, in volts, amp-hours, ohms and amps,
-    plus the cells in series and in parallel (docs/modelling.md §5; :mod:`quadjax.battery`).
+    plus the cells in series and in parallel (docs/modelling.md §5; :mod:`quadjax.models.battery`).
 
     Defaults: the paper's 6S1P 21.6 V 1.55 Ah pack, with the datasheet points of MATLAB's
     Li-ion defaults (V_full = 1.164 V_nom, V_exp = 1.080 V_nom, Q_nom = 0.904 Q,
@@ -143,7 +143,7 @@ ROTOR_TAU_TYPICAL = 0.025
 
 class Realism(NamedTuple):
     """What a real vehicle adds to the paper's model, used only where ``SimConfig`` turns it
-    on (off by default, so the paper's scenarios stay the paper's; :mod:`quadjax.simulate`):
+    on (off by default, so the paper's scenarios stay the paper's; :mod:`quadjax.loop.closed_loop`):
     Gaussian noise on the measured pose and a first-order lag of the rotor forces."""
 
     sensor_std: np.ndarray = readonly(*SENSOR_STD_TYPICAL)  # (6,) [rad, m] per channel
@@ -226,11 +226,11 @@ class SimConfig:
     """Static simulation settings. Hashable: ``jax.jit`` compiles once per distinct config.
 
     Validated on construction (and so on every ``replace``): a bad value raises
-    :class:`~quadjax.validation.ValidationError` naming the field; string choices become
+    :class:`~quadjax._base.validation.ValidationError` naming the field; string choices become
     their enums.
     """
 
-    controller: str = "afbc"  # a name of quadjax.controllers.CONTROLLERS
+    controller: str = "afbc"  # a name of quadjax.models.controllers.CONTROLLERS
     dt: float = 1e-3  # step [s]
     duration: float = 60.0  # flight length [s]
     integrator: Integrator = Integrator.EULER

@@ -28,7 +28,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 # (cli._expose_cpu_cores), and its later sweeps ran on two devices: the chunk test's
 # 64-flight shares then differed from 128-flight ones in their last bits (sweep.LANES)
 jax.devices()
-# the CLI's own cache (quadjax.cli._compilation_cache) stays out of the user's home, in this
+# the CLI's own cache (quadjax.app.cli._compilation_cache) stays out of the user's home, in this
 # process and in the commands the tests start
 os.environ.setdefault("QUADJAX_CACHE", "off")
 

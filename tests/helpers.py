@@ -10,7 +10,7 @@ from types import SimpleNamespace
 def run_cli(*args) -> SimpleNamespace:
     """``quadjax <args>`` in this process (its compiled flights are shared with the other
     tests): the exit status, stdout and stderr, as ``subprocess.run`` gives them."""
-    from quadjax.cli import main
+    from quadjax.app.cli import main
 
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import quadjax
-from quadjax import battery
+from quadjax.models import battery
 from quadjax.params import BatteryParams, as_arrays
 
 

@@ -10,10 +10,11 @@ import pytest
 from scipy.optimize import brentq
 
 import quadjax
-from quadjax import battery, battery_presets, discharge, inputs
-from quadjax.cli import main
+from quadjax._base.validation import ValidationError
+from quadjax.app import inputs
+from quadjax.app.cli import main
+from quadjax.models import battery, battery_presets, discharge
 from quadjax.params import BatteryParams
-from quadjax.validation import ValidationError
 
 
 def _matlab_cutoff_time(bp: BatteryParams, current: float) -> float:

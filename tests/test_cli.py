@@ -7,8 +7,8 @@ import jax
 import numpy as np
 import pytest
 
-from quadjax import cli
-from quadjax.cli import COMMANDS, main
+from quadjax.app import cli
+from quadjax.app.cli import COMMANDS, main
 from tests.helpers import run_cli
 
 KEYS = ("t", "pos", "pos_ref", "att", "att_ref", "pos_hat", "att_hat", "forces", "power")
@@ -143,7 +143,7 @@ def test_the_cli_keeps_compiled_flights_in_the_users_cache(tmp_path, monkeypatch
 def test_only_sweeps_large_enough_compile_their_loops_whole(argv, whole):
     """The rule of cli._whole_loops_pay: a sweep (or compare) of at least
     WHOLE_LOOPS_MIN_FLIGHT_STEPS flight-steps; never a command that differentiates."""
-    from quadjax import cli
+    from quadjax.app import cli
 
     assert cli._whole_loops_pay(cli._parser().parse_args(argv)) is whole
 
@@ -163,7 +163,7 @@ def test_the_tuning_command_compiles_its_gradients_loops_of_steps_whole(monkeypa
     """The rule of cli._tune_loops_flag: a tuning run by adam on the CPU gets the flag sized
     for the flights each device differentiates (two devices here), in float32 bytes; an
     adversarial run, another method or another platform gets none."""
-    from quadjax import compiling
+    from quadjax._base import compiling
 
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
     monkeypatch.delenv("JAX_PLATFORMS", raising=False)

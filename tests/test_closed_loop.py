@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 import quadjax
-from quadjax import reference
-from quadjax.compiling import jit
+from quadjax._base.compiling import jit
+from quadjax.loop.closed_loop import rollout, rollout_jit
+from quadjax.models import reference
 from quadjax.params import Integrator, RefDerivative, Saturation, as_arrays
-from quadjax.simulate import rollout, rollout_jit
 
 from .conftest import jit_cache_size
 
@@ -160,7 +160,7 @@ def test_the_seeded_tangents_are_exact_zeros_and_stay_in_their_flight():
     scan is linearised once): the primal is the state itself, the added tangents are zeros,
     and a non-finite cotangent of one flight's state reaches no other flight's per-flight
     source; shared leaves (the step counter) are left alone."""
-    from quadjax.simulate import _with_tangents
+    from quadjax.loop.closed_loop import _with_tangents
 
     batch = (3,)
     state = {"x": jnp.arange(6.0).reshape(2, 3), "k": jnp.asarray(4, jnp.int32)}

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 import quadjax
-from quadjax import compiling
+from quadjax._base import compiling
+from quadjax.analysis.sampling import trajectory_keys
+from quadjax.loop.closed_loop import rollout, rollout_jit
 from quadjax.params import as_arrays
-from quadjax.sampling import trajectory_keys
-from quadjax.simulate import rollout, rollout_jit
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the options are CPU's")
@@ -204,14 +204,14 @@ def _in_a_fresh_process(script: str, mode: str) -> dict:
 
 _SWEEP_IN_A_FRESH_PROCESS = """
 import json, sys
-from quadjax import compiling
+from quadjax._base import compiling
 active = compiling.whole_loops() if sys.argv[1] == "on" else False
 import jax, numpy as np, quadjax
-from quadjax.sweep import SweepSpec, run_sweep
+from quadjax.analysis.sweep import SweepSpec, run_sweep
 sc = quadjax.build(2, duration=0.3)
 r = run_sweep(sc, SweepSpec(8, 0.4))
-from quadjax.sampling import trajectory_keys, sample_factors
-from quadjax.sweep import batch_rollout
+from quadjax.analysis.sampling import trajectory_keys, sample_factors
+from quadjax.analysis.sweep import batch_rollout
 keys, _ = trajectory_keys(0, np.arange(64))
 f = np.asarray(sample_factors(0, np.arange(64), 0.4), np.float64)
 hlo = batch_rollout.lower(sc.params, keys, f, sc.ref_fn, sc.config.replace(record_every=0)).compile().as_text()
@@ -235,13 +235,13 @@ def test_a_sweep_with_its_loops_compiled_whole_flies_the_same_flights():
 
 _GRADIENT_IN_A_FRESH_PROCESS = r"""
 import json, sys
-from quadjax import compiling
+from quadjax._base import compiling
 flights = 8
 if sys.argv[1] == "on":
     assert compiling.whole_loops(compiling.step_loops_flag(flights, itemsize=8))
 import jax, jax.numpy as jnp, numpy as np, quadjax
-from quadjax import layout
-from quadjax.tuning.loss import LossWeights, flight_costs, training_config
+from quadjax._base import layout
+from quadjax.analysis.tuning.loss import LossWeights, flight_costs, training_config
 sc = quadjax.build(2, duration=0.3)
 config = training_config(sc.config)
 keys = jax.random.split(jax.random.key(0), flights)

@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 
 import quadjax
-from quadjax import reference, sampling
-from quadjax.compiling import jit
-from quadjax.controllers import CONTROLLERS
+from quadjax._base.compiling import jit
+from quadjax.analysis import sampling
+from quadjax.analysis.sweep import COLUMNS, SweepSpec
+from quadjax.loop.closed_loop import rollout, rollout_jit
+from quadjax.models import reference
+from quadjax.models.controllers import CONTROLLERS
 from quadjax.params import Saturation, as_arrays
-from quadjax.simulate import rollout, rollout_jit
-from quadjax.sweep import COLUMNS, SweepSpec
 
 from .conftest import jit_cache_size
 

@@ -15,7 +15,7 @@ import pytest
 from scipy import stats
 
 import quadjax
-from quadjax import estimators as E
+from quadjax.analysis import estimators as E
 
 
 def linear(dim, p):

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 import quadjax
-from quadjax.cli import main
-from quadjax.simulate import rollout_jit
+from quadjax.app.cli import main
+from quadjax.loop.closed_loop import rollout_jit
 
 from .conftest import jit_cache_size
 

@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 import quadjax
-from quadjax import files
-from quadjax import tuning as tune
-from quadjax.cli import main
+from quadjax._base import files
+from quadjax.analysis import tuning as tune
+from quadjax.app.cli import main
 
 # 4 chunks of 128 flights of 4 s: long enough (about a second each on 2 cores) that a kill
 # lands between chunks, short enough for the default suite
@@ -313,7 +313,8 @@ def test_raw_and_typed_keys_give_the_same_numbers():
 
 
 def test_compare_without_an_envelope_writes_its_table(tmp_path):
-    from quadjax import comparison, reports
+    from quadjax.analysis import comparison
+    from quadjax.app import reports
 
     r = comparison.compare(["afbc"], count=8, duration=0.5, envelope=0, scenario3_duration=0.5)
     assert r.envelopes == {} and len(r.rows) == 2 and r.to_pandas().shape[0] == 2

@@ -2,7 +2,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadjax import fuzzy
+from quadjax.models import fuzzy
 
 
 def naive_basis(v1, v2, c, s):

@@ -14,9 +14,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import quadjax
-from quadjax import inputs, plant
-from quadjax.checks import gains_from_mapping
-from quadjax.validation import ValidationError
+from quadjax._base.validation import ValidationError
+from quadjax.app import inputs
+from quadjax.loop.checks import gains_from_mapping
+from quadjax.models import plant
 from tests.helpers import run_cli
 
 
@@ -148,7 +149,7 @@ def test_float64_agrees_with_float32():
 @pytest.mark.optimized  # exact bits across one device (in-process) and two (the subprocess)
 def test_sigint_then_resume_gives_the_uninterrupted_metrics(tmp_path):
     # chunks long enough (128 flights of 4 s, a second or so each) that the signal lands
-    # mid-sweep; a CPU chunk is at least 64 flights per device (quadjax.sweep.LANES)
+    # mid-sweep; a CPU chunk is at least 64 flights per device (quadjax.analysis.sweep.LANES)
     args = ["sweep", "--scenario", "1", "--seeds", "384", "--inertia-spread", "0.4",
             "--duration", "4", "--chunk", "128", "--envelope", "0"]  # fmt: skip
     full = tmp_path / "full"
@@ -156,7 +157,7 @@ def test_sigint_then_resume_gives_the_uninterrupted_metrics(tmp_path):
     n_chunks = len(list((full / "chunks").glob("*.npz")))
     assert n_chunks >= 2
     part = tmp_path / "part"
-    proc = subprocess.Popen([sys.executable, "-m", "quadjax.cli", *args, "--out", str(part)],
+    proc = subprocess.Popen([sys.executable, "-m", "quadjax.app.cli", *args, "--out", str(part)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     t0 = time.time()
     while not list((part / "chunks").glob("*.npz")) if (part / "chunks").exists() else True:

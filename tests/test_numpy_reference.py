@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 import quadjax
-from quadjax.compiling import jit
+from quadjax._base.compiling import jit
+from quadjax.analysis.sampling import perturb, trajectory_keys
+from quadjax.loop.closed_loop import rollout
 from quadjax.params import as_arrays
-from quadjax.sampling import perturb, trajectory_keys
-from quadjax.simulate import rollout
 
 sys.path.insert(0, str(Path(__file__).parent.parent / "benchmarks"))
 from numpy_baseline import rollout_numpy  # noqa: E402

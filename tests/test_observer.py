@@ -3,8 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadjax import observer, plant
-from quadjax.observer import ObserverInputs
+from quadjax.models import observer, plant
+from quadjax.models.observer import ObserverInputs
 from quadjax.params import Gains, ObserverXY, Params, PhysParams, SimConfig, as_arrays
 
 

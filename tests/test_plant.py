@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadjax import plant
+from quadjax.models import plant
 from quadjax.params import Integrator, PhysParams, Saturation, SimConfig, as_arrays
 
 

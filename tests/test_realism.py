@@ -9,12 +9,12 @@ import pytest
 import scipy.linalg
 
 import quadjax
-from quadjax import observer, plant, sensors
-from quadjax.cli import main
-from quadjax.observer import ObserverInputs
+from quadjax._base.validation import ValidationError
+from quadjax.app.cli import main
+from quadjax.loop.closed_loop import rollout
+from quadjax.models import observer, plant, sensors
+from quadjax.models.observer import ObserverInputs
 from quadjax.params import Gains, Params, PhysParams, Realism, SimConfig, as_arrays
-from quadjax.simulate import rollout
-from quadjax.validation import ValidationError
 
 
 def _metrics(flight):
@@ -126,7 +126,7 @@ def test_cli_noise_file_errors_exit_2_in_one_line(tmp_path, capsys):
     f = tmp_path / "noise.json"
     g = tmp_path / "ok.json"
     g.write_text('{"x": 0.02, "period": 0.005}')
-    from quadjax import inputs
+    from quadjax.app import inputs
 
     r = inputs.load_sensor_noise(g)
     assert r.sensor_std[4] == 0.02 and r.sensor_std[0] == 0.017 and r.sensor_period == 0.005

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 import quadjax
-from quadjax import reliability as R
-from quadjax.cli import main
+from quadjax.analysis import reliability as R
+from quadjax.app.cli import main
 
 
 def _phi_minus(beta):

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import quadjax
-from quadjax.validation import ValidationError
+from quadjax._base.validation import ValidationError
 
 PKG = Path(quadjax.__file__).parent
 
@@ -91,12 +91,15 @@ def _imports(path: Path):
 
 def test_every_import_follows_the_layer_table_of_the_architecture_doc():
     names, layer = _layer_table()
-    assert len(names) == 6 and {"validation", "params", "simulate", "sweep", "cli"} <= set(layer)
+    assert len(names) == 6
+    tops = {p.stem if p.is_file() else p.name for p in PKG.iterdir()
+            if p.suffix == ".py" or (p.is_dir() and (p / "__init__.py").exists())}  # fmt: skip
+    assert set(layer) == tops - {"__init__", "__main__"}, "the table lists the folders"
     wrong = []
     for path in PKG.rglob("*.py"):
         src = _module_name(path)
-        if src == "quadjax":
-            continue  # the facade re-exports the API
+        if src in ("quadjax", "quadjax.__main__"):
+            continue  # the facade re-exports the API; __main__ runs the command line
         top = src.split(".")[1]
         if top not in layer:
             wrong.append(f"{src} is not in the table of docs/architecture.md")
@@ -116,9 +119,9 @@ def test_every_import_follows_the_layer_table_of_the_architecture_doc():
 def test_the_layer_check_catches_an_upward_import(tmp_path):
     names, layer = _layer_table()
     bad = tmp_path / "bad.py"
-    bad.write_text("def f():\n    from quadjax.cli import main\n")
+    bad.write_text("def f():\n    from quadjax.app.cli import main\n")
     targets = [t for t, _ in _imports(bad)]
-    assert targets == ["quadjax.cli"] and layer["cli"] > layer["plant"]
+    assert targets == ["quadjax.app.cli"] and layer["app"] > layer["models"]
 
 
 class ToyGains(NamedTuple):
@@ -131,7 +134,7 @@ class ToyGains(NamedTuple):
 
 
 def _toy_controller():
-    from quadjax.controllers import Controller, pid
+    from quadjax.models.controllers import Controller, pid
 
     def step(state, inputs, params, config):  # the PID's step with no integral action
         g = params.gains
@@ -145,7 +148,7 @@ def _toy_controller():
 
 
 def test_a_registered_controller_flies_simulate_sweep_and_tune_unchanged():
-    from quadjax.controllers import CONTROLLERS, register
+    from quadjax.models.controllers import CONTROLLERS, register
 
     toy = register(_toy_controller(), replace=True)
     try:
@@ -162,7 +165,7 @@ def test_a_registered_controller_flies_simulate_sweep_and_tune_unchanged():
 
 
 def test_register_refuses_a_controller_without_observer_gains_or_declarations():
-    from quadjax.controllers import register
+    from quadjax.models.controllers import register
 
     toy = _toy_controller()
 
@@ -184,7 +187,7 @@ def test_every_part_of_the_loop_has_the_one_step_shape():
     import inspect
     import typing
 
-    from quadjax import battery, controllers, observer, plant, wind
+    from quadjax.models import battery, controllers, observer, plant, wind
     from quadjax.params import SimConfig
 
     steps = {"plant": plant.step, "observer": observer.step, "wind": wind.step,
@@ -202,7 +205,7 @@ def test_every_part_of_the_loop_has_the_one_step_shape():
 
 def test_import_quadjax_does_not_import_matplotlib_or_optax():
     # both load where they are used (figures; the first tuning run or worst-case search)
-    code = ("import quadjax, quadjax.cli, sys; assert 'matplotlib' not in sys.modules; "
+    code = ("import quadjax, quadjax.app.cli, sys; assert 'matplotlib' not in sys.modules; "
             "assert 'optax' not in sys.modules; quadjax.plotting")  # fmt: skip
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
@@ -249,7 +252,7 @@ def test_an_out_that_cannot_be_created_exits_2_in_one_line(tmp_path):
     blocker.write_text("x")
     for out in (str(blocker / "sub"), "/proc/quadjax-cannot-create/x"):
         r = subprocess.run(
-            [sys.executable, "-m", "quadjax.cli", "simulate", "--duration", "0.1", "--out", out],
+            [sys.executable, "-m", "quadjax.app.cli", "simulate", "--duration", "0.1", "--out", out],
             capture_output=True, text=True, timeout=300,
         )  # fmt: skip
         assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 import quadjax
-import quadjax.metrics
-from quadjax import sampling, sweep
+import quadjax.loop.metrics
+from quadjax.analysis import sampling, sweep
+from quadjax.analysis.sweep import SweepSpec
+from quadjax.loop.closed_loop import block_length, rollout_jit
 from quadjax.params import as_arrays
-from quadjax.simulate import block_length, rollout_jit
-from quadjax.sweep import SweepSpec
 
 DURATION = 0.6
 
@@ -100,8 +100,9 @@ def test_batched_trajectory_equals_single_simulate(sc2, base):
 def test_one_device_equals_two_forced_cpu_devices(base, tmp_path):
     code = f"""
 import json, sys, numpy as np, jax, quadjax
-from quadjax import sampling, sweep
-from quadjax.sweep import SweepSpec
+from quadjax.analysis import sampling
+from quadjax.analysis import sweep
+from quadjax.analysis.sweep import SweepSpec
 assert len(jax.devices()) == 2, jax.devices()
 t = sweep.run_sweep(quadjax.build(2, duration={DURATION}), SweepSpec(12, 0.4, base_seed=3), chunk=4).table
 np.save(sys.argv[1], t)
@@ -163,7 +164,7 @@ def test_partition_covers_every_trajectory_once(count, procs):
 
 
 def test_cli_sweep_writes_the_contract(tmp_path):
-    from quadjax.cli import main
+    from quadjax.app.cli import main
 
     out = tmp_path / "sw"
     args = [
@@ -209,7 +210,7 @@ def test_cli_sweep_writes_the_contract(tmp_path):
     # one table of metrics: the same names in metrics.csv, summary.json and Flight.summary()
     names = set(header) - {"index", "seed", "inertia_x", "inertia_y", "inertia_z", "mass"}
     flight = quadjax.simulate(1, duration=0.5)
-    expected = set(quadjax.metrics.NAMES) | set(quadjax.metrics.LABELS)
+    expected = set(quadjax.loop.metrics.NAMES) | set(quadjax.loop.metrics.LABELS)
     assert names == set(s["metrics"]) == set(flight.summary()) == expected
     assert (out / "distributions.png").exists() and (out / "envelope.png").exists()
     before = (out / "metrics.csv").read_bytes()
@@ -284,7 +285,7 @@ def test_sweep_figures_fixed_margins_keep_every_label_on_the_canvas():
     flights) and a log axis."""
     import matplotlib.pyplot as plt
 
-    from quadjax import plotting
+    from quadjax.app import plotting
 
     rng = np.random.default_rng(0)
     table = rng.lognormal(-2.0, 0.5, (200_000, len(sweep.COLUMNS)))
@@ -308,7 +309,7 @@ def test_sweep_figures_fixed_margins_keep_every_label_on_the_canvas():
 def test_envelope_percentiles_are_nanpercentile_with_and_without_nan():
     """The envelope's bands: the fast path (no NaN) gives nanpercentile's numbers, and a
     diverged flight's NaN is still left out of its columns."""
-    from quadjax import plotting
+    from quadjax.app import plotting
 
     e = np.random.default_rng(1).lognormal(-2.0, 1.0, (32, 601))
     q = [5, 25, 50, 75, 95]

@@ -14,11 +14,14 @@ import optax
 import pytest
 
 import quadjax
-from quadjax import compiling, disturbance, inputs, reports, sampling
-from quadjax import tuning as tune
-from quadjax.compiling import jit
+from quadjax._base import compiling
+from quadjax._base.compiling import jit
+from quadjax.analysis import sampling
+from quadjax.analysis import tuning as tune
+from quadjax.analysis.sampling import sample_factors, trajectory_keys
+from quadjax.app import inputs, reports
+from quadjax.loop import disturbance
 from quadjax.params import Saturation, as_arrays
-from quadjax.sampling import sample_factors, trajectory_keys
 
 from .conftest import jit_cache_size
 
@@ -127,7 +130,7 @@ def test_per_flight_gradient_columns_are_each_flights_own():
 
 def test_gains_json_keeps_its_provenance_apart(tmp_path):
     """gains.json carries where it came from; --gains reads the arrays and ignores it."""
-    from quadjax import reports
+    from quadjax.app import reports
 
     sc = quadjax.build(2, duration=0.2)
     res = tune.TuneResult(quadjax.Gains(c1=np.array([1.0, 1, 1, 2, 2, 2])), ("c1",),
@@ -286,7 +289,7 @@ def test_bad_method_settings_are_refused_before_anything_flies():
     ],
 )
 def test_cli_tune_bad_settings_exit_2_in_one_line(args, flag, tmp_path, capsys):
-    from quadjax.cli import main
+    from quadjax.app.cli import main
 
     out = [] if args == ["--resume"] else ["--out", str(tmp_path / "o")]
     try:
@@ -299,11 +302,11 @@ def test_cli_tune_bad_settings_exit_2_in_one_line(args, flag, tmp_path, capsys):
 
 
 def test_the_adversary_raises_the_margin_within_its_ball():
-    from quadjax import disturbance as dist
-    from quadjax.falsification import MARGINS
+    from quadjax.analysis.falsification import MARGINS
+    from quadjax.analysis.sampling import draw_disturbance
+    from quadjax.loop import disturbance as dist
+    from quadjax.loop.closed_loop import rollout
     from quadjax.params import Saturation, as_arrays
-    from quadjax.sampling import draw_disturbance
-    from quadjax.simulate import rollout
 
     sc = quadjax.build(2, duration=1.0)
     cfg = sc.config.replace(record_every=0, saturation=Saturation.SMOOTH)
@@ -408,16 +411,16 @@ def test_gradient_noise_is_the_scale_of_each_flights_own_gradient():
 def test_the_gradient_split_over_two_devices_is_each_flights_own():
     """On two CPU devices (the CLI's layout) the flights' gradients are split over them,
     each flight's the unsplit one's to float32 rounding (XLA's classic loops round a flight's
-    transcendentals by its place in the loop: :data:`quadjax.sweep.LANES`; a flight given
+    transcendentals by its place in the loop: :data:`quadjax.analysis.sweep.LANES`; a flight given
     another's gradient would differ by several per cent), and a run's steps keep one
     compiled step."""
     code = """
 import jax, jax.numpy as jnp, numpy as np, quadjax
-from quadjax import tuning as tune
+from quadjax.analysis import tuning as tune
 from quadjax.params import as_arrays
-from quadjax.sampling import TRAIN_STREAM, draw_disturbance, stream_seed
-from quadjax.tuning import methods
-from quadjax.compiling import jit
+from quadjax.analysis.sampling import TRAIN_STREAM, draw_disturbance, stream_seed
+from quadjax.analysis.tuning import methods
+from quadjax._base.compiling import jit
 assert len(jax.devices()) == 2, jax.devices()
 methods.SPLIT_MIN_FLIGHTS = 1  # split these few flights too
 sc = quadjax.build(2, duration=0.2)

@@ -1,4 +1,4 @@
-"""quadjax.vecmath against NumPy's correctly rounded functions, in float64 and float32, and
+"""quadjax._base.vecmath against NumPy's correctly rounded functions, in float64 and float32, and
 its derivatives against the analytic ones and finite differences."""
 
 import jax
@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadjax import vecmath
-from quadjax.compiling import jit
+from quadjax._base import vecmath
+from quadjax._base.compiling import jit
 
 FUNCS = [("sin", vecmath.sin, np.sin), ("cos", vecmath.cos, np.cos),
          ("arctan", vecmath.arctan, np.arctan)]  # fmt: skip
@@ -81,7 +81,7 @@ def test_derivatives_are_the_analytic_ones_and_match_finite_differences(name, f,
 def test_layout_select_is_jnp_where_in_values_dtypes_and_derivatives(x64):
     """layout.select (the step's jnp.where without its jit wrapper) broadcasts, promotes
     and differentiates as jnp.where does, and nests no jaxpr of its own."""
-    from quadjax.layout import select
+    from quadjax._base.layout import select
 
     with jax.enable_x64(x64):
         dtype = jnp.float64 if x64 else jnp.float32

@@ -11,8 +11,8 @@ import scipy.linalg
 import scipy.signal
 
 import quadjax
-from quadjax import wind
-from quadjax.compiling import jit
+from quadjax._base.compiling import jit
+from quadjax.models import wind
 from quadjax.params import WindParams, as_arrays
 
 SIGMA = np.array([0.68, 0.68, 0.34])
@@ -189,9 +189,9 @@ def test_altitude_formulas_reproduce_the_papers_numbers_in_feet():
 @pytest.mark.parametrize("x64", [False, True])
 @pytest.mark.parametrize("written_out", [True, False])
 def test_batch_last_draws_are_jax_randoms_bit_for_bit(x64, written_out):
-    """quadjax.rng hashes batch-last; its numbers are jax.random's, exactly (in the other
+    """quadjax._base.rng hashes batch-last; its numbers are jax.random's, exactly (in the other
     counter layout, by calling jax.random)."""
-    from quadjax import rng
+    from quadjax._base import rng
 
     with jax.enable_x64(x64), jax.threefry_partitionable(written_out):
         assert rng.written_out() is written_out
@@ -214,7 +214,7 @@ def test_written_out_threefry_is_the_published_hash_and_jaxs_primitive():
     JAX's primitive bit for bit on random words."""
     from jax.extend.random import threefry2x32_p
 
-    from quadjax import rng
+    from quadjax._base import rng
 
     u32 = lambda v: jnp.asarray(v, jnp.uint32)  # noqa: E731
     known = [  # (key, counter) -> output, Random123's kat_vectors for threefry2x32_20
@@ -234,8 +234,8 @@ def test_written_out_threefry_is_the_published_hash_and_jaxs_primitive():
 
 def test_a_batch_flies_the_gusts_of_dryden_gust():
     """In a batch-last rollout every trajectory's gust is dryden_gust of its own key."""
-    from quadjax.sampling import trajectory_keys
-    from quadjax.simulate import rollout
+    from quadjax.analysis.sampling import trajectory_keys
+    from quadjax.loop.closed_loop import rollout
 
     sc = quadjax.build(2, duration=0.2, record_every=1)
     gk, _ = trajectory_keys(4, np.arange(3))

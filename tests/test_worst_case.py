@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 import quadjax
-from quadjax import disturbance as dist
-from quadjax import falsification, sampling
-from quadjax.cli import main
-from quadjax.compiling import jit
+from quadjax._base.compiling import jit
+from quadjax.analysis import falsification, sampling
+from quadjax.app.cli import main
+from quadjax.loop import disturbance as dist
+from quadjax.loop.closed_loop import rollout
 from quadjax.params import as_arrays
-from quadjax.simulate import rollout
 
 from .conftest import jit_cache_size
 
@@ -150,7 +150,7 @@ def test_replay_reproduces_the_worst_case(small_worst_case, tmp_path, capsys):
 def test_elasticities_match_finite_differences_float64():
     """d log M / d log theta of the sensitivity against central differences of log M in
     log theta, for a plant parameter, a gain channel and the gust scale, flight by flight."""
-    from quadjax import elasticities as S
+    from quadjax.analysis import elasticities as S
 
     with jax.enable_x64(True):
         sc = quadjax.build(2, duration=0.4)

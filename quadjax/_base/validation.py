@@ -1,0 +1,98 @@
+"""Checks of user input, run in Python before anything is compiled: the primitives.
+
+Every error is a :class:`ValidationError` (a ``ValueError``) whose message names the
+field, the value and the accepted range, and whose ``field`` attribute is that name (the
+CLI maps it onto its flag). This module imports nothing from quadjax; the checks of whole
+parameter sets live in :mod:`quadjax.loop.checks`, those of :class:`~quadjax.params.SimConfig` in
+its constructor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+
+import numpy as np
+
+
+class ValidationError(ValueError):
+    """Bad user input: the message names the field, the value and the accepted range."""
+
+    def __init__(self, message: str, field: str | None = None):
+        super().__init__(message)
+        self.field = field
+
+
+def fail(field, value, accepted):
+    raise ValidationError(f"{field} = {value!r} is invalid: expected {accepted}", field)
+
+
+def check_positive(field, value):
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        fail(field, value, "a positive number")
+    if not np.all(np.isfinite(arr)) or not np.all(arr > 0):
+        fail(field, value, "a positive number (> 0)")
+    return arr
+
+
+def check_range(field, value, lo, hi, lo_open=False, hi_open=True):
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        fail(field, value, "a number")
+    ok = math.isfinite(v) and (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
+    if not ok:
+        lb, rb = ("(" if lo_open else "["), (")" if hi_open else "]")
+        fail(field, value, f"a number in {lb}{lo}, {hi}{rb}")
+    return v
+
+
+def check_count(field, value):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        fail(field, value, "a positive integer (>= 1)")
+    return int(value)
+
+
+def check_seed(seed, field="seed"):
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**31:
+        fail(field, seed, f"an integer in [0, {2**31 - 1}]")
+    return int(seed)
+
+
+def check_choice(field, value, choices: type[enum.Enum]):
+    """``value`` as a member of the string enum ``choices`` (it may be given as its value)."""
+    try:
+        return choices(value)
+    except ValueError:
+        fail(field, value, f"one of {', '.join(repr(c.value) for c in choices)}")
+
+
+def check_bool(field, value):
+    if not isinstance(value, (bool, np.bool_)):
+        fail(field, value, "True or False")
+    return bool(value)
+
+
+def spec_field(default, help: str, *, flag: str | None = None, type=None, choices=None):
+    """A field of a spec dataclass that carries its default and its help: the one source
+    the command line builds its flags from (``quadjax.app.cli``). ``flag`` names the flag where
+    it differs from the field (``--seeds`` for ``count``), ``type`` where the default is
+    None, ``choices`` the accepted values."""
+    meta = {"help": help, "flag": flag, "type": type, "choices": choices}
+    return dataclasses.field(default=default, metadata=meta)
+
+
+#: The draw options every batch job shares, one home for their defaults and help.
+def inertia_spread_field():
+    return spec_field(0.4, "inertia factors uniform in [1-F, 1+F]")
+
+
+def mass_spread_field():
+    return spec_field(0.0, "mass factor uniform in [1-F, 1+F]")
+
+
+def seed_field(help: str = "base seed"):
+    return spec_field(0, help, flag="--seed")

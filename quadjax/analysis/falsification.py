@@ -1,0 +1,360 @@
+r"""Worst cases by gradient: the disturbance that drives a failure margin highest.
+
+The search space is the sweep's, made explicit (:class:`~quadjax.loop.disturbance.Disturbance`):
+
+- the factors of the inertia (x, y, z) and mass, inside the sweep's box
+  :math:`[1 - F, 1 + F]`;
+- every standard normal that drives the gust filters and the sensor noise, stacked in one
+  vector :math:`u`, inside the ball :math:`\lVert u \rVert \le \beta`.
+
+What the ball means: a flight's normals inside :math:`\lVert u \rVert \le \beta` add up
+to a coherent push of at most :math:`\beta` standard deviations, shaped in time and
+direction to hurt this controller most. A random flight of 10 s has :math:`\lVert u
+\rVert \approx 224` (50,000 normals), far outside the ball. The result is *the worst flight
+found* and the ball's radius; it is no probability bound. "No failure inside the ball"
+would bound p by :math:`\Phi(-\beta)` only if the failure region were a half-space, and
+this loop's failures come from the aggregate of a typical draw instead (docs/robustness.md
+measures it: tilt above the ball's worst in 6 of 100,000 random flights). For the
+probability, use :func:`quadjax.failure_probability`.
+
+``around="draws"`` searches near typical flights instead: the starts are the worst flights
+of the random batch, not scaled, and each stays within :math:`\lVert u - u_{start} \rVert
+\le R` (``radius``) and the factors' box: a random flight plus a coherent push of R
+standard deviations.
+
+The margins (:data:`MARGINS`) are in the metrics table's units: ``max_tilt`` [deg],
+``max_pos_err`` [m] (after the transient), ``pos_rms`` [m], and ``divergence``, the smooth
+distance to divergence ``flip_index`` of :mod:`quadjax.loop.metrics` (a log-sum-exp over the
+flight of the tilt over the flip limit; 1 or more: flipped or diverged).
+
+The method: multi-start, batch-parallel projected gradient ascent.
+
+1. A random batch (``explore`` of the budget) from the sweep's distribution; the starts
+   are the factors of its worst flights with their normals scaled into the ball, plus the
+   gradient's direction at the origin (no gust, nominal plant) taken to the ball's surface
+   (``around="draws"``: its worst flights as they are, the centres of their balls).
+2. Every start climbs at once (one batch-last rollout and its gradient per step): the
+   gradient of the normals and of the factors, each normalised per start, a step of
+   ``lr`` times the ball's radius (and of the box's half-width) decaying on a cosine
+   schedule (optax), then the projection back onto the ball and into the box.
+3. The worst point seen (diverged first, then the margin) is flown once more by the
+   replay path, :func:`replay`, whose numbers are the result.
+
+The budget counts flights simulated, the same way for the search and for random
+sampling: a flight whose gradient is taken counts once (the report gives the wall time
+beside it, and a gradient flight costs several forward ones).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from quadjax._base.compiling import jit
+from quadjax._base.progress import Progress
+from quadjax._base.validation import (
+    check_count,
+    check_range,
+    check_seed,
+    fail,
+    inertia_spread_field,
+    mass_spread_field,
+    seed_field,
+    spec_field,
+)
+from quadjax.analysis.sampling import draw_disturbance, stream_seed
+from quadjax.analysis.sweep import SweepSpec, run_sweep, shard_last
+from quadjax.loop import disturbance as dist
+from quadjax.loop.closed_loop import rollout
+from quadjax.loop.metrics import Metrics
+from quadjax.loop.scenarios import Scenario
+from quadjax.params import as_arrays
+
+
+def _tilt(m: Metrics):
+    return jnp.maximum(m.max_roll_deg, m.max_pitch_deg)
+
+
+def _pos_rms(m: Metrics):
+    return jnp.sqrt(m.rms_x**2 + m.rms_y**2 + m.rms_z**2)
+
+
+class Margin(NamedTuple):
+    name: str
+    unit: str
+    doc: str
+    of: Callable  # of(metrics) -> per-flight value (batch shape)
+
+
+MARGINS = {
+    m.name: m
+    for m in (
+        Margin("max_tilt", "deg", "max(max_roll_deg, max_pitch_deg)", _tilt),
+        Margin("max_pos_err", "m", "max position error after the transient", lambda m: m.max_pos_err),
+        Margin("pos_rms", "m", "sqrt(rms_x^2 + rms_y^2 + rms_z^2)", _pos_rms),
+        Margin("divergence", "", "flip_index: smooth distance to divergence (1: flipped)",
+               lambda m: m.flip_index),
+    )
+}  # fmt: skip
+
+#: Random draws of the search's exploration batch use this stream of the seed, so they
+#: never repeat the sweep's flights with the same seed.
+EXPLORE_STREAM = 0xBAD
+AROUND = ("origin", "draws")
+
+
+@dataclasses.dataclass(frozen=True)
+class WorstCaseSpec:
+    """What a worst-case search does (validated on construction)."""
+
+    margin: str = spec_field(
+        "max_tilt",
+        "what to maximise: " + "; ".join(f"{m.name} ({m.doc})" for m in MARGINS.values()),
+        choices=tuple(MARGINS),
+    )
+    beta: float = spec_field(
+        4.75,
+        "radius of the ball of the driving standard normals around the origin "
+        "(a coherent push of at most beta standard deviations; no probability bound)",
+    )
+    around: str = spec_field(
+        "origin",
+        "origin (the ball ||u|| <= beta) or draws (the worst flights of the random "
+        "batch, each within ||u - u_start|| <= radius)",
+        choices=AROUND,
+    )
+    radius: float = spec_field(3.0, "around draws: the push's radius R around each start")
+    inertia_spread: float = inertia_spread_field()
+    mass_spread: float = mass_spread_field()
+    budget: int = spec_field(
+        512, "flights simulated (a flight whose gradient is taken counts once)"
+    )
+    starts: int = spec_field(16, "ascents run in one batch")
+    explore: float = 0.25  # share of the budget spent on the random batch
+    lr: float = 0.3  # first step, as a fraction of beta and of the box's half-width
+    seed: int = seed_field()
+
+    def __post_init__(self):
+        if self.margin not in MARGINS:
+            fail("margin", self.margin, f"one of {', '.join(MARGINS)}")
+        object.__setattr__(self, "beta", check_range("beta", self.beta, 0.0, 40.0))
+        object.__setattr__(self, "radius", check_range("radius", self.radius, 0.0, 40.0))
+        if self.around not in AROUND:
+            fail("around", self.around, f"one of {', '.join(AROUND)}")
+        for name in ("inertia_spread", "mass_spread"):
+            object.__setattr__(self, name, check_range(name, getattr(self, name), 0.0, 1.0))
+        for name in ("budget", "starts"):
+            object.__setattr__(self, name, check_count(name, getattr(self, name)))
+        object.__setattr__(self, "explore", check_range("explore", self.explore, 0.0, 1.0))
+        object.__setattr__(self, "lr", check_range("lr", self.lr, 0.0, 2.0, lo_open=True))
+        object.__setattr__(self, "seed", check_seed(self.seed))
+        if self.steps < 1:
+            fail("budget", self.budget, f"at least {self.explore_count + 2 * self.starts} "
+                 f"flights: the random batch ({self.explore_count}) and two evaluations of "
+                 f"{self.starts} starts (one step)")  # fmt: skip
+
+    @property
+    def explore_count(self) -> int:
+        return max(self.starts, int(round(self.explore * self.budget)))
+
+    @property
+    def steps(self) -> int:
+        """Ascent steps of every start: the starts are evaluated ``steps + 1`` times (with
+        their gradients) after the random batch, within the budget."""
+        return (self.budget - self.explore_count) // self.starts - 1
+
+    @property
+    def spreads(self) -> np.ndarray:
+        return np.asarray([self.inertia_spread] * 3 + [self.mass_spread])
+
+
+class WorstCase(NamedTuple):
+    """The worst point found and how it was found."""
+
+    disturbance: dist.Disturbance  # one flight (batch shape ())
+    margin: float  # the margin of its replay, in MARGINS[margin_name]'s unit
+    margin_name: str
+    diverged: bool
+    metrics: dict | None  # every metric of the replay (quadjax.analysis.statistics.to_python)
+    flights: int  # flights simulated by the search
+    wall_s: float  # the search's wall time, compilation included
+    compile_s: float
+    history: list  # per step: the best margin so far, the flights so far
+    explore_worst: float  # the worst margin of the exploration batch
+    norm: float  # ||u|| of the worst point (<= beta around the origin)
+    push: float  # ||u - u_start|| of the worst point (around draws: <= radius; else = norm)
+
+
+def _margin_and_flag(metrics: Metrics, name: str):
+    return MARGINS[name].of(metrics), metrics.diverged
+
+
+def _rank(margin, diverged):
+    """Order of badness: a diverged flight beats any margin."""
+    return jnp.where(diverged, jnp.inf, margin)
+
+
+def project(d: dist.Disturbance, s, beta, spreads, centre: dist.Disturbance | None = None):
+    """Normals onto the ball ||u - centre|| <= beta (per flight; no centre: the origin),
+    box coordinates into [-1, 1]; the factors follow from the coordinates."""
+    names = leaf_names(d)
+    at = (lambda n: 0.0) if centre is None else (lambda n: getattr(centre, n))  # noqa: E731
+    offset = d._replace(**{n: getattr(d, n) - at(n) for n in names})
+    scale = jnp.minimum(1.0, beta / jnp.maximum(dist.norm(offset), 1e-30))
+    d = d._replace(**{n: at(n) + getattr(offset, n) * scale for n in names})
+    s = jnp.clip(s, -1.0, 1.0)
+    return d._replace(factors=1.0 + spreads[:, None] * s), s
+
+
+def normalised(tree):
+    """Each flight's part of ``tree`` divided by its Euclidean norm over the tree's leaves."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    b = leaves[0].shape[-1]
+    sq = sum(jnp.sum(x.reshape((-1, b)) ** 2, axis=0) for x in leaves)
+    inv = 1.0 / jnp.maximum(jnp.sqrt(sq), 1e-30)
+    return jax.tree_util.tree_map(lambda x: x * inv, tree)
+
+
+def _objective(normals, s, params, spreads, template, *, ref_fn, config, name):
+    d = template._replace(**normals, factors=1.0 + spreads[:, None] * s)
+    _, _, m = rollout(params, d, ref_fn, config, remat=True)
+    margin, diverged = _margin_and_flag(m, name)
+    return jnp.sum(margin), (margin, diverged)
+
+
+#: The margins and their gradients in the normals and the box coordinates: compiled once
+#: per (reference, config, margin); gains, factors, beta and seeds are traced.
+margin_and_grad = jit(
+    jax.value_and_grad(_objective, argnums=(0, 1), has_aux=True),
+    static_argnames=("ref_fn", "config", "name"),
+)
+
+
+@jit(static_argnames=("ref_fn", "config", "name"))
+def _margins(params, d, *, ref_fn, config, name):
+    return _margin_and_flag(rollout(params, d, ref_fn, config)[2], name)
+
+
+def leaf_names(d: dist.Disturbance) -> tuple:
+    return tuple(n for n in ("gust_init", "gust", "sensor") if getattr(d, n) is not None)
+
+
+def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> WorstCase:
+    """Run the search of the module docstring on scenario ``sc``. The result's ``margin``,
+    ``diverged`` and ``metrics`` are the search's own evaluation of its worst point (in a
+    batch); :func:`quadjax.app.api.worst_case` flies it again alone, as a replay does."""
+    if not isinstance(spec, WorstCaseSpec):
+        fail("spec", spec, "a quadjax.analysis.falsification.WorstCaseSpec")
+    t_start = time.perf_counter()
+    params = as_arrays(sc.params)
+    cfg = sc.config.replace(record_every=0)
+    dtype = jnp.result_type(float)
+    spreads = jnp.asarray(spec.spreads, dtype)
+    name, k = spec.margin, spec.starts
+    bar = Progress(spec.budget, progress, unit="flight")
+
+    # 1. the random batch: the sweep's distribution, on a stream of its own
+    seed = stream_seed(spec.seed, EXPLORE_STREAM)
+    idx = np.arange(spec.explore_count)
+    explore_d = shard_last(
+        draw_disturbance(seed, idx, spec.inertia_spread, spec.mass_spread, params, cfg)
+    )
+    static = {"ref_fn": sc.ref_fn, "config": cfg, "name": name}
+    margins, div = jax.block_until_ready(_margins(params, explore_d, **static))
+    bar.update(len(idx))
+    explore_worst = float(np.max(np.asarray(margins)))
+    draws = spec.around == "draws"
+    top = np.argsort(-np.asarray(_rank(margins, div)), kind="stable")[: k if draws else k - 1]
+
+    # 2. the starts: the origin (its first step goes to the ball's surface along the
+    # gradient), and the worst flights' factors with their normals scaled into the ball;
+    # around draws, the worst flights as they are, each the centre of its own ball
+    origin = dist.zeros(params, cfg, (k,))
+    leaves = leaf_names(origin)
+    picked = dist.take(explore_d, jnp.asarray(top))
+    half = jnp.maximum(spreads[:, None], 1e-30)
+    box = jnp.where(spreads[:, None] > 0, (picked.factors - 1.0) / half, 0.0)
+    if draws:
+        centre = shard_last(picked)
+        u, s, radius = {n: getattr(picked, n) for n in leaves}, box, spec.radius
+    else:
+        centre, radius = None, spec.beta
+        u = {n: jnp.concatenate([getattr(origin, n)[..., :1], getattr(picked, n)], axis=-1)
+             for n in leaves}  # fmt: skip
+        s = jnp.concatenate([jnp.zeros((4, 1), dtype), box], axis=-1)
+    d, s = project(origin._replace(**u), s, radius, spreads, centre)
+    u, s = shard_last(({n: getattr(d, n) for n in leaves}, s))
+
+    def grad_fn(u, s):
+        return margin_and_grad(u, s, params, spreads, origin, **static)
+
+    # 3. the ascent (optax loads here, not with the package: 0.07-0.1 s of every command)
+    import optax
+
+    opt = optax.sgd(optax.cosine_decay_schedule(spec.lr, max(spec.steps, 1), alpha=0.1))
+    state = opt.init((u, s))
+    best_rank, best, history = -np.inf, None, []
+    flights, compile_s = len(idx), None
+    for step in range(spec.steps + 1):
+        t0 = time.perf_counter()
+        (_, (margin, diverged)), (g_u, g_s) = grad_fn(u, s)
+        r = np.asarray(_rank(margin, diverged))
+        if compile_s is None:
+            compile_s = time.perf_counter() - t0
+        j = int(np.argmax(r))
+        if r[j] > best_rank:
+            best_rank = r[j]
+            best = ({n: u[n][..., j] for n in leaves}, s[:, j], float(margin[j]),
+                    bool(diverged[j]), j)  # fmt: skip
+        flights += k
+        history.append({"step": step, "flights": flights, "best_margin": max(
+            float(np.max(np.asarray(margin))), history[-1]["best_margin"] if history else -np.inf),
+            "diverged_found": bool(np.isinf(best_rank))})  # fmt: skip
+        bar.update(k, text=f"worst {name} {history[-1]['best_margin']:.4g}")
+        if step == spec.steps:
+            break
+        # each start's gradient, normalised, as a step of lr x the ball's radius (normals)
+        # and of lr x the box's half-width (factors); the origin jumps to the surface first
+        unit_u = normalised(g_u)
+        unit_s = g_s / jnp.maximum(jnp.max(jnp.abs(g_s), axis=0, keepdims=True), 1e-30)
+        updates, state = opt.update(
+            (jax.tree_util.tree_map(lambda x: -radius * x, unit_u), -2.0 * unit_s), state
+        )
+        u, s = optax.apply_updates((u, s), updates)
+        if step == 0 and not draws:
+            u = {n: u[n].at[..., 0].set(spec.beta * unit_u[n][..., 0]) for n in leaves}
+            s = s.at[:, 0].set(jnp.sign(g_s[:, 0]))
+        d, s = project(origin._replace(**u), s, radius, spreads, centre)
+        u = {n: getattr(d, n) for n in leaves}
+    bar.close()
+    best_u, best_s, margin, diverged, j = best
+    worst = dist.Disturbance(*(best_u.get(n) for n in ("gust_init", "gust", "sensor")),
+                             1.0 + spreads * best_s)  # fmt: skip
+    norm = float(dist.norm(worst))
+    push = norm if centre is None else float(_push(worst, dist.take(centre, j)))
+    return WorstCase(
+        worst, margin, name, diverged, None, flights, time.perf_counter() - t_start, compile_s,
+        history, explore_worst, norm, push,
+    )  # fmt: skip
+
+
+def _push(d: dist.Disturbance, centre: dist.Disturbance):
+    """||u - u_centre|| of one flight's normals."""
+    diff = [a - b for a, b in zip(dist.normals(d), dist.normals(centre), strict=True)]
+    return jnp.sqrt(sum(jnp.sum(x * x) for x in diff))
+
+
+def random_worst(sc: Scenario, spec: WorstCaseSpec, count: int, seed: int) -> dict:
+    """The worst margin of ``count`` random flights of the sweep's distribution, flown by
+    :func:`quadjax.analysis.sweep.run_sweep` with base seed ``seed`` (the flights ``quadjax sweep
+    --seed SEED`` flies), and its wall time: the baseline at an equal budget."""
+    r = run_sweep(sc, SweepSpec(count, spec.inertia_spread, spec.mass_spread, base_seed=seed))
+    margin = np.asarray(MARGINS[spec.margin].of(r.metrics), np.float64)
+    return {"flights": count, "worst": float(np.max(margin)), "diverged": int(r.summary["diverged"]),
+            "wall_s": r.summary["performance"]["wall_s"], "seed": seed}  # fmt: skip

@@ -1,0 +1,443 @@
+r"""Failure probabilities of flights: subset simulation and plain Monte Carlo
+(:mod:`quadjax.analysis.estimators`, chosen by ``auto``), and, for experts, FORM and importance
+sampling around the design point.
+
+The space is the standard-normal one of :mod:`quadjax.loop.disturbance`: the normals ``u``
+that drive the gusts and the sensor noise, and one normal ``z_f`` per perturbation factor,
+mapped to the sweep's uniform factor by its CDF, :math:`f = 1 + F (2 \Phi(z_f) - 1)`. So
+every flight of a sweep is a standard-normal point :math:`z`, and a failure event is the
+region where a limit state :math:`g(z) \ge 0`:
+
+- ``diverged``: :math:`g = \mathrm{flip\_index} - 1` (the flight flipped, left the bound or
+  turned non-finite);
+- ``tilt:DEG``: :math:`g = \mathrm{max\_tilt} - \mathrm{DEG}` (or diverged);
+- ``error:M``: :math:`g = \mathrm{max\_pos\_err} - M` (or diverged).
+
+The estimators, each with a 95 % interval and the flights it simulated:
+
+- **auto** (the default) and **subset**: :func:`quadjax.analysis.estimators.estimate_probability`
+  on the flight's own standard-normal point (some 50,000 coordinates for a 10 s flight):
+  a pilot of plain Monte Carlo, continued as Monte Carlo where it extrapolates to 30 or
+  more failures in the budget, as subset simulation otherwise. Its margin is continuous,
+  so intermediate levels exist: ``tilt:DEG`` is the max tilt minus DEG, ``error:M`` the
+  max position error minus M, ``diverged`` is ``flip_index - 1``, and a diverged flight's
+  margin is :math:`+\infty`. This is the estimate to read: it does not assume that
+  failures sit near one point. Each level is one batched rollout per move of its chains.
+
+- **mc**, plain Monte Carlo on the sweep's flights (:func:`quadjax.analysis.sweep.run_sweep`:
+  chunks, devices, processes): :math:`\hat p = k / N`, Wilson's score interval. It needs
+  about :math:`10 / p` flights for a usable estimate.
+The two below estimate **the failure mode around the design point**, not p: where failures
+come from the aggregate of a typical draw (this loop's tilt events, whose failing flights
+have the norm of any draw, about 224), they can be orders of magnitude low with a tight
+interval.
+
+- **form**, the first-order reliability method: the design point :math:`z^*` is the most
+  likely failing point, the one nearest the origin on :math:`g = 0`, found by the
+  Hasofer-Lind-Rackwitz-Fiessler iteration (a damped step to the linearised surface,
+  from the gradient of :math:`g` through the whole flight), several starts in one batch;
+  :math:`\hat p = \Phi(-\beta)`, :math:`\beta = \lVert z^* \rVert`. FORM has no sampling
+  interval; it is exact for a flat boundary and unreliable where the boundary curves
+  strongly or the failure region has several parts (then it sees only the nearest), and
+  the interval given is the importance-sampling check's when one is run.
+- **is**, importance sampling with the proposal :math:`N(z^*, I)` (the design point of
+  FORM, which costs its own gradient flights, counted): the sweep's own draws
+  :math:`z_i` shifted, :math:`x_i = z_i + z^*`, weighted by
+  :math:`w_i = \varphi(x_i) / \varphi(x_i - z^*) = \exp(-z^* \cdot z_i - \lVert z^*
+  \rVert^2 / 2)`. The estimate :math:`\hat p = \frac1N \sum_i 1[g(x_i) \ge 0] w_i` is
+  unbiased for any :math:`z^*`; its variance is estimated from the same samples, the
+  interval is the normal one, and the effective sample size :math:`(\sum w)^2 / \sum w^2`
+  of the failing samples says how many of them carry it. It is efficient when the failure
+  region sits around one design point; with several, it misses the others' share (a
+  mixture proposal would be the cure). The interval is the normal one, nominal only when
+  the weights are well behaved: with the proposal at the design point of a flat boundary
+  it covers at 95 % (tested); off it the weights are heavy-tailed and the interval
+  covers less at a few hundred samples (73 % in the test with the mean 2.1 beta off).
+  A run with no failing sample gives no interval: the proposal missed the failure
+  region.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.special import ndtr, ndtri
+
+from quadjax._base.compiling import jit
+from quadjax._base.progress import Progress
+from quadjax._base.validation import (
+    check_count,
+    check_range,
+    check_seed,
+    fail,
+    inertia_spread_field,
+    mass_spread_field,
+    seed_field,
+    spec_field,
+)
+from quadjax.analysis import estimators
+from quadjax.analysis.estimators import Z95, wilson
+from quadjax.analysis.sampling import draw_disturbance
+from quadjax.analysis.sweep import SweepSpec, run_sweep, shard_last
+from quadjax.loop import disturbance as dist
+from quadjax.loop.closed_loop import rollout
+from quadjax.loop.metrics import Metrics
+from quadjax.loop.scenarios import Scenario
+from quadjax.params import as_arrays
+
+METHODS = ("auto", "subset", "mc", "form", "is")
+
+
+def parse_event(text: str) -> tuple:
+    """``diverged``, ``tilt:DEG`` or ``error:M`` as (kind, threshold)."""
+    kind, _, value = str(text).partition(":")
+    if kind == "diverged" and not value:
+        return "diverged", None
+    if kind in ("tilt", "error") and value:
+        try:
+            x = float(value)
+        except ValueError:
+            x = float("nan")
+        hi = 90.0 if kind == "tilt" else 1e3
+        if 0 < x < hi:
+            return kind, x
+        fail("event", text, f"{kind}:X with X in (0, {hi:g})")
+    fail("event", text, "diverged, tilt:DEG or error:M")
+
+
+def limit_state(m: Metrics, event: tuple):
+    """(g, failed) per flight: the smooth limit state and the event's indicator."""
+    kind, x = event
+    if kind == "diverged":
+        return m.flip_index - 1.0, m.diverged
+    value = jnp.maximum(m.max_roll_deg, m.max_pitch_deg) if kind == "tilt" else m.max_pos_err
+    return value - x, m.diverged | (value > x)
+
+
+@dataclasses.dataclass(frozen=True)
+class FailureSpec:
+    """What to estimate, how, and with how many flights (validated on construction)."""
+
+    event: str = spec_field(
+        "diverged",
+        "diverged, tilt:DEG (max tilt above DEG) or error:M (max "
+        "position error after the transient above M)",
+    )
+    method: str = spec_field(
+        "auto",
+        "auto (plain Monte Carlo where a pilot sees enough failures, subset "
+        "simulation otherwise), subset, mc; for experts, the failure mode around the "
+        "design point only: form (Phi(-beta)) or is (importance sampling around it)",
+        choices=METHODS,
+    )
+    flights: int = spec_field(
+        10_000,
+        "flights of the estimate: auto and subset's whole budget, every level "
+        "and move included (form and is: their search is counted on top)",
+    )
+    inertia_spread: float = inertia_spread_field()
+    mass_spread: float = mass_spread_field()
+    seed: int = seed_field()
+    form_starts: int = 8  # HL-RF iterations run in one batch from this many starts
+    form_iterations: int = 8
+    p0: float = 0.1  # subset simulation's conditional probability per level
+    levels: int = 7  # subset simulation's level size is planned for this many levels
+
+    def __post_init__(self):
+        parse_event(self.event)
+        if self.method not in METHODS:
+            fail("method", self.method, f"one of {', '.join(METHODS)}")
+        for name in ("flights", "form_starts", "form_iterations", "levels"):
+            object.__setattr__(self, name, check_count(name, getattr(self, name)))
+        for name in ("inertia_spread", "mass_spread"):
+            object.__setattr__(self, name, check_range(name, getattr(self, name), 0.0, 1.0))
+        object.__setattr__(self, "seed", check_seed(self.seed))
+        object.__setattr__(self, "p0", check_range("p0", self.p0, 0.01, 0.5))
+        if self.method in ("auto", "subset") and self.flights < 100:
+            fail("flights", self.flights, "at least 100 for auto and subset (a level of "
+                 "10 chains of 10 flights)")  # fmt: skip
+
+    @property
+    def spreads(self) -> np.ndarray:
+        return np.asarray([self.inertia_spread] * 3 + [self.mass_spread])
+
+
+def is_estimate(failed, log_w, z: float = Z95) -> dict:
+    """The importance-sampling estimate of ``mean(failed * w)``: p, its standard error
+    (from the same samples), the normal interval (clipped at 0) and the effective sample
+    size of the failing samples."""
+    failed = np.asarray(failed, bool)
+    log_w = np.asarray(log_w, np.float64)
+    n, k = len(failed), int(failed.sum())
+    if k == 0:  # no failing sample: the proposal missed the failure region, no interval
+        return {"p": 0.0, "se": None, "ci_low": 0.0, "ci_high": None, "ess": 0.0,
+                "failures": 0}  # fmt: skip
+    terms = np.where(failed, np.exp(log_w), 0.0)
+    p = float(terms.mean())
+    se = float(terms.std(ddof=1) / math.sqrt(n)) if n > 1 else float("inf")
+    lw = log_w[failed]
+    lse = lambda x: float(np.logaddexp.reduce(x))  # noqa: E731
+    ess = math.exp(2 * lse(lw) - lse(2 * lw))  # (sum w)^2 / sum w^2, without underflow
+    return {"p": p, "se": se, "ci_low": max(0.0, p - z * se), "ci_high": p + z * se,
+            "ess": ess, "failures": k}  # fmt: skip
+
+
+def running(result: dict, points: int = 40) -> list:
+    """The estimate and interval after each of ``points`` prefixes of the estimate's
+    flights: ``[(flights simulated, p, lo, hi)]`` (the figure's curve)."""
+    if result.get("levels") and result["method"] == "subset":  # one point per level
+        rows, p = [], 1.0
+        for lv in result["levels"][:-1]:
+            p *= lv["p_conditional"]
+            rows.append((lv["flights"], p, np.nan, np.nan))
+        if result["p"] is not None:
+            rows.append((result["flights"], result["p"], result["ci_low"], result["ci_high"]))
+        return rows
+    tr = result.get("trace")
+    if tr is None:  # FORM: one point
+        return [(result["flights"], result["p"], result["p"], result["p"])]
+    failed = np.asarray(tr["failed"], bool)
+    extra = result["flights"] - len(failed)  # FORM's search, before the first sample
+    rows = []
+    for n in np.unique(np.linspace(max(2, len(failed) // points), len(failed), points).astype(int)):
+        if "log_w" in tr:
+            e = is_estimate(failed[:n], tr["log_w"][:n])
+            hi = e["ci_high"] if e["ci_high"] is not None else np.nan
+            rows.append((int(n + extra), e["p"], e["ci_low"], hi))
+        else:
+            k = int(failed[:n].sum())
+            rows.append((int(n + extra), k / n, *wilson(k, int(n))))
+    return rows
+
+
+def hlrf_step(z, g, grad, damping: float = 1.0):
+    """One Hasofer-Lind-Rackwitz-Fiessler step (rows: points): to the point of the
+    linearised surface g(z) + grad (z' - z) = 0 nearest the origin, damped."""
+    nrm2 = jnp.maximum(jnp.sum(grad**2, axis=0), 1e-30)
+    target = ((jnp.sum(grad * z, axis=0) - g) / nrm2) * grad
+    return z + damping * (target - z)
+
+
+# -- the loop in standard-normal space --------------------------------------------------
+
+
+def _factors(zf, spreads):
+    """Standard normals (4, *batch) -> the sweep's uniform factors."""
+    return 1.0 + spreads[:, None] * (2.0 * ndtr(zf) - 1.0)
+
+
+def _unit_factors(fac, spreads):
+    """The sweep's factors (4, *batch) -> their standard normals (0 where the spread is 0)."""
+    r = jnp.where(spreads[:, None] > 0, (fac - 1.0) / jnp.maximum(spreads[:, None], 1e-30), 0.0)
+    return ndtri(jnp.clip((r + 1.0) / 2.0, 1e-7, 1 - 1e-7))
+
+
+def _flatten(d: dist.Disturbance, zf):
+    """The standard-normal point (n, *batch) of a disturbance's normals and factor normals."""
+    batch = zf.shape[1:]
+    parts = [x.reshape((-1, *batch)) for x in dist.normals(d)] + [zf]
+    return jnp.concatenate(parts, axis=0)
+
+
+def _unflatten(z, template: dist.Disturbance, spreads):
+    batch = z.shape[1:]
+    out, i = {}, 0
+    for name in ("gust_init", "gust", "sensor"):
+        leaf = getattr(template, name)
+        if leaf is None:
+            continue
+        core = leaf.shape[: leaf.ndim - len(template.batch_shape)]
+        size = int(np.prod(core))
+        out[name] = z[i : i + size].reshape(core + batch)
+        i += size
+    zf = z[i : i + 4]
+    return template._replace(**out, factors=_factors(zf, spreads))
+
+
+@jit(static_argnames=("ref_fn", "config", "event"))
+def _g(params, d, *, ref_fn, config, event):
+    _, _, m = rollout(params, d, ref_fn, config)
+    return limit_state(m, event)
+
+
+def _g_of_z(z, params, template, spreads, *, ref_fn, config, event):
+    d = _unflatten(z, template, spreads)
+    _, _, m = rollout(params, d, ref_fn, config, remat=True)
+    g, failed = limit_state(m, event)
+    return jnp.sum(g), (g, failed)
+
+
+_g_and_grad = jit(
+    jax.value_and_grad(_g_of_z, has_aux=True), static_argnames=("ref_fn", "config", "event")
+)
+
+
+def _draws(sc, spec, start, count, params, cfg):
+    """Flights ``start .. start + count`` of the sweep's distribution: their disturbance
+    (batch last) and standard-normal points."""
+    idx = np.arange(start, start + count)
+    d = draw_disturbance(spec.seed, idx, spec.inertia_spread, spec.mass_spread, params, cfg)
+    spreads = jnp.asarray(spec.spreads, d.factors.dtype)
+    return d, _flatten(d, _unit_factors(d.factors, spreads))
+
+
+def margin(m: Metrics, event: tuple):
+    """The continuous margin of subset simulation: the limit state, +inf where the flight
+    diverged (its tilt or error may be NaN there)."""
+    g, _ = limit_state(m, event)
+    return jnp.where(m.diverged | jnp.isnan(g), jnp.inf, g)
+
+
+@jit(static_argnames=("ref_fn", "config", "event"))
+def _margin(params, z, template, spreads, *, ref_fn, config, event):
+    _, _, m = rollout(params, _unflatten(z, template, spreads), ref_fn, config)
+    return margin(m, event)
+
+
+def flight_limit_state(sc: Scenario, spec: FailureSpec, chunk: int):
+    """``(g, dim, unflatten)``: the flights' margin as a batch-last function of standard
+    normals ``u (dim, B)`` (flown ``chunk`` at a time, the last chunk padded, so one program
+    serves every batch size), the dimension, and the map of one point to its
+    :class:`~quadjax.loop.disturbance.Disturbance`."""
+    params = as_arrays(sc.params)
+    cfg = sc.config.replace(record_every=0)
+    event = parse_event(spec.event)
+    template = dist.zeros(params, cfg, (chunk,))
+    spreads = jnp.asarray(spec.spreads, template.factors.dtype)
+    dim = int(_flatten(template, template.factors).shape[0])
+    static = {"ref_fn": sc.ref_fn, "config": cfg, "event": event}
+
+    def g(u):
+        out = []
+        for s in range(0, u.shape[1], chunk):
+            z = u[:, s : s + chunk]
+            n = z.shape[1]
+            z = jnp.pad(z, ((0, 0), (0, chunk - n))) if n < chunk else z
+            out.append(np.asarray(_margin(params, shard_last(z), template, spreads, **static))[:n])
+        return np.concatenate(out)
+
+    def unflatten(u):
+        one = dist.zeros(params, cfg, (1,))
+        return dist.take(_unflatten(jnp.asarray(u)[:, None], one, spreads), 0)
+
+    return g, dim, unflatten
+
+
+def _rare_event(sc: Scenario, spec: FailureSpec, progress: bool) -> dict:
+    """auto and subset: :func:`quadjax.analysis.estimators.estimate_probability` on the flights."""
+    ns = int(round(1 / spec.p0))
+    nc = estimators.level_size(spec.flights, spec.p0, spec.levels) // ns
+    devices = jax.device_count()
+    chunk = max(devices, nc - nc % devices)
+    g, dim, unflatten = flight_limit_state(sc, spec, chunk)
+    say = (lambda text: print(f"  {text}", flush=True)) if progress else None
+    est = estimators.estimate_probability(
+        g, dim, method=spec.method, flights=spec.flights, seed=spec.seed, p0=spec.p0,
+        levels=spec.levels, progress=say,
+    )  # fmt: skip
+    out = est.to_dict()
+    out["worst"] = None if est.worst_u is None else unflatten(est.worst_u)
+    if est.trace is not None:
+        out["trace"] = {"failed": est.trace}
+    return out
+
+
+def design_point(sc: Scenario, spec: FailureSpec, progress: bool = False) -> dict:
+    """FORM's design point by batched HL-RF: ``{"z": (n,), "beta", "g", "flights",
+    "history"}``. Starts: the origin, and the sweep's first flights scaled to norm 3."""
+    params = as_arrays(sc.params)
+    cfg = sc.config.replace(record_every=0)
+    event = parse_event(spec.event)
+    k = spec.form_starts
+    template = dist.zeros(params, cfg, (k,))
+    spreads = jnp.asarray(spec.spreads, template.factors.dtype)
+    _, z_rand = _draws(sc, spec, 0, k, params, cfg)
+    z = z_rand * (3.0 / jnp.linalg.norm(z_rand, axis=0))
+    z = z.at[:, 0].set(0.0)
+    z = shard_last(z)
+    static = {"ref_fn": sc.ref_fn, "config": cfg, "event": event}
+    best, history = None, []
+    bar = Progress(spec.form_iterations, progress, unit="iteration")
+    for it in range(spec.form_iterations):
+        (_, (g, failed)), grad = _g_and_grad(z, params, template, spreads, **static)
+        beta = np.asarray(jnp.linalg.norm(z, axis=0))
+        gn = np.asarray(g)
+        # the nearest point on or past the surface so far
+        for j in np.flatnonzero(gn >= 0):
+            if best is None or beta[j] < best["beta"]:
+                best = {"z": np.asarray(z[:, j]), "beta": float(beta[j]), "g": float(gn[j])}
+        history.append({"iteration": it, "beta": beta.tolist(), "g": gn.tolist()})
+        bar.update(1, text=f"beta {best['beta']:.3f}" if best else "")
+        z = hlrf_step(z, g, grad, damping=0.5 if it else 1.0)
+    bar.close()
+    if best is None:  # no start reached the surface: take the one nearest to it
+        j = int(np.argmax(gn))
+        best = {"z": np.asarray(z[:, j]), "beta": float(beta[j]), "g": float(gn[j])}
+    return {**best, "flights": k * spec.form_iterations, "history": history}
+
+
+def failure_probability(sc: Scenario, spec: FailureSpec | None = None, *,
+                        progress: bool = False, chunk: int = 256, out=None,
+                        resume: bool = False) -> dict:  # fmt: skip
+    """Estimate the probability of ``spec.event`` under the sweep's distribution with
+    ``spec.method`` (see the module docstring). Returns ``{"p", "ci_low", "ci_high",
+    "flights", "method", "trace", ...}`` (``flights`` counts every flight simulated, FORM's
+    search included; ``trace`` holds each estimate flight's ``failed`` flag and, for IS,
+    its ``log_w``). Plain Monte Carlo runs :func:`quadjax.analysis.sweep.run_sweep`, with ``out``
+    and ``resume`` as there (its chunks are kept and reused)."""
+    spec = FailureSpec() if spec is None else spec
+    if not isinstance(spec, FailureSpec):
+        fail("spec", spec, "a quadjax.analysis.reliability.FailureSpec")
+    event = parse_event(spec.event)
+    t0 = time.perf_counter()
+    base = {"method": spec.method, "event": spec.event}
+    if spec.method in ("auto", "subset"):
+        r = _rare_event(sc, spec, progress)
+        return {**r, "event": spec.event, "requested": spec.method,
+                "wall_s": time.perf_counter() - t0}  # fmt: skip
+    if spec.method == "mc":
+        r = run_sweep(sc, SweepSpec(spec.flights, spec.inertia_spread, spec.mass_spread,
+                                    base_seed=spec.seed), progress=progress, out=out,
+                      resume=resume)  # fmt: skip
+        m = jax.tree_util.tree_map(jnp.asarray, r.metrics)
+        failed = np.asarray(limit_state(m, event)[1])
+        k = int(failed.sum())
+        lo, hi = wilson(k, spec.flights)
+        return {**base, "p": k / spec.flights, "ci_low": lo, "ci_high": hi,
+                "flights": spec.flights, "failures": k, "wall_s": time.perf_counter() - t0,
+                "trace": {"failed": failed}}  # fmt: skip
+    dp = design_point(sc, spec, progress=progress)
+    base.update(beta=dp["beta"], design_g=dp["g"], design_flights=dp["flights"],
+                design_converged=dp["g"] >= 0)  # fmt: skip
+    if spec.method == "form":
+        p = 0.5 * math.erfc(dp["beta"] / math.sqrt(2))
+        return {**base, "p": p, "ci_low": None, "ci_high": None, "flights": dp["flights"],
+                "wall_s": time.perf_counter() - t0, "design_point": dp}  # fmt: skip
+    # importance sampling around the design point, on the sweep's own draws
+    params = as_arrays(sc.params)
+    cfg = sc.config.replace(record_every=0)
+    spreads = jnp.asarray(spec.spreads, jnp.result_type(float))
+    shift = jnp.asarray(dp["z"])
+    failed_all, log_w_all = [], []
+    bar = Progress(spec.flights, progress, unit="flight")
+    for start in range(0, spec.flights, chunk):
+        n = min(chunk, spec.flights - start)
+        d, z = _draws(sc, spec, start, chunk, params, cfg)
+        x = shard_last(z + shift[:, None])
+        _, failed = _g(params, _unflatten(x, d, spreads), ref_fn=sc.ref_fn, config=cfg,
+                       event=event)  # fmt: skip
+        log_w = -(shift @ z) - 0.5 * jnp.sum(shift**2)
+        failed_all.append(np.asarray(failed)[:n])
+        log_w_all.append(np.asarray(log_w, np.float64)[:n])
+        bar.update(n)
+    bar.close()
+    failed, log_w = np.concatenate(failed_all), np.concatenate(log_w_all)
+    est = is_estimate(failed, log_w)
+    return {**base, **est, "flights": spec.flights + dp["flights"],
+            "wall_s": time.perf_counter() - t0, "design_point": dp,
+            "trace": {"failed": failed, "log_w": log_w}}  # fmt: skip

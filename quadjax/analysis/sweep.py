@@ -1,0 +1,460 @@
+r"""Monte-Carlo robustness sweeps: execution in jit-compiled chunks sharded over every local
+device, and resume.
+
+What a sweep computes is a :class:`SweepSpec` (how many trajectories, the spreads, the base
+seed) applied to a scenario; the draws of trajectory ``i`` come from (seed, i) alone
+(:mod:`quadjax.analysis.sampling`), so results do not depend on the sweep's size, the chunk size, the
+number of devices or of hosts.
+
+Execution: each chunk is one jitted batch :func:`~quadjax.loop.closed_loop.rollout` (batch-last,
+:mod:`quadjax._base.layout`) with the batch axis sharded over a 1-D device mesh
+(``jax.sharding``). On a CPU-only machine the CLI exposes every core as a
+device (``--xla_force_host_platform_device_count``) unless the user set ``XLA_FLAGS`` or
+``JAX_PLATFORMS``. Metrics are computed in the graph, so memory is O(chunk), not
+O(chunk x steps). Finished chunks are saved under ``DIR/chunks/``, named by the hash of
+the spec and the scenario, each with a checksum and that hash inside
+(:func:`quadjax._base.files.write_checked_npz`); ``resume=True`` reuses those that verify, which
+gives exactly the results of an uninterrupted run, and sets aside (renames) and recomputes
+any that do not.
+
+Multi-host: start every process with ``jax.distributed.initialize(...)`` and call
+:func:`run_sweep` in each; process ``p`` of ``P`` takes the contiguous share
+:func:`partition` ``(count, p, P)`` of the trajectories, and the metrics are gathered with
+``multihost_utils.process_allgather`` so that every process holds (and process 0 writes)
+the whole table.
+
+The table has the columns :data:`COLUMNS`: the index, the base seed, the four
+perturbation factors, then every metric of :data:`quadjax.loop.metrics.TABLE`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import multihost_utils
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from quadjax._base import files
+from quadjax._base.compiling import compile_beside, jit, whole_loop_options, whole_loops_active
+from quadjax._base.progress import Progress
+from quadjax._base.validation import (
+    check_count,
+    check_range,
+    check_seed,
+    fail,
+    inertia_spread_field,
+    mass_spread_field,
+    seed_field,
+    spec_field,
+)
+from quadjax.analysis import statistics
+from quadjax.analysis.sampling import perturb, sample_factors, trajectory_keys
+from quadjax.loop import metrics
+from quadjax.loop.closed_loop import block_length, position_error, rollout
+from quadjax.loop.scenarios import Scenario
+from quadjax.params import as_arrays
+
+DRAW_COLUMNS = ("index", "seed", "inertia_x", "inertia_y", "inertia_z", "mass")
+COLUMNS = DRAW_COLUMNS + metrics.NAMES
+_BOOL_COLUMNS = frozenset(m.name for m in metrics.TABLE if m.kind is bool)
+_BYTES_PER_TRAJ = 64 * 1024  # conservative device memory per trajectory in a chunk
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSpec:
+    """What a sweep computes on a scenario (validated on construction)."""
+
+    count: int = spec_field(256, "number of trajectories", flag="--seeds")
+    inertia_spread: float = inertia_spread_field()
+    mass_spread: float = mass_spread_field()
+    base_seed: int = seed_field()
+    envelope: int = spec_field(0, "also record the time series of the first K trajectories")
+
+    def __post_init__(self):
+        object.__setattr__(self, "count", check_count("seeds", self.count))
+        object.__setattr__(self, "inertia_spread",
+                           check_range("inertia_spread", self.inertia_spread, 0.0, 1.0))  # fmt: skip
+        object.__setattr__(self, "mass_spread",
+                           check_range("mass_spread", self.mass_spread, 0.0, 1.0))  # fmt: skip
+        object.__setattr__(self, "base_seed", check_seed(self.base_seed, "seed"))
+        if (
+            isinstance(self.envelope, bool)
+            or not isinstance(self.envelope, int)
+            or self.envelope < 0
+        ):
+            fail("envelope", self.envelope, "a non-negative integer")
+
+    def key(self, sc: Scenario, dtype: str) -> str:
+        """Hash naming the chunk files: the draws (not the count: a longer sweep may reuse a
+        shorter one's chunks) and everything about the scenario that changes a result."""
+        d = {"spreads": [self.inertia_spread, self.mass_spread], "seed": self.base_seed,
+             "scenario": describe(sc), "dtype": dtype}  # fmt: skip
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepResult:
+    """A sweep's table and summary: one row per flight, columns by name (:data:`COLUMNS`:
+    the draws, then every metric of :data:`quadjax.loop.metrics.TABLE`)."""
+
+    table: np.ndarray  # (count, len(COLUMNS)) float64; booleans as 0 / 1
+    summary: dict  # what summary.json holds
+    spec: SweepSpec
+    controller: str
+    envelope: dict | None = None  # {"t": (T,), "pos_err": (K, T)} of the first K flights
+    columns: tuple = COLUMNS
+
+    def __len__(self) -> int:
+        return len(self.table)
+
+    def column(self, name: str) -> np.ndarray:
+        """One column by name (booleans as bool)."""
+        if name not in self.columns:
+            fail("column", name, f"one of {', '.join(self.columns)}")
+        x = self.table[:, self.columns.index(name)]
+        return x > 0.5 if name in _BOOL_COLUMNS else x
+
+    @property
+    def diverged(self) -> np.ndarray:
+        return self.column("diverged")
+
+    @property
+    def position_rms(self) -> np.ndarray:
+        """Per flight, sqrt(rms_x^2 + rms_y^2 + rms_z^2) [m]."""
+        return position_rms(self.table)
+
+    @property
+    def metrics(self) -> metrics.Metrics:
+        """Every metric as a column (numpy, booleans as bool), in the in-graph
+        :class:`~quadjax.loop.metrics.Metrics` the margins and limit states read."""
+        return metrics.Metrics(*(self.column(n) for n in metrics.NAMES))
+
+    def to_pandas(self):
+        """The table as a pandas DataFrame (index and seed as integers, flags as bools, the
+        controller as a column). Needs pandas: ``pip install 'quadjax[jupyter]'``."""
+        try:
+            import pandas as pd
+        except ImportError:  # pragma: no cover - depends on the environment
+            raise ImportError("SweepResult.to_pandas needs pandas: pip install "
+                              "'quadjax[jupyter]' (or pip install pandas)") from None  # fmt: skip
+        data = {}
+        for name in self.columns:
+            x = self.column(name)
+            data[name] = x.astype(np.int64) if name in ("index", "seed") else x
+        df = pd.DataFrame(data)
+        df.insert(len(DRAW_COLUMNS), "controller", self.controller)
+        return df
+
+
+def describe(sc: Scenario) -> dict:
+    """The scenario as plain JSON: number, static config and every parameter."""
+    cfg = {f.name: getattr(getattr(sc.config, f.name), "value", getattr(sc.config, f.name))
+           for f in dataclasses.fields(sc.config)}  # fmt: skip
+    leaves = jax.tree_util.tree_flatten_with_path(sc.params)[0]
+    params = {jax.tree_util.keystr(path): np.asarray(x, np.float64).tolist() for path, x in leaves}
+    return {"scenario": sc.number, "config": cfg, "params": params}
+
+
+def position_rms(table: np.ndarray) -> np.ndarray:
+    """Per flight, sqrt(rms_x^2 + rms_y^2 + rms_z^2) [m] from a table of :data:`COLUMNS`."""
+    return np.sqrt(sum(table[:, COLUMNS.index(f"rms_{a}")] ** 2 for a in "xyz"))
+
+
+def partition(count: int, process_index: int, process_count: int) -> range:
+    """The contiguous share of ``range(count)`` that process ``process_index`` computes."""
+    if not 0 <= process_index < process_count:
+        fail("process_index", process_index, f"an integer in [0, {process_count})")
+    base, extra = divmod(count, process_count)
+    start = process_index * base + min(process_index, extra)
+    return range(start, start + base + (process_index < extra))
+
+
+def device_mesh(devices=None) -> Mesh:
+    """The 1-D mesh (axis ``batch``) of ``devices`` (default: the local ones) that batches
+    are split over."""
+    return Mesh(np.asarray(jax.local_devices() if devices is None else devices), ("batch",))
+
+
+def shard_last(tree):
+    """Every leaf's last (batch) axis split over the local devices where it divides evenly
+    (the sweep's layout; the CLI makes a CPU's cores its devices)."""
+    mesh, n = device_mesh(), len(jax.local_devices())
+
+    def put(x):
+        if x is None or x.ndim == 0 or x.shape[-1] % n:
+            return x
+        return jax.device_put(x, NamedSharding(mesh, PartitionSpec(*([None] * (x.ndim - 1)),
+                                                                    "batch")))  # fmt: skip
+
+    return jax.tree_util.tree_map(put, tree)
+
+
+@jit(static_argnames=("ref_fn", "config", "record", "probe_count"), options=whole_loop_options)
+def batch_rollout(params, gust_keys, factors, ref_fn, config, record=False, probe_count=0):
+    """The batch of flights with gust keys ``gust_keys`` (B,) and perturbation ``factors``
+    (B, 4) (rows as :func:`~quadjax.analysis.sampling.sample_factors` gives them): metrics (each
+    (B,)), and samples if asked (batch last: ``pos`` is (T, 3, B)), or with ``probe_count``
+    the position error of the batch's first ``probe_count`` flights at every block's start
+    and at the end, (T, probe_count), read inside the same compiled loop
+    (:func:`quadjax.loop.closed_loop.position_error`)."""
+
+    def probe(s, p):
+        return position_error(s, p, ref_fn, config)[:probe_count]
+
+    _, samples, m = rollout(perturb(params, factors.T), gust_keys, ref_fn, config,
+                            probe=probe if probe_count else None)  # fmt: skip
+    return (samples if record or probe_count else None), m
+
+
+def metrics_table(indices, base_seed, factors, m: metrics.Metrics) -> np.ndarray:
+    """Rows of :data:`COLUMNS` (float64; booleans as 0 / 1)."""
+    cols = [np.asarray(indices), np.full(len(indices), base_seed), *np.asarray(factors).T]
+    cols += [np.asarray(getattr(m, name)) for name in metrics.NAMES]
+    return np.stack([np.asarray(c, dtype=np.float64) for c in cols], axis=1)
+
+
+#: Flights per device in a CPU chunk come in multiples of this. The loops that
+#: :data:`quadjax._base.compiling.CPU_COMPILER_OPTIONS` select run a vectorised body and a scalar remainder whose
+#: transcendentals round differently (by about 2e-6 in float32), so a flight's result would
+#: depend on its position in the chunk, and a sweep on its chunk size; padding every
+#: device's share to a multiple of 64 flights keeps every flight in the vectorised body.
+#: Shares of 128 flights and more then agree to the last bit whatever the chunking (128,
+#: 192, 256, 512 and 1024 measured, on one device and on two; two chunkings are tested
+#: equal). A share of exactly 64 compiles to other code and differs from them in the last
+#: bits (15 of the 4800 numbers of a 160-flight sweep, 2e-7 relative), so a sweep of at
+#: most 64 flights per device, or one chunked that finely, is not bit-equal to a larger one.
+LANES = 64
+
+
+def _free_bytes() -> int:
+    """Memory free to one device: its own report, or (CPU devices report nothing) the
+    machine's available memory."""
+    try:
+        stats = jax.local_devices()[0].memory_stats() or {}
+        free = stats.get("bytes_limit", 0) - stats.get("bytes_in_use", 0)
+    except Exception:  # noqa: BLE001 - CPU devices report nothing
+        free = 0
+    if free <= 0:
+        free = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+    return int(free)
+
+
+#: Flights per device in a default CPU chunk. With the steps' loop compiled whole
+#: (:data:`quadjax._base.compiling.WHOLE_LOOPS_FLAG`) a share of 512 keeps a step's arrays in
+#: the core's cache and ran fastest: scenario 1 at 4096 x 10 s, 14.3-15.2 M steps/s in
+#: chunks of 2 x 512 against 13.3-13.5 in one chunk of 2 x 2048, scenario 2 9.9-10.0
+#: against 8.4-8.6. Without it 2 x 512 was as fast or faster too (9.3 against 8.5 for
+#: scenario 2, one process; docs/results.md).
+CPU_SHARE = 512
+
+
+def default_chunk(n_devices: int) -> int:
+    """Chunk size from memory: metrics-only chunks need O(chunk) memory (a quarter of what
+    is free), at most 8192 flights, and on CPU :data:`CPU_SHARE` flights a device."""
+    most = CPU_SHARE * n_devices if jax.default_backend() == "cpu" else 8192
+    size = max(n_devices, min(most, _free_bytes() // 4 // _BYTES_PER_TRAJ))
+    return int(size // n_devices * n_devices)
+
+
+def check_chunk(chunk: int, n_devices: int) -> int:
+    """A chunk size this machine can hold: at most the free memory over the conservative
+    per-trajectory estimate, on every device."""
+    chunk = check_count("chunk", chunk)
+    most = n_devices * max(1, _free_bytes() // _BYTES_PER_TRAJ)
+    if chunk > most:
+        fail("chunk", chunk, f"at most {most} trajectories per chunk on this machine "
+             f"({_free_bytes() / 2**30:.1f} GiB free, {_BYTES_PER_TRAJ // 1024} KiB per "
+             "trajectory)")  # fmt: skip
+    return chunk
+
+
+def run_sweep(
+    sc: Scenario,
+    spec: SweepSpec,
+    *,
+    chunk: int | None = None,
+    out: Path | None = None,
+    resume: bool = False,
+    progress: bool = False,
+    while_compiling: Callable[[], Any] | None = None,
+) -> SweepResult:
+    """Run ``spec`` on ``sc``; returns a :class:`SweepResult` (with the envelope's time
+    series if ``spec.envelope``).
+
+    With ``out``, finished chunks are saved under ``out/chunks`` as they complete (and reused
+    with ``resume``). ``while_compiling``: a task that the caller needs done after the
+    chunk's compilation, run beside it (:func:`quadjax._base.compiling.compile_beside`: the sweep
+    command's figures' imports, the tuning command's first gradient).
+    """
+    if not isinstance(spec, SweepSpec):
+        fail("spec", spec, "a quadjax.analysis.sweep.SweepSpec")
+    n_dev = len(jax.local_devices())
+    if chunk is not None:
+        chunk = check_chunk(chunk, n_dev)
+    mine = partition(spec.count, jax.process_index(), jax.process_count())
+    # never larger than this process's share (padding costs compute), always a whole number
+    # of LANES per device (the batch is sharded evenly, and every flight is computed by the
+    # vectorised body of XLA's loops: see LANES)
+    quantum = n_dev * (LANES if jax.default_backend() == "cpu" else 1)
+    chunk = min(chunk or default_chunk(n_dev), max(len(mine), 1))
+    chunk = max(quantum, math.ceil(chunk / quantum) * quantum)
+    cfg = sc.config.replace(record_every=0)
+    params = as_arrays(sc.params)
+    dtype = str(jnp.result_type(float))
+    key = spec.key(sc, dtype)
+
+    sharding = NamedSharding(device_mesh(), PartitionSpec("batch"))
+    chunk_dir = None if out is None else Path(out) / "chunks"
+    bar = Progress(len(mine), progress)
+    tables, compile_s, steady_time, steady_traj = [], None, 0.0, 0
+    # the envelope's flights (the sweep's first ones) are probed inside the chunks that fly
+    # them: no second rollout, no second compilation
+    n_env = min(spec.envelope, spec.count)
+    probe_count = min(n_env, chunk)
+    env_parts: dict[int, np.ndarray] = {}  # first flight index -> (T, flights)
+    t_start = time.perf_counter()
+    for start in range(mine.start, mine.stop, chunk):
+        idx = np.arange(start, min(start + chunk, mine.stop))
+        path = None if chunk_dir is None else chunk_dir / f"{key}_{start:09d}_{len(idx)}.npz"
+        if resume and path is not None and path.exists():
+            table = _reuse_chunk(path, key, idx, bar.write)
+            if start < n_env:
+                env_parts.clear()  # a reused chunk was not probed: the envelope is flown apart
+            if table is not None:
+                tables.append(table)
+                bar.update(len(idx))
+                continue
+        # keep one compiled shape: pad a short last chunk by repeating its last trajectory
+        idx_run = np.concatenate([idx, np.full(chunk - len(idx), idx[-1])])
+        gkeys, _ = trajectory_keys(spec.base_seed, idx_run)
+        factors = sample_factors(spec.base_seed, idx_run, spec.inertia_spread, spec.mass_spread)
+        gkeys = jax.device_put(gkeys, sharding)
+        f_dev = jax.device_put(np.asarray(factors, dtype), sharding)
+        t0 = time.perf_counter()
+        if compile_s is None:
+            lowered = batch_rollout.lower(params, gkeys, f_dev, sc.ref_fn, cfg,
+                                          probe_count=probe_count)  # fmt: skip
+            compiled = compile_beside(lowered, while_compiling)
+            compile_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+        probed, m = compiled(params, gkeys, f_dev)
+        m = jax.block_until_ready(m)
+        if start < n_env:
+            env_parts[start] = np.asarray(probed)[:, : min(n_env - start, len(idx))]
+        dt_run = time.perf_counter() - t0
+        steady_time += dt_run
+        steady_traj += len(idx_run)
+        m = jax.tree_util.tree_map(lambda x: np.asarray(x)[: len(idx)], m)
+        table = metrics_table(idx, spec.base_seed, factors[: len(idx)], m)
+        if path is not None:
+            files.write_checked_npz(path, key, table=table)
+        tables.append(table)
+        bar.update(len(idx), len(idx_run) / dt_run)
+    bar.close()
+    wall = time.perf_counter() - t_start
+    table = np.concatenate(tables) if tables else np.zeros((0, len(COLUMNS)))
+    if jax.process_count() > 1:
+        table = _gather(table, spec.count)
+        # every process's steady-state work and time: the group's rate is their total work
+        # over the slowest process's time
+        each = np.asarray(multihost_utils.process_allgather(
+            np.asarray([steady_traj, steady_time, compile_s or 0.0]), tiled=False))  # fmt: skip
+        steady_traj, steady_time = int(each[:, 0].sum()), float(each[:, 1].max())
+        compile_s = float(each[:, 2].max())
+    perf = {
+        "traj_steps_per_s": (steady_traj * cfg.n_steps / steady_time) if steady_time else None,
+        "compile_s": compile_s,
+        "wall_s": wall,
+        "chunk": chunk,
+        "devices": [str(d) for d in jax.local_devices()],
+        "process_count": jax.process_count(),
+        "jax_version": jax.__version__,
+        "dtype": dtype,
+        "whole_loops": whole_loops_active(),  # how the chunk was compiled (compiling)
+    }
+    summary = {
+        "config": {
+            **dataclasses.asdict(spec),
+            "scenario": sc.number,
+            "controller": cfg.controller,
+            "observer_xy": cfg.observer_xy.value,
+            "duration": cfg.duration,
+        },  # fmt: skip
+        "scenario": describe(sc),
+        **statistics.statistics(table[:, len(DRAW_COLUMNS) :], cfg.controller),
+        "seeds": {"base_seed": spec.base_seed, "indices": [0, spec.count - 1]},
+        "performance": {k: (_finite(v) if isinstance(v, float) else v) for k, v in perf.items()},
+    }
+    if not n_env:
+        envelope = None
+    elif sum(p.shape[1] for p in env_parts.values()) == n_env:
+        err = np.concatenate([env_parts[k] for k in sorted(env_parts)], axis=1).T
+        envelope = {"t": _probe_times(cfg), "pos_err": err}
+    else:  # its chunk was reused from disk, or flown by another process
+        envelope = envelope_series(sc, params, spec)
+    return SweepResult(table, summary, spec, cfg.controller, envelope)
+
+
+def _reuse_chunk(path: Path, key: str, idx: np.ndarray, note) -> np.ndarray | None:
+    """A finished chunk's table, verified (checksum, spec, rows); None if it cannot be
+    trusted, after setting the file aside and saying so in one line (``note``)."""
+    try:
+        table = files.read_checked_npz(path, key).get("table")
+        if table is None or table.shape != (len(idx), len(COLUMNS)):
+            raise files.DamagedFile(path, "its table has the wrong shape")
+        if not np.array_equal(table[:, 0], idx):
+            raise files.DamagedFile(path, "its rows are other trajectories")
+        return table
+    except files.DamagedFile as e:
+        aside = files.set_aside(path)
+        note(
+            f"quadjax: chunk {path} is damaged ({e.reason}); set aside as {aside.name} and "
+            "computed again"
+        )
+        return None
+
+
+def _gather(table: np.ndarray, count: int) -> np.ndarray:
+    """Every process's rows, in index order, on every process (CPU collectives). The shares
+    differ by at most one row: each is padded to the largest, gathered, and cut back."""
+    n_proc = jax.process_count()
+    size = math.ceil(count / n_proc)
+    padded = np.full((size, table.shape[1]), np.nan)
+    padded[: len(table)] = table
+    every = np.asarray(multihost_utils.process_allgather(padded, tiled=True))
+    shares = [len(partition(count, p, n_proc)) for p in range(n_proc)]
+    return np.concatenate([every[p * size : p * size + n] for p, n in enumerate(shares)])
+
+
+def _finite(x):
+    return x if math.isfinite(x) else None
+
+
+def _probe_times(cfg) -> np.ndarray:
+    """The instants [s] of a probed rollout's values: every block's start, and the end."""
+    block = block_length(cfg)
+    return np.append(np.arange(cfg.n_steps // block) * block, cfg.n_steps) * cfg.dt
+
+
+def envelope_series(sc, params, spec: SweepSpec):
+    """Time series (t, position-error norm), one value per block of steps, of the first
+    ``spec.envelope`` trajectories, flown apart (the sweep probes them inside its own chunks
+    when it flies them; this serves a resumed sweep whose first chunk was reused)."""
+    idx = np.arange(min(spec.envelope, spec.count))
+    gkeys, _ = trajectory_keys(spec.base_seed, idx)
+    factors = sample_factors(spec.base_seed, idx, spec.inertia_spread, spec.mass_spread)
+    cfg = sc.config.replace(record_every=0)
+    err, _ = batch_rollout(params, gkeys, jnp.asarray(factors, jnp.result_type(float)),
+                           sc.ref_fn, cfg, probe_count=len(idx))  # fmt: skip
+    return {"t": _probe_times(cfg), "pos_err": np.asarray(err).T}

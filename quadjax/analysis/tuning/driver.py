@@ -1,0 +1,409 @@
+"""The tuning driver: :class:`TuneSpec`, :func:`tune` and its typed :class:`TuneResult`."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from quadjax._base.compiling import quick_compile_pays
+from quadjax._base.progress import Progress
+from quadjax._base.validation import (
+    check_count,
+    check_range,
+    check_seed,
+    fail,
+    inertia_spread_field,
+    seed_field,
+    spec_field,
+)
+from quadjax.analysis.sampling import TRAIN_STREAM, draw_disturbance, stream_seed
+from quadjax.analysis.tuning import checkpoint as ckpt
+from quadjax.analysis.tuning import methods
+from quadjax.analysis.tuning.adversarial import Adversary, concat, harden, worst_starts
+from quadjax.analysis.tuning.loss import LossWeights, training_config, with_log_gains
+from quadjax.analysis.tuning.ordering import order_bound, order_ok, order_ratios
+from quadjax.analysis.tuning.validation import TAIL_COUNT, Validator, energy_refs, mean_score
+from quadjax.loop import disturbance as dist
+from quadjax.loop.scenarios import Scenario
+from quadjax.models.controllers import get_controller
+from quadjax.params import SUBSYSTEMS, as_arrays
+
+METHODS = ("adam", "cmaes", "random")
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSpec:
+    """What a tuning run does (validated on construction)."""
+
+    steps: int = spec_field(30, "optimisation steps")
+    batch: int = spec_field(
+        16, "flights simulated per step (16: near the least wall time for the gradient's noise)"
+    )
+    base_seed: int = seed_field()
+    names: tuple | None = spec_field(
+        None,
+        "comma-separated gain names (default: the controller's "
+        "tunable ones, afbc: c1,c2,gamma,k1,k2)",
+        flag="--tune",
+        type=str,
+    )
+    lr: float = spec_field(0.05, "adam learning rate on the log-gains")
+    inertia_spread: float = inertia_spread_field()
+    cvar: float | None = spec_field(
+        None, "minimise the mean of the worst fraction instead of the mean", type=float
+    )
+    val_every: int = spec_field(5, "validate every K steps")
+    val_count: int = spec_field(64, "validation flights per scenario")
+    val_duration: float | None = spec_field(
+        None,
+        "validation flight length [s] (default: the scenario's, at least the training flights'",
+        type=float,
+    )
+    weights: LossWeights = LossWeights()
+    method: str = spec_field(
+        "adam",
+        "adam (gradients), cmaes (evosax, the cmaes extra) or random search",
+        choices=METHODS,
+    )
+    population: int | None = spec_field(
+        None,
+        "cmaes / random: candidates per step, each flying "
+        "batch / population draws (default: batch / 2)",
+        type=int,
+    )
+    sigma: float = spec_field(0.3, "cmaes initial step / random spread in the log-gains")
+    adversary: Adversary | None = None  # adversarial training flights (adam only)
+    tail_count: int = spec_field(
+        0,
+        "tail screen: a better point is returned only if it loses none "
+        f"of N more held-out flights ({TAIL_COUNT} with --adversarial)",
+    )
+
+    def __post_init__(self):
+        for name in ("steps", "batch", "val_every", "val_count"):
+            object.__setattr__(self, name, check_count(name, getattr(self, name)))
+        object.__setattr__(self, "base_seed", check_seed(self.base_seed))
+        object.__setattr__(self, "lr", check_range("lr", self.lr, 0.0, 10.0, lo_open=True))
+        object.__setattr__(self, "inertia_spread",
+                           check_range("inertia_spread", self.inertia_spread, 0.0, 1.0))  # fmt: skip
+        object.__setattr__(self, "sigma", check_range("sigma", self.sigma, 0.0, 3.0, lo_open=True))
+        if self.cvar is not None:
+            object.__setattr__(self, "cvar", check_range("cvar", self.cvar, 0.0, 1.0,
+                                                         lo_open=True, hi_open=False))  # fmt: skip
+        if self.method not in METHODS:
+            fail("method", self.method, f"one of {', '.join(METHODS)}")
+        if self.val_duration is not None:
+            object.__setattr__(self, "val_duration", check_range(
+                "val_duration", self.val_duration, 0.0, 1e5, lo_open=True))  # fmt: skip
+        if self.population is not None:
+            object.__setattr__(self, "population", check_count("population", self.population))
+        if self.method != "adam":
+            if self.population_size < 2 or self.batch % self.population_size:
+                fail("population", self.population_size,
+                     f"an integer >= 2 that divides batch = {self.batch} (each candidate flies "
+                     "batch / population draws)")  # fmt: skip
+        if self.adversary is not None:
+            if not isinstance(self.adversary, Adversary):
+                fail("adversary", self.adversary, "a quadjax.analysis.tuning.Adversary or None")
+            if self.method != "adam":
+                fail("adversarial", self.method, "method adam (the hardened flights need the "
+                     "gradient's per-flight costs)")  # fmt: skip
+        if self.tail_count != 0:  # 0: no tail screen
+            if isinstance(self.tail_count, bool) or not isinstance(self.tail_count, int) or \
+                    self.tail_count < 0:  # fmt: skip
+                fail("tail_count", self.tail_count, "0 (no tail screen) or a positive integer")
+        if self.adversary is not None and self.adversary.count > self.batch:
+            fail("adversary.count", self.adversary.count, f"at most batch = {self.batch}")
+        if self.names is not None:
+            names = (self.names,) if isinstance(self.names, str) else tuple(self.names)
+            if not names:
+                fail("names", self.names, "at least one gain name")
+            object.__setattr__(self, "names", names)
+
+    @property
+    def population_size(self) -> int:
+        return self.population or max(2, self.batch // 2)
+
+    @property
+    def draws_per_step(self) -> int:
+        """Flights of distinct draws per step: the batch (adam), or the draws that every
+        candidate flies (cmaes, random)."""
+        return self.batch if self.method == "adam" else self.batch // self.population_size
+
+    def make_method(self, template: dict, quick: bool = False) -> methods.Method:
+        """The method's functions; ``quick``: adam's step compiled for a short run."""
+        if self.method == "adam":
+            return methods.adam(self.lr, quick)
+        if self.method == "cmaes":
+            return methods.cmaes(template, self.population_size, self.sigma)
+        return methods.random_search(self.population_size, self.sigma)
+
+
+@dataclasses.dataclass
+class TuneResult:
+    """A tuning run: the returned gains and how it got there."""
+
+    gains: NamedTuple  # best gains by validation (the controller's gains pytree)
+    names: tuple  # the gains tuned
+    history: list  # one dict per optimisation step (see history_frame)
+    best_step: int  # the step whose gains were returned (0: the start)
+    compile_s: float  # the first step's seconds (its compilation included, unless traced_s)
+    step_s: float  # mean seconds per optimisation step after the first
+    method: str = "adam"
+    scenarios: tuple = ()  # the scenario numbers tuned on
+    order: dict | None = None  # ordering ratios and bounds of the returned gains
+    flights: int = 0  # training flights simulated (hardened ones and the ascent's included)
+    wall_s: float = 0.0
+    val_flights: int = 0  # validation and tail-screen flights (at the validation length)
+    best_score: float | None = None  # the returned gains' validation score
+    quick_compile: bool = False  # the step compiled for a short run (compiling.quick_compile_pays)
+    # the first step's tracing, lowering and compilation [s], done beside the starting
+    # gains' validation (then not in compile_s); None where the first step did them itself
+    traced_s: float | None = None
+
+    @property
+    def val_loss(self) -> np.ndarray:
+        """(steps + 1,) validation score per step (NaN where not validated)."""
+        return np.asarray([np.nan if r["val_loss"] is None else r["val_loss"]
+                           for r in self.history])  # fmt: skip
+
+    def to_pandas(self):
+        """The history as a pandas DataFrame (needs pandas: the ``jupyter`` extra)."""
+        try:
+            import pandas as pd
+        except ImportError:  # pragma: no cover - depends on the environment
+            raise ImportError("TuneResult.to_pandas needs pandas: pip install "
+                              "'quadjax[jupyter]' (or pip install pandas)") from None  # fmt: skip
+        return pd.DataFrame(self.history)
+
+
+class Best(NamedTuple):
+    score: float
+    step: int
+    gains: NamedTuple
+
+
+def _split(total: int, parts: int) -> list:
+    """``total`` as ``parts`` near-equal counts (the first ones larger), each at least 1."""
+    return [max(1, total // parts + (i < total % parts)) for i in range(parts)]
+
+
+def _row(step, info, val, gains, names) -> dict:
+    row = {"step": step, "train_loss": None if info is None else info.loss, "val_loss": val,
+           "grad_norm": None if info is None else info.grad_norm}  # fmt: skip
+    for n in names:
+        values = np.asarray(getattr(gains, n)).reshape(-1)
+        labels = SUBSYSTEMS if len(values) == 6 else range(len(values))
+        for sub, v in zip(labels, values, strict=True):
+            row[f"{n}_{sub}"] = float(v)
+    return row
+
+
+def _gains_dict(gains) -> dict:
+    return {k: np.asarray(v, np.float64).tolist() for k, v in gains._asdict().items()}
+
+
+def tune(
+    scenarios: Scenario | Sequence[Scenario],
+    spec: TuneSpec = TuneSpec(),
+    *,
+    progress: bool = False,
+    checkpoint: Path | str | None = None,
+    resume: bool = False,
+    on_step: Callable[[int], None] | None = None,
+) -> TuneResult:
+    """Tune ``spec.names`` of the controller's gains on ``scenarios`` (one, or a mixture
+    whose every step draws from each; they share the controller and the gains); see
+    :mod:`quadjax.analysis.tuning`. With ``checkpoint`` (a file path) the run is saved after every
+    step and ``resume`` continues it to the same result. ``on_step(step)`` runs after each
+    step's checkpoint."""
+    if not isinstance(spec, TuneSpec):
+        fail("spec", spec, "a quadjax.TuneSpec")
+    scs = (scenarios,) if isinstance(scenarios, Scenario) else tuple(scenarios)
+    if not scs or not all(isinstance(s, Scenario) for s in scs):
+        fail("scenarios", scenarios, "a Scenario or a list of them")
+    sc = scs[0]
+    if any(s.config.controller != sc.config.controller for s in scs):
+        fail("scenarios", [s.config.controller for s in scs], "scenarios with one controller")
+    controller = get_controller(sc.config.controller)
+    names = spec.names or controller.tunable
+    for n in names:
+        if n not in controller.gains._fields:
+            fail("names", n, f"gain names of the {controller.name} controller among "
+                 f"{', '.join(controller.gains._fields)}")  # fmt: skip
+    if resume and checkpoint is None:
+        fail("resume", resume, "a checkpoint path to resume from")
+
+    user_gains = sc.params.gains
+    legs_params = [as_arrays(s.params._replace(gains=user_gains)) for s in scs]
+    configs = tuple(training_config(s.config) for s in scs)
+    ref_fns = tuple(s.ref_fn for s in scs)
+    log_gains0 = {n: jnp.log(getattr(legs_params[0].gains, n)) for n in names}
+    draws = _split(spec.draws_per_step, len(scs))
+    adv = spec.adversary
+    quick = spec.method == "adam" and short_run(spec, configs)  # only adam has a gradient step
+    method = spec.make_method(log_gains0, quick)
+    state = method.init(log_gains0, jax.random.key(spec.base_seed))
+    bound = order_bound(as_arrays(user_gains))
+    dtype = jnp.result_type(float)
+    train_seeds = [stream_seed(spec.base_seed, TRAIN_STREAM + j) for j in range(len(scs))]
+    validator = Validator.of(scs, spec.base_seed, spec.val_count, spec.tail_count,
+                             spec.inertia_spread, spec.val_duration)  # fmt: skip
+    spreads = jnp.asarray([spec.inertia_spread] * 3 + [0.0], dtype)
+
+    def current_gains(lg):
+        # untuned gains keep the user's values exactly (not their float32 round trip)
+        exact = {
+            k: np.asarray(getattr(user_gains, k), np.float64) for k in controller.gains._fields
+        }
+        tuned = {k: np.exp(np.asarray(v, np.float64)) for k, v in lg.items()}
+        return controller.gains(**{**exact, **tuned})
+
+    def step_draws(step):
+        return [
+            draw_disturbance(seed, np.arange((step - 1) * d, step * d), spec.inertia_spread,
+                             0.0, legs_params[j], configs[j])
+            for j, (d, seed) in enumerate(zip(draws, train_seeds, strict=True))
+        ]  # fmt: skip
+
+    def problem_of(fresh):
+        legs = tuple(methods.Leg(p, f) for p, f in zip(legs_params, fresh, strict=True))
+        return methods.Problem(legs, bound, ref_fns, configs, spec.weights, spec.cvar)
+
+    fp = ckpt.fingerprint(spec, scs, names)
+    path = None if checkpoint is None else Path(checkpoint)
+    # an adversarial run's hardened flights grow from the previous step's worst flights;
+    # step 1 has no ranking yet and starts from its first draws
+    starts, drawn, traced = None, {}, {}
+    if resume:
+        template = None if adv is None else [_first(d, adv.count) for d in step_draws(1)]
+        state, meta, starts = ckpt.load(path, state, fp, template)
+        refs, history = meta["energy_refs"], meta["history"]
+        best = Best(meta["best"][0], meta["best"][1], controller.gains(
+            **{k: np.asarray(v, np.float64) for k, v in meta["best"][2].items()}))  # fmt: skip
+        compile_s, t_steps, wall0 = meta["compile_s"], meta["t_steps"], meta["wall_s"]
+        first, flights, val_flights = meta["step"] + 1, meta["flights"], meta["val_flights"]
+    else:
+        g0 = current_gains(log_gains0)
+        ahead = None
+        if method.prepare is not None and adv is None:
+            # the first step's gradient is traced, lowered and compiled while the starting
+            # gains' validation sweep compiles, on the core XLA leaves idle for most of it
+            # (compiling.compile_beside); the step then finds it ready
+            drawn[1] = step_draws(1)
+
+            def ahead():
+                t = time.perf_counter()
+                method.prepare(state, problem_of(drawn[1]))
+                traced["s"] = time.perf_counter() - t
+
+        start_vals = validator.sweeps(g0, while_compiling=ahead)
+        refs = energy_refs(start_vals)
+        best = Best(mean_score(start_vals, refs), 0, g0)
+        history = [_row(0, None, best.score, g0, names)]
+        history[0].update(
+            train_diverged=None, flights=0, step_s=None, wall_s=0.0, tail_diverged=None
+        )
+        compile_s, t_steps, wall0, first, flights = 0.0, [], 0.0, 1, 0
+        val_flights = spec.val_count * len(scs)
+    bar = Progress(spec.steps, progress, unit="step")
+    bar.update(first - 1)
+    t_run = time.perf_counter()
+    for step in range(first, spec.steps + 1):
+        fresh = drawn.pop(step) if step in drawn else step_draws(step)
+        t0 = time.perf_counter()
+        if adv is not None:
+            if starts is None:
+                starts = [_first(f, adv.count) for f in fresh]
+            now = method.current(state)
+            p_now = [lp._replace(gains=with_log_gains(lp.gains, now)) for lp in legs_params]
+            hard = [harden(p, st, spreads, adv, ref_fn=r, config=c)[0]
+                    for p, st, r, c in zip(p_now, starts, ref_fns, configs, strict=True)]  # fmt: skip
+            fresh = [concat(f, h) for f, h in zip(fresh, hard, strict=True)]
+        state, info = method.step(state, jax.random.fold_in(jax.random.key(spec.base_seed),
+                                                            step), problem_of(fresh))  # fmt: skip
+        dt_step = time.perf_counter() - t0
+        flights += spec.batch
+        if adv is not None:  # the hardened flights, and the ascent's gradient flights
+            flights += (1 + adv.steps) * adv.count * len(scs)
+            edges = np.cumsum([0] + [f.batch_shape[0] for f in fresh])
+            starts = [worst_starts(f, info.costs[a:b], adv.count)
+                      for f, a, b in zip(fresh, edges[:-1], edges[1:], strict=True)]  # fmt: skip
+        if step == 1:
+            compile_s = dt_step
+        else:
+            t_steps.append(dt_step)
+        gains = current_gains(method.current(state))
+        val, tail = None, None
+        if step % spec.val_every == 0 or step == spec.steps:
+            val = validator.score(gains, refs)
+            val_flights += spec.val_count * len(scs)
+            if val < best.score and order_ok(as_arrays(gains), bound):
+                if spec.tail_count:  # the tail screen
+                    tail = validator.tail_losses(gains)
+                    val_flights += spec.tail_count * len(scs)
+                if not tail:
+                    best = Best(val, step, gains)
+        row = _row(step, info, val, gains, names)
+        row.update(train_diverged=info.diverged, flights=flights, step_s=dt_step,
+                   wall_s=wall0 + time.perf_counter() - t_run, tail_diverged=tail)  # fmt: skip
+        history.append(row)
+        if path is not None:
+            ckpt.save(path, state, {
+                "fingerprint": fp, "step": step, "history": history, "flights": flights,
+                "val_flights": val_flights,
+                "best": [best.score, best.step, _gains_dict(best.gains)],
+                "energy_refs": refs, "compile_s": compile_s, "t_steps": t_steps,
+                "wall_s": row["wall_s"],
+            }, starts)  # fmt: skip
+        text = f", val {val:.4f}" if val is not None else ""
+        text += f", tail {tail} lost" if tail is not None else ""
+        bar.update(1, text=f": train loss {info.loss:.4f}{text}" +
+                   (f", |grad| {info.grad_norm:.3g}" if info.grad_norm is not None else ""))  # fmt: skip
+        if on_step is not None:
+            on_step(step)
+    bar.close()
+    r = order_ratios(as_arrays(best.gains))
+    order = None if r is None else {
+        "ratio": np.asarray(r, np.float64).tolist(), "bound": np.asarray(bound).tolist()
+    }  # fmt: skip
+    return TuneResult(
+        best.gains, names, history, best.step, compile_s,
+        float(np.mean(t_steps)) if t_steps else float("nan"), spec.method,
+        tuple(s.number for s in scs), order, flights,
+        wall0 + time.perf_counter() - t_run, val_flights, best.score,
+        quick, traced.get("s"),
+    )  # fmt: skip
+
+
+def short_run(spec: TuneSpec, configs: Sequence) -> bool:
+    """Whether a run of ``spec`` on legs of these training ``configs`` is short enough for
+    its step to compile with :data:`~quadjax._base.compiling.QUICK_COMPILE_OPTIONS`: its gradient's
+    flight-steps over the run, the hardened flights (which join each leg's batch) included,
+    against :func:`~quadjax._base.compiling.quick_compile_pays`."""
+    hardened = 0 if spec.adversary is None else spec.adversary.count
+    draws = _split(spec.draws_per_step, len(configs))
+    return quick_compile_pays(spec.steps * sum(
+        (d + hardened) * c.n_steps for d, c in zip(draws, configs, strict=True)))  # fmt: skip
+
+
+def step_flights_per_device(spec: TuneSpec, n_legs: int, n_devices: int) -> int:
+    """The most flights one device differentiates in a step of ``spec`` on ``n_legs``
+    scenarios: a leg's draws and its hardened flights, divided over the devices where the
+    step is split over them (:func:`quadjax.analysis.tuning.methods.splits_over`). The tuning
+    command sizes its loops' compilation from it (:func:`quadjax._base.compiling.step_loops_flag`)."""
+    hardened = 0 if spec.adversary is None else spec.adversary.count
+    sizes = [d + hardened for d in _split(spec.draws_per_step, n_legs)]
+    return max(sizes) // n_devices if methods.splits_over(sizes, n_devices) else max(sizes)
+
+
+def _first(d, k: int):
+    """The first ``k`` flights of a batch."""
+    return dist.take(d, jnp.arange(k))

@@ -1,0 +1,323 @@
+"""Jupyter exploration: a live explorer panel and flight animations (the ``jupyter`` extra:
+ipywidgets; animations need only matplotlib, which brings pillow).
+
+:func:`explore` builds an ipywidgets panel: log-scale sliders for each subsystem's gains
+(the controller's tunable ones: for the AFBC c1, c2, gamma and the observer's k1, k2),
+the inertia factors, the gust scale and seed, and pickers for the controller, the
+scenario and the realism level. Every change flies the flight again and updates the
+paper's tracking, error, attitude and force plots in place. A slider never recompiles:
+gains, factors, gust scale and seed are traced parameters of one compiled rollout (a
+picker that changes the loop's static configuration compiles that configuration once).
+"Save gains" writes a gains file that ``--gains`` reads.
+
+:func:`animate` draws a 3-D animation of a flight: the body frame (the four arms and the
+thrust axis), the reference path and the trail, with the time and the tilt on each frame,
+saved as a GIF (pillow) or an MP4 (where ffmpeg exists).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from quadjax._base import files
+from quadjax._base.validation import ValidationError, fail
+from quadjax.analysis.tuning_report import REALISM, scenario_at
+from quadjax.app import api, inputs
+from quadjax.loop.closed_loop import rollout_jit
+from quadjax.loop.disturbance import perturb
+from quadjax.loop.scenarios import SCENARIOS
+from quadjax.models.controllers import CONTROLLERS, get_controller
+from quadjax.params import SUBSYSTEMS, as_arrays
+
+#: Interval between plotted samples [s]: coarse enough that a redraw stays well under a
+#: second for a 20 s flight, fine enough for the paper's plots.
+PLOT_DT = 0.02
+
+
+def _require_widgets():
+    try:
+        import ipywidgets
+    except ImportError:  # pragma: no cover - depends on the environment
+        raise ImportError(
+            "quadjax.explore needs ipywidgets: pip install 'quadjax[jupyter]'"
+        ) from None
+    return ipywidgets
+
+
+class Explorer:
+    """The state behind :func:`explore`'s panel. Attributes a notebook (or a test) may use:
+
+    - ``widget``: the ipywidgets panel to display;
+    - ``sliders``: ``{"c2.x": FloatLogSlider, ..., "inertia_x": ..., "gust_scale": ...,
+      "seed": ...}``; setting a value reflies and redraws;
+    - ``pickers``: ``{"controller", "scenario", "realism"}`` dropdowns;
+    - ``figure`` and ``lines``: the matplotlib figure and its lines by name (``"x"``,
+      ``"x_ref"``, ``"error_x"``, ``"phi"``, ``"F1"``, ...);
+    - ``flight``: the last :class:`~quadjax.app.api.Flight`; ``last_redraw_s``: the time from
+      the change to the redrawn figure.
+    """
+
+    def __init__(self, scenario=1, *, duration=20.0, controller="afbc", realism="off",
+                 gains_path="gains.json"):  # fmt: skip
+        w = _require_widgets()
+        if realism not in REALISM:
+            fail("realism", realism, f"one of {', '.join(REALISM)}")
+        self._w = w
+        self.duration = duration
+        self.gains_path = gains_path
+        self.pickers = {
+            "controller": w.Dropdown(options=list(CONTROLLERS), value=controller,
+                                     description="controller"),
+            "scenario": w.Dropdown(options=list(SCENARIOS), value=scenario, description="scenario"),
+            "realism": w.Dropdown(options=list(REALISM), value=realism, description="realism"),
+        }  # fmt: skip
+        self._build_scenario()
+        self.sliders = {}
+        self._gain_box = w.VBox()
+        self._make_gain_sliders()
+        other = {
+            **{f"inertia_{a}": w.FloatSlider(value=1.0, min=0.5, max=1.5, step=0.01,
+                                             description=f"I{a} factor") for a in "xyz"},
+            "gust_scale": w.FloatSlider(value=1.0, min=0.0, max=3.0, step=0.05,
+                                        description="gust scale"),
+            "seed": w.BoundedIntText(value=0, min=0, max=2**31 - 1, description="gust seed"),
+        }  # fmt: skip
+        self.sliders.update(other)
+        for s in other.values():
+            s.observe(self._changed, names="value")
+        for p in self.pickers.values():
+            p.observe(self._picked, names="value")
+        self.save_button = w.Button(description="save gains", icon="save")
+        self.save_button.on_click(lambda _: self.save_gains())
+        self.status = w.Label()
+        self.output = w.Output()
+        self._make_figure()
+        self.widget = w.VBox([
+            w.HBox(list(self.pickers.values())),
+            w.HBox([self._gain_box, w.VBox([*other.values(), self.save_button, self.status])]),
+            self.output,
+        ])  # fmt: skip
+        self.refly()
+
+    # -- building ---------------------------------------------------------------------
+
+    def _build_scenario(self):
+        self.scenario = scenario_at(
+            self.pickers["scenario"].value, self.duration, self.pickers["realism"].value,
+            controller=self.pickers["controller"].value, record_every=max(1, round(PLOT_DT / 1e-3)),
+        )  # fmt: skip
+
+    def _make_gain_sliders(self):
+        w = self._w
+        ctrl = get_controller(self.pickers["controller"].value)
+        gains = self.scenario.params.gains
+        for k in [k for k in self.sliders if "." in k]:
+            del self.sliders[k]
+        rows = []
+        for name in ctrl.tunable:
+            values = np.asarray(getattr(gains, name), float)
+            labels = SUBSYSTEMS if values.shape == (6,) else [str(i) for i in range(len(values))]
+            row = []
+            for sub, v in zip(labels, values, strict=True):
+                s = w.FloatLogSlider(value=v, base=10, min=np.log10(v) - 1.5,
+                                     max=np.log10(v) + 1.5, step=0.01,
+                                     description=f"{name} {sub}", readout_format=".3g",
+                                     layout=w.Layout(width="260px"))  # fmt: skip
+                s.observe(self._changed, names="value")
+                self.sliders[f"{name}.{sub}"] = s
+                row.append(s)
+            rows.append(w.HBox(row))
+        self._gain_box.children = rows
+
+    def _make_figure(self):
+        import matplotlib.pyplot as plt  # deferred: matplotlib loads with the explorer
+
+        with plt.ioff():
+            fig, axes = plt.subplots(2, 2, figsize=(11, 6))
+        self.figure, self.axes, self.lines = fig, axes, {}
+        t = [0.0]
+        panels = [
+            (axes[0, 0], "position [m]", [("x", "C0"), ("y", "C1"), ("z", "C2")], True),
+            (axes[0, 1], "position error [m]", [("error_x", "C0"), ("error_y", "C1"),
+                                                ("error_z", "C2")], False),
+            (axes[1, 0], "attitude [deg]", [("phi", "C0"), ("theta", "C1"), ("psi", "C2")], True),
+            (axes[1, 1], "rotor force [N]", [(f"F{j}", f"C{j - 1}") for j in range(1, 5)], False),
+        ]  # fmt: skip
+        for ax, ylabel, names, with_ref in panels:
+            for name, c in names:
+                (self.lines[name],) = ax.plot(t, t, color=c, lw=1.0, label=name)
+                if with_ref:
+                    (self.lines[f"{name}_ref"],) = ax.plot(t, t, color=c, lw=1.0, ls="--")
+            ax.set_ylabel(ylabel)
+            ax.set_xlabel("t [s]")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="upper right")
+        fig.tight_layout()
+
+    # -- flying -------------------------------------------------------------------------
+
+    def params(self):
+        """The parameters the sliders set (traced leaves: changing them never recompiles)."""
+        p = as_arrays(self.scenario.params)
+        g = {k: np.asarray(getattr(p.gains, k)).copy() for k in p.gains._fields}
+        for key, s in self.sliders.items():
+            if "." in key:
+                name, sub = key.split(".")
+                labels = (
+                    SUBSYSTEMS if g[name].shape == (6,) else [str(i) for i in range(len(g[name]))]
+                )
+                g[name][list(labels).index(sub)] = s.value
+        p = p._replace(gains=as_arrays(type(p.gains)(**g)))
+        p = p._replace(wind=p.wind._replace(scale=jnp.asarray(self.sliders["gust_scale"].value,
+                                                              p.wind.scale.dtype)))  # fmt: skip
+        f = [self.sliders[f"inertia_{a}"].value for a in "xyz"] + [1.0]
+        return perturb(p, jnp.asarray(f, p.plant.m.dtype))
+
+    def refly(self):
+        """Fly the flight the widgets describe and redraw (also the callback of every
+        widget)."""
+        t0 = time.perf_counter()
+        sc = self.scenario
+        key = jax.random.key(int(self.sliders["seed"].value))
+        _, samples, m = rollout_jit(self.params(), key, sc.ref_fn, sc.config)
+        to_np = lambda t: jax.tree_util.tree_map(np.asarray, t)  # noqa: E731
+        self.flight = api.Flight(to_np(samples), to_np(m), sc, int(self.sliders["seed"].value))
+        self._redraw()
+        self.last_redraw_s = time.perf_counter() - t0
+        m = self.flight.summary()
+        pos = (m["rms_x"] ** 2 + m["rms_y"] ** 2 + m["rms_z"] ** 2) ** 0.5
+        self.status.value = (f"pos rms {pos:.4f} m, max tilt "
+                             f"{max(m['max_roll_deg'], m['max_pitch_deg']):.1f} deg"
+                             f"{', DIVERGED' if m['diverged'] else ''} ({self.last_redraw_s:.2f} s)")  # fmt: skip
+
+    def _redraw(self):
+        from IPython.display import display
+
+        s = self.flight.samples
+        t = s.t
+        series = {
+            **{a: s.pos[:, i] for i, a in enumerate("xyz")},
+            **{f"{a}_ref": s.pos_ref[:, i] for i, a in enumerate("xyz")},
+            **{f"error_{a}": s.pos[:, i] - s.pos_ref[:, i] for i, a in enumerate("xyz")},
+            **{a: np.degrees(s.att[:, i]) for i, a in enumerate(("phi", "theta", "psi"))},
+            **{f"{a}_ref": np.degrees(s.att_ref[:, i])
+               for i, a in enumerate(("phi", "theta", "psi"))},
+            **{f"F{j + 1}": s.forces[:, j] for j in range(4)},
+        }  # fmt: skip
+        for name, y in series.items():
+            self.lines[name].set_data(t, y)
+        for ax in self.axes.flat:
+            ax.relim()
+            ax.autoscale_view()
+        self.output.clear_output(wait=True)
+        with self.output:
+            display(self.figure)
+
+    def _changed(self, _change):
+        self.refly()
+
+    def _picked(self, change):
+        self._build_scenario()
+        if change["owner"] is self.pickers["controller"]:
+            self._make_gain_sliders()
+        self.refly()
+
+    def save_gains(self, path=None) -> Path:
+        """Write the sliders' gains as a gains file (``--gains`` reads it)."""
+        path = Path(path or self.gains_path)
+        try:
+            inputs.save_gains(path, self.params().gains, provenance={"source": "quadjax.explore"})
+        except OSError as e:
+            raise ValidationError(f"gains file {path}: cannot write ({e})") from None
+        self.status.value = f"saved {path}"
+        return path
+
+
+def explore(scenario=1, *, duration=20.0, controller="afbc", realism="off"):
+    """The explorer panel (an ipywidgets widget) for ``scenario``. Its ``explorer``
+    attribute is the :class:`Explorer` behind it, and ``sliders`` its sliders by name:
+    ``w.sliders["c2.x"].value = 8.0`` sets the x channel's c2, reflies and redraws. See
+    the module docstring."""
+    ex = Explorer(scenario, duration=duration, controller=controller, realism=realism)
+    ex.widget.explorer = ex
+    ex.widget.sliders = ex.sliders
+    return ex.widget
+
+
+def _rotation(phi, theta, psi):
+    """Body-to-world rotation (Z-Y-X Euler angles) per sample: (T, 3, 3)."""
+    c, s = np.cos, np.sin
+    r = np.empty((len(phi), 3, 3))
+    r[:, 0] = np.stack([c(psi) * c(theta), c(psi) * s(theta) * s(phi) - s(psi) * c(phi),
+                        c(psi) * s(theta) * c(phi) + s(psi) * s(phi)], axis=1)  # fmt: skip
+    r[:, 1] = np.stack([s(psi) * c(theta), s(psi) * s(theta) * s(phi) + c(psi) * c(phi),
+                        s(psi) * s(theta) * c(phi) - c(psi) * s(phi)], axis=1)  # fmt: skip
+    r[:, 2] = np.stack([-s(theta), c(theta) * s(phi), c(theta) * c(phi)], axis=1)
+    return r
+
+
+def animate(flight, path, *, fps: int = 15, seconds: float | None = None, dpi: int = 70,
+            arm: float | None = None) -> Path:  # fmt: skip
+    """A 3-D animation of ``flight`` written to ``path`` (``.gif``, or ``.mp4`` where ffmpeg
+    exists): the body frame, the reference path and the trail, with the time and tilt. One
+    frame every ``1 / fps`` s of flight (of the first ``seconds`` if given)."""
+    import matplotlib.pyplot as plt
+    from matplotlib import animation
+
+    path = Path(path)
+    if path.suffix not in (".gif", ".mp4"):
+        fail("path", str(path), "a .gif or .mp4 file")
+    if path.suffix == ".mp4" and not animation.writers.is_available("ffmpeg"):
+        raise ValidationError(f"path = {str(path)!r}: MP4 needs ffmpeg, which is not "
+                              "installed; write a .gif", "path")  # fmt: skip
+    s = flight.samples
+    t = np.asarray(s.t)
+    end = t[-1] if seconds is None else min(t[-1], seconds)
+    frames = np.searchsorted(t, np.arange(0.0, end + 1e-9, 1.0 / fps))
+    frames = frames[frames < len(t)]
+    pos, ref = np.asarray(s.pos), np.asarray(s.pos_ref)
+    att = np.asarray(s.att)
+    rot = _rotation(att[:, 0], att[:, 1], att[:, 2])
+    span = np.ptp(np.concatenate([pos, ref]), axis=0).max()
+    arm = arm or max(0.15, 0.08 * span)
+    body = arm * np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]], float)
+    tilt = np.degrees(np.arccos(np.clip(rot[:, 2, 2], -1, 1)))
+
+    with plt.ioff():
+        fig = plt.figure(figsize=(5, 4.5), dpi=dpi)
+    ax = fig.add_subplot(projection="3d")
+    ax.plot(*ref.T, "r--", lw=0.8, label="reference")
+    both = np.concatenate([pos, ref])
+    centre, half = (both.min(0) + both.max(0)) / 2, np.ptp(both, axis=0).max() / 2 + arm
+    lo, hi = centre - half, centre + half  # a cube: the body frame keeps its proportions
+    ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), zlim=(lo[2], hi[2]), xlabel="x [m]",
+           ylabel="y [m]", zlabel="z [m]")  # fmt: skip
+    (trail,) = ax.plot([], [], [], "b", lw=1.0, label="trail")
+    (arm1,) = ax.plot([], [], [], "k", lw=2.5)
+    (arm2,) = ax.plot([], [], [], "tab:orange", lw=2.5)
+    (up,) = ax.plot([], [], [], "g", lw=1.5)
+    text = ax.text2D(0.02, 0.95, "", transform=ax.transAxes, fontsize=9)
+    ax.legend(fontsize=7, loc="upper right")
+
+    def draw(i):
+        p, r = pos[i], rot[i]
+        ends = p + body @ r.T
+        trail.set_data_3d(*pos[: i + 1].T)
+        arm1.set_data_3d(*ends[:2].T)
+        arm2.set_data_3d(*ends[2:].T)
+        up.set_data_3d(*np.stack([p, p + arm * r[:, 2]]).T)
+        text.set_text(f"t = {t[i]:5.2f} s   tilt {tilt[i]:4.1f} deg")
+        return trail, arm1, arm2, up, text
+
+    anim = animation.FuncAnimation(fig, draw, frames=frames, blit=False)
+    writer = (animation.PillowWriter(fps=fps) if path.suffix == ".gif"
+              else animation.FFMpegWriter(fps=fps))  # fmt: skip
+    with files.atomic_path(path, keep_suffix=True) as tmp:
+        anim.save(str(tmp), writer=writer)
+    plt.close(fig)
+    return path

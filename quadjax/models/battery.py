@@ -1,0 +1,249 @@
+r"""Li-ion battery (paper Sec. 2.2, docs/modelling.md §5): the generic model of Tremblay and Dessaint.
+
+With :math:`it = \int I\,dt` [Ah], :math:`i^*` the current through a first-order lag of time
+constant :math:`\tau`, and :math:`\mathrm{SOC} = 100\,(1 - it/Q)`:
+
+.. math::
+    V = E_0 - K\frac{Q}{Q - it}\,i^* - K\frac{Q}{Q - it}\,it + A e^{-B\,it} - R\,I
+    \quad (i^* \ge 0),
+
+and for charge (:math:`i^* < 0`) the first polarisation term uses :math:`K Q/(it + 0.1 Q)`.
+In a flight the current comes from the rotor power, :math:`I = P/(\kappa V)`, with the
+previous step's voltage (no algebraic loop).
+
+**Datasheet to pack.** :class:`~quadjax.params.BatteryParams` holds one cell's datasheet
+points in absolute units (V_full; V_exp, Q_exp; V_nom, Q_nom; Q; R; the typical discharge
+current I_typ; the cut-off) and the cells in series ``s`` and parallel ``p``. The pack has
+voltages x s, charges and currents x p, and resistance R s / p; the model constants are then
+extracted from the pack's points (the same as extracting per cell and scaling: E0, A x s,
+K x s/p, B / p).
+
+**Extraction** (:class:`~quadjax.params.BatteryExtraction`, a static choice in
+:class:`~quadjax.params.SimConfig`), both with :math:`A = V_{full} - V_{exp}`,
+:math:`B = 3/Q_{exp}`:
+
+- ``matlab`` (default): Tremblay and Dessaint (2009), as MATLAB's Simscape battery block
+  documents it,
+
+  .. math::
+      E_0 = V_{full} + R I_{typ} - A,\qquad
+      K = (E_0 - V_{nom} - R I_{typ} + A e^{-B Q_{nom}})
+          \frac{Q - Q_{nom}}{Q\,(Q_{nom} + I_{typ})}.
+
+  A fresh pack discharged at I_typ starts at V_full (the filtered current is still 0) and
+  passes the nominal point (Q_nom, V_nom) exactly once i* has settled to I_typ. The
+  exponential point is matched to the model's documented accuracy only (the exponential
+  term has decayed by e^-3 there, and the polarisation adds K Q/(Q - Q_exp) (Q_exp + I_typ)).
+- ``zero_current``: the *rest* curve (I = i* = 0) passes through the points,
+  :math:`E_0 = V_{full} - A`, :math:`K = (E_0 - V_{nom} + A e^{-B Q_{nom}})(Q - Q_{nom})/(Q
+  Q_{nom})`. It ignores the typical current the datasheet curve was taken at, so a pack
+  discharged at I_typ crosses V_nom early by about R I_typ plus the polarisation K I_typ.
+
+The 2007 form of the model extracts :math:`E_0 = V_{full} + K + R I_{nom} - A` (its
+polarisation :math:`K Q/(Q - it)` has no current factor); MATLAB documents the form above
+for the 2009 model that this module implements (docs/modelling.md §5). Either way a 21.6 V pack sits near
+25 V when full: the paper's plotted 22.6 -> 21.8 V cannot come from standard parameters,
+and we match the physics, not the plot.
+
+Guards: :math:`it` is clipped below :math:`0.999\,Q` inside the formulas, the current uses
+:math:`\max(V, V_{cut})`, and once the voltage reaches the cut-off (or the charge is spent)
+the pack is flagged empty for good. Nothing here produces NaN.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from quadjax._base import numerics
+from quadjax._base.validation import check_choice, check_positive, check_range, fail
+from quadjax.params import BatteryExtraction, BatteryParams, SimConfig
+
+_IT_MAX = 0.999  # fraction of Q the formulas see at most
+
+
+class BatteryModel(NamedTuple):
+    """Pack constants derived once per flight from the datasheet (:func:`derive`)."""
+
+    e0: jax.Array  # () battery constant voltage [V]
+    k: jax.Array  # () polarisation constant [V/Ah]
+    a: jax.Array  # () exponential-zone amplitude [V]
+    b: jax.Array  # () exponential-zone time constant inverse [1/Ah]
+    r: jax.Array  # () internal resistance [Ohm]
+    q: jax.Array  # () capacity [Ah]
+    v_full: jax.Array  # () fully charged voltage [V]
+    v_cutoff: jax.Array  # () cut-off voltage [V]
+    tau: jax.Array  # () current-filter response time [s]
+    kappa: jax.Array  # () energy efficiency, I = P / (kappa V)
+    soc0: jax.Array  # () initial state of charge [%]
+
+
+class BatteryState(NamedTuple):
+    it: jax.Array  # () extracted charge [Ah]
+    it_c: jax.Array  # () its compensation term (Kahan summation, see advance)
+    i_filt: jax.Array  # () filtered current i* [A]
+    voltage: jax.Array  # () terminal voltage [V]
+    empty: jax.Array  # () bool, the pack reached its cut-off
+
+
+class Pack(NamedTuple):
+    """The pack's datasheet points: cell voltages x series, charges and currents x
+    parallel, resistance x series / parallel."""
+
+    v_full: jax.Array
+    v_exp: jax.Array
+    q_exp: jax.Array
+    v_nom: jax.Array
+    q_nom: jax.Array
+    q: jax.Array
+    r: jax.Array
+    i_typ: jax.Array
+    v_cutoff: jax.Array
+
+
+def pack(bp: BatteryParams) -> Pack:
+    s, p = bp.series, bp.parallel
+    return Pack(
+        bp.v_full * s, bp.v_exp * s, bp.q_exp * p, bp.v_nom * s, bp.q_nom * p, bp.q * p,
+        bp.r * s / p, bp.i_typ * p, bp.v_cutoff * s,
+    )  # fmt: skip
+
+
+def extract(pk: Pack, extraction: BatteryExtraction = BatteryExtraction.MATLAB):
+    """(E0, K, A, B) from a pack's datasheet points (see the module docstring)."""
+    a = pk.v_full - pk.v_exp
+    b = 3.0 / pk.q_exp
+    # the datasheet check passes Python floats: they stay floats, no JAX op to compile
+    tail = a * (math.exp if isinstance(b, float) else jnp.exp)(-b * pk.q_nom)
+    if BatteryExtraction(extraction) is BatteryExtraction.MATLAB:
+        e0 = pk.v_full + pk.r * pk.i_typ - a
+        k = (
+            (e0 - pk.v_nom - pk.r * pk.i_typ + tail)
+            * (pk.q - pk.q_nom)
+            / (pk.q * (pk.q_nom + pk.i_typ))
+        )
+    else:
+        e0 = pk.v_full - a
+        k = (e0 - pk.v_nom + tail) * (pk.q - pk.q_nom) / (pk.q * pk.q_nom)
+    return e0, k, a, b
+
+
+def derive(bp: BatteryParams, extraction=BatteryExtraction.MATLAB) -> BatteryModel:
+    """Pack model constants from a cell's datasheet values and the pack layout."""
+    dtype = jnp.result_type(jnp.asarray(bp.q).dtype, float)
+    pk = Pack(*(jnp.asarray(x, dtype) for x in pack(bp)))
+    e0, k, a, b = extract(pk, extraction)
+    return BatteryModel(
+        *(
+            jnp.asarray(x, dtype)
+            for x in (e0, k, a, b, pk.r, pk.q, pk.v_full, pk.v_cutoff, bp.tau, bp.kappa, bp.soc0)
+        )
+    )
+
+
+def voltage(m: BatteryModel, it, i_filt, current):
+    """Terminal voltage [V] at extracted charge ``it`` [Ah], filtered and actual current [A]."""
+    itc = jnp.clip(it, 0.0, _IT_MAX * m.q)
+    discharge = m.k * m.q / (m.q - itc)
+    charge = m.k * m.q / (itc + 0.1 * m.q)
+    polarisation = jnp.where(i_filt >= 0, discharge, charge) * i_filt
+    v = m.e0 - polarisation - discharge * itc + m.a * jnp.exp(-m.b * itc) - m.r * current
+    return jnp.maximum(v, 0.0)
+
+
+def soc(m: BatteryModel, it):
+    """State of charge [%], clipped to [0, 100]."""
+    return jnp.clip(100.0 * (1.0 - it / m.q), 0.0, 100.0)
+
+
+def init(m: BatteryModel, batch_shape=()) -> BatteryState:
+    """A full pack (``soc0``), every leaf of shape ``batch_shape``."""
+    it = jnp.broadcast_to((1.0 - m.soc0 / 100.0) * m.q, batch_shape)
+    zero = jnp.zeros_like(it)
+    return BatteryState(it, zero, zero, voltage(m, it, zero, zero), jnp.zeros(batch_shape, bool))
+
+
+def advance(s: BatteryState, current, m: BatteryModel, dt) -> BatteryState:
+    """One Euler step of ``dt`` [s] drawing ``current`` [A]."""
+    it, it_c = numerics.kahan_add(s.it, s.it_c, current * dt / 3600.0)
+    i_filt = s.i_filt + dt / m.tau * (current - s.i_filt)
+    v = voltage(m, it, i_filt, current)
+    empty = s.empty | (v <= m.v_cutoff) | (it >= _IT_MAX * m.q)
+    return BatteryState(it, it_c, i_filt, v, empty)
+
+
+def power_current(s: BatteryState, power, m: BatteryModel):
+    """The current [A] that delivers rotor ``power`` [W] at the previous step's voltage."""
+    return power / (m.kappa * jnp.maximum(s.voltage, m.v_cutoff))
+
+
+class BatteryInputs(NamedTuple):
+    power: jax.Array  # (*batch) rotor power drawn over the step [W]
+
+
+def step(s: BatteryState, inputs: BatteryInputs, m: BatteryModel, config: SimConfig):
+    """One closed-loop step drawing ``inputs.power``: ``(next_state, current [A])``."""
+    current = power_current(s, inputs.power, m)
+    return advance(s, current, m, config.dt), current
+
+
+def endurance(m: BatteryModel, power, valid=True, dt=2.0, max_hours=48.0):
+    """Seconds from :func:`init` to the cut-off at constant rotor ``power`` [W].
+
+    A ``while_loop`` of Euler steps of ``dt`` (2 s: the current lag is 30 s and a discharge
+    takes hours, so the step costs under 0.1 % of the time); ``max_hours`` when the cut-off
+    is never reached. NaN where ``valid`` is False or the power is not positive (a diverged
+    flight has no meaningful mean power); such entries stop at once. ``power`` may be a
+    batch: the loop runs until its longest member ends, each counting its own steps. Not
+    differentiable: the power goes through ``stop_gradient``.
+    """
+    power = jax.lax.stop_gradient(power)
+    ok = valid & (power > 0) & jnp.isfinite(power)
+    max_steps = int(max_hours * 3600.0 / dt)
+
+    def cond(c):
+        s, _, n = c
+        return jnp.any(~s.empty) & (n < max_steps)
+
+    def body(c):
+        s, k, n = c
+        running = ~s.empty  # a pack that reached its cut-off stays there, its count stops
+        s2 = advance(s, power_current(s, power, m), m, dt)
+        s2 = jax.tree_util.tree_map(lambda new, old: jnp.where(running, new, old), s2, s)
+        return s2, k + running.astype(jnp.int32), n + 1
+
+    s0 = init(m, jnp.shape(power))
+    s0 = s0._replace(empty=s0.empty | ~ok)
+    zero = jnp.zeros(jnp.shape(power), jnp.int32)
+    _, k, _ = jax.lax.while_loop(cond, body, (s0, zero, jnp.zeros((), jnp.int32)))
+    return jnp.where(ok, k.astype(m.q.dtype) * dt, jnp.nan)
+
+
+def check_battery(bp: BatteryParams, extraction="matlab", source="battery"):
+    """A cell's datasheet points in the order a discharge curve has them, a pack of whole
+    cells, and points from which the extraction gives a positive polarisation K. Raises
+    :class:`~quadjax._base.validation.ValidationError` naming ``source.field``."""
+    for name in ("v_full", "v_exp", "v_nom", "v_cutoff", "q", "q_nom", "q_exp", "i_typ", "tau"):
+        check_positive(f"{source}.{name}", getattr(bp, name))
+    check_range(f"{source}.r", bp.r, 0.0, math.inf)
+    check_range(f"{source}.kappa", bp.kappa, 0.0, 1.0, lo_open=True, hi_open=False)
+    check_range(f"{source}.soc0", bp.soc0, 0.0, 100.0, lo_open=True, hi_open=False)
+    for name in ("series", "parallel"):
+        n = check_positive(f"{source}.{name}", getattr(bp, name))
+        if n.shape != () or float(n) != int(n) or not 1 <= n <= 1000:
+            fail(f"{source}.{name}", getattr(bp, name), "a whole number of cells in [1, 1000]")
+    f = {name: float(getattr(bp, name)) for name in bp._fields}
+    if not f["v_full"] > f["v_exp"] > f["v_nom"] > f["v_cutoff"]:
+        fail(f"{source}.v_exp", bp.v_exp, "voltages ordered v_full > v_exp > v_nom > v_cutoff "
+             f"(got {f['v_full']}, {f['v_exp']}, {f['v_nom']}, {f['v_cutoff']})")  # fmt: skip
+    if not f["q"] > f["q_nom"] > f["q_exp"]:
+        fail(f"{source}.q_nom", bp.q_nom, "charges ordered q > q_nom > q_exp "
+             f"(got {f['q']}, {f['q_nom']}, {f['q_exp']})")  # fmt: skip
+    choice = check_choice("battery_extraction", extraction, BatteryExtraction)
+    k = float(extract(pack(BatteryParams(**f)), choice)[1])
+    if not (math.isfinite(k) and k > 0):
+        fail(f"{source}.v_nom", bp.v_nom, f"datasheet points from which the {choice.value} "
+             f"extraction gives a positive polarisation constant K (got K = {k:.4g} V/Ah)")  # fmt: skip
