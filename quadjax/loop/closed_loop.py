@@ -51,7 +51,7 @@ import numpy as np
 
 from quadjax._base import layout, rng
 from quadjax._base.compiling import jit
-from quadjax.loop import metrics
+from quadjax.loop import disturbance, metrics
 from quadjax.loop.disturbance import Disturbance, perturb
 from quadjax.loop.metrics import Metrics, t_window
 from quadjax.models import battery, observer, plant, reference, sensors, wind
@@ -373,116 +373,101 @@ def rollout(
     a cheap record of a few quantities inside a rollout that records nothing else (the
     sweep's envelope, :func:`position_error`).
     """
+    if stop is not None and config.record_every > 0:
+        raise ValueError("a rollout with a stop condition records nothing: record_every = 0")
+    if probe is not None and (config.record_every > 0 or stop is not None):
+        raise ValueError("a probe needs record_every = 0 and no stop condition")
     given = isinstance(key, Disturbance)
     if given:
-        if stop is not None:
-            raise ValueError("a rollout with a stop condition draws its noise from keys")
-        d, batch = key, key.batch_shape
-        params = perturb(params, d.factors)
+        batch, params = key.batch_shape, perturb(params, key.factors)
     else:
-        key = rng.as_key(key)
-        batch = key.shape
+        batch = rng.as_key(key).shape
     models = derive_models(params, config)
     params = conform_params(params, batch)
-    dtype = jnp.asarray(params.init.x1).dtype
-    if not config.wind:
-        w0 = None
-    elif given:
-        w0 = wind.init_from_normals(models.wind, d.gust_init)
-    else:
-        w0 = wind.init(models.wind, key)
-    state = init_state(params, models, w0, batch, config)
+    noise = disturbance.source(key, params, config, jnp.asarray(params.init.x1).dtype)
+    if stop is not None and not noise.can_stop:
+        raise ValueError("a rollout with a stop condition draws its noise from keys")
+    state = init_state(params, models, noise.gust_init(models.wind), batch, config)
     # The gust filter is seeded from a given disturbance alone: nothing else reaches it (its
     # model is no function of a gain), and a zero tangent seeded from the gains would carry
     # its cotangent back through every step of a tuning gradient (4-5 % of its time).
+    d = key if given else None
     w0 = state.wind
-    state = _with_tangents(state._replace(wind=None), (params, d if given else None), batch)
+    state = _with_tangents(state._replace(wind=None), (params, d), batch)
     state = state._replace(wind=_with_tangents(w0, d, batch) if given else w0)
-    n = config.n_steps
-    rec = config.record_every
-    if stop is not None and rec > 0:
-        raise ValueError("a rollout with a stop condition records nothing: record_every = 0")
-    if probe is not None and (rec > 0 or stop is not None):
-        raise ValueError("a probe needs record_every = 0 and no stop condition")
-    block = block_length(config)
-    n_blocks, rest = divmod(n, block)
-    hold = sensors.hold_steps(params.realism.sensor_period, config.dt)
+    loop = _Loop(params, models, ref_fn, config, noise, probe)
+    state, samples, stopped = loop.blocks(state, stop, remat)
+    state = loop.rest(state, stopped)
+    if config.record_every > 0:  # the final sample reads the state alone
+        _, last = step(state, params, models, noise.after_end(state.k, batch), ref_fn, config)
+        samples = _append(samples, last)
+    if probe is not None:
+        samples = _append(samples, probe(state, params))
+    return state, samples, finalise(state, models, config)
 
-    if given:  # the steps' normals as the block scan's xs (held sensor samples repeated per step)
 
-        def steps_of(start, length):
-            gust = None if d.gust is None else d.gust[start : start + length]
-            sensor = None if d.sensor is None else d.sensor[(start + jnp.arange(length)) // hold]
-            return gust, sensor
+def _append(samples, last):
+    """Records (a leading axis) with one more at the end."""
+    return jax.tree_util.tree_map(lambda xs, x: jnp.concatenate([xs, x[None]]), samples, last)
 
-        def blocks_of(xs):
-            return jax.tree_util.tree_map(lambda x: x.reshape((n_blocks, block) + x.shape[1:]), xs)
 
-        block_xs = blocks_of(steps_of(0, n_blocks * block))
-        rest_xs = steps_of(n_blocks * block, rest)
-    else:
-        gust_keys = wind.noise_keys(key) if config.wind else None
-        sensor_keys = sensors.noise_keys(key) if config.sensor_noise else None
+class _Loop(NamedTuple):
+    """A rollout's loops of steps: the blocks (scanned, or run until a stop condition) and
+    the rest of the steps, the noise asked of one source (:mod:`quadjax.loop.disturbance`)."""
 
-    def noise(s, n):  # the gust and sensor normals of the next n steps, drawn at once
-        return (
-            None if gust_keys is None else wind.block_noise(gust_keys, s.k, n, dtype),
-            None if sensor_keys is None else sensors.block_noise(sensor_keys, s.k, n, hold, dtype),
-        )
+    params: Params
+    models: Models
+    ref_fn: Callable
+    config: SimConfig
+    noise: Any  # disturbance.Drawn or disturbance.Given
+    probe: Callable | None
 
-    def one(s, n):
-        return advance(s, params, models, n, ref_fn, config)
+    def steps(self, s, xs, n: int):
+        one = lambda s, inputs: advance(s, self.params, self.models, inputs, self.ref_fn,  # noqa: E731
+                                        self.config)  # fmt: skip
+        s_end, samples = jax.lax.scan(one, s, xs, length=n)
+        return guard(s, s_end, self.config.divergence_bound, self.config.max_tilt), samples
 
-    def run_block(s, xs=None):
-        s_end, samples = jax.lax.scan(one, s, noise(s, block) if xs is None else xs, length=block)
-        s_end = guard(s, s_end, config.divergence_bound, config.max_tilt)
-        if probe is not None:
-            return s_end, probe(s, params)
-        return s_end, (jax.tree_util.tree_map(lambda x: x[0], samples) if rec > 0 else None)
+    def run_block(self, s, xs=None):
+        block = block_length(self.config)
+        s_end, samples = self.steps(s, self.noise.block(xs, s.k, block), block)
+        if self.probe is not None:
+            return s_end, self.probe(s, self.params)
+        if self.config.record_every > 0:
+            return s_end, jax.tree_util.tree_map(lambda x: x[0], samples)
+        return s_end, None
 
-    if remat:
-        run_block = jax.checkpoint(run_block)
-    if stop is None:
-        xs = block_xs if given else None
-        state, samples = jax.lax.scan(run_block, state, xs, length=n_blocks)
-        stopped = jnp.zeros((), bool)
-    else:
+    def blocks(self, state, stop, remat: bool):
+        """The whole blocks: ``(state, samples, stopped)``."""
+        n_blocks = self.config.n_steps // block_length(self.config)
+        run_block = jax.checkpoint(self.run_block) if remat else self.run_block
+        if stop is None:
+            xs = self.noise.scan_inputs(n_blocks, block_length(self.config))
+            state, samples = jax.lax.scan(run_block, state, xs, length=n_blocks)
+            return state, samples, jnp.zeros((), bool)
 
         def run_until(s):  # a flight that has stopped stays as it was; the counter moves on
             done, s_end = stop(s), run_block(s)[0]
             held = jax.tree_util.tree_map(lambda new, old: layout.select(done, old, new), s_end, s)
             return held._replace(k=s_end.k)
 
-        state = jax.lax.while_loop(
-            lambda s: (s.k < n_blocks * block) & ~jnp.all(stop(s)), run_until, state
-        )
-        samples, stopped = None, stop(state)
-    if rest:
-        xs = rest_xs if given else noise(state, rest)
-        s_end, _ = jax.lax.scan(one, state, xs, length=rest)
-        s_end = guard(state, s_end, config.divergence_bound, config.max_tilt)
+        end = n_blocks * block_length(self.config)
+        state = jax.lax.while_loop(lambda s: (s.k < end) & ~jnp.all(stop(s)), run_until, state)
+        return state, None, stop(state)
+
+    def rest(self, state, stopped):
+        """The steps after the last whole block (flights that stopped stay as they were)."""
+        block = block_length(self.config)
+        n_blocks, rest = divmod(self.config.n_steps, block)
+        if not rest:
+            return state
+        # from the step after the blocks: where some flight has not stopped, state.k is that
+        # step; where every flight has, the rest is not kept
+        s_end, _ = self.steps(state, self.noise.steps(n_blocks * block, rest), rest)
         held = jax.tree_util.tree_map(
             lambda old, new: layout.select(stopped, old, new), state, s_end
         )
-        state = held._replace(k=jnp.where(jnp.all(stopped), state.k, s_end.k))
-    if rec > 0:
-        # the final sample reads the state alone: the noise of a step past the end is not used
-        if given:
-            n_last = (
-                None if d.gust is None else layout.zeros((wind.N_STATES,), batch, dtype),
-                None if d.sensor is None else layout.zeros((sensors.N_CHANNELS,), batch, dtype),
-            )
-        else:
-            n_last = jax.tree_util.tree_map(lambda x: x[0], noise(state, 1))
-        _, last = step(state, params, models, n_last, ref_fn, config)
-        samples = jax.tree_util.tree_map(
-            lambda xs, x: jnp.concatenate([xs, x[None]]), samples, last
-        )
-    if probe is not None:
-        samples = jax.tree_util.tree_map(
-            lambda xs, x: jnp.concatenate([xs, x[None]]), samples, probe(state, params)
-        )
-    return state, samples, finalise(state, models, config)
+        return held._replace(k=jnp.where(jnp.all(stopped), state.k, s_end.k))
 
 
 @jit(static_argnames=("ref_fn", "config"))

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax._base import rng
+from quadjax._base import layout, rng
 from quadjax._base.compiling import jit
 from quadjax._base.validation import fail
 from quadjax.models import sensors, wind
@@ -157,3 +157,84 @@ def take(d: Disturbance, i) -> Disturbance:
 def stack(ds) -> Disturbance:
     """Single flights (batch shape ()) as one batch, along a new last axis."""
     return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs, axis=-1), *ds)
+
+
+# -- noise sources: where a rollout gets its normals ------------------------------------
+
+
+class Drawn:
+    """The noise of flights with keys ``key`` (typed, batch shape ``key.shape``): each block's
+    gust and sensor normals drawn by counter hashing from the keys and the block's first
+    step, inside the loop. The other source, :class:`Given`, has the same methods."""
+
+    can_stop = True  # its blocks need no precomputed inputs, so a while loop can run them
+
+    def __init__(self, key, params: Params, config: SimConfig, dtype):
+        self.key, self.dtype = key, dtype
+        self.hold = sensors.hold_steps(params.realism.sensor_period, config.dt)
+        self.gust_keys = wind.noise_keys(key) if config.wind else None
+        self.sensor_keys = sensors.noise_keys(key) if config.sensor_noise else None
+        self.config = config
+
+    def gust_init(self, model):
+        """The gust filter's initial state (None without wind)."""
+        return wind.init(model, self.key) if self.config.wind else None
+
+    def scan_inputs(self, n_blocks: int, block: int):
+        """What the block scan scans over (None: the blocks draw their own)."""
+        return None
+
+    def block(self, xs, k, length: int):
+        """The gust and sensor normals of steps ``k .. k + length`` (``xs``: this block's
+        scan input)."""
+        return self.steps(k, length)
+
+    def steps(self, k, length: int):
+        gust = None if self.gust_keys is None else wind.block_noise(
+            self.gust_keys, k, length, self.dtype)  # fmt: skip
+        sensor = None if self.sensor_keys is None else sensors.block_noise(
+            self.sensor_keys, k, length, self.hold, self.dtype)  # fmt: skip
+        return gust, sensor
+
+    def after_end(self, k, batch):
+        """The normals a sample read after the last step sees (the step's noise is unused)."""
+        return jax.tree_util.tree_map(lambda x: x[0], self.steps(k, 1))
+
+
+class Given:
+    """The noise of a :class:`Disturbance`: its per-step normals sliced by step, the held
+    sensor samples repeated for their steps; the block scan scans over them."""
+
+    can_stop = False
+
+    def __init__(self, d: Disturbance, params: Params, config: SimConfig, dtype):
+        self.d, self.dtype, self.config = d, dtype, config
+        self.hold = sensors.hold_steps(params.realism.sensor_period, config.dt)
+
+    def gust_init(self, model):
+        return wind.init_from_normals(model, self.d.gust_init) if self.config.wind else None
+
+    def steps(self, start: int, length: int):
+        d = self.d
+        gust = None if d.gust is None else d.gust[start : start + length]
+        sensor = None if d.sensor is None else d.sensor[(start + jnp.arange(length)) // self.hold]
+        return gust, sensor
+
+    def scan_inputs(self, n_blocks: int, block: int):
+        blocks = lambda x: x.reshape((n_blocks, block) + x.shape[1:])  # noqa: E731
+        return jax.tree_util.tree_map(blocks, self.steps(0, n_blocks * block))
+
+    def block(self, xs, k, length: int):
+        return xs
+
+    def after_end(self, k, batch):
+        zeros = lambda leaf, n: None if leaf is None else layout.zeros((n,), batch, self.dtype)  # noqa: E731
+        return zeros(self.d.gust, wind.N_STATES), zeros(self.d.sensor, sensors.N_CHANNELS)
+
+
+def source(key, params: Params, config: SimConfig, dtype):
+    """The noise source of a rollout's ``key``: :class:`Given` for a :class:`Disturbance`,
+    :class:`Drawn` for keys."""
+    if isinstance(key, Disturbance):
+        return Given(key, params, config, dtype)
+    return Drawn(rng.as_key(key), params, config, dtype)
