@@ -70,7 +70,7 @@ def _forward_s(batch, duration, repeats=3):
 def _fresh_user():
     """A temporary folder and the environment of a user who runs a command there for the
     first time: this session's XLA_FLAGS and cache settings left out, a fresh user cache
-    folder (the CLI keeps its compilation cache there, ``quadjax.app.cli._compilation_cache``)."""
+    folder (the CLI keeps its compilation cache there, ``quadjax.app.cli.runtime.compilation_cache``)."""
     import tempfile
 
     tmp = Path(tempfile.mkdtemp())
@@ -84,7 +84,7 @@ def _end_to_end(seeds, duration):
     """The README's sweep command as a user runs it, in a fresh process (Python and JAX
     start-up, compilation, the envelope and the figures included): its wall time with a
     cold compilation cache (a fresh user cache folder), then run again with the cache the
-    first run left (the CLI keeps it, ``quadjax.app.cli._compilation_cache``)."""
+    first run left (the CLI keeps it, ``quadjax.app.cli.runtime.compilation_cache``)."""
     tmp, env = _fresh_user()
     runs = []
     for label in ("cold", "warm"):

@@ -25,10 +25,10 @@ jax.config.update("jax_compilation_cache_dir", _cache)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 # start JAX's backend now: one CPU device per worker, whatever the tests run first. A
 # worker whose first JAX work was the CLI's main() run in-process got one device per core
-# (cli._expose_cpu_cores), and its later sweeps ran on two devices: the chunk test's
+# (cli.runtime.expose_cpu_cores), and its later sweeps ran on two devices: the chunk test's
 # 64-flight shares then differed from 128-flight ones in their last bits (sweep.LANES)
 jax.devices()
-# the CLI's own cache (quadjax.app.cli._compilation_cache) stays out of the user's home, in this
+# the CLI's own cache (quadjax.app.cli.runtime.compilation_cache) stays out of the user's home, in this
 # process and in the commands the tests start
 os.environ.setdefault("QUADJAX_CACHE", "off")
 

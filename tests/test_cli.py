@@ -115,13 +115,13 @@ def test_the_cli_keeps_compiled_flights_in_the_users_cache(tmp_path, monkeypatch
         monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
         monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
         monkeypatch.setenv("QUADJAX_CACHE", "off")
-        assert cli._compilation_cache() is None
+        assert cli.runtime.compilation_cache() is None
         monkeypatch.delenv("QUADJAX_CACHE")
-        path = cli._compilation_cache()
+        path = cli.runtime.compilation_cache()
         assert path == tmp_path / "quadjax" / "jax" and path.is_dir()
         assert jax.config.jax_compilation_cache_dir == str(path)
         monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "mine"))
-        assert cli._compilation_cache() is None  # JAX reads the user's own folder itself
+        assert cli.runtime.compilation_cache() is None  # JAX reads the user's own folder itself
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
 
@@ -141,11 +141,11 @@ def test_the_cli_keeps_compiled_flights_in_the_users_cache(tmp_path, monkeypatch
     ],
 )  # fmt: skip
 def test_only_sweeps_large_enough_compile_their_loops_whole(argv, whole):
-    """The rule of cli._whole_loops_pay: a sweep (or compare) of at least
+    """The rule of cli.runtime.whole_loops_pay: a sweep (or compare) of at least
     WHOLE_LOOPS_MIN_FLIGHT_STEPS flight-steps; never a command that differentiates."""
     from quadjax.app import cli
 
-    assert cli._whole_loops_pay(cli._parser().parse_args(argv)) is whole
+    assert cli.runtime.whole_loops_pay(cli.parser.build_parser().parse_args(argv)) is whole
 
 
 def test_compare_runs_from_the_command_line(tmp_path):
@@ -160,7 +160,7 @@ def test_compare_runs_from_the_command_line(tmp_path):
 
 
 def test_the_tuning_command_compiles_its_gradients_loops_of_steps_whole(monkeypatch):
-    """The rule of cli._tune_loops_flag: a tuning run by adam on the CPU gets the flag sized
+    """The rule of cli.runtime.tune_loops_flag: a tuning run by adam on the CPU gets the flag sized
     for the flights each device differentiates (two devices here), in float32 bytes; an
     adversarial run, another method or another platform gets none."""
     from quadjax._base import compiling
@@ -169,7 +169,7 @@ def test_the_tuning_command_compiles_its_gradients_loops_of_steps_whole(monkeypa
     monkeypatch.delenv("JAX_PLATFORMS", raising=False)
 
     def flag(*argv):
-        return cli._tune_loops_flag(cli._parser().parse_args(["tune", *argv]))
+        return cli.runtime.tune_loops_flag(cli.parser.build_parser().parse_args(["tune", *argv]))
 
     with jax.enable_x64(False):
         assert flag("--batch", "64") == compiling.step_loops_flag(32)

@@ -13,6 +13,7 @@ import pytest
 
 import quadjax
 import quadjax.loop.metrics
+from quadjax._base import sharding
 from quadjax.analysis import sampling, sweep
 from quadjax.analysis.sweep import SweepSpec
 from quadjax.loop.closed_loop import block_length, rollout_jit
@@ -157,7 +158,7 @@ def test_resume_gives_the_uninterrupted_result(sc2, base, tmp_path, monkeypatch)
 
 @pytest.mark.parametrize("count,procs", [(10, 3), (7, 7), (3, 5), (1000, 4)])
 def test_partition_covers_every_trajectory_once(count, procs):
-    parts = [sweep.partition(count, p, procs) for p in range(procs)]
+    parts = [sharding.partition(count, p, procs) for p in range(procs)]
     flat = [i for r in parts for i in r]
     assert flat == list(range(count))
     assert max(map(len, parts)) - min(map(len, parts)) <= 1

@@ -219,7 +219,7 @@ def importer(*modules):
 #: to 32-50 % (scenario 1) faster at 512 flights a device, compiling 0.6-0.9 s longer;
 #: tuning gradients ran 1.9x faster but compiled for 15 s instead of 7, since each of
 #: their loops of steps (the forward, the forward with residuals, the backward) becomes
-#: one large function for LLVM. So only large sweeps take it (``cli._whole_loops_pay``).
+#: one large function for LLVM. So only large sweeps take it (``cli.runtime.whole_loops_pay``).
 #: The numbers are the same computation's: a sweep's metrics move by float32 rounding
 #: (float64 agrees to rounding, tested), and the flights of one process agree with each
 #: other to the bit as before.

@@ -72,6 +72,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from quadjax._base.compiling import jit
 from quadjax._base.validation import check_count, check_range, check_seed, fail
 
 Z95 = 1.959963984540054
@@ -142,7 +143,7 @@ def chain_gamma(ind: np.ndarray) -> float:
     return max(gamma, 0.0)
 
 
-@jax.jit
+@jit
 def _propose(key, u, sigma):
     """Every chain's (columns of ``u``) conditional-sampling candidate."""
     xi = jax.random.normal(key, u.shape, u.dtype)

@@ -58,6 +58,7 @@ import numpy as np
 
 from quadjax._base.compiling import jit
 from quadjax._base.progress import Progress
+from quadjax._base.sharding import shard_last
 from quadjax._base.validation import (
     check_count,
     check_range,
@@ -69,7 +70,7 @@ from quadjax._base.validation import (
     spec_field,
 )
 from quadjax.analysis.sampling import draw_disturbance, stream_seed
-from quadjax.analysis.sweep import SweepSpec, run_sweep, shard_last
+from quadjax.analysis.sweep import SweepSpec, run_sweep
 from quadjax.loop import disturbance as dist
 from quadjax.loop.closed_loop import rollout
 from quadjax.loop.metrics import Metrics
@@ -254,53 +255,74 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     t_start = time.perf_counter()
     params = as_arrays(sc.params)
     cfg = sc.config.replace(record_every=0)
-    dtype = jnp.result_type(float)
-    spreads = jnp.asarray(spec.spreads, dtype)
-    name, k = spec.margin, spec.starts
+    spreads = jnp.asarray(spec.spreads, jnp.result_type(float))
+    static = {"ref_fn": sc.ref_fn, "config": cfg, "name": spec.margin}
     bar = Progress(spec.budget, progress, unit="flight")
+    origin = dist.zeros(params, cfg, (spec.starts,))
+    u, s, centre, explore_worst = _starts(params, cfg, spec, spreads, origin, static)
+    bar.update(spec.explore_count)
 
-    # 1. the random batch: the sweep's distribution, on a stream of its own
-    seed = stream_seed(spec.seed, EXPLORE_STREAM)
+    def grad_fn(u, s):
+        return margin_and_grad(u, s, params, spreads, origin, **static)
+
+    best, history, compile_s = _ascend(grad_fn, u, s, centre, spec, spreads, origin, bar)
+    bar.close()
+    best_u, best_s, margin, diverged, j = best
+    worst = dist.Disturbance(*(best_u.get(n) for n in ("gust_init", "gust", "sensor")),
+                             1.0 + spreads * best_s)  # fmt: skip
+    norm = float(dist.norm(worst))
+    push = norm if centre is None else float(_push(worst, dist.take(centre, j)))
+    flights = spec.explore_count + spec.starts * (spec.steps + 1)
+    return WorstCase(
+        worst, margin, spec.margin, diverged, None, flights, time.perf_counter() - t_start,
+        compile_s, history, explore_worst, norm, push,
+    )  # fmt: skip
+
+
+def _starts(params, cfg, spec: WorstCaseSpec, spreads, origin, static) -> tuple:
+    """The random batch and the starts of the ascent: ``(u, s, centre, explore_worst)``.
+    Around the origin the starts are the origin (its first step goes to the ball's surface
+    along the gradient) and the worst flights' factors with their normals scaled into the
+    ball; around draws, the worst flights as they are, each the centre of its own ball."""
+    seed = stream_seed(spec.seed, EXPLORE_STREAM)  # a stream of its own, not the sweep's
     idx = np.arange(spec.explore_count)
     explore_d = shard_last(
         draw_disturbance(seed, idx, spec.inertia_spread, spec.mass_spread, params, cfg)
     )
-    static = {"ref_fn": sc.ref_fn, "config": cfg, "name": name}
     margins, div = jax.block_until_ready(_margins(params, explore_d, **static))
-    bar.update(len(idx))
-    explore_worst = float(np.max(np.asarray(margins)))
-    draws = spec.around == "draws"
+    draws, k = spec.around == "draws", spec.starts
     top = np.argsort(-np.asarray(_rank(margins, div)), kind="stable")[: k if draws else k - 1]
-
-    # 2. the starts: the origin (its first step goes to the ball's surface along the
-    # gradient), and the worst flights' factors with their normals scaled into the ball;
-    # around draws, the worst flights as they are, each the centre of its own ball
-    origin = dist.zeros(params, cfg, (k,))
     leaves = leaf_names(origin)
     picked = dist.take(explore_d, jnp.asarray(top))
     half = jnp.maximum(spreads[:, None], 1e-30)
     box = jnp.where(spreads[:, None] > 0, (picked.factors - 1.0) / half, 0.0)
     if draws:
         centre = shard_last(picked)
-        u, s, radius = {n: getattr(picked, n) for n in leaves}, box, spec.radius
+        u, s = {n: getattr(picked, n) for n in leaves}, box
     else:
-        centre, radius = None, spec.beta
+        centre = None
         u = {n: jnp.concatenate([getattr(origin, n)[..., :1], getattr(picked, n)], axis=-1)
              for n in leaves}  # fmt: skip
-        s = jnp.concatenate([jnp.zeros((4, 1), dtype), box], axis=-1)
-    d, s = project(origin._replace(**u), s, radius, spreads, centre)
+        s = jnp.concatenate([jnp.zeros((4, 1), box.dtype), box], axis=-1)
+    d, s = project(origin._replace(**u), s, _radius(spec), spreads, centre)
     u, s = shard_last(({n: getattr(d, n) for n in leaves}, s))
+    return u, s, centre, float(np.max(np.asarray(margins)))
 
-    def grad_fn(u, s):
-        return margin_and_grad(u, s, params, spreads, origin, **static)
 
-    # 3. the ascent (optax loads here, not with the package: 0.07-0.1 s of every command)
-    import optax
+def _radius(spec: WorstCaseSpec) -> float:
+    return spec.radius if spec.around == "draws" else spec.beta
 
+
+def _ascend(grad_fn, u, s, centre, spec: WorstCaseSpec, spreads, origin, bar) -> tuple:
+    """Every start's projected gradient ascent: ``(best, history, compile_s)``, best the
+    worst point seen ``(normals, box coordinates, margin, diverged, start)``."""
+    import optax  # loads here, not with the package: 0.07-0.1 s of every command
+
+    leaves, radius, k = leaf_names(origin), _radius(spec), spec.starts
     opt = optax.sgd(optax.cosine_decay_schedule(spec.lr, max(spec.steps, 1), alpha=0.1))
     state = opt.init((u, s))
     best_rank, best, history = -np.inf, None, []
-    flights, compile_s = len(idx), None
+    flights, compile_s = spec.explore_count, None
     for step in range(spec.steps + 1):
         t0 = time.perf_counter()
         (_, (margin, diverged)), (g_u, g_s) = grad_fn(u, s)
@@ -313,10 +335,11 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
             best = ({n: u[n][..., j] for n in leaves}, s[:, j], float(margin[j]),
                     bool(diverged[j]), j)  # fmt: skip
         flights += k
-        history.append({"step": step, "flights": flights, "best_margin": max(
-            float(np.max(np.asarray(margin))), history[-1]["best_margin"] if history else -np.inf),
-            "diverged_found": bool(np.isinf(best_rank))})  # fmt: skip
-        bar.update(k, text=f"worst {name} {history[-1]['best_margin']:.4g}")
+        worst_so_far = history[-1]["best_margin"] if history else -np.inf
+        history.append({"step": step, "flights": flights,
+                        "best_margin": max(float(np.max(np.asarray(margin))), worst_so_far),
+                        "diverged_found": bool(np.isinf(best_rank))})  # fmt: skip
+        bar.update(k, text=f"worst {spec.margin} {history[-1]['best_margin']:.4g}")
         if step == spec.steps:
             break
         # each start's gradient, normalised, as a step of lr x the ball's radius (normals)
@@ -327,21 +350,12 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
             (jax.tree_util.tree_map(lambda x: -radius * x, unit_u), -2.0 * unit_s), state
         )
         u, s = optax.apply_updates((u, s), updates)
-        if step == 0 and not draws:
+        if step == 0 and centre is None:
             u = {n: u[n].at[..., 0].set(spec.beta * unit_u[n][..., 0]) for n in leaves}
             s = s.at[:, 0].set(jnp.sign(g_s[:, 0]))
         d, s = project(origin._replace(**u), s, radius, spreads, centre)
         u = {n: getattr(d, n) for n in leaves}
-    bar.close()
-    best_u, best_s, margin, diverged, j = best
-    worst = dist.Disturbance(*(best_u.get(n) for n in ("gust_init", "gust", "sensor")),
-                             1.0 + spreads * best_s)  # fmt: skip
-    norm = float(dist.norm(worst))
-    push = norm if centre is None else float(_push(worst, dist.take(centre, j)))
-    return WorstCase(
-        worst, margin, name, diverged, None, flights, time.perf_counter() - t_start, compile_s,
-        history, explore_worst, norm, push,
-    )  # fmt: skip
+    return best, history, compile_s
 
 
 def _push(d: dist.Disturbance, centre: dist.Disturbance):

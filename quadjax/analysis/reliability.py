@@ -70,6 +70,7 @@ from jax.scipy.special import ndtr, ndtri
 
 from quadjax._base.compiling import jit
 from quadjax._base.progress import Progress
+from quadjax._base.sharding import shard_last
 from quadjax._base.validation import (
     check_count,
     check_range,
@@ -83,7 +84,7 @@ from quadjax._base.validation import (
 from quadjax.analysis import estimators
 from quadjax.analysis.estimators import Z95, wilson
 from quadjax.analysis.sampling import draw_disturbance
-from quadjax.analysis.sweep import SweepSpec, run_sweep, shard_last
+from quadjax.analysis.sweep import SweepSpec, run_sweep
 from quadjax.loop import disturbance as dist
 from quadjax.loop.closed_loop import rollout
 from quadjax.loop.metrics import Metrics

@@ -43,11 +43,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from jax.sharding import NamedSharding, PartitionSpec
 
 from quadjax._base import files
 from quadjax._base.compiling import compile_beside, jit, whole_loop_options, whole_loops_active
 from quadjax._base.progress import Progress
+from quadjax._base.sharding import device_mesh, partition
 from quadjax._base.validation import (
     check_count,
     check_range,
@@ -171,35 +172,6 @@ def position_rms(table: np.ndarray) -> np.ndarray:
     return np.sqrt(sum(table[:, COLUMNS.index(f"rms_{a}")] ** 2 for a in "xyz"))
 
 
-def partition(count: int, process_index: int, process_count: int) -> range:
-    """The contiguous share of ``range(count)`` that process ``process_index`` computes."""
-    if not 0 <= process_index < process_count:
-        fail("process_index", process_index, f"an integer in [0, {process_count})")
-    base, extra = divmod(count, process_count)
-    start = process_index * base + min(process_index, extra)
-    return range(start, start + base + (process_index < extra))
-
-
-def device_mesh(devices=None) -> Mesh:
-    """The 1-D mesh (axis ``batch``) of ``devices`` (default: the local ones) that batches
-    are split over."""
-    return Mesh(np.asarray(jax.local_devices() if devices is None else devices), ("batch",))
-
-
-def shard_last(tree):
-    """Every leaf's last (batch) axis split over the local devices where it divides evenly
-    (the sweep's layout; the CLI makes a CPU's cores its devices)."""
-    mesh, n = device_mesh(), len(jax.local_devices())
-
-    def put(x):
-        if x is None or x.ndim == 0 or x.shape[-1] % n:
-            return x
-        return jax.device_put(x, NamedSharding(mesh, PartitionSpec(*([None] * (x.ndim - 1)),
-                                                                    "batch")))  # fmt: skip
-
-    return jax.tree_util.tree_map(put, tree)
-
-
 @jit(static_argnames=("ref_fn", "config", "record", "probe_count"), options=whole_loop_options)
 def batch_rollout(params, gust_keys, factors, ref_fn, config, record=False, probe_count=0):
     """The batch of flights with gust keys ``gust_keys`` (B,) and perturbation ``factors``
@@ -299,90 +271,15 @@ def run_sweep(
     """
     if not isinstance(spec, SweepSpec):
         fail("spec", spec, "a quadjax.analysis.sweep.SweepSpec")
-    n_dev = len(jax.local_devices())
-    if chunk is not None:
-        chunk = check_chunk(chunk, n_dev)
     mine = partition(spec.count, jax.process_index(), jax.process_count())
-    # never larger than this process's share (padding costs compute), always a whole number
-    # of LANES per device (the batch is sharded evenly, and every flight is computed by the
-    # vectorised body of XLA's loops: see LANES)
-    quantum = n_dev * (LANES if jax.default_backend() == "cpu" else 1)
-    chunk = min(chunk or default_chunk(n_dev), max(len(mine), 1))
-    chunk = max(quantum, math.ceil(chunk / quantum) * quantum)
     cfg = sc.config.replace(record_every=0)
-    params = as_arrays(sc.params)
-    dtype = str(jnp.result_type(float))
-    key = spec.key(sc, dtype)
-
-    sharding = NamedSharding(device_mesh(), PartitionSpec("batch"))
-    chunk_dir = None if out is None else Path(out) / "chunks"
-    bar = Progress(len(mine), progress)
-    tables, compile_s, steady_time, steady_traj = [], None, 0.0, 0
-    # the envelope's flights (the sweep's first ones) are probed inside the chunks that fly
-    # them: no second rollout, no second compilation
-    n_env = min(spec.envelope, spec.count)
-    probe_count = min(n_env, chunk)
-    env_parts: dict[int, np.ndarray] = {}  # first flight index -> (T, flights)
+    run = _Chunks(sc, spec, cfg, _chunk_size(spec, mine, chunk), while_compiling)
     t_start = time.perf_counter()
-    for start in range(mine.start, mine.stop, chunk):
-        idx = np.arange(start, min(start + chunk, mine.stop))
-        path = None if chunk_dir is None else chunk_dir / f"{key}_{start:09d}_{len(idx)}.npz"
-        if resume and path is not None and path.exists():
-            table = _reuse_chunk(path, key, idx, bar.write)
-            if start < n_env:
-                env_parts.clear()  # a reused chunk was not probed: the envelope is flown apart
-            if table is not None:
-                tables.append(table)
-                bar.update(len(idx))
-                continue
-        # keep one compiled shape: pad a short last chunk by repeating its last trajectory
-        idx_run = np.concatenate([idx, np.full(chunk - len(idx), idx[-1])])
-        gkeys, _ = trajectory_keys(spec.base_seed, idx_run)
-        factors = sample_factors(spec.base_seed, idx_run, spec.inertia_spread, spec.mass_spread)
-        gkeys = jax.device_put(gkeys, sharding)
-        f_dev = jax.device_put(np.asarray(factors, dtype), sharding)
-        t0 = time.perf_counter()
-        if compile_s is None:
-            lowered = batch_rollout.lower(params, gkeys, f_dev, sc.ref_fn, cfg,
-                                          probe_count=probe_count)  # fmt: skip
-            compiled = compile_beside(lowered, while_compiling)
-            compile_s = time.perf_counter() - t0
-            t0 = time.perf_counter()
-        probed, m = compiled(params, gkeys, f_dev)
-        m = jax.block_until_ready(m)
-        if start < n_env:
-            env_parts[start] = np.asarray(probed)[:, : min(n_env - start, len(idx))]
-        dt_run = time.perf_counter() - t0
-        steady_time += dt_run
-        steady_traj += len(idx_run)
-        m = jax.tree_util.tree_map(lambda x: np.asarray(x)[: len(idx)], m)
-        table = metrics_table(idx, spec.base_seed, factors[: len(idx)], m)
-        if path is not None:
-            files.write_checked_npz(path, key, table=table)
-        tables.append(table)
-        bar.update(len(idx), len(idx_run) / dt_run)
-    bar.close()
-    wall = time.perf_counter() - t_start
+    tables = run.fly(mine, None if out is None else Path(out) / "chunks", resume, progress)
     table = np.concatenate(tables) if tables else np.zeros((0, len(COLUMNS)))
+    perf = run.performance(time.perf_counter() - t_start)
     if jax.process_count() > 1:
         table = _gather(table, spec.count)
-        # every process's steady-state work and time: the group's rate is their total work
-        # over the slowest process's time
-        each = np.asarray(multihost_utils.process_allgather(
-            np.asarray([steady_traj, steady_time, compile_s or 0.0]), tiled=False))  # fmt: skip
-        steady_traj, steady_time = int(each[:, 0].sum()), float(each[:, 1].max())
-        compile_s = float(each[:, 2].max())
-    perf = {
-        "traj_steps_per_s": (steady_traj * cfg.n_steps / steady_time) if steady_time else None,
-        "compile_s": compile_s,
-        "wall_s": wall,
-        "chunk": chunk,
-        "devices": [str(d) for d in jax.local_devices()],
-        "process_count": jax.process_count(),
-        "jax_version": jax.__version__,
-        "dtype": dtype,
-        "whole_loops": whole_loops_active(),  # how the chunk was compiled (compiling)
-    }
     summary = {
         "config": {
             **dataclasses.asdict(spec),
@@ -396,14 +293,115 @@ def run_sweep(
         "seeds": {"base_seed": spec.base_seed, "indices": [0, spec.count - 1]},
         "performance": {k: (_finite(v) if isinstance(v, float) else v) for k, v in perf.items()},
     }
-    if not n_env:
-        envelope = None
-    elif sum(p.shape[1] for p in env_parts.values()) == n_env:
-        err = np.concatenate([env_parts[k] for k in sorted(env_parts)], axis=1).T
-        envelope = {"t": _probe_times(cfg), "pos_err": err}
-    else:  # its chunk was reused from disk, or flown by another process
-        envelope = envelope_series(sc, params, spec)
-    return SweepResult(table, summary, spec, cfg.controller, envelope)
+    return SweepResult(table, summary, spec, cfg.controller, run.envelope())
+
+
+def _chunk_size(spec: SweepSpec, mine: range, chunk: int | None) -> int:
+    """Flights per chunk: never more than this process's share (padding costs compute),
+    always a whole number of LANES per device (the batch is sharded evenly, and every
+    flight is computed by the vectorised body of XLA's loops: see LANES)."""
+    n_dev = len(jax.local_devices())
+    if chunk is not None:
+        chunk = check_chunk(chunk, n_dev)
+    quantum = n_dev * (LANES if jax.default_backend() == "cpu" else 1)
+    chunk = min(chunk or default_chunk(n_dev), max(len(mine), 1))
+    return max(quantum, math.ceil(chunk / quantum) * quantum)
+
+
+class _Chunks:
+    """A sweep's chunks: flown (compiled once, the first beside ``while_compiling``) or
+    reused from disk, with the steady-state timing and the envelope's probes."""
+
+    def __init__(self, sc, spec: SweepSpec, cfg, chunk: int, while_compiling):
+        self.sc, self.spec, self.cfg, self.chunk = sc, spec, cfg, chunk
+        self.while_compiling = while_compiling
+        self.params = as_arrays(sc.params)
+        self.dtype = str(jnp.result_type(float))
+        self.key = spec.key(sc, self.dtype)
+        self.sharding = NamedSharding(device_mesh(), PartitionSpec("batch"))
+        # the envelope's flights (the sweep's first ones) are probed inside the chunks that
+        # fly them: no second rollout, no second compilation
+        self.n_env = min(spec.envelope, spec.count)
+        self.probe_count = min(self.n_env, chunk)
+        self.env_parts: dict[int, np.ndarray] = {}  # first flight index -> (T, flights)
+        self.compiled, self.compile_s = None, None
+        self.steady_time, self.steady_traj = 0.0, 0
+
+    def fly(self, mine: range, chunk_dir: Path | None, resume: bool, progress: bool) -> list:
+        """Every chunk of ``mine``'s table, in order."""
+        bar = Progress(len(mine), progress)
+        tables = []
+        for start in range(mine.start, mine.stop, self.chunk):
+            idx = np.arange(start, min(start + self.chunk, mine.stop))
+            path = (
+                None if chunk_dir is None else chunk_dir / f"{self.key}_{start:09d}_{len(idx)}.npz"
+            )
+            table = None
+            if resume and path is not None and path.exists():
+                table = _reuse_chunk(path, self.key, idx, bar.write)
+                if start < self.n_env:
+                    self.env_parts.clear()  # a reused chunk was not probed: flown apart
+            if table is None:
+                table, rate = self.run(start, idx)
+                if path is not None:
+                    files.write_checked_npz(path, self.key, table=table)
+                bar.update(len(idx), rate)
+            else:
+                bar.update(len(idx))
+            tables.append(table)
+        bar.close()
+        return tables
+
+    def run(self, start: int, idx: np.ndarray) -> tuple:
+        """One chunk's table and its flights per second."""
+        spec = self.spec
+        # keep one compiled shape: pad a short last chunk by repeating its last trajectory
+        idx_run = np.concatenate([idx, np.full(self.chunk - len(idx), idx[-1])])
+        gkeys, _ = trajectory_keys(spec.base_seed, idx_run)
+        factors = sample_factors(spec.base_seed, idx_run, spec.inertia_spread, spec.mass_spread)
+        gkeys = jax.device_put(gkeys, self.sharding)
+        f_dev = jax.device_put(np.asarray(factors, self.dtype), self.sharding)
+        if self.compiled is None:
+            t0 = time.perf_counter()
+            lowered = batch_rollout.lower(self.params, gkeys, f_dev, self.sc.ref_fn, self.cfg,
+                                          probe_count=self.probe_count)  # fmt: skip
+            self.compiled = compile_beside(lowered, self.while_compiling)
+            self.compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        probed, m = self.compiled(self.params, gkeys, f_dev)
+        m = jax.block_until_ready(m)
+        if start < self.n_env:
+            self.env_parts[start] = np.asarray(probed)[:, : min(self.n_env - start, len(idx))]
+        dt_run = time.perf_counter() - t0
+        self.steady_time += dt_run
+        self.steady_traj += len(idx_run)
+        m = jax.tree_util.tree_map(lambda x: np.asarray(x)[: len(idx)], m)
+        return metrics_table(idx, spec.base_seed, factors[: len(idx)], m), len(idx_run) / dt_run
+
+    def performance(self, wall: float) -> dict:
+        steady_traj, steady_time, compile_s = self.steady_traj, self.steady_time, self.compile_s
+        if jax.process_count() > 1:
+            # every process's steady-state work and time: the group's rate is their total
+            # work over the slowest process's time
+            each = np.asarray(multihost_utils.process_allgather(
+                np.asarray([steady_traj, steady_time, compile_s or 0.0]), tiled=False))  # fmt: skip
+            steady_traj, steady_time = int(each[:, 0].sum()), float(each[:, 1].max())
+            compile_s = float(each[:, 2].max())
+        rate = (steady_traj * self.cfg.n_steps / steady_time) if steady_time else None
+        return {"traj_steps_per_s": rate, "compile_s": compile_s, "wall_s": wall,
+                "chunk": self.chunk, "devices": [str(d) for d in jax.local_devices()],
+                "process_count": jax.process_count(), "jax_version": jax.__version__,
+                "dtype": self.dtype,
+                "whole_loops": whole_loops_active()}  # how the chunk was compiled  # fmt: skip
+
+    def envelope(self) -> dict | None:
+        if not self.n_env:
+            return None
+        if sum(p.shape[1] for p in self.env_parts.values()) == self.n_env:
+            err = np.concatenate([self.env_parts[k] for k in sorted(self.env_parts)], axis=1).T
+            return {"t": _probe_times(self.cfg), "pos_err": err}
+        # its chunk was reused from disk, or flown by another process
+        return envelope_series(self.sc, self.params, self.spec)
 
 
 def _reuse_chunk(path: Path, key: str, idx: np.ndarray, note) -> np.ndarray | None:

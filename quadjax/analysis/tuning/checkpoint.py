@@ -31,12 +31,18 @@ def _owner(fp: str) -> str:
     return hashlib.sha256(fp.encode()).hexdigest()[:16]
 
 
+def _keyed(tree, prefix: str) -> dict:
+    """A pytree's leaves keyed by their paths (``state['mu']``, ``extra[0].gust``): a
+    changed state's structure fails to load by name, not silently by position."""
+    return {prefix + jax.tree_util.keystr(k): x
+            for k, x in jax.tree_util.tree_flatten_with_path(tree)[0]}  # fmt: skip
+
+
 def save(path: Path, state, meta: dict, extra=None):
     """Write ``state`` (a pytree), ``meta`` (JSON) and ``extra`` (a pytree or None)."""
-    arrays = {f"leaf{i}": np.asarray(x) for i, x in enumerate(jax.tree_util.tree_leaves(state))}
+    arrays = {k: np.asarray(x) for k, x in _keyed(state, "state").items()}
     if extra is not None:
-        arrays.update({f"extra{i}": np.asarray(x)
-                       for i, x in enumerate(jax.tree_util.tree_leaves(extra))})  # fmt: skip
+        arrays.update({k: np.asarray(x) for k, x in _keyed(extra, "extra").items()})
     files.write_checked_npz(path, _owner(meta["fingerprint"]), meta=np.asarray(json.dumps(meta)),
                             **arrays)  # fmt: skip
 
@@ -63,11 +69,13 @@ def load(path: Path, state, fp: str, extra=None):
     meta = json.loads(str(z["meta"]))
 
     def restore(template, prefix):
-        old = jax.tree_util.tree_leaves(template)
-        if sum(k.startswith(prefix) for k in z) != len(old):
-            raise ValidationError(f"resume: the checkpoint {path} holds another method's state; "
-                                  "give the same command as the interrupted run", "resume")  # fmt: skip
-        leaves = [jnp.asarray(z[f"{prefix}{i}"], o.dtype) for i, o in enumerate(old)]
+        want = _keyed(template, prefix)
+        have = {k for k in z if k.startswith(prefix)}
+        if have != set(want):
+            raise ValidationError(f"resume: the checkpoint {path} holds another method's state "
+                                  f"({sorted(have ^ set(want))[:3]} differ); give the same "
+                                  "command as the interrupted run", "resume")  # fmt: skip
+        leaves = [jnp.asarray(z[k], np.asarray(o).dtype) for k, o in want.items()]
         return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), leaves)
 
     return restore(state, "leaf"), meta, None if extra is None else restore(extra, "extra")

@@ -6,7 +6,7 @@ import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -210,6 +210,197 @@ def _gains_dict(gains) -> dict:
     return {k: np.asarray(v, np.float64).tolist() for k, v in gains._asdict().items()}
 
 
+@dataclasses.dataclass
+class RunState:
+    """A tuning run between two steps: what the checkpoint saves, as it is."""
+
+    step: int  # the last step done (0: the start, validated)
+    method_state: Any  # the method's pytree (adam's moments, CMA-ES's distribution, ...)
+    starts: list | None  # adversarial: the next step's starting flights, one batch a leg
+    history: list  # one row per step
+    best: Best
+    refs: list  # the energy references of the validation score
+    compile_s: float = 0.0
+    t_steps: list = dataclasses.field(default_factory=list)
+    wall_s: float = 0.0
+    flights: int = 0
+    val_flights: int = 0
+
+    def meta(self, fingerprint: str) -> dict:
+        """Everything but the arrays, for the checkpoint's JSON."""
+        return {"fingerprint": fingerprint, "step": self.step, "history": self.history,
+                "flights": self.flights, "val_flights": self.val_flights,
+                "best": [self.best.score, self.best.step, _gains_dict(self.best.gains)],
+                "energy_refs": self.refs, "compile_s": self.compile_s,
+                "t_steps": self.t_steps, "wall_s": self.wall_s}  # fmt: skip
+
+
+class TuningRun:
+    """The fixed context of one tuning run (scenarios, method, validator, draws) and its
+    three moves: :meth:`init` (validate the starting gains), :meth:`step` (one optimisation
+    step, validated every ``val_every``) and :meth:`result`."""
+
+    def __init__(self, scs: tuple, spec: TuneSpec):
+        sc = scs[0]
+        self.scs, self.spec = scs, spec
+        self.controller = controller = get_controller(sc.config.controller)
+        self.names = names = spec.names or controller.tunable
+        self.user_gains = sc.params.gains
+        self.legs_params = [as_arrays(s.params._replace(gains=self.user_gains)) for s in scs]
+        self.configs = tuple(training_config(s.config) for s in scs)
+        self.ref_fns = tuple(s.ref_fn for s in scs)
+        self.log_gains0 = {n: jnp.log(getattr(self.legs_params[0].gains, n)) for n in names}
+        self.draws = _split(spec.draws_per_step, len(scs))
+        self.quick = spec.method == "adam" and short_run(spec, self.configs)
+        self.method = spec.make_method(self.log_gains0, self.quick)
+        self.bound = order_bound(as_arrays(self.user_gains))
+        self.train_seeds = [stream_seed(spec.base_seed, TRAIN_STREAM + j) for j in range(len(scs))]
+        self.validator = Validator.of(scs, spec.base_seed, spec.val_count, spec.tail_count,
+                                      spec.inertia_spread, spec.val_duration)  # fmt: skip
+        self.spreads = jnp.asarray([spec.inertia_spread] * 3 + [0.0], jnp.result_type(float))
+        self.fingerprint = ckpt.fingerprint(spec, scs, names)
+        self.drawn, self.traced_s = {}, None
+
+    def gains_of(self, log_gains):
+        """The controller's gains at ``log_gains``: untuned gains keep the user's values
+        exactly (not their float32 round trip)."""
+        exact = {k: np.asarray(getattr(self.user_gains, k), np.float64)
+                 for k in self.controller.gains._fields}  # fmt: skip
+        tuned = {k: np.exp(np.asarray(v, np.float64)) for k, v in log_gains.items()}
+        return self.controller.gains(**{**exact, **tuned})
+
+    def step_draws(self, step: int) -> list:
+        """Each leg's fresh training flights of ``step``."""
+        return [
+            draw_disturbance(seed, np.arange((step - 1) * d, step * d), self.spec.inertia_spread,
+                             0.0, self.legs_params[j], self.configs[j])
+            for j, (d, seed) in enumerate(zip(self.draws, self.train_seeds, strict=True))
+        ]  # fmt: skip
+
+    def problem(self, fresh):
+        legs = tuple(methods.Leg(p, f) for p, f in zip(self.legs_params, fresh, strict=True))
+        return methods.Problem(legs, self.bound, self.ref_fns, self.configs, self.spec.weights,
+                               self.spec.cvar)  # fmt: skip
+
+    def _fresh_state(self):
+        return self.method.init(self.log_gains0, jax.random.key(self.spec.base_seed))
+
+    def init(self) -> RunState:
+        """Validate the starting gains. Where the method can, the first step's gradient is
+        traced, lowered and compiled meanwhile, on the core XLA leaves idle for most of the
+        validation's compilation (:func:`quadjax._base.compiling.compile_beside`)."""
+        state = self._fresh_state()
+        g0 = self.gains_of(self.log_gains0)
+        ahead = None
+        if self.method.prepare is not None and self.spec.adversary is None:
+            self.drawn[1] = self.step_draws(1)
+
+            def ahead():
+                t = time.perf_counter()
+                self.method.prepare(state, self.problem(self.drawn[1]))
+                self.traced_s = time.perf_counter() - t
+
+        start_vals = self.validator.sweeps(g0, while_compiling=ahead)
+        refs = energy_refs(start_vals)
+        best = Best(mean_score(start_vals, refs), 0, g0)
+        row = _row(0, None, best.score, g0, self.names)
+        row.update(train_diverged=None, flights=0, step_s=None, wall_s=0.0, tail_diverged=None)
+        return RunState(0, state, None, [row], best, refs,
+                        val_flights=self.spec.val_count * len(self.scs))  # fmt: skip
+
+    def restore(self, path: Path) -> RunState:
+        """The state a checkpoint saved (a clean error where it belongs to another run)."""
+        adv = self.spec.adversary
+        template = None if adv is None else [_first(d, adv.count) for d in self.step_draws(1)]
+        state, meta, starts = ckpt.load(path, self._fresh_state(), self.fingerprint, template)
+        score, step, gains = meta["best"]
+        best = Best(score, step, self.controller.gains(
+            **{k: np.asarray(v, np.float64) for k, v in gains.items()}))  # fmt: skip
+        return RunState(meta["step"], state, starts, meta["history"], best, meta["energy_refs"],
+                        meta["compile_s"], meta["t_steps"], meta["wall_s"], meta["flights"],
+                        meta["val_flights"])  # fmt: skip
+
+    def _hardened(self, rs: RunState, fresh: list):
+        """An adversarial step's batches: the fresh flights and the hardened ones."""
+        adv = self.spec.adversary
+        starts = rs.starts if rs.starts is not None else [_first(f, adv.count) for f in fresh]
+        now = self.method.current(rs.method_state)
+        p_now = [lp._replace(gains=with_log_gains(lp.gains, now)) for lp in self.legs_params]
+        hard = [harden(p, st, self.spreads, adv, ref_fn=r, config=c)[0]
+                for p, st, r, c in zip(p_now, starts, self.ref_fns, self.configs, strict=True)]  # fmt: skip
+        return [concat(f, h) for f, h in zip(fresh, hard, strict=True)]
+
+    def step(self, rs: RunState, t_run: float, wall0: float) -> tuple:
+        """One optimisation step after ``rs``: ``(next RunState, info, val, tail)``."""
+        spec, adv, step = self.spec, self.spec.adversary, rs.step + 1
+        fresh = self.drawn.pop(step) if step in self.drawn else self.step_draws(step)
+        t0 = time.perf_counter()
+        if adv is not None:
+            fresh = self._hardened(rs, fresh)
+        key = jax.random.fold_in(jax.random.key(spec.base_seed), step)
+        state, info = self.method.step(rs.method_state, key, self.problem(fresh))
+        dt_step = time.perf_counter() - t0
+        flights, starts = rs.flights + spec.batch, rs.starts
+        if adv is not None:  # the hardened flights, and the ascent's gradient flights
+            flights += (1 + adv.steps) * adv.count * len(self.scs)
+            edges = np.cumsum([0] + [f.batch_shape[0] for f in fresh])
+            starts = [worst_starts(f, info.costs[a:b], adv.count)
+                      for f, a, b in zip(fresh, edges[:-1], edges[1:], strict=True)]  # fmt: skip
+        compile_s = dt_step if step == 1 else rs.compile_s
+        t_steps = rs.t_steps if step == 1 else [*rs.t_steps, dt_step]
+        gains = self.gains_of(self.method.current(state))
+        val, tail, best, val_flights = None, None, rs.best, rs.val_flights
+        if step % spec.val_every == 0 or step == spec.steps:
+            val = self.validator.score(gains, rs.refs)
+            val_flights += spec.val_count * len(self.scs)
+            if val < best.score and order_ok(as_arrays(gains), self.bound):
+                if spec.tail_count:  # the tail screen
+                    tail = self.validator.tail_losses(gains)
+                    val_flights += spec.tail_count * len(self.scs)
+                if not tail:
+                    best = Best(val, step, gains)
+        row = _row(step, info, val, gains, self.names)
+        wall = wall0 + time.perf_counter() - t_run
+        row.update(train_diverged=info.diverged, flights=flights, step_s=dt_step, wall_s=wall,
+                   tail_diverged=tail)  # fmt: skip
+        nxt = RunState(step, state, starts, [*rs.history, row], best, rs.refs, compile_s,
+                       t_steps, wall, flights, val_flights)  # fmt: skip
+        return nxt, info, val, tail
+
+    def result(self, rs: RunState, wall_s: float) -> TuneResult:
+        r = order_ratios(as_arrays(rs.best.gains))
+        order = None if r is None else {
+            "ratio": np.asarray(r, np.float64).tolist(), "bound": np.asarray(self.bound).tolist()
+        }  # fmt: skip
+        return TuneResult(
+            gains=rs.best.gains, names=self.names, history=rs.history, best_step=rs.best.step,
+            compile_s=rs.compile_s, step_s=float(np.mean(rs.t_steps)) if rs.t_steps
+            else float("nan"), method=self.spec.method,
+            scenarios=tuple(s.number for s in self.scs), order=order, flights=rs.flights,
+            wall_s=wall_s, val_flights=rs.val_flights, best_score=rs.best.score,
+            quick_compile=self.quick, traced_s=self.traced_s,
+        )  # fmt: skip
+
+
+def _check_tune_inputs(scenarios, spec, checkpoint, resume) -> tuple:
+    """The scenarios as a tuple, after the checks of :func:`tune`'s arguments."""
+    if not isinstance(spec, TuneSpec):
+        fail("spec", spec, "a quadjax.TuneSpec")
+    scs = (scenarios,) if isinstance(scenarios, Scenario) else tuple(scenarios)
+    if not scs or not all(isinstance(s, Scenario) for s in scs):
+        fail("scenarios", scenarios, "a Scenario or a list of them")
+    if any(s.config.controller != scs[0].config.controller for s in scs):
+        fail("scenarios", [s.config.controller for s in scs], "scenarios with one controller")
+    controller = get_controller(scs[0].config.controller)
+    for n in spec.names or controller.tunable:
+        if n not in controller.gains._fields:
+            fail("names", n, f"gain names of the {controller.name} controller among "
+                 f"{', '.join(controller.gains._fields)}")  # fmt: skip
+    if resume and checkpoint is None:
+        fail("resume", resume, "a checkpoint path to resume from")
+    return scs
+
+
 def tune(
     scenarios: Scenario | Sequence[Scenario],
     spec: TuneSpec = TuneSpec(),
@@ -224,163 +415,25 @@ def tune(
     :mod:`quadjax.analysis.tuning`. With ``checkpoint`` (a file path) the run is saved after every
     step and ``resume`` continues it to the same result. ``on_step(step)`` runs after each
     step's checkpoint."""
-    if not isinstance(spec, TuneSpec):
-        fail("spec", spec, "a quadjax.TuneSpec")
-    scs = (scenarios,) if isinstance(scenarios, Scenario) else tuple(scenarios)
-    if not scs or not all(isinstance(s, Scenario) for s in scs):
-        fail("scenarios", scenarios, "a Scenario or a list of them")
-    sc = scs[0]
-    if any(s.config.controller != sc.config.controller for s in scs):
-        fail("scenarios", [s.config.controller for s in scs], "scenarios with one controller")
-    controller = get_controller(sc.config.controller)
-    names = spec.names or controller.tunable
-    for n in names:
-        if n not in controller.gains._fields:
-            fail("names", n, f"gain names of the {controller.name} controller among "
-                 f"{', '.join(controller.gains._fields)}")  # fmt: skip
-    if resume and checkpoint is None:
-        fail("resume", resume, "a checkpoint path to resume from")
-
-    user_gains = sc.params.gains
-    legs_params = [as_arrays(s.params._replace(gains=user_gains)) for s in scs]
-    configs = tuple(training_config(s.config) for s in scs)
-    ref_fns = tuple(s.ref_fn for s in scs)
-    log_gains0 = {n: jnp.log(getattr(legs_params[0].gains, n)) for n in names}
-    draws = _split(spec.draws_per_step, len(scs))
-    adv = spec.adversary
-    quick = spec.method == "adam" and short_run(spec, configs)  # only adam has a gradient step
-    method = spec.make_method(log_gains0, quick)
-    state = method.init(log_gains0, jax.random.key(spec.base_seed))
-    bound = order_bound(as_arrays(user_gains))
-    dtype = jnp.result_type(float)
-    train_seeds = [stream_seed(spec.base_seed, TRAIN_STREAM + j) for j in range(len(scs))]
-    validator = Validator.of(scs, spec.base_seed, spec.val_count, spec.tail_count,
-                             spec.inertia_spread, spec.val_duration)  # fmt: skip
-    spreads = jnp.asarray([spec.inertia_spread] * 3 + [0.0], dtype)
-
-    def current_gains(lg):
-        # untuned gains keep the user's values exactly (not their float32 round trip)
-        exact = {
-            k: np.asarray(getattr(user_gains, k), np.float64) for k in controller.gains._fields
-        }
-        tuned = {k: np.exp(np.asarray(v, np.float64)) for k, v in lg.items()}
-        return controller.gains(**{**exact, **tuned})
-
-    def step_draws(step):
-        return [
-            draw_disturbance(seed, np.arange((step - 1) * d, step * d), spec.inertia_spread,
-                             0.0, legs_params[j], configs[j])
-            for j, (d, seed) in enumerate(zip(draws, train_seeds, strict=True))
-        ]  # fmt: skip
-
-    def problem_of(fresh):
-        legs = tuple(methods.Leg(p, f) for p, f in zip(legs_params, fresh, strict=True))
-        return methods.Problem(legs, bound, ref_fns, configs, spec.weights, spec.cvar)
-
-    fp = ckpt.fingerprint(spec, scs, names)
+    run = TuningRun(_check_tune_inputs(scenarios, spec, checkpoint, resume), spec)
     path = None if checkpoint is None else Path(checkpoint)
-    # an adversarial run's hardened flights grow from the previous step's worst flights;
-    # step 1 has no ranking yet and starts from its first draws
-    starts, drawn, traced = None, {}, {}
-    if resume:
-        template = None if adv is None else [_first(d, adv.count) for d in step_draws(1)]
-        state, meta, starts = ckpt.load(path, state, fp, template)
-        refs, history = meta["energy_refs"], meta["history"]
-        best = Best(meta["best"][0], meta["best"][1], controller.gains(
-            **{k: np.asarray(v, np.float64) for k, v in meta["best"][2].items()}))  # fmt: skip
-        compile_s, t_steps, wall0 = meta["compile_s"], meta["t_steps"], meta["wall_s"]
-        first, flights, val_flights = meta["step"] + 1, meta["flights"], meta["val_flights"]
-    else:
-        g0 = current_gains(log_gains0)
-        ahead = None
-        if method.prepare is not None and adv is None:
-            # the first step's gradient is traced, lowered and compiled while the starting
-            # gains' validation sweep compiles, on the core XLA leaves idle for most of it
-            # (compiling.compile_beside); the step then finds it ready
-            drawn[1] = step_draws(1)
-
-            def ahead():
-                t = time.perf_counter()
-                method.prepare(state, problem_of(drawn[1]))
-                traced["s"] = time.perf_counter() - t
-
-        start_vals = validator.sweeps(g0, while_compiling=ahead)
-        refs = energy_refs(start_vals)
-        best = Best(mean_score(start_vals, refs), 0, g0)
-        history = [_row(0, None, best.score, g0, names)]
-        history[0].update(
-            train_diverged=None, flights=0, step_s=None, wall_s=0.0, tail_diverged=None
-        )
-        compile_s, t_steps, wall0, first, flights = 0.0, [], 0.0, 1, 0
-        val_flights = spec.val_count * len(scs)
+    rs = run.restore(path) if resume else run.init()
+    wall0 = rs.wall_s
     bar = Progress(spec.steps, progress, unit="step")
-    bar.update(first - 1)
+    bar.update(rs.step)
     t_run = time.perf_counter()
-    for step in range(first, spec.steps + 1):
-        fresh = drawn.pop(step) if step in drawn else step_draws(step)
-        t0 = time.perf_counter()
-        if adv is not None:
-            if starts is None:
-                starts = [_first(f, adv.count) for f in fresh]
-            now = method.current(state)
-            p_now = [lp._replace(gains=with_log_gains(lp.gains, now)) for lp in legs_params]
-            hard = [harden(p, st, spreads, adv, ref_fn=r, config=c)[0]
-                    for p, st, r, c in zip(p_now, starts, ref_fns, configs, strict=True)]  # fmt: skip
-            fresh = [concat(f, h) for f, h in zip(fresh, hard, strict=True)]
-        state, info = method.step(state, jax.random.fold_in(jax.random.key(spec.base_seed),
-                                                            step), problem_of(fresh))  # fmt: skip
-        dt_step = time.perf_counter() - t0
-        flights += spec.batch
-        if adv is not None:  # the hardened flights, and the ascent's gradient flights
-            flights += (1 + adv.steps) * adv.count * len(scs)
-            edges = np.cumsum([0] + [f.batch_shape[0] for f in fresh])
-            starts = [worst_starts(f, info.costs[a:b], adv.count)
-                      for f, a, b in zip(fresh, edges[:-1], edges[1:], strict=True)]  # fmt: skip
-        if step == 1:
-            compile_s = dt_step
-        else:
-            t_steps.append(dt_step)
-        gains = current_gains(method.current(state))
-        val, tail = None, None
-        if step % spec.val_every == 0 or step == spec.steps:
-            val = validator.score(gains, refs)
-            val_flights += spec.val_count * len(scs)
-            if val < best.score and order_ok(as_arrays(gains), bound):
-                if spec.tail_count:  # the tail screen
-                    tail = validator.tail_losses(gains)
-                    val_flights += spec.tail_count * len(scs)
-                if not tail:
-                    best = Best(val, step, gains)
-        row = _row(step, info, val, gains, names)
-        row.update(train_diverged=info.diverged, flights=flights, step_s=dt_step,
-                   wall_s=wall0 + time.perf_counter() - t_run, tail_diverged=tail)  # fmt: skip
-        history.append(row)
+    while rs.step < spec.steps:
+        rs, info, val, tail = run.step(rs, t_run, wall0)
         if path is not None:
-            ckpt.save(path, state, {
-                "fingerprint": fp, "step": step, "history": history, "flights": flights,
-                "val_flights": val_flights,
-                "best": [best.score, best.step, _gains_dict(best.gains)],
-                "energy_refs": refs, "compile_s": compile_s, "t_steps": t_steps,
-                "wall_s": row["wall_s"],
-            }, starts)  # fmt: skip
+            ckpt.save(path, rs.method_state, rs.meta(run.fingerprint), rs.starts)
         text = f", val {val:.4f}" if val is not None else ""
         text += f", tail {tail} lost" if tail is not None else ""
-        bar.update(1, text=f": train loss {info.loss:.4f}{text}" +
-                   (f", |grad| {info.grad_norm:.3g}" if info.grad_norm is not None else ""))  # fmt: skip
+        text += f", |grad| {info.grad_norm:.3g}" if info.grad_norm is not None else ""
+        bar.update(1, text=f": train loss {info.loss:.4f}{text}")
         if on_step is not None:
-            on_step(step)
+            on_step(rs.step)
     bar.close()
-    r = order_ratios(as_arrays(best.gains))
-    order = None if r is None else {
-        "ratio": np.asarray(r, np.float64).tolist(), "bound": np.asarray(bound).tolist()
-    }  # fmt: skip
-    return TuneResult(
-        best.gains, names, history, best.step, compile_s,
-        float(np.mean(t_steps)) if t_steps else float("nan"), spec.method,
-        tuple(s.number for s in scs), order, flights,
-        wall0 + time.perf_counter() - t_run, val_flights, best.score,
-        quick, traced.get("s"),
-    )  # fmt: skip
+    return run.result(rs, wall0 + time.perf_counter() - t_run)
 
 
 def short_run(spec: TuneSpec, configs: Sequence) -> bool:

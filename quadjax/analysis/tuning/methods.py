@@ -38,8 +38,8 @@ import numpy as np
 
 from quadjax._base import layout
 from quadjax._base.compiling import QUICK_COMPILE_OPTIONS, jit
+from quadjax._base.sharding import device_mesh
 from quadjax._base.validation import ValidationError
-from quadjax.analysis.sweep import device_mesh
 from quadjax.analysis.tuning.loss import (
     aggregate_weights,
     flight_costs,

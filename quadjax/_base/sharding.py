@@ -1,0 +1,40 @@
+"""The batch axis over devices: a 1-D mesh, sharding a pytree's last axis over it, and a
+process's contiguous share of a batch (the sweeps, tuning, the searches and the rare-event
+estimators use them alike)."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from quadjax._base.validation import fail
+
+
+def partition(count: int, process_index: int, process_count: int) -> range:
+    """The contiguous share of ``range(count)`` that process ``process_index`` computes."""
+    if not 0 <= process_index < process_count:
+        fail("process_index", process_index, f"an integer in [0, {process_count})")
+    base, extra = divmod(count, process_count)
+    start = process_index * base + min(process_index, extra)
+    return range(start, start + base + (process_index < extra))
+
+
+def device_mesh(devices=None) -> Mesh:
+    """The 1-D mesh (axis ``batch``) of ``devices`` (default: the local ones) that batches
+    are split over."""
+    return Mesh(np.asarray(jax.local_devices() if devices is None else devices), ("batch",))
+
+
+def shard_last(tree):
+    """Every leaf's last (batch) axis split over the local devices where it divides evenly
+    (the sweep's layout; the CLI makes a CPU's cores its devices)."""
+    mesh, n = device_mesh(), len(jax.local_devices())
+
+    def put(x):
+        if x is None or x.ndim == 0 or x.shape[-1] % n:
+            return x
+        return jax.device_put(x, NamedSharding(mesh, PartitionSpec(*([None] * (x.ndim - 1)),
+                                                                    "batch")))  # fmt: skip
+
+    return jax.tree_util.tree_map(put, tree)
