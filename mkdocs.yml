@@ -12,6 +12,7 @@ nav:
   - Modelling decisions: modelling.md
   - Architecture: architecture.md
   - Results: results.md
+  - Performance: performance.md
   - Robustness: robustness.md
   - Reliability: reliability.md
   - API reference:
@@ -23,6 +24,7 @@ nav:
       - Controllers: api/controllers.md
 markdown_extensions:
   - tables
+  - attr_list
   - admonition
   - pymdownx.highlight
   - pymdownx.superfences

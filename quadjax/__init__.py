@@ -19,16 +19,21 @@ import importlib
 from quadjax._base.validation import ValidationError
 from quadjax.analysis.battery_flight import flight_time
 from quadjax.analysis.comparison import CompareResult, compare
-from quadjax.analysis.elasticities import SensitivitySpec, sensitivity
+from quadjax.analysis.elasticities import Sensitivity, SensitivitySpec, sensitivity
 from quadjax.analysis.estimators import ProbabilityEstimate, estimate_probability
-from quadjax.analysis.falsification import WorstCaseSpec
-from quadjax.analysis.reliability import FailureSpec, failure_probability
+from quadjax.analysis.falsification import WorstCase, WorstCaseSpec
+from quadjax.analysis.reliability import FailureProbability, FailureSpec, failure_probability
 from quadjax.analysis.sweep import SweepResult, SweepSpec, run_sweep
 from quadjax.analysis.tuning import TuneResult, TuneSpec, tune
 from quadjax.app.api import Flight, build, plot_flight, simulate, worst_case
 from quadjax.app.explorer import animate, explore
 from quadjax.app.inputs import load_battery, load_gains, save_gains
-from quadjax.app.reports import load_sweep
+from quadjax.app.reports import (
+    load_failure_probability,
+    load_sensitivity,
+    load_sweep,
+    load_worst_case,
+)
 from quadjax.loop.closed_loop import Sample, rollout, rollout_jit
 from quadjax.loop.disturbance import Disturbance
 from quadjax.loop.metrics import Metrics
@@ -58,7 +63,8 @@ __version__ = "0.1.0"
 __all__ = [
     "BATTERY_PRESETS", "BatteryExtraction", "BatteryParams", "CONTROLLERS", "Disturbance",
     "FailureSpec", "Flight", "Gains", "SensitivitySpec", "SweepResult", "animate", "explore",
-    "failure_probability", "estimate_probability", "ProbabilityEstimate", "load_sweep", "plot_sweep", "WorstCaseSpec", "sensitivity", "worst_case",
+    "failure_probability", "FailureProbability", "Sensitivity", "WorstCase",
+    "load_failure_probability", "load_sensitivity", "load_worst_case", "estimate_probability", "ProbabilityEstimate", "load_sweep", "plot_sweep", "WorstCaseSpec", "sensitivity", "worst_case",
     "GustCoupling", "InitialConditions", "Integrator", "Metrics", "ObserverXY", "Params",
     "PhysParams", "RefDerivative", "Sample", "Saturation", "Scenario", "SimConfig",
     "SweepSpec", "CompareResult", "compare", "TuneResult", "TuneSpec", "ValidationError", "tune", "WindParams", "build", "discharge_to_cutoff",

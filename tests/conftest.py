@@ -3,7 +3,7 @@ import tempfile
 
 # The default suite compiles with most of XLA's optimisations off (LLVM at -O0): about a
 # quarter less time from a cold cache, which is what a new user's first run pays (260 s
-# against 340 s), at a cost of about 10 % warm (143 s against 130 s; docs/results.md). The numbers are the same physics to the tests'
+# against 340 s), at a cost of about 10 % warm (143 s against 130 s; docs/performance.md#tests). The numbers are the same physics to the tests'
 # tolerances; the last bits are not the users' program's, so the tests of exact bit
 # equality between two compiled programs (chunkings, --processes 2, the CLI against the
 # library, the key path, one device against two) and the check against the NumPy reference

@@ -157,7 +157,7 @@ def test_sigint_then_resume_gives_the_uninterrupted_metrics(tmp_path):
     n_chunks = len(list((full / "chunks").glob("*.npz")))
     assert n_chunks >= 2
     part = tmp_path / "part"
-    proc = subprocess.Popen([sys.executable, "-m", "quadjax.app.cli", *args, "--out", str(part)],
+    proc = subprocess.Popen([sys.executable, "-m", "quadjax", *args, "--out", str(part)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     t0 = time.time()
     while not list((part / "chunks").glob("*.npz")) if (part / "chunks").exists() else True:

@@ -132,3 +132,18 @@ def test_cli_failure_prob_auto_runs_subset_simulation_and_its_worst_replays(tmp_
     assert main(["simulate", "--replay", str(out / "worst.npz"), "--out", str(tmp_path / "r")]) == 0
     replay = json.loads((tmp_path / "r" / "summary.json").read_text())["replay"]
     assert replay["margin"] == pytest.approx(w["margin"], rel=1e-4, abs=1e-3)
+
+
+def test_the_results_are_typed_and_their_folders_read_back(tmp_path):
+    """failure-prob's and sensitivity's folders read back as the typed results they wrote;
+    the fields also read by key, as summary.json names them."""
+    out = tmp_path / "mc"
+    args = ["failure-prob", "--scenario", "2", "--duration", "0.5", "--event", "tilt:8",
+            "--method", "mc", "--flights", "128", "--seed", "3", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    r = quadjax.load_failure_probability(out)
+    assert isinstance(r, quadjax.FailureProbability) and r.method == "mc"
+    assert r["p"] == r.p and r.flights == 128 and "beta" not in r
+    assert r.to_pandas()["flights"].tolist() == [128]
+    with pytest.raises(quadjax.ValidationError, match="summary"):
+        quadjax.load_failure_probability(tmp_path / "nothing")

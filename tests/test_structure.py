@@ -252,7 +252,7 @@ def test_an_out_that_cannot_be_created_exits_2_in_one_line(tmp_path):
     blocker.write_text("x")
     for out in (str(blocker / "sub"), "/proc/quadjax-cannot-create/x"):
         r = subprocess.run(
-            [sys.executable, "-m", "quadjax.app.cli", "simulate", "--duration", "0.1", "--out", out],
+            [sys.executable, "-m", "quadjax", "simulate", "--duration", "0.1", "--out", out],
             capture_output=True, text=True, timeout=300,
         )  # fmt: skip
         assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr

@@ -39,15 +39,15 @@ import jax
 #:   newer fusion emitters. Measured on this batch-last step: sweeps run 10-25 % faster,
 #:   and a flight's program compiles in a half to two thirds of the time (a scenario-2
 #:   rollout 3.2 s against 6.8 s, a 60 s flight 4.4 s against 6.4 s), a tuning gradient
-#:   in 7.3-7.7 s against 8.8 s, with the same run times (docs/results.md, Performance).
+#:   in 7.3-7.7 s against 8.8 s, with the same run times (docs/performance.md#one-jit).
 #: - ``xla_cpu_prefer_vector_width = 512``: 512-bit vectors where the CPU has them
 #:   (AVX-512; XLA's default prefers 256), another 1.3x; without AVX-512 it does nothing.
 CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_vector_width": 512}
 
 
 #: Options for a program that runs little after it compiles: LLVM at -O1 instead of -O3
-#: (no loop vectoriser). Measured on the tuning gradient (2 cores, docs/results.md,
-#: Performance): it compiles about a second sooner and its steps run 8 % slower. A sweep's
+#: (no loop vectoriser). Measured on the tuning gradient (2 cores,
+#: docs/performance.md#quick-compile): it compiles about a second sooner and its steps run 8 % slower. A sweep's
 #: chunk gains nothing from it (it compiled 0.3 s faster and ran 2.6x slower), so only the
 #: tuning step takes it, and only for a short run (:func:`quick_compile_pays`).
 QUICK_COMPILE_OPTIONS = {"xla_backend_optimization_level": 1}
@@ -57,7 +57,7 @@ QUICK_COMPILE_OPTIONS = {"xla_backend_optimization_level": 1}
 #: is most of their time. Above it the step's own cost rules: it is what every step of a
 #: run pays, and the tuning goal is a step of at most 6 forward steps at 64 flights with
 #: a first step of at most 10 s. Measured on the CLI's run of 4 x 64 x 10 s (2 cores, three
-#: alternated pairs, cold caches, docs/results.md, Performance): steps of 0.75-0.80 s at
+#: alternated pairs, cold caches, docs/performance.md#quick-compile): steps of 0.75-0.80 s at
 #: -O3 against 0.82-0.87 s at -O1 (8 % dearer), a first step of 8.8-9.0 s against 7.6-8.4 s.
 #: In wall time alone -O1 would break even near 15 M flight-steps; up to that a run pays at
 #: most a second more for the cheaper steps.
@@ -173,7 +173,7 @@ def compile_beside(lowered, task=None):
       gains' validation sweep compiles (:mod:`quadjax.analysis.tuning.driver`).
 
     The flights gain nothing from this: work beside the run or the tracing competes with
-    them for the cores and for the lock (measured, not kept; docs/results.md, Performance).
+    them for the cores and for the lock (measured, not kept; see the history of docs/results.md).
     The task runs with the caller's float64 setting (JAX keeps it per thread). A task that
     fails is left to fail again where its work is needed, with that caller's own error."""
     if task is None:
@@ -215,7 +215,7 @@ def importer(*modules):
 #: bytes is instead compiled whole, as one function that calls its kernels directly
 #: (XLA's ``SmallWhileLoopHoistingPass``; its default threshold, 1 KiB, takes no loop of
 #: ours). The threshold below takes the steps' loop of any sweep chunk this machine holds.
-#: Measured on 2 cores (docs/results.md, Performance): sweeps ran 12-15 % (scenario 2)
+#: Measured on 2 cores (docs/performance.md#whole-loops): sweeps ran 12-15 % (scenario 2)
 #: to 32-50 % (scenario 1) faster at 512 flights a device, compiling 0.6-0.9 s longer;
 #: tuning gradients ran 1.9x faster but compiled for 15 s instead of 7, since each of
 #: their loops of steps (the forward, the forward with residuals, the backward) becomes
@@ -253,7 +253,7 @@ def step_loops_flag(flights_per_device: int, itemsize: int = 4) -> str:
     :func:`whole_loops`, as the tuning command gives it. Their kernels no longer go one by
     one through the thunk executor. Measured on the command's run of 4 x 64 x 10 s (2
     cores, three alternated pairs): steps of 0.40-0.43 s whole at -O1, against 0.69-0.78 s
-    not whole at -O3 (docs/results.md, Performance)."""
+    not whole at -O3 (docs/performance.md#step-loops)."""
     threshold = STEP_LOOP_BYTES_PER_FLIGHT * max(1, int(flights_per_device)) * itemsize // 4
     return f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={threshold}"
 
@@ -292,7 +292,7 @@ def whole_loops_active() -> bool:
 #: weights (read by the control law and by their own update) and the states read by
 #: several kernels, 94-100 rows of the batch copied every step. Its region analysis
 #: proves most of those orders and keeps 26 rows. Measured on 2 cores, 1000 x 60 s, four
-#: alternated pairs (docs/results.md, Performance): 11.3-11.8 M flight-steps/s against
+#: alternated pairs (docs/performance.md#copies): 11.3-11.8 M flight-steps/s against
 #: 9.5-10.8, the compilation within the noise (3.1-4.1 s against 3.2-3.8 s), the sweep
 #: 0.3-0.8 s shorter. A 64-flight sweep (its loop not whole) compiled 0.3 s longer and ran
 #: no faster, and the tuning gradient's steps ran no faster (0.81-0.83 s against

@@ -15,12 +15,12 @@ words and both output words are used: three hashes for five float32 normals. The
 become normals by jax.random's map (a uniform filling a float's mantissa, then
 :math:`\sqrt2\,\mathrm{erfinv}`).
 
-Resolution (speed issue): :func:`threefry2x32` is the hash with its 20 rounds written out
+Why: :func:`threefry2x32` is the hash with its 20 rounds written out
 in uint32 arithmetic, equal bit for bit to JAX's primitive (``jax.extend.random.
 threefry2x32_p``, tested). On CPU the primitive lowers to a rolled loop of five passes,
 each reading and writing the whole ``(n, *batch)`` words through memory; written out, the
 rounds fuse into one vectorised loop: 11 ns against 124 ns per flight-step for a block's
-three hashes (``docs/results.md``, Performance). The same function hashes NumPy arrays, so
+three hashes (``docs/performance.md#draws``). The same function hashes NumPy arrays, so
 a sweep's keys and factors (:mod:`quadjax.analysis.sampling`) need no compiled program.
 """
 
@@ -182,7 +182,7 @@ def counter_normals(keys, counter, n: int, dtype=None, axis: int = 0):
         else:
             words.extend([h1, h2])
     # each word becomes a normal on its own array, then they are stacked: the same map on
-    # the stacked words ran 3x slower (docs/results.md, Performance)
+    # the stacked words ran 3x slower (docs/performance.md#draws)
     return jnp.stack([_normals_from_bits(w, dtype) for w in words[:n]], axis=axis)
 
 

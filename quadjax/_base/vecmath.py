@@ -5,7 +5,7 @@ library, one element at a time (measured on this project's 2-core Xeon: about 14
 element for a sine and 35 for an arctangent, against under 2 for a multiply-add), and the
 loop that holds one cannot be vectorised. The closed-loop step evaluates about fifteen
 sines and cosines and two arctangents per flight, which made them about half of a step's
-time (``benchmarks/profile_step.py``, docs/results.md). The same functions written as range
+time (``benchmarks/profile_step.py``, docs/performance.md#vecmath). The same functions written as range
 reductions and polynomials are plain multiply-adds, compares and selects, which XLA fuses
 and vectorises like the rest of the step.
 

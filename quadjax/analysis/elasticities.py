@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax._base.compiling import jit
+from quadjax._base.results import Result, pandas
 from quadjax._base.validation import (
     check_count,
     check_range,
@@ -94,10 +95,28 @@ def _scaled(params, d, lam):
     return params._replace(plant=plant, gains=gains), d
 
 
-def sensitivity(sc: Scenario, spec: SensitivitySpec | None = None) -> dict:
-    """Elasticities of ``spec.metric`` over ``spec.count`` flights of ``sc``: ``{"rows":
-    [{"parameter", "mean", "std", "value"}, ...] ranked by |mean|, "per_flight": {name:
-    (count,)}, "metric": per-flight values, ...}``."""
+@dataclasses.dataclass(frozen=True)
+class Sensitivity(Result):
+    """Elasticities of a metric over a batch of flights, ranked by the size of their mean."""
+
+    metric: str
+    unit: str
+    rows: list  # [{"parameter", "value", "mean", "std"}], ranked by |mean|
+    per_flight: dict  # parameter -> (flights,) elasticities
+    values: np.ndarray  # (flights,) the metric
+    flights: int
+    used: int  # flights with a healthy, nonzero metric
+    wall_s: float
+    spec: SensitivitySpec
+
+    def to_pandas(self):
+        """The ranked table: parameter, value, mean and std of the elasticity."""
+        return pandas().DataFrame(self.rows)
+
+
+def sensitivity(sc: Scenario, spec: SensitivitySpec | None = None) -> Sensitivity:
+    """Elasticities of ``spec.metric`` over ``spec.count`` flights of ``sc``, as a
+    :class:`Sensitivity`."""
     spec = SensitivitySpec() if spec is None else spec
     if not isinstance(spec, SensitivitySpec):
         fail("spec", spec, "a quadjax.analysis.elasticities.SensitivitySpec")
@@ -148,8 +167,7 @@ def sensitivity(sc: Scenario, spec: SensitivitySpec | None = None) -> dict:
         rows.append({"parameter": k, "value": shown[k], "mean": float(np.nanmean(e)) if ok.any()
                      else float("nan"), "std": float(np.nanstd(e)) if ok.any() else float("nan")})  # fmt: skip
     rows.sort(key=lambda r: -abs(r["mean"]) if np.isfinite(r["mean"]) else 0.0)
-    return {"metric": name, "unit": MARGINS[name].unit if name in MARGINS else
-            dict(zip(NAMES, (m.unit for m in TABLE), strict=True))[name],
-            "rows": rows, "per_flight": per_flight, "values": values,
-            "flights": b, "used": int(ok.sum()), "wall_s": time.perf_counter() - t0,
-            "spec": spec}  # fmt: skip
+    unit = MARGINS[name].unit if name in MARGINS else dict(
+        zip(NAMES, (m.unit for m in TABLE), strict=True))[name]  # fmt: skip
+    return Sensitivity(name, unit, rows, per_flight, values, b, int(ok.sum()),
+                       time.perf_counter() - t0, spec)  # fmt: skip

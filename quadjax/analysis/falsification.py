@@ -58,6 +58,7 @@ import numpy as np
 
 from quadjax._base.compiling import jit
 from quadjax._base.progress import Progress
+from quadjax._base.results import pandas
 from quadjax._base.sharding import shard_last
 from quadjax._base.validation import (
     check_count,
@@ -190,6 +191,10 @@ class WorstCase(NamedTuple):
     explore_worst: float  # the worst margin of the exploration batch
     norm: float  # ||u|| of the worst point (<= beta around the origin)
     push: float  # ||u - u_start|| of the worst point (around draws: <= radius; else = norm)
+
+    def to_pandas(self):
+        """The search's history: per step, the flights so far and the worst margin found."""
+        return pandas().DataFrame(self.history)
 
 
 def _margin_and_flag(metrics: Metrics, name: str):

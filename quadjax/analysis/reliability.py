@@ -70,6 +70,7 @@ from jax.scipy.special import ndtr, ndtri
 
 from quadjax._base.compiling import jit
 from quadjax._base.progress import Progress
+from quadjax._base.results import Result, pandas
 from quadjax._base.sharding import shard_last
 from quadjax._base.validation import (
     check_count,
@@ -382,15 +383,61 @@ def design_point(sc: Scenario, spec: FailureSpec, progress: bool = False) -> dic
     return {**best, "flights": k * spec.form_iterations, "history": history}
 
 
+@dataclasses.dataclass(frozen=True)
+class FailureProbability(Result):
+    """A failure probability, its 95 % interval (None where the method cannot back one)
+    and what it rests on; the fields are summary.json's keys."""
+
+    p: float | None
+    ci_low: float | None
+    ci_high: float | None
+    flights: int  # every flight simulated, searches, levels and moves included
+    method: str  # what ran: mc, subset, form or is
+    event: str
+    requested: str | None = None  # what was asked for (auto: the method it chose)
+    reason: str | None = None  # why that method ran (auto and subset)
+    wall_s: float | None = None
+    cov: float | None = None
+    failures: int | None = None
+    levels: tuple = ()  # subset simulation: one dict per level
+    worst_g: float | None = None  # the largest margin seen (auto and subset)
+    worst: dist.Disturbance | None = dataclasses.field(default=None, repr=False)
+    beta: float | None = None  # form and is: the design point's distance
+    design_g: float | None = None
+    design_flights: int | None = None
+    design_converged: bool | None = None
+    design_point: dict | None = dataclasses.field(default=None, repr=False)
+    ess: float | None = None  # is: the failing samples' effective size
+    se: float | None = None
+    trace: dict | None = dataclasses.field(default=None, repr=False)  # per-flight flags
+
+    @classmethod
+    def of(cls, d: dict) -> FailureProbability:
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+    def to_pandas(self):
+        """Subset simulation's levels (threshold, conditional p, gamma, acceptance, flights),
+        or one row of the estimate."""
+        rows = [dict(lv) for lv in self.levels] or [
+            {k: self[k] for k in ("p", "ci_low", "ci_high", "flights", "method")}]  # fmt: skip
+        return pandas().DataFrame(rows)
+
+
 def failure_probability(sc: Scenario, spec: FailureSpec | None = None, *,
                         progress: bool = False, chunk: int = 256, out=None,
-                        resume: bool = False) -> dict:  # fmt: skip
+                        resume: bool = False) -> FailureProbability:  # fmt: skip
     """Estimate the probability of ``spec.event`` under the sweep's distribution with
-    ``spec.method`` (see the module docstring). Returns ``{"p", "ci_low", "ci_high",
-    "flights", "method", "trace", ...}`` (``flights`` counts every flight simulated, FORM's
-    search included; ``trace`` holds each estimate flight's ``failed`` flag and, for IS,
-    its ``log_w``). Plain Monte Carlo runs :func:`quadjax.analysis.sweep.run_sweep`, with ``out``
-    and ``resume`` as there (its chunks are kept and reused)."""
+    ``spec.method`` (see the module docstring), as a :class:`FailureProbability`. Plain
+    Monte Carlo runs :func:`quadjax.analysis.sweep.run_sweep`, with ``out`` and ``resume`` as
+    there (its chunks are kept and reused)."""
+    return FailureProbability.of(_estimate(sc, spec, progress, chunk, out, resume))
+
+
+def _estimate(sc: Scenario, spec: FailureSpec | None, progress: bool, chunk: int, out,
+              resume: bool) -> dict:  # fmt: skip
+    """The estimate as a dict of :class:`FailureProbability`'s fields (``trace`` holds each
+    estimate flight's ``failed`` flag and, for IS, its ``log_w``)."""
     spec = FailureSpec() if spec is None else spec
     if not isinstance(spec, FailureSpec):
         fail("spec", spec, "a quadjax.analysis.reliability.FailureSpec")

@@ -227,7 +227,7 @@ def _free_bytes() -> int:
 #: the core's cache and ran fastest: scenario 1 at 4096 x 10 s, 14.3-15.2 M steps/s in
 #: chunks of 2 x 512 against 13.3-13.5 in one chunk of 2 x 2048, scenario 2 9.9-10.0
 #: against 8.4-8.6. Without it 2 x 512 was as fast or faster too (9.3 against 8.5 for
-#: scenario 2, one process; docs/results.md).
+#: scenario 2, one process; docs/performance.md#chunks).
 CPU_SHARE = 512
 
 

@@ -15,7 +15,7 @@ import numpy as np
 #: Fixed margins (figure fractions) for the figures a sweep writes, in place of
 #: ``tight_layout``, which measures every tick label by drawing the figure once more. With
 #: them and the titles' fixed height, a sweep's report took 0.98-1.10 s of the README's
-#: command instead of 1.29-1.48 s (docs/results.md). They fit those figures' sizes and
+#: command instead of 1.29-1.48 s (docs/performance.md#process). They fit those figures' sizes and
 #: labels (tested); the other figures keep ``tight_layout``.
 SINGLE_PANEL = {"left": 0.12, "right": 0.97, "bottom": 0.14, "top": 0.90}
 GRID_2X3 = {"left": 0.06, "right": 0.98, "bottom": 0.06, "top": 0.88, "wspace": 0.28,

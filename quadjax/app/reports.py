@@ -219,6 +219,67 @@ def _event_margin(event: str, g) -> dict:
     return {"margin_name": name, "margin": None if value is None else value + offset}
 
 
+def load_sensitivity(folder):
+    """The :class:`~quadjax.analysis.elasticities.Sensitivity` of ``quadjax sensitivity
+    --out DIR`` (its summary.json; the per-flight elasticities are not kept, so
+    ``per_flight`` is empty and ``values`` holds the metric's mean)."""
+    from quadjax.analysis.elasticities import Sensitivity, SensitivitySpec
+
+    s = _summary(folder, "sensitivity")
+    try:
+        nan = float("nan")
+        rows = [{**r, "mean": nan if r["mean"] is None else r["mean"],
+                 "std": nan if r["std"] is None else r["std"]} for r in s["rows"]]  # fmt: skip
+        mean = nan if s["metric_mean"] is None else s["metric_mean"]
+        return Sensitivity(s["metric"], s["unit"], rows, {}, np.asarray([mean]), s["flights"],
+                           s["used"], s["wall_s"], SensitivitySpec(**s["spec"]))  # fmt: skip
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValidationError(f"sensitivity folder {folder}: not a sensitivity's output ({e})",
+                              "folder") from None  # fmt: skip
+
+
+def load_failure_probability(folder):
+    """The :class:`~quadjax.analysis.reliability.FailureProbability` of ``quadjax
+    failure-prob --out DIR`` (its summary.json, and worst.npz where it has one)."""
+    from quadjax.analysis.reliability import FailureProbability
+    from quadjax.loop.disturbance import Disturbance
+
+    folder = Path(folder)
+    s = _summary(folder, "failure-probability")
+    worst = None
+    if (folder / "worst.npz").exists():
+        with np.load(folder / "worst.npz") as z:
+            worst = Disturbance(*(z[n] if n in z.files else None for n in Disturbance._fields))
+    try:
+        return FailureProbability.of({**s, "levels": tuple(s.get("levels", ())), "worst": worst})
+    except TypeError as e:
+        raise ValidationError(f"failure-probability folder {folder}: not a failure-prob's "
+                              f"output ({e})", "folder") from None  # fmt: skip
+
+
+def load_worst_case(folder):
+    """The :class:`~quadjax.analysis.falsification.WorstCase` of ``quadjax worst-case --out
+    DIR`` (worst.json and worst.npz)."""
+    from quadjax.analysis.falsification import WorstCase
+    from quadjax.loop.disturbance import Disturbance
+
+    folder = Path(folder)
+    s = read_json(folder / "worst.json", "worst case")
+    try:
+        with np.load(folder / "worst.npz") as z:
+            d = Disturbance(*(z[n] if n in z.files else None for n in Disturbance._fields))
+        return WorstCase(d, s["margin"], s["margin_name"], s["diverged"], s["metrics"],
+                         s["flights"], s["wall_s"], s["compile_s"], s["history"],
+                         s["explore_worst"], s["norm"], s.get("push", s["norm"]))  # fmt: skip
+    except (OSError, KeyError, ValueError) as e:
+        raise ValidationError(f"worst-case folder {folder}: not a worst case's output ({e})",
+                              "folder") from None  # fmt: skip
+
+
+def _summary(folder, what: str) -> dict:
+    return read_json(Path(folder) / "summary.json", f"{what} summary")
+
+
 def write_failure_prob(out: Path, result: dict, sc, command: str | None = None):
     """A failure-probability estimate's summary.json (p, ci_low, ci_high, flights, method,
     and what it rests on), estimate.png (the estimate against flights simulated) and, for
@@ -227,8 +288,9 @@ def write_failure_prob(out: Path, result: dict, sc, command: str | None = None):
     from quadjax.analysis.reliability import running
     from quadjax.app import plotting  # deferred: matplotlib loads only when figures are written
 
-    keep = {k: v for k, v in result.items()
+    keep = {k: v for k, v in result.to_dict().items() if v is not None or k in ("p", "ci_low", "ci_high")
             if k not in ("trace", "design_point", "spec", "worst")}  # fmt: skip
+    keep["levels"] = [dict(lv) for lv in keep.get("levels", ())]
     if "worst_g" in keep:
         keep["worst_g"] = _finite(keep["worst_g"])
     worst = result.get("worst")

@@ -304,7 +304,7 @@ def _with_tangents(state, source, batch):
     holds. A flight's initial state has no tangent in the tuned gains, and one block later
     nearly every leaf has one, so the block scan was linearised twice and the first pass
     thrown away. Seeded, it is linearised once: tracing a tuning gradient took 1.9 s
-    instead of 2.9 s (docs/results.md, Performance).
+    instead of 2.9 s (docs/performance.md#linearise-once).
 
     The zero is ``0 *`` the sum of the sources' tangents, per flight: a source with the
     batch axes is summed over its other axes, a shared one whole. So a flight's seed reads

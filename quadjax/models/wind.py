@@ -24,11 +24,11 @@ Randomness: a trajectory's gust is a pure function of its key. The initial state
 :func:`quadjax._base.rng.counter_normals` of the noise key ``fold_in(key, 1)`` at counter k (the
 Threefry hash of the counter pairs (k, 0), (k, 1), (k, 2), all six output words used). So a
 gust does not depend on how many steps are recorded or how runs are batched, and
-:func:`dryden_gust` gives the same numbers as a sweep. Resolution (speed issue): this
-stream replaced ``normal(fold_in(noise_key, k), (5,))``, which costs six hashes per step
-(a fold-in, then one per 32-bit word) against three here, and made the gust draws cost
-scenario 2 half a step of scenario 1; the statistics are the same (the variance, spectrum
-and autocorrelation tests), the realisations are not. The rollout draws the noise of a
+:func:`dryden_gust` gives the same numbers as a sweep. Why this stream:
+``normal(fold_in(noise_key, k), (5,))`` would cost six hashes per step (a fold-in, then
+one per 32-bit word) against three here, half a step of scenario 1 in scenario 2's gust
+draws (docs/performance.md#draws); its statistics would be the same (the variance,
+spectrum and autocorrelation tests), its realisations not. The rollout draws the noise of a
 whole block of steps at once (:func:`block_noise`), outside the step's loop.
 """
 

@@ -78,4 +78,4 @@ def load(path: Path, state, fp: str, extra=None):
         leaves = [jnp.asarray(z[k], np.asarray(o).dtype) for k, o in want.items()]
         return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), leaves)
 
-    return restore(state, "leaf"), meta, None if extra is None else restore(extra, "extra")
+    return restore(state, "state"), meta, None if extra is None else restore(extra, "extra")

@@ -131,7 +131,7 @@ def _flight_gradients(log_gains, legs, *, ref_fns, configs, weights):
 #: Flights per device below which a tuning step is not split over the devices: each device
 #: pays the step's fixed cost, so a small batch runs faster on one. Measured on 2 CPU cores,
 #: scenario 2 at 10 s: 1.67 s + 37 ms per flight on one device, 1.93 s + 22.7 ms split over
-#: two, even at about 18 flights (``benchmarks/tune_batch.py``, docs/results.md).
+#: two, even at about 18 flights (``benchmarks/tune_batch.py``, docs/performance.md#tune-batch).
 SPLIT_MIN_FLIGHTS = 32
 
 

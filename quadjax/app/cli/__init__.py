@@ -70,7 +70,3 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write(f"quadjax {a.command}: interrupted\n")
         return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())

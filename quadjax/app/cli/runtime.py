@@ -27,7 +27,7 @@ from quadjax.loop.scenarios import get_scenario
 #: 46 s against 39 s (its first step 26 s against 10 s), and the searches (worst-case,
 #: failure-prob) 38 against 25 s and 26 against 18 s in small runs. So the searches go
 #: without, and the tuning command takes its loops of steps alone (:func:`tune_loops_flag`).
-#: A single flight (simulate) gained nothing (docs/results.md, Performance).
+#: A single flight (simulate) gained nothing (docs/performance.md#whole-loops).
 WHOLE_LOOP_COMMANDS = ("sweep", "compare")
 
 #: ... and only a sweep of at least this many flight-steps: whole loops compile 0.2-0.9 s
@@ -162,6 +162,6 @@ def freeze_heap(a):
     figures are drawn, and once more as the interpreter exits. Frozen (``gc.freeze``), they
     are never walked again; the process ends soon after. Measured on the README's sweep at
     10 s, 2 cores: the exit 0.12-0.15 s against 0.38-0.56 s, the report 0.55-0.57 s against
-    0.64-0.73 s (docs/results.md, Performance)."""
+    0.64-0.73 s (docs/performance.md#process)."""
     if a.own_process:
         gc.freeze()

@@ -115,7 +115,7 @@ def step(state: ControllerState, inputs: ControlInputs, params: Params, config: 
     # The outputs are materialised (an optimisation barrier: the same values and
     # derivatives). Otherwise XLA fuses the whole fuzzy law into each of the four rows of
     # the rotor mixing that reads u, and computes it once per rotor. With the barrier,
-    # sweeps ran 1.08-1.23x faster (docs/results.md). The other controllers' cheaper laws
+    # sweeps ran 1.08-1.23x faster (docs/performance.md#control-law). The other controllers' cheaper laws
     # measured no faster with it (the plain backstepping 7-10 % slower): they go without.
     return new_state, jax.lax.optimization_barrier(eq18_outputs(u_att, u4, u5, u6, ref))
 
