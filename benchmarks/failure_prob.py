@@ -30,7 +30,8 @@ import jax  # noqa: E402
 import quadjax  # noqa: E402
 from quadjax._base import files  # noqa: E402
 from quadjax.analysis import reliability as R  # noqa: E402
-from quadjax.analysis.tuning_report import HELD_OUT_SEED, scenario_at  # noqa: E402
+from quadjax.analysis.sampling import HELD_OUT_SEED  # noqa: E402
+from quadjax.loop.scenarios import scenario_at  # noqa: E402
 
 HERE = Path(__file__).parent / "results"
 

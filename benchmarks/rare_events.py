@@ -41,7 +41,7 @@ def brute_force(sc, count: int, folder: Path) -> np.ndarray:
     r = quadjax.run_sweep(sc, quadjax.SweepSpec(count, 0.4, base_seed=HELD_OUT_SEED),
                           out=folder, resume=folder.exists(), progress=True)  # fmt: skip
     m = r.metrics
-    tilt = np.maximum(np.asarray(m.max_roll_deg), np.asarray(m.max_pitch_deg)).astype(np.float64)
+    tilt = np.asarray(m.max_tilt, np.float64)
     tilt = np.where(np.asarray(m.diverged) | np.isnan(tilt), np.inf, tilt)
     print(f"brute force: {count} flights in {time.perf_counter() - t0:.0f} s", flush=True)
     return tilt

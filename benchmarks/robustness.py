@@ -35,9 +35,10 @@ import quadjax  # noqa: E402
 from quadjax._base import files
 from quadjax.analysis import falsification as W  # noqa: E402
 from quadjax.analysis import sweep  # noqa: E402
-from quadjax.analysis.tuning_report import HELD_OUT_SEED, scenario_at  # noqa: E402
+from quadjax.analysis.sampling import HELD_OUT_SEED  # noqa: E402
 from quadjax.app import api, inputs
 from quadjax.loop import checks
+from quadjax.loop.scenarios import scenario_at  # noqa: E402
 
 HERE = Path(__file__).parent / "results"
 

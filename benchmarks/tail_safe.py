@@ -30,7 +30,9 @@ import numpy as np
 import quadjax
 from quadjax._base import files
 from quadjax.analysis import tuning
-from quadjax.analysis.tuning_report import HELD_OUT_SEED, held_out, scenario_at
+from quadjax.analysis.sampling import HELD_OUT_SEED
+from quadjax.analysis.tuning_report import held_out
+from quadjax.loop.scenarios import scenario_at
 
 HERE = Path(__file__).parent / "results" / "tail_safe"
 

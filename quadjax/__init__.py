@@ -25,8 +25,9 @@ from quadjax.analysis.falsification import WorstCase, WorstCaseSpec
 from quadjax.analysis.reliability import FailureProbability, FailureSpec, failure_probability
 from quadjax.analysis.sweep import SweepResult, SweepSpec, run_sweep
 from quadjax.analysis.tuning import TuneResult, TuneSpec, tune
+from quadjax.app.animation import animate
 from quadjax.app.api import Flight, build, plot_flight, simulate, worst_case
-from quadjax.app.explorer import animate, explore
+from quadjax.app.explorer import explore
 from quadjax.app.inputs import load_battery, load_gains, save_gains
 from quadjax.app.reports import (
     load_failure_probability,

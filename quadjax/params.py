@@ -290,3 +290,15 @@ def as_arrays(tree, dtype=None):
     """Every leaf of a params pytree as a JAX array of ``dtype`` (default: JAX's float)."""
     dtype = dtype or jnp.result_type(float)
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=dtype), tree)
+
+
+#: The realism levels a run trains at and every set is judged at: the paper's model, the cited
+#: sensor noise and rotor lag (quadjax.params.SENSOR_STD_TYPICAL, ROTOR_TAU_TYPICAL), and a
+#: stress level: three times the cited noise and twice the rotor time constant (50 ms).
+REALISM = {
+    "off": None,
+    "cited": Realism(),
+    "harsh": Realism(
+        sensor_std=3 * np.asarray(SENSOR_STD_TYPICAL), rotor_tau=2 * ROTOR_TAU_TYPICAL
+    ),
+}

@@ -31,7 +31,7 @@ ROW_FIELDS = (
 
 def _row(controller, gains_label, scenario, r: SweepResult) -> dict:
     pos, mpe = r.position_rms, r.column("max_pos_err")
-    tilt = np.maximum(r.column("max_roll_deg"), r.column("max_pitch_deg"))
+    tilt = r.metrics.max_tilt
     p = lambda v, q: float(np.percentile(v, q))  # noqa: E731
     return {
         "controller": controller, "gains": gains_label, "scenario": scenario,

@@ -42,10 +42,9 @@ from quadjax._base.validation import (
     seed_field,
     spec_field,
 )
-from quadjax.analysis.falsification import MARGINS
 from quadjax.analysis.sampling import draw_disturbance
 from quadjax.loop.closed_loop import rollout
-from quadjax.loop.metrics import NAMES, TABLE
+from quadjax.loop.metrics import MARGINS, NAMES, TABLE
 from quadjax.loop.scenarios import Scenario
 from quadjax.params import SUBSYSTEMS, as_arrays
 

@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -70,40 +69,14 @@ from quadjax._base.validation import (
     seed_field,
     spec_field,
 )
+from quadjax.analysis import sampling
 from quadjax.analysis.sampling import draw_disturbance, stream_seed
 from quadjax.analysis.sweep import SweepSpec, run_sweep
 from quadjax.loop import disturbance as dist
 from quadjax.loop.closed_loop import rollout
-from quadjax.loop.metrics import Metrics
+from quadjax.loop.metrics import MARGINS, Margin, Metrics  # noqa: F401 - the search's margins
 from quadjax.loop.scenarios import Scenario
 from quadjax.params import as_arrays
-
-
-def _tilt(m: Metrics):
-    return jnp.maximum(m.max_roll_deg, m.max_pitch_deg)
-
-
-def _pos_rms(m: Metrics):
-    return jnp.sqrt(m.rms_x**2 + m.rms_y**2 + m.rms_z**2)
-
-
-class Margin(NamedTuple):
-    name: str
-    unit: str
-    doc: str
-    of: Callable  # of(metrics) -> per-flight value (batch shape)
-
-
-MARGINS = {
-    m.name: m
-    for m in (
-        Margin("max_tilt", "deg", "max(max_roll_deg, max_pitch_deg)", _tilt),
-        Margin("max_pos_err", "m", "max position error after the transient", lambda m: m.max_pos_err),
-        Margin("pos_rms", "m", "sqrt(rms_x^2 + rms_y^2 + rms_z^2)", _pos_rms),
-        Margin("divergence", "", "flip_index: smooth distance to divergence (1: flipped)",
-               lambda m: m.flip_index),
-    )
-}  # fmt: skip
 
 #: Random draws of the search's exploration batch use this stream of the seed, so they
 #: never repeat the sweep's flights with the same seed.
@@ -173,7 +146,7 @@ class WorstCaseSpec:
 
     @property
     def spreads(self) -> np.ndarray:
-        return np.asarray([self.inertia_spread] * 3 + [self.mass_spread])
+        return sampling.spreads(self.inertia_spread, self.mass_spread)
 
 
 class WorstCase(NamedTuple):

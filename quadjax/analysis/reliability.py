@@ -82,7 +82,7 @@ from quadjax._base.validation import (
     seed_field,
     spec_field,
 )
-from quadjax.analysis import estimators
+from quadjax.analysis import estimators, sampling
 from quadjax.analysis.estimators import Z95, wilson
 from quadjax.analysis.sampling import draw_disturbance
 from quadjax.analysis.sweep import SweepSpec, run_sweep
@@ -117,7 +117,7 @@ def limit_state(m: Metrics, event: tuple):
     kind, x = event
     if kind == "diverged":
         return m.flip_index - 1.0, m.diverged
-    value = jnp.maximum(m.max_roll_deg, m.max_pitch_deg) if kind == "tilt" else m.max_pos_err
+    value = m.max_tilt if kind == "tilt" else m.max_pos_err
     return value - x, m.diverged | (value > x)
 
 
@@ -166,7 +166,7 @@ class FailureSpec:
 
     @property
     def spreads(self) -> np.ndarray:
-        return np.asarray([self.inertia_spread] * 3 + [self.mass_spread])
+        return sampling.spreads(self.inertia_spread, self.mass_spread)
 
 
 def is_estimate(failed, log_w, z: float = Z95) -> dict:

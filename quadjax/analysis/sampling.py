@@ -39,6 +39,11 @@ def trajectory_keys(base_seed: int, indices):
     return jax.random.wrap_key_data(gust), jax.random.wrap_key_data(factor)
 
 
+def spreads(inertia_spread: float, mass_spread: float = 0.0, dtype=np.float64) -> np.ndarray:
+    """The half-widths (4,) of the factors' box: inertia x, y, z, then mass."""
+    return np.asarray([inertia_spread] * 3 + [mass_spread], dtype)
+
+
 def sample_factors(base_seed: int, indices, inertia_spread: float, mass_spread: float = 0.0):
     """Perturbation factors (n, 4): inertia x, y, z and mass, from (BASE, i) alone."""
     if rng.written_out():
@@ -46,7 +51,7 @@ def sample_factors(base_seed: int, indices, inertia_spread: float, mass_spread: 
     else:
         fkeys = trajectory_keys(base_seed, indices)[1]
         r = np.asarray(jax.vmap(lambda k: jax.random.uniform(k, (4,), jnp.float32))(fkeys))
-    spread = np.asarray([inertia_spread] * 3 + [mass_spread], np.float32)
+    spread = spreads(inertia_spread, mass_spread, np.float32)
     return np.asarray(1.0 + spread * (2.0 * r - 1.0), dtype=np.float64)  # float32 arithmetic
 
 

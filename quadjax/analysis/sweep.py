@@ -132,8 +132,8 @@ class SweepResult:
 
     @property
     def position_rms(self) -> np.ndarray:
-        """Per flight, sqrt(rms_x^2 + rms_y^2 + rms_z^2) [m]."""
-        return position_rms(self.table)
+        """Per flight, sqrt(rms_x^2 + rms_y^2 + rms_z^2) [m] (:func:`quadjax.loop.metrics.pos_rms`)."""
+        return self.metrics.pos_rms
 
     @property
     def metrics(self) -> metrics.Metrics:
@@ -165,11 +165,6 @@ def describe(sc: Scenario) -> dict:
     leaves = jax.tree_util.tree_flatten_with_path(sc.params)[0]
     params = {jax.tree_util.keystr(path): np.asarray(x, np.float64).tolist() for path, x in leaves}
     return {"scenario": sc.number, "config": cfg, "params": params}
-
-
-def position_rms(table: np.ndarray) -> np.ndarray:
-    """Per flight, sqrt(rms_x^2 + rms_y^2 + rms_z^2) [m] from a table of :data:`COLUMNS`."""
-    return np.sqrt(sum(table[:, COLUMNS.index(f"rms_{a}")] ** 2 for a in "xyz"))
 
 
 @jit(static_argnames=("ref_fn", "config", "record", "probe_count"), options=whole_loop_options)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -21,20 +22,10 @@ from quadjax.analysis import tuning
 from quadjax.analysis.sampling import HELD_OUT_SEED
 from quadjax.analysis.statistics import to_python
 from quadjax.analysis.sweep import SweepSpec, run_sweep
+from quadjax.loop import metrics
 from quadjax.loop.closed_loop import flight_metrics
-from quadjax.loop.scenarios import build
-from quadjax.params import ROTOR_TAU_TYPICAL, SENSOR_STD_TYPICAL, Realism
-
-# The realism levels a run trains at and every set is judged at: the paper's model, the cited
-# sensor noise and rotor lag (quadjax.params.SENSOR_STD_TYPICAL, ROTOR_TAU_TYPICAL), and a
-# stress level: three times the cited noise and twice the rotor time constant (50 ms).
-REALISM = {
-    "off": None,
-    "cited": Realism(),
-    "harsh": Realism(
-        sensor_std=3 * np.asarray(SENSOR_STD_TYPICAL), rotor_tau=2 * ROTOR_TAU_TYPICAL
-    ),
-}
+from quadjax.loop.scenarios import build, scenario_at
+from quadjax.params import REALISM
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,26 +69,15 @@ def across_scenarios(gains, held_out_flights: int = 256) -> dict:
     for number in (1, 3):
         sc = build(number, gains=gains)
         m = to_python(flight_metrics(sc), sc.config.controller)
-        pos = float(np.sqrt(m["rms_x"] ** 2 + m["rms_y"] ** 2 + m["rms_z"] ** 2))
+        row = SimpleNamespace(**m)
         out[f"scenario{number}"] = {
-            "pos_rms": pos, "max_tilt_deg": max(m["max_roll_deg"], m["max_pitch_deg"]),
+            "pos_rms": float(metrics.pos_rms(row)), "max_tilt_deg": float(metrics.max_tilt(row)),
             "energy_j": m["energy_j"], "diverged": bool(m["diverged"]),
         }  # fmt: skip
     sc2 = build(2, gains=gains)
     h = held_out(sc2, sc2.params.gains, held_out_flights)
     out["scenario2"] = {k: h[k] for k in ("mean", "worst_decile", "diverged", "energy_j")}
     return out
-
-
-def scenario_at(number, duration, realism: str, gains=None, **config):
-    """Scenario ``number`` at a realism level of :data:`REALISM` (noise and lag on unless
-    ``off``), with ``gains`` (a mapping or pytree; default: the controller's)."""
-    r = REALISM[realism]
-    if r is None:
-        return build(number, duration=duration, gains=gains, **config)
-    params = build(number, **config).params._replace(realism=r)
-    return build(number, duration=duration, gains=gains, params=params, sensor_noise=True,
-                     rotor_lag=True, **config)  # fmt: skip
 
 
 def run_report(runs, *, steps=30, batch=16, duration=10.0, val_every=5, val_count=64, val_duration=None,

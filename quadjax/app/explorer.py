@@ -19,20 +19,20 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax._base import files
 from quadjax._base.validation import ValidationError, fail
-from quadjax.analysis.tuning_report import REALISM, scenario_at
 from quadjax.app import api, inputs
+from quadjax.loop import metrics
 from quadjax.loop.closed_loop import rollout_jit
 from quadjax.loop.disturbance import perturb
-from quadjax.loop.scenarios import SCENARIOS
+from quadjax.loop.scenarios import SCENARIOS, scenario_at
 from quadjax.models.controllers import CONTROLLERS, get_controller
-from quadjax.params import SUBSYSTEMS, as_arrays
+from quadjax.params import REALISM, SUBSYSTEMS, as_arrays
 
 #: Interval between plotted samples [s]: coarse enough that a redraw stays well under a
 #: second for a 20 s flight, fine enough for the paper's plots.
@@ -190,9 +190,9 @@ class Explorer:
         self._redraw()
         self.last_redraw_s = time.perf_counter() - t0
         m = self.flight.summary()
-        pos = (m["rms_x"] ** 2 + m["rms_y"] ** 2 + m["rms_z"] ** 2) ** 0.5
-        self.status.value = (f"pos rms {pos:.4f} m, max tilt "
-                             f"{max(m['max_roll_deg'], m['max_pitch_deg']):.1f} deg"
+        row = SimpleNamespace(**m)
+        self.status.value = (f"pos rms {metrics.pos_rms(row):.4f} m, max tilt "
+                             f"{metrics.max_tilt(row):.1f} deg"
                              f"{', DIVERGED' if m['diverged'] else ''} ({self.last_redraw_s:.2f} s)")  # fmt: skip
 
     def _redraw(self):
@@ -247,77 +247,3 @@ def explore(scenario=1, *, duration=20.0, controller="afbc", realism="off"):
     ex.widget.explorer = ex
     ex.widget.sliders = ex.sliders
     return ex.widget
-
-
-def _rotation(phi, theta, psi):
-    """Body-to-world rotation (Z-Y-X Euler angles) per sample: (T, 3, 3)."""
-    c, s = np.cos, np.sin
-    r = np.empty((len(phi), 3, 3))
-    r[:, 0] = np.stack([c(psi) * c(theta), c(psi) * s(theta) * s(phi) - s(psi) * c(phi),
-                        c(psi) * s(theta) * c(phi) + s(psi) * s(phi)], axis=1)  # fmt: skip
-    r[:, 1] = np.stack([s(psi) * c(theta), s(psi) * s(theta) * s(phi) + c(psi) * c(phi),
-                        s(psi) * s(theta) * c(phi) - c(psi) * s(phi)], axis=1)  # fmt: skip
-    r[:, 2] = np.stack([-s(theta), c(theta) * s(phi), c(theta) * c(phi)], axis=1)
-    return r
-
-
-def animate(flight, path, *, fps: int = 15, seconds: float | None = None, dpi: int = 70,
-            arm: float | None = None) -> Path:  # fmt: skip
-    """A 3-D animation of ``flight`` written to ``path`` (``.gif``, or ``.mp4`` where ffmpeg
-    exists): the body frame, the reference path and the trail, with the time and tilt. One
-    frame every ``1 / fps`` s of flight (of the first ``seconds`` if given)."""
-    import matplotlib.pyplot as plt
-    from matplotlib import animation
-
-    path = Path(path)
-    if path.suffix not in (".gif", ".mp4"):
-        fail("path", str(path), "a .gif or .mp4 file")
-    if path.suffix == ".mp4" and not animation.writers.is_available("ffmpeg"):
-        raise ValidationError(f"path = {str(path)!r}: MP4 needs ffmpeg, which is not "
-                              "installed; write a .gif", "path")  # fmt: skip
-    s = flight.samples
-    t = np.asarray(s.t)
-    end = t[-1] if seconds is None else min(t[-1], seconds)
-    frames = np.searchsorted(t, np.arange(0.0, end + 1e-9, 1.0 / fps))
-    frames = frames[frames < len(t)]
-    pos, ref = np.asarray(s.pos), np.asarray(s.pos_ref)
-    att = np.asarray(s.att)
-    rot = _rotation(att[:, 0], att[:, 1], att[:, 2])
-    span = np.ptp(np.concatenate([pos, ref]), axis=0).max()
-    arm = arm or max(0.15, 0.08 * span)
-    body = arm * np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0]], float)
-    tilt = np.degrees(np.arccos(np.clip(rot[:, 2, 2], -1, 1)))
-
-    with plt.ioff():
-        fig = plt.figure(figsize=(5, 4.5), dpi=dpi)
-    ax = fig.add_subplot(projection="3d")
-    ax.plot(*ref.T, "r--", lw=0.8, label="reference")
-    both = np.concatenate([pos, ref])
-    centre, half = (both.min(0) + both.max(0)) / 2, np.ptp(both, axis=0).max() / 2 + arm
-    lo, hi = centre - half, centre + half  # a cube: the body frame keeps its proportions
-    ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), zlim=(lo[2], hi[2]), xlabel="x [m]",
-           ylabel="y [m]", zlabel="z [m]")  # fmt: skip
-    (trail,) = ax.plot([], [], [], "b", lw=1.0, label="trail")
-    (arm1,) = ax.plot([], [], [], "k", lw=2.5)
-    (arm2,) = ax.plot([], [], [], "tab:orange", lw=2.5)
-    (up,) = ax.plot([], [], [], "g", lw=1.5)
-    text = ax.text2D(0.02, 0.95, "", transform=ax.transAxes, fontsize=9)
-    ax.legend(fontsize=7, loc="upper right")
-
-    def draw(i):
-        p, r = pos[i], rot[i]
-        ends = p + body @ r.T
-        trail.set_data_3d(*pos[: i + 1].T)
-        arm1.set_data_3d(*ends[:2].T)
-        arm2.set_data_3d(*ends[2:].T)
-        up.set_data_3d(*np.stack([p, p + arm * r[:, 2]]).T)
-        text.set_text(f"t = {t[i]:5.2f} s   tilt {tilt[i]:4.1f} deg")
-        return trail, arm1, arm2, up, text
-
-    anim = animation.FuncAnimation(fig, draw, frames=frames, blit=False)
-    writer = (animation.PillowWriter(fps=fps) if path.suffix == ".gif"
-              else animation.FFMpegWriter(fps=fps))  # fmt: skip
-    with files.atomic_path(path, keep_suffix=True) as tmp:
-        anim.save(str(tmp), writer=writer)
-    plt.close(fig)
-    return path

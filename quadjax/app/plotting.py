@@ -12,6 +12,8 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
+from quadjax.loop import metrics
+
 #: Fixed margins (figure fractions) for the figures a sweep writes, in place of
 #: ``tight_layout``, which measures every tick label by drawing the figure once more. With
 #: them and the titles' fixed height, a sweep's report took 0.98-1.10 s of the README's
@@ -341,7 +343,7 @@ def plot_sweep(result, bins: int = 6) -> dict:
     import pandas as pd
 
     df = result.to_pandas()
-    df["pos_rms"] = np.sqrt(df.rms_x**2 + df.rms_y**2 + df.rms_z**2)
+    df["pos_rms"] = metrics.pos_rms(df)
     figs = {}
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.5), sharey=True)
     for ax, a in zip(axes, "xyz", strict=True):

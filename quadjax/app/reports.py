@@ -152,8 +152,8 @@ def write_worst_case(out: Path, found, spec, flight, baselines: list, command: s
     """A worst case's worst.npz (the disturbance), worst.json (margin, flags, budget, the
     flight's settings, the baselines), comparison.csv, the figures of ``flight`` (the worst
     case flown again with recording) and search.png."""
-    from quadjax.analysis.falsification import MARGINS
     from quadjax.app import plotting  # deferred: matplotlib loads only when figures are written
+    from quadjax.loop.metrics import MARGINS
 
     d = found.disturbance
     write_npz(out / "worst.npz", **{k: v for k, v in d._asdict().items() if v is not None})

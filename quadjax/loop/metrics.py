@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from quadjax._base import numerics
 from quadjax._base.numerics import sum0
@@ -292,6 +293,16 @@ class Metrics(_MetricsFields):
     __slots__ = ()
 
     @property
+    def max_tilt(self):
+        """The larger of the max roll and pitch [deg]: :func:`max_tilt`."""
+        return max_tilt(self)
+
+    @property
+    def pos_rms(self):
+        """sqrt(rms_x^2 + rms_y^2 + rms_z^2) [m]: :func:`pos_rms`."""
+        return pos_rms(self)
+
+    @property
     def rms(self):
         """(..., 4) rms (x, y, z, yaw) errors in the window."""
         return jnp.stack([self.rms_x, self.rms_y, self.rms_z, self.rms_yaw], axis=-1)
@@ -300,6 +311,46 @@ class Metrics(_MetricsFields):
     def max_abs_err(self):
         """(..., 4) max |error| (x, y, z, yaw) in the window."""
         return jnp.stack([self.max_err_x, self.max_err_y, self.max_err_z, self.max_err_yaw], -1)
+
+
+def _xp(x):
+    """jax.numpy for JAX arrays (traced ones included), NumPy for the rest (floats, NumPy
+    arrays, pandas columns)."""
+    return jnp if isinstance(x, jax.Array) else np
+
+
+def max_tilt(m):
+    """The larger of the max roll and pitch [deg] of anything with the metrics' columns as
+    attributes (:class:`Metrics`, a DataFrame of metrics.csv): the one place tilt is
+    computed from the table."""
+    return _xp(m.max_roll_deg).maximum(m.max_roll_deg, m.max_pitch_deg)
+
+
+def pos_rms(m):
+    """sqrt(rms_x^2 + rms_y^2 + rms_z^2) [m], as :func:`max_tilt` reads its columns: the
+    one place the position rms is computed from the table."""
+    return _xp(m.rms_x).sqrt(m.rms_x**2 + m.rms_y**2 + m.rms_z**2)
+
+
+class Margin(NamedTuple):
+    """A per-flight quantity that a search maximises or a sensitivity differentiates."""
+
+    name: str
+    unit: str
+    doc: str
+    of: Callable  # of(metrics) -> per-flight value (batch shape)
+
+
+MARGINS = {
+    m.name: m
+    for m in (
+        Margin("max_tilt", "deg", "max(max_roll_deg, max_pitch_deg)", max_tilt),
+        Margin("max_pos_err", "m", "max position error after the transient", lambda m: m.max_pos_err),
+        Margin("pos_rms", "m", "sqrt(rms_x^2 + rms_y^2 + rms_z^2)", pos_rms),
+        Margin("divergence", "", "flip_index: smooth distance to divergence (1: flipped)",
+               lambda m: m.flip_index),
+    )
+}  # fmt: skip
 
 
 def init(dtype, batch_shape=()) -> dict:

@@ -15,7 +15,7 @@ from quadjax._base.validation import fail
 from quadjax.loop.checks import check_params, gains_from_mapping
 from quadjax.models import reference
 from quadjax.models.controllers import get_controller
-from quadjax.params import Gains, Params, PhysParams, SimConfig
+from quadjax.params import REALISM, Gains, Params, PhysParams, SimConfig
 
 SCENARIOS = (1, 2, 3)
 
@@ -97,3 +97,14 @@ def build(
         p = p._replace(gains=gains_from_mapping(gains, controller, base=p.gains))
     check_params(p, cfg)
     return sc.replace(params=p, config=cfg)
+
+
+def scenario_at(number, duration, realism: str, gains=None, **config):
+    """Scenario ``number`` at a realism level of :data:`REALISM` (noise and lag on unless
+    ``off``), with ``gains`` (a mapping or pytree; default: the controller's)."""
+    r = REALISM[realism]
+    if r is None:
+        return build(number, duration=duration, gains=gains, **config)
+    params = build(number, **config).params._replace(realism=r)
+    return build(number, duration=duration, gains=gains, params=params, sensor_noise=True,
+                     rotor_lag=True, **config)  # fmt: skip

@@ -23,7 +23,7 @@ from quadjax._base.validation import (
     seed_field,
     spec_field,
 )
-from quadjax.analysis.sampling import TRAIN_STREAM, draw_disturbance, stream_seed
+from quadjax.analysis.sampling import TRAIN_STREAM, draw_disturbance, spreads, stream_seed
 from quadjax.analysis.tuning import checkpoint as ckpt
 from quadjax.analysis.tuning import methods
 from quadjax.analysis.tuning.adversarial import Adversary, concat, harden, worst_starts
@@ -257,7 +257,7 @@ class TuningRun:
         self.train_seeds = [stream_seed(spec.base_seed, TRAIN_STREAM + j) for j in range(len(scs))]
         self.validator = Validator.of(scs, spec.base_seed, spec.val_count, spec.tail_count,
                                       spec.inertia_spread, spec.val_duration)  # fmt: skip
-        self.spreads = jnp.asarray([spec.inertia_spread] * 3 + [0.0], jnp.result_type(float))
+        self.spreads = jnp.asarray(spreads(spec.inertia_spread), jnp.result_type(float))
         self.fingerprint = ckpt.fingerprint(spec, scs, names)
         self.drawn, self.traced_s = {}, None
 

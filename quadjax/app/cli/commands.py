@@ -114,7 +114,7 @@ def cmd_simulate(a) -> int:
     files.write_npz(out / "trajectory.npz", **flight.arrays())
     api.plot_flight(flight, out)
     if a.animate:
-        from quadjax.app.explorer import animate  # deferred: the animation loads matplotlib
+        from quadjax.app.animation import animate  # deferred: the animation loads matplotlib
 
         animate(flight, out / "animation.gif")
     files.write_json(out / "summary.json", summary)
