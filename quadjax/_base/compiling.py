@@ -30,6 +30,7 @@ import functools
 import importlib
 import os
 import threading
+from typing import Any
 
 import jax
 
@@ -148,7 +149,7 @@ class _Jit:
         return getattr(self._get(), name)
 
 
-def jit(fun=None, *, options=None, **kwargs):
+def jit(fun=None, *, options=None, **kwargs) -> Any:
     """``jax.jit`` with the package's compiler options: ``jit(f, static_argnames=...)``, or
     as a decorator, ``@jit`` and ``@jit(static_argnames=...)``. ``options``: XLA options
     over :data:`CPU_COMPILER_OPTIONS` for this function (on CPU, as those are), such as
