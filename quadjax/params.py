@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -111,20 +111,20 @@ class BatteryParams(NamedTuple):
     Q_exp = 0.049 Q, R = 0.01 V_nom / Q, typical current Q / 2.3).
     """
 
-    v_full: float = 1.164 * _CELL_V  # fully charged voltage [V]
-    v_exp: float = 1.080 * _CELL_V  # end of the exponential zone [V]
-    q_exp: float = 0.049 * _CELL_Q  # charge at the end of the exponential zone [Ah]
-    v_nom: float = _CELL_V  # end of the nominal zone [V]
-    q_nom: float = 0.904 * _CELL_Q  # charge at the end of the nominal zone [Ah]
-    q: float = _CELL_Q  # rated capacity [Ah]
-    r: float = 0.01 * _CELL_V / _CELL_Q  # internal resistance [Ohm]
-    i_typ: float = _CELL_Q / 2.3  # the datasheet's typical discharge current [A]
-    v_cutoff: float = 3.0  # cut-off voltage [V]
-    series: float = 6.0  # cells in series
-    parallel: float = 1.0  # cells in parallel
-    tau: float = 30.0  # current-filter response time [s]
-    kappa: float = 0.8  # energy efficiency, I = P / (kappa V)
-    soc0: float = 100.0  # initial state of charge [%]
+    v_full: Any = 1.164 * _CELL_V  # fully charged voltage [V]
+    v_exp: Any = 1.080 * _CELL_V  # end of the exponential zone [V]
+    q_exp: Any = 0.049 * _CELL_Q  # charge at the end of the exponential zone [Ah]
+    v_nom: Any = _CELL_V  # end of the nominal zone [V]
+    q_nom: Any = 0.904 * _CELL_Q  # charge at the end of the nominal zone [Ah]
+    q: Any = _CELL_Q  # rated capacity [Ah]
+    r: Any = 0.01 * _CELL_V / _CELL_Q  # internal resistance [Ohm]
+    i_typ: Any = _CELL_Q / 2.3  # the datasheet's typical discharge current [A]
+    v_cutoff: Any = 3.0  # cut-off voltage [V]
+    series: Any = 6.0  # cells in series
+    parallel: Any = 1.0  # cells in parallel
+    tau: Any = 30.0  # current-filter response time [s]
+    kappa: Any = 0.8  # energy efficiency, I = P / (kappa V)
+    soc0: Any = 100.0  # initial state of charge [%]
 
 
 # Cited defaults of the realism options (SimConfig.sensor_noise, SimConfig.rotor_lag).
@@ -147,8 +147,8 @@ class Realism(NamedTuple):
     Gaussian noise on the measured pose and a first-order lag of the rotor forces."""
 
     sensor_std: np.ndarray = readonly(*SENSOR_STD_TYPICAL)  # (6,) [rad, m] per channel
-    sensor_period: float = SENSOR_PERIOD_TYPICAL  # [s] a noise sample is held this long
-    rotor_tau: float = ROTOR_TAU_TYPICAL  # [s] rotor-force time constant
+    sensor_period: Any = SENSOR_PERIOD_TYPICAL  # [s] a noise sample is held this long
+    rotor_tau: Any = ROTOR_TAU_TYPICAL  # [s] rotor-force time constant
 
 
 class InitialConditions(NamedTuple):
@@ -165,7 +165,9 @@ class Params(NamedTuple):
 
     plant: PhysParams = PhysParams()  # the true vehicle
     nominal: PhysParams = PhysParams()  # the model the observer knows
-    gains: Gains = Gains()
+    gains: Any = (
+        Gains()
+    )  # the controller's gains (the AFBC's by default; each controller's own type)
     wind: WindParams = WindParams()
     battery: BatteryParams = BatteryParams()
     init: InitialConditions = InitialConditions()

@@ -127,12 +127,12 @@ class _Jit:
     def __init__(self, fun, kwargs, options=None):
         functools.update_wrapper(self, fun)
         self._fun, self._kwargs, self._jitted, self._nested = fun, kwargs, None, None
-        self._options = options
+        self._options: Any = options
 
     def _get(self):
         if self._jitted is None:
             options = self._options() if callable(self._options) else self._options
-            self._jitted = jax.jit(self._fun, compiler_options=compiler_options(options),
+            self._jitted = jax.jit(self._fun, compiler_options=compiler_options(options),  # pyright: ignore[reportArgumentType]
                                    **self._kwargs)  # fmt: skip
         return self._jitted
 

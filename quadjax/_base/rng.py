@@ -56,8 +56,8 @@ def written_out(keys=None) -> bool:
     default since 0.5). Then :func:`fold_in`, :func:`normal` and the sweeps' NumPy draws
     (:mod:`quadjax.analysis.sampling`) hash their words with :func:`threefry2x32` and give
     jax.random's numbers exactly; for other keys or layouts they call jax.random."""
-    impl = jax.config.jax_default_prng_impl if keys is None else jax.random.key_impl(keys)
-    return str(impl) == "threefry2x32" and bool(jax.config.jax_threefry_partitionable)
+    impl = jax.config.read("jax_default_prng_impl") if keys is None else jax.random.key_impl(keys)
+    return str(impl) == "threefry2x32" and bool(jax.config.read("jax_threefry_partitionable"))
 
 
 def fold_in_words(k1, k2, data):

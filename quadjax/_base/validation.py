@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+from typing import NoReturn
 
 import numpy as np
 
@@ -24,7 +25,7 @@ class ValidationError(ValueError):
         self.field = field
 
 
-def fail(field, value, accepted):
+def fail(field, value, accepted) -> NoReturn:
     raise ValidationError(f"{field} = {value!r} is invalid: expected {accepted}", field)
 
 

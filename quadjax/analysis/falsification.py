@@ -246,7 +246,7 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     best, history, compile_s = _ascend(grad_fn, u, s, centre, spec, spreads, origin, bar)
     bar.close()
     best_u, best_s, margin, diverged, j = best
-    worst = dist.Disturbance(*(best_u.get(n) for n in ("gust_init", "gust", "sensor")),
+    worst = dist.Disturbance(best_u.get("gust_init"), best_u.get("gust"), best_u.get("sensor"),
                              1.0 + spreads * best_s)  # fmt: skip
     norm = float(dist.norm(worst))
     push = norm if centre is None else float(_push(worst, dist.take(centre, j)))
@@ -327,10 +327,10 @@ def _ascend(grad_fn, u, s, centre, spec: WorstCaseSpec, spreads, origin, bar) ->
         updates, state = opt.update(
             (jax.tree_util.tree_map(lambda x: -radius * x, unit_u), -2.0 * unit_s), state
         )
-        u, s = optax.apply_updates((u, s), updates)
+        u, s = optax.apply_updates((u, s), updates)  # pyright: ignore[reportGeneralTypeIssues]
         if step == 0 and centre is None:
-            u = {n: u[n].at[..., 0].set(spec.beta * unit_u[n][..., 0]) for n in leaves}
-            s = s.at[:, 0].set(jnp.sign(g_s[:, 0]))
+            u = {n: u[n].at[..., 0].set(spec.beta * unit_u[n][..., 0]) for n in leaves}  # pyright: ignore
+            s = s.at[:, 0].set(jnp.sign(g_s[:, 0]))  # pyright: ignore
         d, s = project(origin._replace(**u), s, radius, spreads, centre)
         u = {n: getattr(d, n) for n in leaves}
     return best, history, compile_s

@@ -10,6 +10,8 @@ from streams (:func:`stream_seed`) that a sweep with the same base seed never us
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -36,10 +38,12 @@ def trajectory_keys(base_seed: int, indices):
         keys = jax.vmap(lambda d: jax.random.fold_in(jax.random.key(base_seed), d))(_u32(indices))
         return rng.fold_in(keys, 0), rng.fold_in(keys, 1)
     gust, factor = _key_words(base_seed, indices)
-    return jax.random.wrap_key_data(gust), jax.random.wrap_key_data(factor)
+    return jax.random.wrap_key_data(jnp.asarray(gust)), jax.random.wrap_key_data(
+        jnp.asarray(factor)
+    )
 
 
-def spreads(inertia_spread: float, mass_spread: float = 0.0, dtype=np.float64) -> np.ndarray:
+def spreads(inertia_spread: float, mass_spread: float = 0.0, dtype: Any = np.float64) -> np.ndarray:
     """The half-widths (4,) of the factors' box: inertia x, y, z, then mass."""
     return np.asarray([inertia_spread] * 3 + [mass_spread], dtype)
 

@@ -3,6 +3,8 @@ summarised over its flights (what summary.json holds)."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from quadjax.loop.metrics import NAMES, TABLE, Metrics
@@ -11,7 +13,7 @@ from quadjax.loop.metrics import NAMES, TABLE, Metrics
 def to_python(m: Metrics, controller: str) -> dict:
     """Plain Python values of one flight's metrics (None for a non-finite float), and its
     labels."""
-    out = {"controller": controller}
+    out: dict[str, Any] = {"controller": controller}
     for spec in TABLE:
         v = np.asarray(getattr(m, spec.name))
         if spec.kind is bool:
@@ -31,7 +33,7 @@ def statistics(values: np.ndarray, controller: str) -> dict:
     col = {n: i for i, n in enumerate(NAMES)}
     diverged = values[:, col["diverged"]] > 0.5
     ok = values[~diverged]
-    stats = {"controller": controller}
+    stats: dict[str, Any] = {"controller": controller}
     for spec in TABLE:
         if spec.kind is bool:
             flag = values[:, col[spec.name]] > 0.5

@@ -133,7 +133,7 @@ class SweepResult:
     @property
     def position_rms(self) -> np.ndarray:
         """Per flight, sqrt(rms_x^2 + rms_y^2 + rms_z^2) [m] (:func:`quadjax.loop.metrics.pos_rms`)."""
-        return self.metrics.pos_rms
+        return np.asarray(self.metrics.pos_rms)
 
     @property
     def metrics(self) -> metrics.Metrics:

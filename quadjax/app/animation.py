@@ -69,10 +69,10 @@ def animate(flight, path, *, fps: int = 15, seconds: float | None = None, dpi: i
     def draw(i):
         p, r = pos[i], rot[i]
         ends = p + body @ r.T
-        trail.set_data_3d(*pos[: i + 1].T)
-        arm1.set_data_3d(*ends[:2].T)
-        arm2.set_data_3d(*ends[2:].T)
-        up.set_data_3d(*np.stack([p, p + arm * r[:, 2]]).T)
+        trail.set_data_3d(*pos[: i + 1].T)  # pyright: ignore[reportAttributeAccessIssue]
+        arm1.set_data_3d(*ends[:2].T)  # pyright: ignore[reportAttributeAccessIssue]
+        arm2.set_data_3d(*ends[2:].T)  # pyright: ignore[reportAttributeAccessIssue]
+        up.set_data_3d(*np.stack([p, p + arm * r[:, 2]]).T)  # pyright: ignore[reportAttributeAccessIssue]
         text.set_text(f"t = {t[i]:5.2f} s   tilt {tilt[i]:4.1f} deg")
         return trail, arm1, arm2, up, text
 

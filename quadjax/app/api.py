@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -54,16 +54,18 @@ def simulate(
     """
     sc = build(scenario, **overrides)
     params = as_arrays(sc.params)
+    inputs: Any
+    flown_seed: int | None
     if disturbance is None:
-        seed, inputs = check_seed(seed), jax.random.key(check_seed(seed))
+        flown_seed, inputs = check_seed(seed), jax.random.key(check_seed(seed))
     else:
         dist.check(disturbance, params, sc.config)
         if disturbance.batch_shape != ():
             fail("disturbance", disturbance.batch_shape, "one flight's (batch shape ())")
-        seed, inputs = None, disturbance
+        flown_seed, inputs = None, disturbance
     _, samples, metrics = rollout_jit(params, inputs, sc.ref_fn, sc.config)
     to_np = lambda t: jax.tree_util.tree_map(np.asarray, t)  # noqa: E731
-    return Flight(to_np(samples), to_np(metrics), sc, seed, disturbance)
+    return Flight(to_np(samples), to_np(metrics), sc, flown_seed, disturbance)
 
 
 def from_settings(settings: dict, source: str = "flight settings") -> Scenario:

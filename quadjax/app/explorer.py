@@ -108,13 +108,13 @@ class Explorer:
 
     def _build_scenario(self):
         self.scenario = scenario_at(
-            self.pickers["scenario"].value, self.duration, self.pickers["realism"].value,
-            controller=self.pickers["controller"].value, record_every=max(1, round(PLOT_DT / 1e-3)),
+            self.pickers["scenario"].value, self.duration, str(self.pickers["realism"].value),
+            controller=str(self.pickers["controller"].value), record_every=max(1, round(PLOT_DT / 1e-3)),
         )  # fmt: skip
 
     def _make_gain_sliders(self):
         w = self._w
-        ctrl = get_controller(self.pickers["controller"].value)
+        ctrl = get_controller(str(self.pickers["controller"].value))
         gains = self.scenario.params.gains
         for k in [k for k in self.sliders if "." in k]:
             del self.sliders[k]
@@ -244,6 +244,7 @@ def explore(scenario=1, *, duration=20.0, controller="afbc", realism="off"):
     ``w.sliders["c2.x"].value = 8.0`` sets the x channel's c2, reflies and redraws. See
     the module docstring."""
     ex = Explorer(scenario, duration=duration, controller=controller, realism=realism)
-    ex.widget.explorer = ex
-    ex.widget.sliders = ex.sliders
+    # the Explorer and its sliders ride on the widget a notebook displays
+    ex.widget.explorer = ex  # pyright: ignore[reportAttributeAccessIssue]
+    ex.widget.sliders = ex.sliders  # pyright: ignore[reportAttributeAccessIssue]
     return ex.widget

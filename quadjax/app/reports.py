@@ -182,7 +182,7 @@ def write_worst_case(out: Path, found, spec, flight, baselines: list, command: s
     save_figures(figs, out)
 
 
-def write_sensitivity(out: Path, result: dict, sc, command: str | None = None):
+def write_sensitivity(out: Path, result, sc, command: str | None = None):
     """A sensitivity's sensitivity.csv (ranked), summary.json and tornado.png."""
     from quadjax.app import plotting  # deferred: matplotlib loads only when figures are written
 
@@ -242,14 +242,13 @@ def load_failure_probability(folder):
     """The :class:`~quadjax.analysis.reliability.FailureProbability` of ``quadjax
     failure-prob --out DIR`` (its summary.json, and worst.npz where it has one)."""
     from quadjax.analysis.reliability import FailureProbability
-    from quadjax.loop.disturbance import Disturbance
 
     folder = Path(folder)
     s = _summary(folder, "failure-probability")
     worst = None
     if (folder / "worst.npz").exists():
         with np.load(folder / "worst.npz") as z:
-            worst = Disturbance(*(z[n] if n in z.files else None for n in Disturbance._fields))
+            worst = _disturbance_of({n: z[n] for n in z.files})
     try:
         return FailureProbability.of({**s, "levels": tuple(s.get("levels", ())), "worst": worst})
     except TypeError as e:
@@ -261,13 +260,12 @@ def load_worst_case(folder):
     """The :class:`~quadjax.analysis.falsification.WorstCase` of ``quadjax worst-case --out
     DIR`` (worst.json and worst.npz)."""
     from quadjax.analysis.falsification import WorstCase
-    from quadjax.loop.disturbance import Disturbance
 
     folder = Path(folder)
     s = read_json(folder / "worst.json", "worst case")
     try:
         with np.load(folder / "worst.npz") as z:
-            d = Disturbance(*(z[n] if n in z.files else None for n in Disturbance._fields))
+            d = _disturbance_of({n: z[n] for n in z.files})
         return WorstCase(d, s["margin"], s["margin_name"], s["diverged"], s["metrics"],
                          s["flights"], s["wall_s"], s["compile_s"], s["history"],
                          s["explore_worst"], s["norm"], s.get("push", s["norm"]))  # fmt: skip
@@ -276,11 +274,22 @@ def load_worst_case(folder):
                               "folder") from None  # fmt: skip
 
 
+def _disturbance_of(leaves: dict):
+    """A :class:`~quadjax.loop.disturbance.Disturbance` from a worst.npz's arrays (an absent
+    leaf: None; the factors are required)."""
+    from quadjax.loop.disturbance import Disturbance
+
+    if "factors" not in leaves:
+        raise ValueError("no factors")
+    return Disturbance(leaves.get("gust_init"), leaves.get("gust"), leaves.get("sensor"),
+                       leaves["factors"])  # fmt: skip
+
+
 def _summary(folder, what: str) -> dict:
     return read_json(Path(folder) / "summary.json", f"{what} summary")
 
 
-def write_failure_prob(out: Path, result: dict, sc, command: str | None = None):
+def write_failure_prob(out: Path, result, sc, command: str | None = None):
     """A failure-probability estimate's summary.json (p, ci_low, ci_high, flights, method,
     and what it rests on), estimate.png (the estimate against flights simulated) and, for
     auto and subset, worst.npz and worst.json (the flight of the largest margin seen:
@@ -290,7 +299,7 @@ def write_failure_prob(out: Path, result: dict, sc, command: str | None = None):
 
     keep = {k: v for k, v in result.to_dict().items() if v is not None or k in ("p", "ci_low", "ci_high")
             if k not in ("trace", "design_point", "spec", "worst")}  # fmt: skip
-    keep["levels"] = [dict(lv) for lv in keep.get("levels", ())]
+    keep["levels"] = [dict(lv) for lv in keep.get("levels") or ()]
     if "worst_g" in keep:
         keep["worst_g"] = _finite(keep["worst_g"])
     worst = result.get("worst")
@@ -298,7 +307,7 @@ def write_failure_prob(out: Path, result: dict, sc, command: str | None = None):
         write_npz(out / "worst.npz", **{k: v for k, v in worst._asdict().items() if v is not None})
         write_json(out / "worst.json", {
             **_event_margin(result["event"], result.get("worst_g")), "event": result["event"],
-            "diverged": not np.isfinite(result.get("worst_g")),
+            "diverged": not np.isfinite(result["worst_g"]),
             "source": f"failure-prob ({result['method']}): the largest margin seen",
             "factors": np.asarray(worst.factors, np.float64).tolist(),
             "flight": flight_settings(sc), "command": command,

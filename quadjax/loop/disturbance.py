@@ -68,7 +68,8 @@ def draw(keys, factors, params: Params, config: SimConfig) -> Disturbance:
         fail("factors", factors.shape, f"shape (4, *keys.shape) = {(4, *keys.shape)}")
     n = config.n_steps
     m = sensor_samples(n, sensor_hold(params, config)) if config.sensor_noise else None
-    return Disturbance(*_normals(keys, n=n if config.wind else None, m=m, dtype=dtype), factors)
+    gust_init, gust, sensor = _normals(keys, n=n if config.wind else None, m=m, dtype=dtype)
+    return Disturbance(gust_init, gust, sensor, factors)
 
 
 @jit(static_argnames=("n", "m", "dtype"))

@@ -282,7 +282,7 @@ UNITS = {m.name: m.unit for m in TABLE}
 ACCUMULATORS = {**SHARED, **{m.name: m.acc for m in TABLE if m.acc is not None}}
 
 
-class _MetricsFields(NamedTuple("_MetricsFields", [(n, jax.Array) for n in NAMES])):
+class _MetricsFields(NamedTuple("_MetricsFields", [(n, jax.Array) for n in NAMES])):  # pyright: ignore[reportArgumentType]
     __slots__ = ()
 
 

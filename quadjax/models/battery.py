@@ -53,7 +53,7 @@ the pack is flagged empty for good. Nothing here produces NaN.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -93,15 +93,15 @@ class Pack(NamedTuple):
     """The pack's datasheet points: cell voltages x series, charges and currents x
     parallel, resistance x series / parallel."""
 
-    v_full: jax.Array
-    v_exp: jax.Array
-    q_exp: jax.Array
-    v_nom: jax.Array
-    q_nom: jax.Array
-    q: jax.Array
-    r: jax.Array
-    i_typ: jax.Array
-    v_cutoff: jax.Array
+    v_full: Any
+    v_exp: Any
+    q_exp: Any
+    v_nom: Any
+    q_nom: Any
+    q: Any
+    r: Any
+    i_typ: Any
+    v_cutoff: Any
 
 
 def pack(bp: BatteryParams) -> Pack:
@@ -190,7 +190,7 @@ def step(s: BatteryState, inputs: BatteryInputs, m: BatteryModel, config: SimCon
     return advance(s, current, m, config.dt), current
 
 
-def endurance(m: BatteryModel, power, valid=True, dt=2.0, max_hours=48.0):
+def endurance(m: BatteryModel, power, valid: Any = True, dt=2.0, max_hours=48.0):
     """Seconds from :func:`init` to the cut-off at constant rotor ``power`` [W].
 
     A ``while_loop`` of Euler steps of ``dt`` (2 s: the current lag is 30 s and a discharge
@@ -243,7 +243,7 @@ def check_battery(bp: BatteryParams, extraction="matlab", source="battery"):
         fail(f"{source}.q_nom", bp.q_nom, "charges ordered q > q_nom > q_exp "
              f"(got {f['q']}, {f['q_nom']}, {f['q_exp']})")  # fmt: skip
     choice = check_choice("battery_extraction", extraction, BatteryExtraction)
-    k = float(extract(pack(BatteryParams(**f)), choice)[1])
+    k = float(extract(pack(BatteryParams(**f)), BatteryExtraction(choice))[1])
     if not (math.isfinite(k) and k > 0):
         fail(f"{source}.v_nom", bp.v_nom, f"datasheet points from which the {choice.value} "
              f"extraction gives a positive polarisation constant K (got K = {k:.4g} V/Ah)")  # fmt: skip

@@ -35,7 +35,8 @@ def discharge(m: BatteryModel, n_steps: int, dt, *, current=None, power=None):
         raise TypeError("give exactly one of current= or power=")
 
     def body(s, k):
-        i = current if power is None else power_current(s, power, m)
+        i = power_current(s, power, m) if power is not None else current
+        assert i is not None  # one of the two, checked above
         i = jnp.where(s.empty, 0.0, i)  # an empty pack delivers nothing more
         s2 = advance(s, jnp.asarray(i, m.q.dtype), m, dt)
         s2 = jax.tree_util.tree_map(lambda new, old: jnp.where(s.empty, old, new), s2, s)

@@ -25,7 +25,7 @@ force vector ``(4, *batch)``.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -93,14 +93,14 @@ def gyro_speed(speeds):
 class Coefficients(NamedTuple):
     """The model's coefficients (paper Eq 6): inertial couplings a1..a5, input gains b1..b3."""
 
-    a1: jax.Array
-    a2: jax.Array
-    a3: jax.Array
-    a4: jax.Array
-    a5: jax.Array
-    b1: jax.Array
-    b2: jax.Array
-    b3: jax.Array
+    a1: Any
+    a2: Any
+    a3: Any
+    a4: Any
+    a5: Any
+    b1: Any
+    b2: Any
+    b3: Any
 
 
 def coefficients(p: PhysParams) -> Coefficients:

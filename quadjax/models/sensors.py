@@ -21,6 +21,8 @@ noise alone, in a sweep chunk of any size, or in a tuning batch.
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax.numpy as jnp
 
 from quadjax._base import rng
@@ -38,7 +40,7 @@ def hold_steps(period, dt):
     return jnp.maximum(1, jnp.round(period / dt)).astype(jnp.int32)
 
 
-def block_noise(keys, k0, n: int, hold=1, dtype=None):
+def block_noise(keys, k0, n: int, hold: Any = 1, dtype=None):
     """The unit normals (n, 6, *batch) of steps ``k0 .. k0 + n - 1``, each sample held for
     ``hold`` steps (:func:`hold_steps`; shared, or with the batch's trailing shape)."""
     return rng.block_normals(keys, k0, n, N_CHANNELS, dtype, hold)

@@ -204,7 +204,7 @@ class WindInputs(NamedTuple):
     noise: jax.Array  # (5, *batch) the step's unit normals (block_noise)
 
 
-def step(x, inputs: WindInputs, model: WindModel, config: SimConfig):
+def step(x, inputs: WindInputs, model: WindModel, config: SimConfig | None):
     """``(filter state after the step, gust velocity at its start (x, y, z) [m/s])``,
     (5, *batch) and (3, *batch), driven by the step's normals ``inputs.noise``. The step
     has the loop's common shape; its discretisation (``config.dt``) is already in

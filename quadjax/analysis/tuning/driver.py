@@ -292,13 +292,16 @@ class TuningRun:
         state = self._fresh_state()
         g0 = self.gains_of(self.log_gains0)
         ahead = None
-        if self.method.prepare is not None and self.spec.adversary is None:
+        prepare = self.method.prepare
+        if prepare is not None and self.spec.adversary is None:
             self.drawn[1] = self.step_draws(1)
 
-            def ahead():
+            def trace_first_step():
                 t = time.perf_counter()
-                self.method.prepare(state, self.problem(self.drawn[1]))
+                prepare(state, self.problem(self.drawn[1]))
                 self.traced_s = time.perf_counter() - t
+
+            ahead = trace_first_step
 
         start_vals = self.validator.sweeps(g0, while_compiling=ahead)
         refs = energy_refs(start_vals)
@@ -323,6 +326,7 @@ class TuningRun:
     def _hardened(self, rs: RunState, fresh: list):
         """An adversarial step's batches: the fresh flights and the hardened ones."""
         adv = self.spec.adversary
+        assert adv is not None  # an adversarial run's step
         starts = rs.starts if rs.starts is not None else [_first(f, adv.count) for f in fresh]
         now = self.method.current(rs.method_state)
         p_now = [lp._replace(gains=with_log_gains(lp.gains, now)) for lp in self.legs_params]
@@ -417,7 +421,7 @@ def tune(
     step's checkpoint."""
     run = TuningRun(_check_tune_inputs(scenarios, spec, checkpoint, resume), spec)
     path = None if checkpoint is None else Path(checkpoint)
-    rs = run.restore(path) if resume else run.init()
+    rs = run.restore(path) if resume and path is not None else run.init()
     wall0 = rs.wall_s
     bar = Progress(spec.steps, progress, unit="step")
     bar.update(rs.step)

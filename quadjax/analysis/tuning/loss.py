@@ -55,6 +55,7 @@ def flight_costs(log_gains: dict, params, flights, factors=None, *, ref_fn, conf
     batch-last rollout (:mod:`quadjax._base.layout`)."""
     p = params._replace(gains=with_log_gains(params.gains, log_gains))
     if not isinstance(flights, Disturbance):
+        assert factors is not None  # keys come with their factors
         p = perturb(p, factors.T)
     _, _, m = rollout(p, flights, ref_fn, config, remat=True)
     cost = (

@@ -38,7 +38,7 @@ def order_ratios(gains):
     """Per channel (6,): the observer's slowest pole rate over the loop's, or None where the
     controller of ``gains`` declares no loop polynomial."""
     poly = controller_of(gains).loop_polynomial
-    if poly is None:
+    if not callable(poly):  # None: no loop polynomial (register refuses the undeclared)
         return None
     return slowest_rate(gains.k1, gains.k2) / slowest_rate(*poly(gains))
 

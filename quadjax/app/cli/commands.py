@@ -89,9 +89,10 @@ def _replay(path) -> tuple:
     except (OSError, ValueError) as e:
         raise ValidationError(f"replay file {path}: cannot read ({e})", "replay") from None
     sc = api.from_settings(info.get("flight", {}), f"worst case {path}")
-    d = disturbance.Disturbance(*(leaves.get(n) for n in disturbance.Disturbance._fields))
-    if d.factors is None:
+    if "factors" not in leaves:
         raise ValidationError(f"replay file {path}: no factors", "replay")
+    d = disturbance.Disturbance(leaves.get("gust_init"), leaves.get("gust"), leaves.get("sensor"),
+                                leaves["factors"])  # fmt: skip
     return sc, d, info
 
 
@@ -321,7 +322,7 @@ def cmd_battery(a) -> int:
     )  # fmt: skip
     load = f"{a.current:g} A" if a.current is not None else f"{a.power:g} W"
     t_cut = r["time_to_cutoff_s"]
-    print(f"quadjax battery: {name}, {int(bp.series)}S{int(bp.parallel)}P, constant {load}, "
+    print(f"quadjax battery: {name}, {int(bp.series)}S{int(bp.parallel)}P, constant {load}, "  # pyright: ignore[reportArgumentType]
           f"{a.battery_extraction} extraction")  # fmt: skip
     if t_cut is None:
         print(f"  no cut-off within {a.max_hours:g} h; {r['energy_wh']:.3f} Wh delivered")

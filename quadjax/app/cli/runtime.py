@@ -16,8 +16,8 @@ from quadjax._base import compiling
 from quadjax._base.validation import ValidationError
 from quadjax.analysis import (
     distributed,
-    tuning,
 )
+from quadjax.analysis.tuning.driver import step_flights_per_device
 from quadjax.app.cli.parser import _tune_spec
 from quadjax.loop.scenarios import get_scenario
 
@@ -148,7 +148,7 @@ def tune_loops_flag(a) -> str | None:
         r"xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", "")
     )
     n_devices = int(found.group(1)) if found else 1
-    flights = tuning.driver.step_flights_per_device(spec, len(a.scenario), n_devices)
+    flights = step_flights_per_device(spec, len(a.scenario), n_devices)
     return compiling.step_loops_flag(flights, 8 if jax.config.read("jax_enable_x64") else 4)
 
 
