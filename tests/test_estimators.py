@@ -130,3 +130,33 @@ def test_lognormal_interval_and_bad_input():
         quadjax.estimate_probability(g, 5, p0=0.3)
     with pytest.raises(quadjax.ValidationError, match="g"):
         quadjax.estimate_probability(lambda u: jnp.zeros(3), 5, flights=100)
+
+
+@pytest.mark.parametrize("method, p", [("subset", 1e-5), ("mc", 0.05)])
+def test_an_interrupted_run_resumes_to_the_uninterrupted_result(tmp_path, method, p):
+    """A limit state that fails after a few batches interrupts the run; resumed from its
+    checkpoint, the run ends with exactly the uninterrupted estimate and budget."""
+    g = linear(30, p)
+    kw = {"method": method, "flights": 3000, "seed": 4, "levels": 6}
+    whole = quadjax.estimate_probability(g, 30, **kw)
+    calls = {"n": 0}
+
+    def flaky(u):
+        calls["n"] += 1
+        if calls["n"] == 5:
+            raise KeyboardInterrupt
+        return g(u)
+
+    path = tmp_path / "run.npz"
+    with pytest.raises(KeyboardInterrupt):
+        quadjax.estimate_probability(flaky, 30, checkpoint=path, **kw)
+    again = quadjax.estimate_probability(g, 30, checkpoint=path, resume=True, **kw)
+    assert (again.p, again.ci_low, again.ci_high, again.flights) == (
+        whole.p,
+        whole.ci_low,
+        whole.ci_high,
+        whole.flights,
+    )
+    other = {**kw, "seed": 5}
+    with pytest.raises(quadjax.ValidationError, match="resume"):
+        quadjax.estimate_probability(g, 30, checkpoint=path, resume=True, **other)

@@ -65,21 +65,26 @@ from the pilot as its level 0. The result's ``reason`` says which and why.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 from collections.abc import Callable
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from quadjax._base import files
 from quadjax._base.compiling import jit
-from quadjax._base.validation import check_count, check_range, check_seed, fail
+from quadjax._base.validation import ValidationError, check_count, check_range, check_seed, fail
 
 Z95 = 1.959963984540054
 METHODS = ("auto", "mc", "subset")
 #: the pilot's failures, extrapolated to the budget, above which auto runs plain Monte Carlo
 AUTO_MC_FAILURES = 30
-TARGET_ACCEPTANCE = 0.44  # Papaioannou et al. 2015's choice for conditional sampling
+TARGET_ACCEPTANCE = 0.44
+MC_BATCH = 8192  # plain Monte Carlo's points per evaluation of g, at most  # Papaioannou et al. 2015's choice for conditional sampling
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,14 +184,21 @@ def level_size(flights: int, p0: float, levels: int) -> int:
 
 def estimate_probability(g: Callable, dim: int, *, method: str = "auto",
                          flights: int = 10_000, seed: int = 0, p0: float = 0.1,
-                         levels: int = 7, dtype=None, progress=None) -> ProbabilityEstimate:  # fmt: skip
+                         levels: int = 7, dtype=None, progress=None,
+                         checkpoint=None, resume: bool = False,
+                         problem: str = "") -> ProbabilityEstimate:  # fmt: skip
     """P(g(U) >= 0) for ``U ~ N(0, I_dim)``: ``g`` maps ``u`` of shape ``(dim, B)`` to
     margins ``(B,)`` (NaN counts as failing). ``method``: ``"auto"`` (plain Monte Carlo
     where a pilot sees enough failures, subset simulation otherwise), ``"mc"`` or
     ``"subset"``; ``flights``: the budget of evaluations of ``g``; ``p0``: subset
     simulation's conditional probability per level; ``levels``: the levels its level size
     is planned for; ``progress``: None or a function called with a line of text after each
-    level or batch. See the module docstring."""
+    level or batch. ``checkpoint``: a file the run saves itself to after every level of
+    subset simulation and every batch of Monte Carlo (the next level's seeds, or the flags
+    so far); with ``resume`` a run continues from it to the result of an uninterrupted one
+    (the same draws: every key is a function of ``seed`` and the level or batch);
+    ``problem`` names what ``g`` is, so that another problem's checkpoint is refused. See
+    the module docstring."""
     if method not in METHODS:
         fail("method", method, f"one of {', '.join(METHODS)}")
     dim = check_count("dim", dim)
@@ -199,7 +211,23 @@ def estimate_probability(g: Callable, dim: int, *, method: str = "auto",
     dtype = jnp.result_type(float) if dtype is None else dtype
     key = jax.random.key(seed)
     say = progress or (lambda text: None)
-    n = flights if method == "mc" else min(flights, level_size(flights, p0, levels))
+    n = min(flights, level_size(flights, p0, levels))  # the pilot: level 0, or MC's batch
+    if method == "mc":
+        n = min(n, MC_BATCH)
+    ckpt = None if checkpoint is None else _Checkpoint(
+        Path(checkpoint), {"method": method, "dim": dim, "flights": flights, "seed": seed,
+                           "p0": p0, "levels": levels, "dtype": str(np.dtype(dtype)),
+                           "problem": problem})  # fmt: skip
+    if resume:
+        if ckpt is None:
+            fail("resume", resume, "a checkpoint to resume from")
+        saved = ckpt.load()
+        say(f"resumed: {saved['kind']} from {saved['spent']} flights")
+        if saved["kind"] == "mc":
+            return _monte_carlo(g, dim, key, None, None, flights, dtype, saved["worst"],
+                                saved["reason"], say, ckpt, saved)  # fmt: skip
+        return _subset(g, key, None, None, flights, p0, saved["worst"], saved["reason"], say,
+                       ckpt, saved)  # fmt: skip
     worst = _Worst()
     u = jax.random.normal(jax.random.fold_in(key, 0), (dim, n), dtype)
     gu = _evaluate(g, u)
@@ -210,19 +238,24 @@ def estimate_probability(g: Callable, dim: int, *, method: str = "auto",
         reason = ("asked for" if method == "mc" else
                   f"the pilot's {k} failures in {n} extrapolate to "
                   f"{k * flights / n:.0f} >= {AUTO_MC_FAILURES} in the budget")  # fmt: skip
-        return _monte_carlo(g, dim, key, u, gu, flights, dtype, worst, reason, say)
+        return _monte_carlo(g, dim, key, u, gu, flights, dtype, worst, reason, say, ckpt)
     reason = ("asked for" if method == "subset" else
               f"the pilot's {k} failures in {n} extrapolate to {k * flights / n:.1f} < "
               f"{AUTO_MC_FAILURES} in the budget")  # fmt: skip
-    return _subset(g, key, u, gu, flights, p0, worst, reason, say)
+    return _subset(g, key, u, gu, flights, p0, worst, reason, say, ckpt)
 
 
-def _monte_carlo(g, dim, key, u, gu, flights, dtype, worst, reason, say):
-    """Plain Monte Carlo, continuing from the pilot ``(u, gu)`` in batches of its size."""
-    batch = u.shape[1]
-    failed = [gu >= 0]
-    done = batch
+def _monte_carlo(g, dim, key, u, gu, flights, dtype, worst, reason, say, ckpt=None, saved=None):
+    """Plain Monte Carlo, continuing from the pilot ``(u, gu)`` in batches of its size (or
+    from a checkpoint's flags)."""
+    if saved is None:
+        batch, failed, done = u.shape[1], [gu >= 0], u.shape[1]
+    else:
+        batch, failed, done = saved["batch"], [saved["failed"]], saved["spent"]
     while done < flights:
+        if ckpt is not None:
+            ckpt.save("mc", done, worst, reason, {"failed": np.concatenate(failed)},
+                      {"batch": batch})  # fmt: skip
         m = min(batch, flights - done)
         u = jax.random.normal(jax.random.fold_in(key, 1 + done // batch), (dim, m), dtype)
         gm = _evaluate(g, u)
@@ -238,16 +271,23 @@ def _monte_carlo(g, dim, key, u, gu, flights, dtype, worst, reason, say):
                                worst_u=worst.u, worst_g=worst.g, trace=failed)  # fmt: skip
 
 
-def _subset(g, key, u, gu, flights, p0, worst, reason, say):
-    """Subset simulation from level 0's samples ``(u, gu)``."""
-    n = u.shape[1]
+def _subset(g, key, u, gu, flights, p0, worst, reason, say, ckpt=None, saved=None):
+    """Subset simulation from level 0's samples ``(u, gu)``, or from a checkpoint's seeds."""
     ns = int(round(1 / p0))  # states per chain
-    nc = n // ns  # chains (seeds) per level
-    lam, rows, spent = 0.6, [], n
-    g_level = gu[None, :]  # (steps, chains) of the current level; level 0: one row of n
-    log_p = 0.0
-    delta2 = 0.0
-    for lvl in range(64):
+    if saved is None:
+        nc = u.shape[1] // ns  # chains (seeds) per level
+        lam, rows, spent, log_p, delta2, first = 0.6, [], u.shape[1], 0.0, 0.0, 0
+        g_level = gu[None, :]  # (steps, chains) of the current level; level 0: one row of n
+    else:
+        lam, rows, spent = saved["lambda"], saved["rows"], saved["spent"]
+        log_p, delta2, first = saved["log_p"], saved["delta2"], saved["level"] + 1
+        seeds, g_seeds, b = jnp.asarray(saved["seeds"]), saved["g_seeds"], saved["threshold"]
+        nc = seeds.shape[1]
+        u, g_level, lam, acc = _level(g, jax.random.fold_in(key, 10_000 + saved["level"]),
+                                      seeds, g_seeds, b, ns, lam, worst)  # fmt: skip
+        rows[-1].update(acceptance=acc, **{"lambda": lam})
+        spent += nc * (ns - 1)
+    for lvl in range(first, 64):
         flat = g_level.reshape(-1)
         order = np.argsort(-flat, kind="stable")
         b = 0.5 * (flat[order[nc - 1]] + flat[order[nc]])
@@ -276,12 +316,47 @@ def _subset(g, key, u, gu, flights, p0, worst, reason, say):
                 f"{math.exp(log_p):.2g}, and no estimate is backed", None, None,
                 tuple(rows), worst.u, worst.g)  # fmt: skip
         seeds = _states_of(order[:nc], u, g_level)
+        if ckpt is not None:
+            ckpt.save("subset", spent, worst, reason,
+                      {"seeds": np.asarray(seeds), "g_seeds": flat[order[:nc]]},
+                      {"level": lvl, "threshold": float(b), "lambda": lam, "rows": rows,
+                       "log_p": log_p, "delta2": delta2})  # fmt: skip
         u, g_level, lam, acc = _level(g, jax.random.fold_in(key, 10_000 + lvl), seeds,
                                       flat[order[:nc]], b, ns, lam, worst)  # fmt: skip
         rows[-1]["acceptance"] = acc
         rows[-1]["lambda"] = lam
         spent += nc * (ns - 1)
     fail("g", "64 levels without reaching g >= 0", "an event of probability above 0.1^64")
+
+
+class _Checkpoint:
+    """A run's state in one checksummed npz file (:func:`quadjax._base.files.write_checked_npz`)
+    owned by the run's settings: another run's file is refused, not resumed."""
+
+    def __init__(self, path: Path, settings: dict):
+        self.path = path
+        self.owner = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+
+    def save(self, kind: str, spent: int, worst: _Worst, reason: str, arrays: dict, meta: dict):
+        info = {"kind": kind, "spent": spent, "reason": reason, "worst_g": worst.g, **meta}
+        extra = {} if worst.u is None else {"worst_u": np.asarray(worst.u)}
+        files.write_checked_npz(self.path, self.owner, meta=np.asarray(json.dumps(info)),
+                                **arrays, **extra)  # fmt: skip
+
+    def load(self) -> dict:
+        if not self.path.exists():
+            raise ValidationError(f"resume: no checkpoint {self.path} (was the run started "
+                                  "with this out folder?)", "resume")  # fmt: skip
+        try:
+            z = files.read_checked_npz(self.path, self.owner)
+        except files.DamagedFile as e:
+            raise ValidationError(f"resume: the checkpoint {self.path} cannot be resumed "
+                                  f"({e.reason}); give the interrupted run's command, or "
+                                  "start over with --force", "resume") from None  # fmt: skip
+        saved = json.loads(str(z["meta"]))
+        saved.update({k: z[k] for k in z if k not in ("meta", "worst_u")})
+        saved["worst"] = _Worst(saved.pop("worst_g"), z["worst_u"] if "worst_u" in z else None)
+        return saved
 
 
 def _row(level, threshold, p, gamma, acceptance, spent) -> dict:

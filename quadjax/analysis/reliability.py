@@ -60,8 +60,10 @@ interval.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -85,7 +87,7 @@ from quadjax._base.validation import (
 from quadjax.analysis import estimators, sampling
 from quadjax.analysis.estimators import Z95, wilson
 from quadjax.analysis.sampling import draw_disturbance
-from quadjax.analysis.sweep import SweepSpec, run_sweep
+from quadjax.analysis.sweep import SweepSpec, describe, run_sweep
 from quadjax.loop import disturbance as dist
 from quadjax.loop.closed_loop import rollout
 from quadjax.loop.metrics import Metrics
@@ -93,6 +95,7 @@ from quadjax.loop.scenarios import Scenario
 from quadjax.params import as_arrays
 
 METHODS = ("auto", "subset", "mc", "form", "is")
+CHECKPOINT = "estimate.npz"  # auto and subset's state in --out, for --resume
 
 
 def parse_event(text: str) -> tuple:
@@ -330,7 +333,7 @@ def flight_limit_state(sc: Scenario, spec: FailureSpec, chunk: int):
     return g, dim, unflatten
 
 
-def _rare_event(sc: Scenario, spec: FailureSpec, progress: bool) -> dict:
+def _rare_event(sc: Scenario, spec: FailureSpec, progress: bool, out, resume: bool) -> dict:
     """auto and subset: :func:`quadjax.analysis.estimators.estimate_probability` on the flights."""
     ns = int(round(1 / spec.p0))
     nc = estimators.level_size(spec.flights, spec.p0, spec.levels) // ns
@@ -340,7 +343,10 @@ def _rare_event(sc: Scenario, spec: FailureSpec, progress: bool) -> dict:
     say = (lambda text: print(f"  {text}", flush=True)) if progress else None
     est = estimators.estimate_probability(
         g, dim, method=spec.method, flights=spec.flights, seed=spec.seed, p0=spec.p0,
-        levels=spec.levels, progress=say,
+        levels=spec.levels, progress=say, resume=resume,
+        checkpoint=None if out is None else Path(out) / CHECKPOINT,
+        problem=json.dumps({"scenario": describe(sc), "spec": dataclasses.asdict(spec)},
+                           sort_keys=True, default=str),
     )  # fmt: skip
     out = est.to_dict()
     out["worst"] = None if est.worst_u is None else unflatten(est.worst_u)
@@ -445,7 +451,7 @@ def _estimate(sc: Scenario, spec: FailureSpec | None, progress: bool, chunk: int
     t0 = time.perf_counter()
     base = {"method": spec.method, "event": spec.event}
     if spec.method in ("auto", "subset"):
-        r = _rare_event(sc, spec, progress)
+        r = _rare_event(sc, spec, progress, out, resume)
         return {**r, "event": spec.event, "requested": spec.method,
                 "wall_s": time.perf_counter() - t0}  # fmt: skip
     if spec.method == "mc":

@@ -246,7 +246,8 @@ def _failure_prob_flags(p):
     _common(p, 2)
     _flags(p, reliability.FailureSpec, *FAILURE_FIELDS)
     p.add_argument("--resume", action="store_true",
-                    help="mc: reuse the finished sweep chunks in --out")  # fmt: skip
+                    help="continue the interrupted run in --out: auto and subset from their "
+                    "last level or batch, mc from its finished chunks (form and is start over)")  # fmt: skip
 
 
 def _compare_flags(p):
