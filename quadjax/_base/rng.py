@@ -26,6 +26,8 @@ a sweep's keys and factors (:mod:`quadjax.analysis.sampling`) need no compiled p
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -56,8 +58,9 @@ def written_out(keys=None) -> bool:
     default since 0.5). Then :func:`fold_in`, :func:`normal` and the sweeps' NumPy draws
     (:mod:`quadjax.analysis.sampling`) hash their words with :func:`threefry2x32` and give
     jax.random's numbers exactly; for other keys or layouts they call jax.random."""
-    impl = jax.config.read("jax_default_prng_impl") if keys is None else jax.random.key_impl(keys)
-    return str(impl) == "threefry2x32" and bool(jax.config.read("jax_threefry_partitionable"))
+    config: Any = jax.config  # its flags are attributes JAX adds at run time
+    impl = config.jax_default_prng_impl if keys is None else jax.random.key_impl(keys)
+    return str(impl) == "threefry2x32" and bool(config.jax_threefry_partitionable)
 
 
 def fold_in_words(k1, k2, data):
