@@ -97,3 +97,18 @@ def mass_spread_field():
 
 def seed_field(help: str = "base seed"):
     return spec_field(0, help, flag="--seed")
+
+
+class Spec:
+    """The base of the specs (frozen dataclasses of a job's settings, validated on
+    construction): each check stores the value it accepted, through one method."""
+
+    def _check(self, name: str, check, *args, field: str | None = None, **kwargs):
+        """Field ``name`` as ``check(field, value, *args, **kwargs)`` accepts it (``field``,
+        the name errors give, defaults to ``name``)."""
+        value = check(field or name, getattr(self, name), *args, **kwargs)
+        object.__setattr__(self, name, value)
+
+    def _seed(self, name: str, field: str | None = None):
+        """Field ``name`` checked as a seed (:func:`check_seed`)."""
+        object.__setattr__(self, name, check_seed(getattr(self, name), field or name))

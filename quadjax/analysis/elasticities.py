@@ -33,9 +33,9 @@ import numpy as np
 from quadjax._base.compiling import jit
 from quadjax._base.results import Result, pandas
 from quadjax._base.validation import (
+    Spec,
     check_count,
     check_range,
-    check_seed,
     fail,
     inertia_spread_field,
     mass_spread_field,
@@ -58,7 +58,7 @@ def _metric(m, name: str):
 
 
 @dataclasses.dataclass(frozen=True)
-class SensitivitySpec:
+class SensitivitySpec(Spec):
     """Which metric, over how many flights of which distribution."""
 
     metric: str = spec_field(
@@ -72,10 +72,10 @@ class SensitivitySpec:
     def __post_init__(self):
         if self.metric not in METRICS:
             fail("metric", self.metric, f"one of {', '.join(METRICS)}")
-        object.__setattr__(self, "count", check_count("seeds", self.count))
+        self._check("count", check_count, field="seeds")
         for name in ("inertia_spread", "mass_spread"):
-            object.__setattr__(self, name, check_range(name, getattr(self, name), 0.0, 1.0))
-        object.__setattr__(self, "seed", check_seed(self.seed))
+            self._check(name, check_range, 0.0, 1.0)
+        self._seed("seed")
 
 
 def _scaled(params, d, lam):

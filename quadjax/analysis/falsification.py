@@ -60,9 +60,9 @@ from quadjax._base.progress import Progress
 from quadjax._base.results import pandas
 from quadjax._base.sharding import shard_last
 from quadjax._base.validation import (
+    Spec,
     check_count,
     check_range,
-    check_seed,
     fail,
     inertia_spread_field,
     mass_spread_field,
@@ -85,7 +85,7 @@ AROUND = ("origin", "draws")
 
 
 @dataclasses.dataclass(frozen=True)
-class WorstCaseSpec:
+class WorstCaseSpec(Spec):
     """What a worst-case search does (validated on construction)."""
 
     margin: str = spec_field(
@@ -118,17 +118,17 @@ class WorstCaseSpec:
     def __post_init__(self):
         if self.margin not in MARGINS:
             fail("margin", self.margin, f"one of {', '.join(MARGINS)}")
-        object.__setattr__(self, "beta", check_range("beta", self.beta, 0.0, 40.0))
-        object.__setattr__(self, "radius", check_range("radius", self.radius, 0.0, 40.0))
+        self._check("beta", check_range, 0.0, 40.0)
+        self._check("radius", check_range, 0.0, 40.0)
         if self.around not in AROUND:
             fail("around", self.around, f"one of {', '.join(AROUND)}")
         for name in ("inertia_spread", "mass_spread"):
-            object.__setattr__(self, name, check_range(name, getattr(self, name), 0.0, 1.0))
+            self._check(name, check_range, 0.0, 1.0)
         for name in ("budget", "starts"):
-            object.__setattr__(self, name, check_count(name, getattr(self, name)))
-        object.__setattr__(self, "explore", check_range("explore", self.explore, 0.0, 1.0))
-        object.__setattr__(self, "lr", check_range("lr", self.lr, 0.0, 2.0, lo_open=True))
-        object.__setattr__(self, "seed", check_seed(self.seed))
+            self._check(name, check_count)
+        self._check("explore", check_range, 0.0, 1.0)
+        self._check("lr", check_range, 0.0, 2.0, lo_open=True)
+        self._seed("seed")
         if self.steps < 1:
             fail("budget", self.budget, f"at least {self.explore_count + 2 * self.starts} "
                  f"flights: the random batch ({self.explore_count}) and two evaluations of "

@@ -75,9 +75,9 @@ from quadjax._base.progress import Progress
 from quadjax._base.results import Result, pandas
 from quadjax._base.sharding import shard_last
 from quadjax._base.validation import (
+    Spec,
     check_count,
     check_range,
-    check_seed,
     fail,
     inertia_spread_field,
     mass_spread_field,
@@ -125,7 +125,7 @@ def limit_state(m: Metrics, event: tuple):
 
 
 @dataclasses.dataclass(frozen=True)
-class FailureSpec:
+class FailureSpec(Spec):
     """What to estimate, how, and with how many flights (validated on construction)."""
 
     event: str = spec_field(
@@ -158,11 +158,11 @@ class FailureSpec:
         if self.method not in METHODS:
             fail("method", self.method, f"one of {', '.join(METHODS)}")
         for name in ("flights", "form_starts", "form_iterations", "levels"):
-            object.__setattr__(self, name, check_count(name, getattr(self, name)))
+            self._check(name, check_count)
         for name in ("inertia_spread", "mass_spread"):
-            object.__setattr__(self, name, check_range(name, getattr(self, name), 0.0, 1.0))
-        object.__setattr__(self, "seed", check_seed(self.seed))
-        object.__setattr__(self, "p0", check_range("p0", self.p0, 0.01, 0.5))
+            self._check(name, check_range, 0.0, 1.0)
+        self._seed("seed")
+        self._check("p0", check_range, 0.01, 0.5)
         if self.method in ("auto", "subset") and self.flights < 100:
             fail("flights", self.flights, "at least 100 for auto and subset (a level of "
                  "10 chains of 10 flights)")  # fmt: skip

@@ -50,9 +50,9 @@ from quadjax._base.compiling import compile_beside, jit, whole_loop_options, who
 from quadjax._base.progress import Progress
 from quadjax._base.sharding import device_mesh, partition
 from quadjax._base.validation import (
+    Spec,
     check_count,
     check_range,
-    check_seed,
     fail,
     inertia_spread_field,
     mass_spread_field,
@@ -73,7 +73,7 @@ _BYTES_PER_TRAJ = 64 * 1024  # conservative device memory per trajectory in a ch
 
 
 @dataclasses.dataclass(frozen=True)
-class SweepSpec:
+class SweepSpec(Spec):
     """What a sweep computes on a scenario (validated on construction)."""
 
     count: int = spec_field(256, "number of trajectories", flag="--seeds")
@@ -83,12 +83,10 @@ class SweepSpec:
     envelope: int = spec_field(0, "also record the time series of the first K trajectories")
 
     def __post_init__(self):
-        object.__setattr__(self, "count", check_count("seeds", self.count))
-        object.__setattr__(self, "inertia_spread",
-                           check_range("inertia_spread", self.inertia_spread, 0.0, 1.0))  # fmt: skip
-        object.__setattr__(self, "mass_spread",
-                           check_range("mass_spread", self.mass_spread, 0.0, 1.0))  # fmt: skip
-        object.__setattr__(self, "base_seed", check_seed(self.base_seed, "seed"))
+        self._check("count", check_count, field="seeds")
+        for name in ("inertia_spread", "mass_spread"):
+            self._check(name, check_range, 0.0, 1.0)
+        self._seed("base_seed", "seed")
         if (
             isinstance(self.envelope, bool)
             or not isinstance(self.envelope, int)

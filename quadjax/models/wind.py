@@ -204,7 +204,7 @@ class WindInputs(NamedTuple):
     noise: jax.Array  # (5, *batch) the step's unit normals (block_noise)
 
 
-def step(x, inputs: WindInputs, model: WindModel, config: SimConfig | None):
+def step(x, inputs: WindInputs, model: WindModel, config: SimConfig):
     """``(filter state after the step, gust velocity at its start (x, y, z) [m/s])``,
     (5, *batch) and (3, *batch), driven by the step's normals ``inputs.noise``. The step
     has the loop's common shape; its discretisation (``config.dt``) is already in
@@ -256,7 +256,7 @@ def _dryden_gust(key, n_steps, dt, params):
     noise = block_noise(noise_keys(key), 0, n_steps, model.a_d.dtype)
 
     def body(x, n):
-        return step(x, WindInputs(n), model, None)  # no loop here: the model holds dt
+        return step(x, WindInputs(n), model, None)  # pyright: ignore[reportArgumentType] - the model holds dt
 
     _, out = jax.lax.scan(body, init(model, key), noise)
     return out

@@ -29,13 +29,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax._base.validation import check_count, check_range, fail, spec_field
+from quadjax._base.validation import Spec, check_count, check_range, fail, spec_field
 from quadjax.analysis.falsification import MARGINS, leaf_names, margin_and_grad, normalised
 from quadjax.loop import disturbance as dist
 
 
 @dataclasses.dataclass(frozen=True)
-class Adversary:
+class Adversary(Spec):
     """How the hardened flights of an adversarial tuning step are made (validated)."""
 
     # 2 of a batch of 16: on two held-out sets of 2,000 harsh flights, 2 kept 37 % of the
@@ -57,10 +57,9 @@ class Adversary:
     )
 
     def __post_init__(self):
-        object.__setattr__(self, "count", check_count("adversary.count", self.count))
-        object.__setattr__(self, "steps", check_count("adversary.steps", self.steps))
-        object.__setattr__(self, "radius", check_range("adversary.radius", self.radius, 0.0,
-                                                       100.0, lo_open=True))  # fmt: skip
+        self._check("count", check_count, field="adversary.count")
+        self._check("steps", check_count, field="adversary.steps")
+        self._check("radius", check_range, 0.0, 100.0, lo_open=True, field="adversary.radius")
         if self.margin not in MARGINS:
             fail("adversary.margin", self.margin, f"one of {', '.join(MARGINS)}")
 

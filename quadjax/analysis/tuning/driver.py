@@ -15,9 +15,9 @@ import numpy as np
 from quadjax._base.compiling import quick_compile_pays
 from quadjax._base.progress import Progress
 from quadjax._base.validation import (
+    Spec,
     check_count,
     check_range,
-    check_seed,
     fail,
     inertia_spread_field,
     seed_field,
@@ -39,7 +39,7 @@ METHODS = ("adam", "cmaes", "random")
 
 
 @dataclasses.dataclass(frozen=True)
-class TuneSpec:
+class TuneSpec(Spec):
     """What a tuning run does (validated on construction)."""
 
     steps: int = spec_field(30, "optimisation steps")
@@ -88,22 +88,19 @@ class TuneSpec:
 
     def __post_init__(self):
         for name in ("steps", "batch", "val_every", "val_count"):
-            object.__setattr__(self, name, check_count(name, getattr(self, name)))
-        object.__setattr__(self, "base_seed", check_seed(self.base_seed))
-        object.__setattr__(self, "lr", check_range("lr", self.lr, 0.0, 10.0, lo_open=True))
-        object.__setattr__(self, "inertia_spread",
-                           check_range("inertia_spread", self.inertia_spread, 0.0, 1.0))  # fmt: skip
-        object.__setattr__(self, "sigma", check_range("sigma", self.sigma, 0.0, 3.0, lo_open=True))
+            self._check(name, check_count)
+        self._seed("base_seed")
+        self._check("lr", check_range, 0.0, 10.0, lo_open=True)
+        self._check("inertia_spread", check_range, 0.0, 1.0)
+        self._check("sigma", check_range, 0.0, 3.0, lo_open=True)
         if self.cvar is not None:
-            object.__setattr__(self, "cvar", check_range("cvar", self.cvar, 0.0, 1.0,
-                                                         lo_open=True, hi_open=False))  # fmt: skip
+            self._check("cvar", check_range, 0.0, 1.0, lo_open=True, hi_open=False)
         if self.method not in METHODS:
             fail("method", self.method, f"one of {', '.join(METHODS)}")
         if self.val_duration is not None:
-            object.__setattr__(self, "val_duration", check_range(
-                "val_duration", self.val_duration, 0.0, 1e5, lo_open=True))  # fmt: skip
+            self._check("val_duration", check_range, 0.0, 1e5, lo_open=True)
         if self.population is not None:
-            object.__setattr__(self, "population", check_count("population", self.population))
+            self._check("population", check_count)
         if self.method != "adam":
             if self.population_size < 2 or self.batch % self.population_size:
                 fail("population", self.population_size,
@@ -125,7 +122,7 @@ class TuneSpec:
             names = (self.names,) if isinstance(self.names, str) else tuple(self.names)
             if not names:
                 fail("names", self.names, "at least one gain name")
-            object.__setattr__(self, "names", names)
+            object.__setattr__(self, "names", names)  # a tuple, as the spec hashes it
 
     @property
     def population_size(self) -> int:
