@@ -148,6 +148,45 @@ def chain_gamma(ind: np.ndarray) -> float:
     return max(gamma, 0.0)
 
 
+def _unit_columns(grad):
+    """Each column over its norm (0 where it is 0 or not finite)."""
+    grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
+    norm = jnp.sqrt(jnp.sum(grad * grad, axis=0, keepdims=True))
+    return jnp.where(norm > 0, grad / jnp.maximum(norm, 1e-30), 0.0)
+
+
+def _evaluate_with_direction(grad_g, u):
+    """The margins of ``u`` (as :func:`_evaluate`) and the unit ascent directions there."""
+    margins, grad = grad_g(u)
+    out = np.asarray(margins, np.float64).reshape(-1)
+    return np.where(np.isnan(out), np.inf, out), _unit_columns(jnp.asarray(grad))
+
+
+#: A guided move's drift along the unit ascent direction, in units of the step sigma.
+GUIDED_DRIFT = 1.0
+
+
+@jit
+def guided_move(key, u, direction, sigma):
+    """A gradient-guided pCN candidate: ``v = sqrt(1 - sigma^2) u + sigma xi + h d(u)``, with
+    ``d(u)`` the unit ascent direction of the margin at ``u`` and ``h = GUIDED_DRIFT sigma``:
+    a push toward the failure region, its asymmetry corrected by Metropolis-Hastings
+    (:func:`_guided_log_ratio`). Returns ``(v, v - sqrt(1 - sigma^2) u - h d(u))``."""
+    xi = jax.random.normal(key, u.shape, u.dtype)
+    fwd = sigma * xi
+    return jnp.sqrt(1.0 - sigma * sigma) * u + fwd + GUIDED_DRIFT * sigma * direction, fwd
+
+
+@jit
+def _guided_log_ratio(u, v, fwd, direction_v, sigma):
+    """log [phi(v) q(u | v) / (phi(u) q(v | u))] of :func:`guided_move` per chain: the
+    standard normal's ratio times the proposal's, ``q(v | u) = N(v; rho u + h d(u), sigma^2)``."""
+    rho = jnp.sqrt(1.0 - sigma * sigma)
+    bwd = u - rho * v - GUIDED_DRIFT * sigma * direction_v
+    prior = -0.5 * (jnp.sum(v * v, axis=0) - jnp.sum(u * u, axis=0))
+    return prior + (jnp.sum(fwd * fwd, axis=0) - jnp.sum(bwd * bwd, axis=0)) / (2.0 * sigma * sigma)
+
+
 @jit
 def _propose(key, u, sigma):
     """Every chain's (columns of ``u``) conditional-sampling candidate."""
@@ -185,8 +224,8 @@ def level_size(flights: int, p0: float, levels: int) -> int:
 def estimate_probability(g: Callable, dim: int, *, method: str = "auto",
                          flights: int = 10_000, seed: int = 0, p0: float = 0.1,
                          levels: int = 7, dtype=None, progress=None,
-                         checkpoint=None, resume: bool = False,
-                         problem: str = "") -> ProbabilityEstimate:  # fmt: skip
+                         checkpoint=None, resume: bool = False, problem: str = "",
+                         grad_g: Callable | None = None) -> ProbabilityEstimate:  # fmt: skip
     """P(g(U) >= 0) for ``U ~ N(0, I_dim)``: ``g`` maps ``u`` of shape ``(dim, B)`` to
     margins ``(B,)`` (NaN counts as failing). ``method``: ``"auto"`` (plain Monte Carlo
     where a pilot sees enough failures, subset simulation otherwise), ``"mc"`` or
@@ -197,8 +236,10 @@ def estimate_probability(g: Callable, dim: int, *, method: str = "auto",
     subset simulation and every batch of Monte Carlo (the next level's seeds, or the flags
     so far); with ``resume`` a run continues from it to the result of an uninterrupted one
     (the same draws: every key is a function of ``seed`` and the level or batch);
-    ``problem`` names what ``g`` is, so that another problem's checkpoint is refused. See
-    the module docstring."""
+    ``problem`` names what ``g`` is, so that another problem's checkpoint is refused.
+    ``grad_g``: ``u -> (margins, gradients (dim, B))``; given, subset simulation's chains take
+    gradient-guided moves (:func:`guided_move`, each costing a gradient evaluation) instead of
+    plain pCN. See the module docstring."""
     if method not in METHODS:
         fail("method", method, f"one of {', '.join(METHODS)}")
     dim = check_count("dim", dim)
@@ -227,7 +268,7 @@ def estimate_probability(g: Callable, dim: int, *, method: str = "auto",
             return _monte_carlo(g, dim, key, None, None, flights, dtype, saved["worst"],
                                 saved["reason"], say, ckpt, saved)  # fmt: skip
         return _subset(g, key, None, None, flights, p0, saved["worst"], saved["reason"], say,
-                       ckpt, saved)  # fmt: skip
+                       ckpt, saved, grad_g)  # fmt: skip
     worst = _Worst()
     u = jax.random.normal(jax.random.fold_in(key, 0), (dim, n), dtype)
     gu = _evaluate(g, u)
@@ -242,7 +283,7 @@ def estimate_probability(g: Callable, dim: int, *, method: str = "auto",
     reason = ("asked for" if method == "subset" else
               f"the pilot's {k} failures in {n} extrapolate to {k * flights / n:.1f} < "
               f"{AUTO_MC_FAILURES} in the budget")  # fmt: skip
-    return _subset(g, key, u, gu, flights, p0, worst, reason, say, ckpt)
+    return _subset(g, key, u, gu, flights, p0, worst, reason, say, ckpt, grad_g=grad_g)
 
 
 def _monte_carlo(g, dim, key, u, gu, flights, dtype, worst, reason, say, ckpt=None, saved=None):
@@ -271,7 +312,7 @@ def _monte_carlo(g, dim, key, u, gu, flights, dtype, worst, reason, say, ckpt=No
                                worst_u=worst.u, worst_g=worst.g, trace=failed)  # fmt: skip
 
 
-def _subset(g, key, u, gu, flights, p0, worst, reason, say, ckpt=None, saved=None):
+def _subset(g, key, u, gu, flights, p0, worst, reason, say, ckpt=None, saved=None, grad_g=None):
     """Subset simulation from level 0's samples ``(u, gu)``, or from a checkpoint's seeds."""
     ns = int(round(1 / p0))  # states per chain
     if saved is None:
@@ -284,9 +325,9 @@ def _subset(g, key, u, gu, flights, p0, worst, reason, say, ckpt=None, saved=Non
         seeds, g_seeds, b = jnp.asarray(saved["seeds"]), saved["g_seeds"], saved["threshold"]
         nc = seeds.shape[1]
         u, g_level, lam, acc = _level(g, jax.random.fold_in(key, 10_000 + saved["level"]),
-                                      seeds, g_seeds, b, ns, lam, worst)  # fmt: skip
+                                      seeds, g_seeds, b, ns, lam, worst, grad_g)  # fmt: skip
         rows[-1].update(acceptance=acc, **{"lambda": lam})
-        spent += nc * (ns - 1)
+        spent += nc * (ns - 1 + (grad_g is not None))
     for lvl in range(first, 64):
         flat = g_level.reshape(-1)
         order = np.argsort(-flat, kind="stable")
@@ -308,7 +349,8 @@ def _subset(g, key, u, gu, flights, p0, worst, reason, say, ckpt=None, saved=Non
         acc_level = rows[-1]["acceptance"] if rows else None
         rows.append(_row(lvl, float(b), p0, gamma, acc_level, spent))
         say(f"level {lvl}: threshold {b:.4g} (p {math.exp(log_p):.2g}), {spent} flights")
-        if spent + nc * (ns - 1) > flights:  # the budget cannot fly another level
+        cost = nc * (ns - 1 + (grad_g is not None))  # the moves (and the seeds' gradients)
+        if spent + cost > flights:  # the budget cannot fly another level
             rows[-1]["note"] = "budget spent"
             return ProbabilityEstimate(
                 None, None, None, spent, "subset", reason + f"; the budget was spent at "
@@ -322,10 +364,10 @@ def _subset(g, key, u, gu, flights, p0, worst, reason, say, ckpt=None, saved=Non
                       {"level": lvl, "threshold": float(b), "lambda": lam, "rows": rows,
                        "log_p": log_p, "delta2": delta2})  # fmt: skip
         u, g_level, lam, acc = _level(g, jax.random.fold_in(key, 10_000 + lvl), seeds,
-                                      flat[order[:nc]], b, ns, lam, worst)  # fmt: skip
+                                      flat[order[:nc]], b, ns, lam, worst, grad_g)  # fmt: skip
         rows[-1]["acceptance"] = acc
         rows[-1]["lambda"] = lam
-        spent += nc * (ns - 1)
+        spent += cost
     fail("g", "64 levels without reaching g >= 0", "an event of probability above 0.1^64")
 
 
@@ -375,16 +417,27 @@ def _states_of(flat_idx, u, g_level):
     return u[t, :, c].T
 
 
-def _level(g, key, seeds, g_seeds, b, ns, lam, worst):
+def _level(g, key, seeds, g_seeds, b, ns, lam, worst, grad_g=None):
     """Run every seed's chain for ``ns`` states at threshold ``b``: the states (ns, dim,
-    chains), their margins (ns, chains), the adapted lambda and the mean acceptance."""
+    chains), their margins (ns, chains), the adapted lambda and the mean acceptance. With
+    ``grad_g`` the moves are :func:`guided_move`'s."""
     state, gs = seeds, g_seeds
     states, margins, accepted = [state], [gs], []
+    n_state = None if grad_g is None else _evaluate_with_direction(grad_g, state)[1]
     for i in range(1, ns):
         sigma = min(1.0, lam)
-        v = _propose(jax.random.fold_in(key, i), state, sigma)
-        gv = _evaluate(g, v)
-        ok = gv >= b
+        if grad_g is None:
+            v = _propose(jax.random.fold_in(key, i), state, sigma)
+            gv = _evaluate(g, v)
+            ok = gv >= b
+        else:
+            v, fwd = guided_move(jax.random.fold_in(key, i), state, n_state, sigma)
+            gv, n_v = _evaluate_with_direction(grad_g, v)
+            log_a = np.asarray(_guided_log_ratio(state, v, fwd, n_v, sigma), np.float64)
+            log_u = np.log(np.asarray(jax.random.uniform(jax.random.fold_in(key, 1000 + i),
+                                                         gv.shape)))  # fmt: skip
+            ok = (gv >= b) & (log_u < log_a)
+            n_state = jnp.where(jnp.asarray(ok)[None, :], n_v, n_state)
         worst.see(v, gv)
         state = jnp.where(jnp.asarray(ok)[None, :], v, state)
         gs = np.where(ok, gv, gs)

@@ -277,6 +277,16 @@ def _g_of_z(z, params, template, spreads, *, ref_fn, config, event):
     return jnp.sum(g), (g, failed)
 
 
+def _margin_of_z(z, params, template, spreads, *, ref_fn, config, event):
+    """The limit state's sum (its gradient: every flight's own) and the margins."""
+    _, _, m = rollout(params, _unflatten(z, template, spreads), ref_fn, config, remat=True)
+    return jnp.sum(limit_state(m, event)[0]), margin(m, event)
+
+
+_margin_and_grad = jit(
+    jax.value_and_grad(_margin_of_z, has_aux=True), static_argnames=("ref_fn", "config", "event")
+)
+
 _g_and_grad = jit(
     jax.value_and_grad(_g_of_z, has_aux=True), static_argnames=("ref_fn", "config", "event")
 )
@@ -305,10 +315,11 @@ def _margin(params, z, template, spreads, *, ref_fn, config, event):
 
 
 def flight_limit_state(sc: Scenario, spec: FailureSpec, chunk: int):
-    """``(g, dim, unflatten)``: the flights' margin as a batch-last function of standard
-    normals ``u (dim, B)`` (flown ``chunk`` at a time, the last chunk padded, so one program
-    serves every batch size), the dimension, and the map of one point to its
-    :class:`~quadjax.loop.disturbance.Disturbance`."""
+    """``(g, dim, unflatten, grad_g)``: the flights' margin as a batch-last function of
+    standard normals ``u (dim, B)`` (flown ``chunk`` at a time, the last chunk padded, so one
+    program serves every batch size), the dimension, the map of one point to its
+    :class:`~quadjax.loop.disturbance.Disturbance`, and ``u -> (margins, gradients)``
+    through the whole flights (for :func:`quadjax.analysis.estimators.guided_move`)."""
     params = as_arrays(sc.params)
     cfg = sc.config.replace(record_every=0)
     event = parse_event(spec.event)
@@ -330,7 +341,18 @@ def flight_limit_state(sc: Scenario, spec: FailureSpec, chunk: int):
         one = dist.zeros(params, cfg, (1,))
         return dist.take(_unflatten(jnp.asarray(u)[:, None], one, spreads), 0)
 
-    return g, dim, unflatten
+    def grad_g(u):
+        values, grads = [], []
+        for s in range(0, u.shape[1], chunk):
+            z = u[:, s : s + chunk]
+            n = z.shape[1]
+            z = jnp.pad(z, ((0, 0), (0, chunk - n))) if n < chunk else z
+            (_, m), gz = _margin_and_grad(shard_last(z), params, template, spreads, **static)
+            values.append(np.asarray(m)[:n])
+            grads.append(gz[:, :n])
+        return np.concatenate(values), jnp.concatenate(grads, axis=1)
+
+    return g, dim, unflatten, grad_g
 
 
 def _rare_event(sc: Scenario, spec: FailureSpec, progress: bool, out, resume: bool) -> dict:
@@ -339,7 +361,7 @@ def _rare_event(sc: Scenario, spec: FailureSpec, progress: bool, out, resume: bo
     nc = estimators.level_size(spec.flights, spec.p0, spec.levels) // ns
     devices = jax.device_count()
     chunk = max(devices, nc - nc % devices)
-    g, dim, unflatten = flight_limit_state(sc, spec, chunk)
+    g, dim, unflatten, _ = flight_limit_state(sc, spec, chunk)
     say = (lambda text: print(f"  {text}", flush=True)) if progress else None
     est = estimators.estimate_probability(
         g, dim, method=spec.method, flights=spec.flights, seed=spec.seed, p0=spec.p0,
