@@ -3,7 +3,8 @@ interval, bias and spread over repeats (the toys of tests/test_estimators.py).
 
     python benchmarks/rare_event_toys.py [--dim 10000] [--repeats 100] [--p 1e-3,1e-5,1e-7]
 
-Saves benchmarks/results/rare_event_toys.json and prints one row per (toy, p): the
+Saves benchmarks/results/rare_event_toys.json (rows of other toys, p or dimensions from
+earlier runs stay) and prints one row per (toy, p): the
 fraction of repeats whose interval covers p, the mean and spread of p_hat / p, the median
 reported coefficient of variation and the evaluations spent.
 """
@@ -11,6 +12,7 @@ reported coefficient of variation and the evaluations spent.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import platform
 import sys
@@ -62,6 +64,10 @@ def main(argv=None):
                   f"{row['mean_ratio']:.3f} +- {row['sd_ratio']:.3f} (cov {row['median_cov']:.3f}), "
                   f"width x{row['median_width']:.2f}, {row['flights_mean']:.0f} of {flights} "
                   f"evaluations, {len(done)}/{a.repeats} estimated, {row['wall_s']:.0f} s", flush=True)  # fmt: skip
+    # rows of other (toy, p, dim) from earlier runs of the script stay
+    old = json.loads(Path(a.out).read_text())["rows"] if Path(a.out).exists() else []
+    key = lambda r: (r["toy"], r["p"], r["dim"])  # noqa: E731
+    rows = [r for r in old if key(r) not in {key(x) for x in rows}] + rows
     write_json(Path(a.out), {"rows": rows, "machine": platform.machine(), "cpus": jax.device_count(),
                              "jax_version": jax.__version__, "dtype": str(np.dtype(jax.numpy.result_type(float)))})  # fmt: skip
 
