@@ -45,8 +45,8 @@ def _run(label, sc, **kw):
     r["levels"] = [dict(lv) for lv in r["levels"]]
     r["label"] = label
     ci = f"[{r['ci_low']:.3g}, {r['ci_high']:.3g}]" if r["ci_high"] is not None else "(none)"
-    extra = f", beta {r['beta']:.3f}" if "beta" in r else ""
-    extra += f", ESS {r['ess']:.0f}" if "ess" in r else ""
+    extra = f", beta {r['beta']:.3f}" if r.get("beta") is not None else ""
+    extra += f", ESS {r['ess']:.0f}" if r.get("ess") is not None else ""
     pt = "none" if r["p"] is None else f"{r['p']:.4g}"
     print(f"  {label:<28} {kw['event']:<9} {kw['method']:<4}->{r['method']:<6} p {pt} {ci} "
           f"{r['flights']} flights{extra} ({time.perf_counter() - t0:.0f} s)", flush=True)  # fmt: skip

@@ -64,7 +64,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--dim", type=int, default=1000)
-    ap.add_argument("--flight-repeats", type=int, default=3)
+    ap.add_argument("--flight-repeats", type=int, default=2)
     ap.add_argument("--out", default=str(HERE / "guided_moves.json"))
     a = ap.parse_args(argv)
     rows = []
@@ -75,19 +75,17 @@ def main(argv=None) -> int:
         for move, grad in (("pcn", None), ("guided", gg)):
             rs, wall = _runs(g, a.dim, a.repeats, 15000, 7, grad)
             rows.append(_row(f"{toy}, {a.dim} dims, p 1e-5", move, rs, wall, p))
-    # real flights: scenario 2, 2 s flights, the paper's gains, tilt above 18 deg
-    sc = quadjax.build(2, duration=2.0)
-    spec = R.FailureSpec(event="tilt:18", flights=2000)
+    # real flights: scenario 2, 10 s flights, the paper's gains, tilt above 35.82 deg, whose
+    # p is 1.0e-3 in the brute force of benchmarks/rare_events.py (10^6 flights)
+    sc = quadjax.build(2, duration=10.0)
+    spec = R.FailureSpec(event="tilt:35.82", flights=6000)
     nc = estimators.level_size(spec.flights, spec.p0, spec.levels) // 10
     g, dim, _, grad_g = R.flight_limit_state(sc, spec, max(2, nc - nc % 2))
     results = {}
     for move, grad in (("pcn", None), ("guided", grad_g)):
         results[move] = _runs(g, dim, a.flight_repeats, spec.flights, spec.levels, grad)
-    done = [r.p for rs, _ in results.values() for r in rs if r.p is not None]
-    p_ref = float(np.exp(np.mean(np.log(done)))) if done else float("nan")
     for move, (rs, wall) in results.items():
-        rows.append(_row("flights, 2 s, tilt:18 (ratio to the pooled geometric mean)", move, rs,
-                         wall, p_ref))  # fmt: skip
+        rows.append(_row("flights, 10 s, tilt:35.82 (p 1.0e-3)", move, rs, wall, 1.0e-3))
     files.write_json(Path(a.out), {"rows": rows, "machine": platform.machine(),
                                    "devices": jax.device_count(), "jax_version": jax.__version__})  # fmt: skip
     return 0
