@@ -70,6 +70,7 @@ import json
 import math
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -423,7 +424,7 @@ def _level(g, key, seeds, g_seeds, b, ns, lam, worst, grad_g=None):
     ``grad_g`` the moves are :func:`guided_move`'s."""
     state, gs = seeds, g_seeds
     states, margins, accepted = [state], [gs], []
-    n_state = None if grad_g is None else _evaluate_with_direction(grad_g, state)[1]
+    n_state: Any = None if grad_g is None else _evaluate_with_direction(grad_g, state)[1]
     for i in range(1, ns):
         sigma = min(1.0, lam)
         if grad_g is None:

@@ -61,19 +61,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import ndtr, ndtri
 
-from quadjax._base.compiling import jit
-from quadjax._base.progress import Progress
 from quadjax._base.results import Result, pandas
-from quadjax._base.sharding import shard_last
 from quadjax._base.validation import (
     Spec,
     check_count,
@@ -85,43 +80,15 @@ from quadjax._base.validation import (
     spec_field,
 )
 from quadjax.analysis import estimators, sampling
-from quadjax.analysis.estimators import Z95, wilson
-from quadjax.analysis.sampling import draw_disturbance
+from quadjax.analysis.design_point import around_design_point, hlrf_step, is_estimate  # noqa: F401 - the IS helpers' API
+from quadjax.analysis.estimators import wilson
+from quadjax.analysis.flight_space import flight_limit_state, limit_state, margin, parse_event  # noqa: F401
 from quadjax.analysis.sweep import SweepSpec, describe, run_sweep
 from quadjax.loop import disturbance as dist
-from quadjax.loop.closed_loop import rollout
-from quadjax.loop.metrics import Metrics
 from quadjax.loop.scenarios import Scenario
-from quadjax.params import as_arrays
 
 METHODS = ("auto", "subset", "mc", "form", "is")
 CHECKPOINT = "estimate.npz"  # auto and subset's state in --out, for --resume
-
-
-def parse_event(text: str) -> tuple:
-    """``diverged``, ``tilt:DEG`` or ``error:M`` as (kind, threshold)."""
-    kind, _, value = str(text).partition(":")
-    if kind == "diverged" and not value:
-        return "diverged", None
-    if kind in ("tilt", "error") and value:
-        try:
-            x = float(value)
-        except ValueError:
-            x = float("nan")
-        hi = 90.0 if kind == "tilt" else 1e3
-        if 0 < x < hi:
-            return kind, x
-        fail("event", text, f"{kind}:X with X in (0, {hi:g})")
-    fail("event", text, "diverged, tilt:DEG or error:M")
-
-
-def limit_state(m: Metrics, event: tuple):
-    """(g, failed) per flight: the smooth limit state and the event's indicator."""
-    kind, x = event
-    if kind == "diverged":
-        return m.flip_index - 1.0, m.diverged
-    value = m.max_tilt if kind == "tilt" else m.max_pos_err
-    return value - x, m.diverged | (value > x)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,26 +139,6 @@ class FailureSpec(Spec):
         return sampling.spreads(self.inertia_spread, self.mass_spread)
 
 
-def is_estimate(failed, log_w, z: float = Z95) -> dict:
-    """The importance-sampling estimate of ``mean(failed * w)``: p, its standard error
-    (from the same samples), the normal interval (clipped at 0) and the effective sample
-    size of the failing samples."""
-    failed = np.asarray(failed, bool)
-    log_w = np.asarray(log_w, np.float64)
-    n, k = len(failed), int(failed.sum())
-    if k == 0:  # no failing sample: the proposal missed the failure region, no interval
-        return {"p": 0.0, "se": None, "ci_low": 0.0, "ci_high": None, "ess": 0.0,
-                "failures": 0}  # fmt: skip
-    terms = np.where(failed, np.exp(log_w), 0.0)
-    p = float(terms.mean())
-    se = float(terms.std(ddof=1) / math.sqrt(n)) if n > 1 else float("inf")
-    lw = log_w[failed]
-    lse = lambda x: float(np.logaddexp.reduce(x))  # noqa: E731
-    ess = math.exp(2 * lse(lw) - lse(2 * lw))  # (sum w)^2 / sum w^2, without underflow
-    return {"p": p, "se": se, "ci_low": max(0.0, p - z * se), "ci_high": p + z * se,
-            "ess": ess, "failures": k}  # fmt: skip
-
-
 def running(result: dict, points: int = 40) -> list:
     """The estimate and interval after each of ``points`` prefixes of the estimate's
     flights: ``[(flights simulated, p, lo, hi)]`` (the figure's curve)."""
@@ -220,141 +167,6 @@ def running(result: dict, points: int = 40) -> list:
     return rows
 
 
-def hlrf_step(z, g, grad, damping: float = 1.0):
-    """One Hasofer-Lind-Rackwitz-Fiessler step (rows: points): to the point of the
-    linearised surface g(z) + grad (z' - z) = 0 nearest the origin, damped."""
-    nrm2 = jnp.maximum(jnp.sum(grad**2, axis=0), 1e-30)
-    target = ((jnp.sum(grad * z, axis=0) - g) / nrm2) * grad
-    return z + damping * (target - z)
-
-
-# -- the loop in standard-normal space --------------------------------------------------
-
-
-def _factors(zf, spreads):
-    """Standard normals (4, *batch) -> the sweep's uniform factors."""
-    return 1.0 + spreads[:, None] * (2.0 * ndtr(zf) - 1.0)
-
-
-def _unit_factors(fac, spreads):
-    """The sweep's factors (4, *batch) -> their standard normals (0 where the spread is 0)."""
-    r = jnp.where(spreads[:, None] > 0, (fac - 1.0) / jnp.maximum(spreads[:, None], 1e-30), 0.0)
-    return ndtri(jnp.clip((r + 1.0) / 2.0, 1e-7, 1 - 1e-7))
-
-
-def _flatten(d: dist.Disturbance, zf):
-    """The standard-normal point (n, *batch) of a disturbance's normals and factor normals."""
-    batch = zf.shape[1:]
-    parts = [x.reshape((-1, *batch)) for x in dist.normals(d)] + [zf]
-    return jnp.concatenate(parts, axis=0)
-
-
-def _unflatten(z, template: dist.Disturbance, spreads):
-    batch = z.shape[1:]
-    out, i = {}, 0
-    for name in ("gust_init", "gust", "sensor"):
-        leaf = getattr(template, name)
-        if leaf is None:
-            continue
-        core = leaf.shape[: leaf.ndim - len(template.batch_shape)]
-        size = int(np.prod(core))
-        out[name] = z[i : i + size].reshape(core + batch)
-        i += size
-    zf = z[i : i + 4]
-    return template._replace(**out, factors=_factors(zf, spreads))
-
-
-@jit(static_argnames=("ref_fn", "config", "event"))
-def _g(params, d, *, ref_fn, config, event):
-    _, _, m = rollout(params, d, ref_fn, config)
-    return limit_state(m, event)
-
-
-def _g_of_z(z, params, template, spreads, *, ref_fn, config, event):
-    d = _unflatten(z, template, spreads)
-    _, _, m = rollout(params, d, ref_fn, config, remat=True)
-    g, failed = limit_state(m, event)
-    return jnp.sum(g), (g, failed)
-
-
-def _margin_of_z(z, params, template, spreads, *, ref_fn, config, event):
-    """The limit state's sum (its gradient: every flight's own) and the margins."""
-    _, _, m = rollout(params, _unflatten(z, template, spreads), ref_fn, config, remat=True)
-    return jnp.sum(limit_state(m, event)[0]), margin(m, event)
-
-
-_margin_and_grad = jit(
-    jax.value_and_grad(_margin_of_z, has_aux=True), static_argnames=("ref_fn", "config", "event")
-)
-
-_g_and_grad = jit(
-    jax.value_and_grad(_g_of_z, has_aux=True), static_argnames=("ref_fn", "config", "event")
-)
-
-
-def _draws(sc, spec, start, count, params, cfg):
-    """Flights ``start .. start + count`` of the sweep's distribution: their disturbance
-    (batch last) and standard-normal points."""
-    idx = np.arange(start, start + count)
-    d = draw_disturbance(spec.seed, idx, spec.inertia_spread, spec.mass_spread, params, cfg)
-    spreads = jnp.asarray(spec.spreads, d.factors.dtype)
-    return d, _flatten(d, _unit_factors(d.factors, spreads))
-
-
-def margin(m: Metrics, event: tuple):
-    """The continuous margin of subset simulation: the limit state, +inf where the flight
-    diverged (its tilt or error may be NaN there)."""
-    g, _ = limit_state(m, event)
-    return jnp.where(m.diverged | jnp.isnan(g), jnp.inf, g)
-
-
-@jit(static_argnames=("ref_fn", "config", "event"))
-def _margin(params, z, template, spreads, *, ref_fn, config, event):
-    _, _, m = rollout(params, _unflatten(z, template, spreads), ref_fn, config)
-    return margin(m, event)
-
-
-def flight_limit_state(sc: Scenario, spec: FailureSpec, chunk: int):
-    """``(g, dim, unflatten, grad_g)``: the flights' margin as a batch-last function of
-    standard normals ``u (dim, B)`` (flown ``chunk`` at a time, the last chunk padded, so one
-    program serves every batch size), the dimension, the map of one point to its
-    :class:`~quadjax.loop.disturbance.Disturbance`, and ``u -> (margins, gradients)``
-    through the whole flights (for :func:`quadjax.analysis.estimators.guided_move`)."""
-    params = as_arrays(sc.params)
-    cfg = sc.config.replace(record_every=0)
-    event = parse_event(spec.event)
-    template = dist.zeros(params, cfg, (chunk,))
-    spreads = jnp.asarray(spec.spreads, template.factors.dtype)
-    dim = int(_flatten(template, template.factors).shape[0])
-    static = {"ref_fn": sc.ref_fn, "config": cfg, "event": event}
-
-    def g(u):
-        out = []
-        for s in range(0, u.shape[1], chunk):
-            z = u[:, s : s + chunk]
-            n = z.shape[1]
-            z = jnp.pad(z, ((0, 0), (0, chunk - n))) if n < chunk else z
-            out.append(np.asarray(_margin(params, shard_last(z), template, spreads, **static))[:n])
-        return np.concatenate(out)
-
-    def unflatten(u):
-        one = dist.zeros(params, cfg, (1,))
-        return dist.take(_unflatten(jnp.asarray(u)[:, None], one, spreads), 0)
-
-    def grad_g(u):
-        values, grads = [], []
-        for s in range(0, u.shape[1], chunk):
-            z = u[:, s : s + chunk]
-            n = z.shape[1]
-            z = jnp.pad(z, ((0, 0), (0, chunk - n))) if n < chunk else z
-            (_, m), gz = _margin_and_grad(shard_last(z), params, template, spreads, **static)
-            values.append(np.asarray(m)[:n])
-            grads.append(gz[:, :n])
-        return np.concatenate(values), jnp.concatenate(grads, axis=1)
-
-    return g, dim, unflatten, grad_g
-
-
 def _rare_event(sc: Scenario, spec: FailureSpec, progress: bool, out, resume: bool) -> dict:
     """auto and subset: :func:`quadjax.analysis.estimators.estimate_probability` on the flights."""
     ns = int(round(1 / spec.p0))
@@ -375,40 +187,6 @@ def _rare_event(sc: Scenario, spec: FailureSpec, progress: bool, out, resume: bo
     if est.trace is not None:
         out["trace"] = {"failed": est.trace}
     return out
-
-
-def design_point(sc: Scenario, spec: FailureSpec, progress: bool = False) -> dict:
-    """FORM's design point by batched HL-RF: ``{"z": (n,), "beta", "g", "flights",
-    "history"}``. Starts: the origin, and the sweep's first flights scaled to norm 3."""
-    params = as_arrays(sc.params)
-    cfg = sc.config.replace(record_every=0)
-    event = parse_event(spec.event)
-    k = spec.form_starts
-    template = dist.zeros(params, cfg, (k,))
-    spreads = jnp.asarray(spec.spreads, template.factors.dtype)
-    _, z_rand = _draws(sc, spec, 0, k, params, cfg)
-    z = z_rand * (3.0 / jnp.linalg.norm(z_rand, axis=0))
-    z = z.at[:, 0].set(0.0)
-    z = shard_last(z)
-    static = {"ref_fn": sc.ref_fn, "config": cfg, "event": event}
-    best, history = None, []
-    bar = Progress(spec.form_iterations, progress, unit="iteration")
-    for it in range(spec.form_iterations):
-        (_, (g, failed)), grad = _g_and_grad(z, params, template, spreads, **static)
-        beta = np.asarray(jnp.linalg.norm(z, axis=0))
-        gn = np.asarray(g)
-        # the nearest point on or past the surface so far
-        for j in np.flatnonzero(gn >= 0):
-            if best is None or beta[j] < best["beta"]:
-                best = {"z": np.asarray(z[:, j]), "beta": float(beta[j]), "g": float(gn[j])}
-        history.append({"iteration": it, "beta": beta.tolist(), "g": gn.tolist()})
-        bar.update(1, text=f"beta {best['beta']:.3f}" if best else "")
-        z = hlrf_step(z, g, grad, damping=0.5 if it else 1.0)
-    bar.close()
-    if best is None:  # no start reached the surface: take the one nearest to it
-        j = int(np.argmax(gn))
-        best = {"z": np.asarray(z[:, j]), "beta": float(beta[j]), "g": float(gn[j])}
-    return {**best, "flights": k * spec.form_iterations, "history": history}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -487,33 +265,4 @@ def _estimate(sc: Scenario, spec: FailureSpec | None, progress: bool, chunk: int
         return {**base, "p": k / spec.flights, "ci_low": lo, "ci_high": hi,
                 "flights": spec.flights, "failures": k, "wall_s": time.perf_counter() - t0,
                 "trace": {"failed": failed}}  # fmt: skip
-    dp = design_point(sc, spec, progress=progress)
-    base.update(beta=dp["beta"], design_g=dp["g"], design_flights=dp["flights"],
-                design_converged=dp["g"] >= 0)  # fmt: skip
-    if spec.method == "form":
-        p = 0.5 * math.erfc(dp["beta"] / math.sqrt(2))
-        return {**base, "p": p, "ci_low": None, "ci_high": None, "flights": dp["flights"],
-                "wall_s": time.perf_counter() - t0, "design_point": dp}  # fmt: skip
-    # importance sampling around the design point, on the sweep's own draws
-    params = as_arrays(sc.params)
-    cfg = sc.config.replace(record_every=0)
-    spreads = jnp.asarray(spec.spreads, jnp.result_type(float))
-    shift = jnp.asarray(dp["z"])
-    failed_all, log_w_all = [], []
-    bar = Progress(spec.flights, progress, unit="flight")
-    for start in range(0, spec.flights, chunk):
-        n = min(chunk, spec.flights - start)
-        d, z = _draws(sc, spec, start, chunk, params, cfg)
-        x = shard_last(z + shift[:, None])
-        _, failed = _g(params, _unflatten(x, d, spreads), ref_fn=sc.ref_fn, config=cfg,
-                       event=event)  # fmt: skip
-        log_w = -(shift @ z) - 0.5 * jnp.sum(shift**2)
-        failed_all.append(np.asarray(failed)[:n])
-        log_w_all.append(np.asarray(log_w, np.float64)[:n])
-        bar.update(n)
-    bar.close()
-    failed, log_w = np.concatenate(failed_all), np.concatenate(log_w_all)
-    est = is_estimate(failed, log_w)
-    return {**base, **est, "flights": spec.flights + dp["flights"],
-            "wall_s": time.perf_counter() - t0, "design_point": dp,
-            "trace": {"failed": failed, "log_w": log_w}}  # fmt: skip
+    return around_design_point(sc, spec, base, t0, progress, chunk)

@@ -1,0 +1,180 @@
+"""Flights in standard-normal space: a flight's driving normals and factor normals as one
+point ``z``, the events and their limit states, and the margin as a batch-last function of
+``z`` (:func:`flight_limit_state`), which the rare-event estimators, FORM and importance
+sampling evaluate.
+
+The factors map through their CDF, :math:`f = 1 + F (2 \\Phi(z_f) - 1)`, so every flight
+of a sweep is a standard-normal point and a failure event the region where
+:math:`g(z) \\ge 0`: ``diverged`` is ``flip_index - 1``, ``tilt:DEG`` the max tilt minus
+DEG, ``error:M`` the max position error minus M (each or diverged).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.special import ndtr, ndtri
+
+from quadjax._base.compiling import jit
+from quadjax._base.sharding import shard_last
+from quadjax._base.validation import (
+    fail,
+)
+from quadjax.analysis.sampling import draw_disturbance
+from quadjax.loop import disturbance as dist
+from quadjax.loop.closed_loop import rollout
+from quadjax.loop.metrics import Metrics
+from quadjax.loop.scenarios import Scenario
+from quadjax.params import as_arrays
+
+
+def parse_event(text: str) -> tuple:
+    """``diverged``, ``tilt:DEG`` or ``error:M`` as (kind, threshold)."""
+    kind, _, value = str(text).partition(":")
+    if kind == "diverged" and not value:
+        return "diverged", None
+    if kind in ("tilt", "error") and value:
+        try:
+            x = float(value)
+        except ValueError:
+            x = float("nan")
+        hi = 90.0 if kind == "tilt" else 1e3
+        if 0 < x < hi:
+            return kind, x
+        fail("event", text, f"{kind}:X with X in (0, {hi:g})")
+    fail("event", text, "diverged, tilt:DEG or error:M")
+
+
+def limit_state(m: Metrics, event: tuple):
+    """(g, failed) per flight: the smooth limit state and the event's indicator."""
+    kind, x = event
+    if kind == "diverged":
+        return m.flip_index - 1.0, m.diverged
+    value = m.max_tilt if kind == "tilt" else m.max_pos_err
+    return value - x, m.diverged | (value > x)
+
+
+def margin(m: Metrics, event: tuple):
+    """The continuous margin of subset simulation: the limit state, +inf where the flight
+    diverged (its tilt or error may be NaN there)."""
+    g, _ = limit_state(m, event)
+    return jnp.where(m.diverged | jnp.isnan(g), jnp.inf, g)
+
+
+def _factors(zf, spreads):
+    """Standard normals (4, *batch) -> the sweep's uniform factors."""
+    return 1.0 + spreads[:, None] * (2.0 * ndtr(zf) - 1.0)
+
+
+def _unit_factors(fac, spreads):
+    """The sweep's factors (4, *batch) -> their standard normals (0 where the spread is 0)."""
+    r = jnp.where(spreads[:, None] > 0, (fac - 1.0) / jnp.maximum(spreads[:, None], 1e-30), 0.0)
+    return ndtri(jnp.clip((r + 1.0) / 2.0, 1e-7, 1 - 1e-7))
+
+
+def _flatten(d: dist.Disturbance, zf):
+    """The standard-normal point (n, *batch) of a disturbance's normals and factor normals."""
+    batch = zf.shape[1:]
+    parts = [x.reshape((-1, *batch)) for x in dist.normals(d)] + [zf]
+    return jnp.concatenate(parts, axis=0)
+
+
+def _unflatten(z, template: dist.Disturbance, spreads):
+    batch = z.shape[1:]
+    out, i = {}, 0
+    for name in ("gust_init", "gust", "sensor"):
+        leaf = getattr(template, name)
+        if leaf is None:
+            continue
+        core = leaf.shape[: leaf.ndim - len(template.batch_shape)]
+        size = int(np.prod(core))
+        out[name] = z[i : i + size].reshape(core + batch)
+        i += size
+    zf = z[i : i + 4]
+    return template._replace(**out, factors=_factors(zf, spreads))
+
+
+@jit(static_argnames=("ref_fn", "config", "event"))
+def _g(params, d, *, ref_fn, config, event):
+    _, _, m = rollout(params, d, ref_fn, config)
+    return limit_state(m, event)
+
+
+def _g_of_z(z, params, template, spreads, *, ref_fn, config, event):
+    d = _unflatten(z, template, spreads)
+    _, _, m = rollout(params, d, ref_fn, config, remat=True)
+    g, failed = limit_state(m, event)
+    return jnp.sum(g), (g, failed)
+
+
+def _margin_of_z(z, params, template, spreads, *, ref_fn, config, event):
+    """The limit state's sum (its gradient: every flight's own) and the margins."""
+    _, _, m = rollout(params, _unflatten(z, template, spreads), ref_fn, config, remat=True)
+    return jnp.sum(limit_state(m, event)[0]), margin(m, event)
+
+
+_margin_and_grad = jit(
+    jax.value_and_grad(_margin_of_z, has_aux=True), static_argnames=("ref_fn", "config", "event")
+)
+
+
+_g_and_grad = jit(
+    jax.value_and_grad(_g_of_z, has_aux=True), static_argnames=("ref_fn", "config", "event")
+)
+
+
+def _draws(sc, spec, start, count, params, cfg):
+    """Flights ``start .. start + count`` of the sweep's distribution: their disturbance
+    (batch last) and standard-normal points."""
+    idx = np.arange(start, start + count)
+    d = draw_disturbance(spec.seed, idx, spec.inertia_spread, spec.mass_spread, params, cfg)
+    spreads = jnp.asarray(spec.spreads, d.factors.dtype)
+    return d, _flatten(d, _unit_factors(d.factors, spreads))
+
+
+@jit(static_argnames=("ref_fn", "config", "event"))
+def _margin(params, z, template, spreads, *, ref_fn, config, event):
+    _, _, m = rollout(params, _unflatten(z, template, spreads), ref_fn, config)
+    return margin(m, event)
+
+
+def flight_limit_state(sc: Scenario, spec, chunk: int):
+    """``(g, dim, unflatten, grad_g)``: the flights' margin as a batch-last function of
+    standard normals ``u (dim, B)`` (flown ``chunk`` at a time, the last chunk padded, so one
+    program serves every batch size), the dimension, the map of one point to its
+    :class:`~quadjax.loop.disturbance.Disturbance`, and ``u -> (margins, gradients)``
+    through the whole flights (for :func:`quadjax.analysis.estimators.guided_move`)."""
+    params = as_arrays(sc.params)
+    cfg = sc.config.replace(record_every=0)
+    event = parse_event(spec.event)
+    template = dist.zeros(params, cfg, (chunk,))
+    spreads = jnp.asarray(spec.spreads, template.factors.dtype)
+    dim = int(_flatten(template, template.factors).shape[0])
+    static = {"ref_fn": sc.ref_fn, "config": cfg, "event": event}
+
+    def g(u):
+        out = []
+        for s in range(0, u.shape[1], chunk):
+            z = u[:, s : s + chunk]
+            n = z.shape[1]
+            z = jnp.pad(z, ((0, 0), (0, chunk - n))) if n < chunk else z
+            out.append(np.asarray(_margin(params, shard_last(z), template, spreads, **static))[:n])
+        return np.concatenate(out)
+
+    def unflatten(u):
+        one = dist.zeros(params, cfg, (1,))
+        return dist.take(_unflatten(jnp.asarray(u)[:, None], one, spreads), 0)
+
+    def grad_g(u):
+        values, grads = [], []
+        for s in range(0, u.shape[1], chunk):
+            z = u[:, s : s + chunk]
+            n = z.shape[1]
+            z = jnp.pad(z, ((0, 0), (0, chunk - n))) if n < chunk else z
+            (_, m), gz = _margin_and_grad(shard_last(z), params, template, spreads, **static)
+            values.append(np.asarray(m)[:n])
+            grads.append(gz[:, :n])
+        return np.concatenate(values), jnp.concatenate(grads, axis=1)
+
+    return g, dim, unflatten, grad_g
