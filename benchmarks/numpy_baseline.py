@@ -53,6 +53,54 @@ def basis(v1, v2, c, s):
     return rules / rules.sum(axis=-1, keepdims=True)
 
 
+def _battery_constants(bp):
+    """MATLAB's extraction (Tremblay & Dessaint 2009) from the pack's datasheet points,
+    written again from the issue's formulas: (q, R, v_cut, A, B, E0, K) of the pack."""
+    ns, npar = bp.series, bp.parallel
+    q, vn, qn = bp.q * npar, bp.v_nom * ns, bp.q_nom * npar
+    v_full, v_exp, q_exp = bp.v_full * ns, bp.v_exp * ns, bp.q_exp * npar
+    R, i_typ, v_cut = bp.r * ns / npar, bp.i_typ * npar, bp.v_cutoff * ns
+    A, B = v_full - v_exp, 3 / q_exp
+    e0 = v_full + R * i_typ - A
+    K = (e0 - vn - R * i_typ + A * math.exp(-B * qn)) * (q - qn) / (q * (qn + i_typ))
+    return q, R, v_cut, A, B, e0, K
+
+
+def _control(ref, rate, h1, h2, theta, eps, r, rdot, g, p, dt, wn, one):
+    """One step of the AFBC on the estimates: the six virtual controls ``us`` (B, 6) and the
+    next fuzzy weights, robust gains and attitude-reference filter state."""
+    batch = h1.shape[0]
+    # position loops (z, x, y)
+    pd = np.array([ref[2], ref[0], ref[1]])
+    pdd = np.array([rate[2], rate[0], rate[1]])
+    us = np.empty((batch, 6))
+    dth = np.empty_like(theta)
+    deps = np.empty_like(eps)
+    z1 = pd - h1[:, 3:]
+    z2 = pdd + g.c1[3:] * z1 - h2[:, 3:]
+    phib = basis(z1, pdd - h2[:, 3:], CENTRES[3:], WIDTHS[3:])
+    rob = np.tanh(z2 / g.iota[3:])
+    us[:, 3:] = (theta[:, 3:] * phib).sum(-1) + eps[:, 3:] * rob + g.c2[3:] * z2
+    dth[:, 3:] = g.gamma[3:, None] * z2[..., None] * phib - g.sigma1[3:, None] * theta[:, 3:]
+    deps[:, 3:] = g.eta[3:] * z2 * rob - g.sigma2[3:] * eps[:, 3:]
+    u5, u6, psi = us[:, 4], us[:, 5], h1[:, 2]
+    th_d = np.arctan((u5 * np.cos(psi) + u6 * np.sin(psi)) / p.g)
+    ph_d = np.arctan(np.cos(th_d) * (u5 * np.sin(psi) - u6 * np.cos(psi)) / p.g)
+    rd = np.stack([ph_d, th_d], axis=1)
+    ad = np.concatenate([r, ref[3] * one[:, None]], axis=1)
+    add = np.concatenate([rdot, rate[3] * one[:, None]], axis=1)
+    z1 = ad - h1[:, :3]
+    z2 = add + g.c1[:3] * z1 - h2[:, :3]
+    phib = basis(h1[:, :3], h2[:, :3], CENTRES[:3], WIDTHS[:3])
+    rob = np.tanh(z2 / g.iota[:3])
+    us[:, :3] = (theta[:, :3] * phib).sum(-1) + eps[:, :3] * rob + g.c2[:3] * z2
+    dth[:, :3] = g.gamma[:3, None] * z2[..., None] * phib - g.sigma1[:3, None] * theta[:, :3]
+    deps[:, :3] = g.eta[:3] * z2 * rob - g.sigma2[:3] * eps[:, :3]
+    r, rdot = r + dt * rdot, rdot + dt * (wn**2 * (rd - r) - 2 * wn * rdot)
+    theta, eps = theta + dt * dth, eps + dt * deps
+    return us, theta, eps, r, rdot
+
+
 def rollout_numpy(
     n_steps,
     dt=1e-3,
@@ -75,48 +123,15 @@ def rollout_numpy(
     h1, h2 = np.tile(ic.x1hat, (batch, 1)), np.tile(ic.x2hat, (batch, 1))
     theta, eps = np.zeros((batch, 6, 9)), np.zeros((batch, 6))
     r, rdot = np.zeros((batch, 2)), np.zeros((batch, 2))
-    # battery: MATLAB's extraction (Tremblay & Dessaint 2009) from the pack's datasheet
-    # points, written again from the issue's formulas
-    ns, npar = bp.series, bp.parallel
-    q, vn, qn = bp.q * npar, bp.v_nom * ns, bp.q_nom * npar
-    v_full, v_exp, q_exp = bp.v_full * ns, bp.v_exp * ns, bp.q_exp * npar
-    R, i_typ, v_cut = bp.r * ns / npar, bp.i_typ * npar, bp.v_cutoff * ns
-    A, B = v_full - v_exp, 3 / q_exp
-    e0 = v_full + R * i_typ - A
-    K = (e0 - vn - R * i_typ + A * math.exp(-B * qn)) * (q - qn) / (q * (qn + i_typ))
+    q, R, v_cut, A, B, e0, K = _battery_constants(bp)
     it, ifilt, volt = np.zeros(batch), np.zeros(batch), np.full(batch, e0 + A)  # rest voltage
     sq, n_win, energy = np.zeros((batch, 4)), 0, np.zeros(batch)
     for k in range(n_steps):
         t = k * dt
         ref, rate = circle(t)
-        # position loops (z, x, y)
-        pd = np.array([ref[2], ref[0], ref[1]])
-        pdd = np.array([rate[2], rate[0], rate[1]])
-        us = np.empty((batch, 6))
-        dth = np.empty_like(theta)
-        deps = np.empty_like(eps)
-        z1 = pd - h1[:, 3:]
-        z2 = pdd + g.c1[3:] * z1 - h2[:, 3:]
-        phib = basis(z1, pdd - h2[:, 3:], CENTRES[3:], WIDTHS[3:])
-        rob = np.tanh(z2 / g.iota[3:])
-        us[:, 3:] = (theta[:, 3:] * phib).sum(-1) + eps[:, 3:] * rob + g.c2[3:] * z2
-        dth[:, 3:] = g.gamma[3:, None] * z2[..., None] * phib - g.sigma1[3:, None] * theta[:, 3:]
-        deps[:, 3:] = g.eta[3:] * z2 * rob - g.sigma2[3:] * eps[:, 3:]
-        u5, u6, psi = us[:, 4], us[:, 5], h1[:, 2]
-        th_d = np.arctan((u5 * np.cos(psi) + u6 * np.sin(psi)) / p.g)
-        ph_d = np.arctan(np.cos(th_d) * (u5 * np.sin(psi) - u6 * np.cos(psi)) / p.g)
-        rd = np.stack([ph_d, th_d], axis=1)
-        ad = np.concatenate([r, ref[3] * one[:, None]], axis=1)
-        add = np.concatenate([rdot, rate[3] * one[:, None]], axis=1)
-        z1 = ad - h1[:, :3]
-        z2 = add + g.c1[:3] * z1 - h2[:, :3]
-        phib = basis(h1[:, :3], h2[:, :3], CENTRES[:3], WIDTHS[:3])
-        rob = np.tanh(z2 / g.iota[:3])
-        us[:, :3] = (theta[:, :3] * phib).sum(-1) + eps[:, :3] * rob + g.c2[:3] * z2
-        dth[:, :3] = g.gamma[:3, None] * z2[..., None] * phib - g.sigma1[:3, None] * theta[:, :3]
-        deps[:, :3] = g.eta[:3] * z2 * rob - g.sigma2[:3] * eps[:, :3]
-        r, rdot = r + dt * rdot, rdot + dt * (wn**2 * (rd - r) - 2 * wn * rdot)
-        theta, eps = theta + dt * dth, eps + dt * deps
+        us, theta, eps, r, rdot = _control(ref, rate, h1, h2, theta, eps, r, rdot, g, p, dt,
+                                           wn, one)  # fmt: skip
+        u5, u6 = us[:, 4], us[:, 5]
         # rotors
         u1, u2, u3, u4 = us[:, 0], us[:, 1], us[:, 2], us[:, 3]
         F = np.stack([(u4 + u3 - 2 * u1) / 4, (u4 - u3 - 2 * u2) / 4,

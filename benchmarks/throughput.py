@@ -173,6 +173,44 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.child:
+        return _child_main(a)
+    env = dict(os.environ)
+    if "xla_force_host_platform_device_count" not in env.get("XLA_FLAGS", ""):
+        env["XLA_FLAGS"] = (
+            env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={os.cpu_count()}"
+        ).strip()
+    results = {"machine": _cpu_name(),
+               "cpu_count": os.cpu_count(), "python": platform.python_version(), "runs": {}}  # fmt: skip
+    sys.path.insert(0, str(HERE))
+
+    def child(name, child_env):
+        proc = subprocess.run([sys.executable, __file__, "--child", name] + (["--quick"] if a.quick else []),
+                              env=child_env, capture_output=True, text=True, check=True)  # fmt: skip
+        for line in proc.stdout.splitlines():
+            if line.startswith("RESULT "):
+                return json.loads(line[7:])
+            print(line)
+        return None
+
+    goal_forward_s = _goals(a, env, child, results)
+    _dtypes(env, child, results, goal_forward_s)
+    results["processes"] = _processes_row(a.quick)
+    gpu = _gpu_env()
+    results["gpu"] = child("float32", gpu) if gpu else "no GPU on this machine: no GPU row"
+    if not gpu:
+        print("  no GPU on this machine: no GPU row")
+    results["numpy_baseline_traj_steps_per_s"] = _numpy_rate()
+    RESULTS.mkdir(exist_ok=True)
+    tag = "quick" if a.quick else "full"
+    path = RESULTS / f"throughput_{tag}.json"
+    path.write_text(json.dumps(results, indent=2) + "\n")
+    _plot(results, RESULTS / f"throughput_{tag}.png")
+    print(f"wrote {path}")
+
+
+def _child_main(a):
+    """A child process's measurement, printed as one RESULT line of JSON."""
     batches = [64, 256] if a.quick else [64, 256, 1024, 4096, 8192]
     duration = 0.5 if a.quick else 2.0
     goal_batch, goal_duration = (256, 0.5) if a.quick else (4096, 10.0)
@@ -185,32 +223,18 @@ def main():
         seeds, dur = (64, 2.0) if a.quick else (1000, 60.0)
         print("RESULT " + json.dumps(_end_to_end(seeds, dur)))
         return
-    if a.child:
-        out = _measure(a.child, batches, (1, 2), duration)
-        if a.child == "float32":
-            out["gradient"] = _gradient_row(*((16, 1.0) if a.quick else (64, 10.0)))
-        print("RESULT " + json.dumps(out))
-        return
-    env = dict(os.environ)
-    if "xla_force_host_platform_device_count" not in env.get("XLA_FLAGS", ""):
-        env["XLA_FLAGS"] = (
-            env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={os.cpu_count()}"
-        ).strip()
-    results = {"machine": _cpu_name(),
-               "cpu_count": os.cpu_count(), "python": platform.python_version(), "runs": {}}  # fmt: skip
-    sys.path.insert(0, str(HERE))
+    out = _measure(a.child, batches, (1, 2), duration)
+    if a.child == "float32":
+        out["gradient"] = _gradient_row(*((16, 1.0) if a.quick else (64, 10.0)))
+    print("RESULT " + json.dumps(out))
+
+
+def _goals(a, env, child, results) -> float:
+    """The goals: the scalar C loop on every core, then the sweeps and the README's sweep
+    command end to end, then the C loop again; returns the forward's seconds that the
+    tuning step is compared with."""
     import c_reference
 
-    def child(name, child_env):
-        proc = subprocess.run([sys.executable, __file__, "--child", name] + (["--quick"] if a.quick else []),
-                              env=child_env, capture_output=True, text=True, check=True)  # fmt: skip
-        for line in proc.stdout.splitlines():
-            if line.startswith("RESULT "):
-                return json.loads(line[7:])
-            print(line)
-        return None
-
-    # the goals: the scalar C loop on every core, then the sweeps, then the C loop again
     exe = c_reference.build()
     c_flights, c_steps = (64, 2000) if a.quick else (256, 10_000)
     c_runs = [c_reference.run(exe, c_flights, c_steps)] if exe else []
@@ -233,7 +257,6 @@ def main():
     if c_rate:
         print(f"  scalar C loop before / after: {rates[0] / 1e6:.2f} / {rates[-1] / 1e6:.2f} M "
               f"traj-steps/s (spread {results['c_loop']['spread_max_over_min']:.2f} x)")  # fmt: skip
-    if c_rate:
         print(
             f"  scalar C loop ({len(c_runs)} runs around them): {c_rate / 1e6:.2f} M traj-steps/s"
         )
@@ -243,7 +266,6 @@ def main():
     s1, s2 = (r["traj_steps_per_s"] for r in goal)
     results["scenario2_cost_per_step_vs_scenario1"] = s1 / s2
     print(f"  scenario 2 costs {s1 / s2:.2f} x scenario 1 per step")
-
     if e2e and c_rate:
         c_time = e2e["steps"] / c_rate
         e2e["c_loop_s"] = c_time
@@ -253,7 +275,11 @@ def main():
               f"against {c_time:.1f} s for the C loop's {e2e['steps'] / 1e6:.1f} M steps "
               f"({e2e['vs_c_loop_time']:.2f} / {e2e['vs_c_loop_time_warm']:.2f} of its time)")  # fmt: skip
     results["end_to_end"] = e2e
+    return goal_out["gradient_forward_s"]
 
+
+def _dtypes(env, child, results, goal_forward_s: float):
+    """Each dtype's rows and costs, and the tuning step against the forward compiled whole."""
     for dtype_name, x64 in (("float32", "0"), ("float64", "1")):
         print(f"{dtype_name}:", flush=True)
         run = results["runs"][dtype_name] = child(dtype_name, dict(env, JAX_ENABLE_X64=x64))
@@ -264,31 +290,23 @@ def main():
                   f"(slope over B = {c['batches_slope']})")  # fmt: skip
     grad = results["runs"]["float32"]["gradient"]
     # against the forward compiled whole, as the sweep command compiles large sweeps (a
-    # 64-flight one it compiles as the library does, cli.WHOLE_LOOPS_MIN_FLIGHT_STEPS)
-    grad["whole_loops_forward_s"] = goal_out["gradient_forward_s"]
+    # 64-flight one it compiles as the library does, cli.runtime.WHOLE_LOOPS_MIN_FLIGHT_STEPS)
+    grad["whole_loops_forward_s"] = goal_forward_s
     grad["gradient_vs_whole_loops_forward"] = grad["tune_step_s"] / grad["whole_loops_forward_s"]
     print(f"  tuning step against the same forward compiled whole "
           f"({grad['whole_loops_forward_s']:.2f} s): {grad['gradient_vs_whole_loops_forward']:.1f} x")  # fmt: skip
-    results["processes"] = _processes_row(a.quick)
-    gpu = _gpu_env()
-    results["gpu"] = child("float32", gpu) if gpu else "no GPU on this machine: no GPU row"
-    if not gpu:
-        print("  no GPU on this machine: no GPU row")
+
+
+def _numpy_rate() -> float:
+    """The NumPy baseline's flight-steps per second (batch 1024, float64)."""
     from numpy_baseline import rollout_numpy
 
     rollout_numpy(5, batch=1024)
     t0 = time.perf_counter()
     rollout_numpy(300, batch=1024)
-    results["numpy_baseline_traj_steps_per_s"] = 1024 * 300 / (time.perf_counter() - t0)
-    print(
-        f"numpy baseline (batch 1024, float64): {results['numpy_baseline_traj_steps_per_s'] / 1e6:.3f} M traj-steps/s"
-    )
-    RESULTS.mkdir(exist_ok=True)
-    tag = "quick" if a.quick else "full"
-    path = RESULTS / f"throughput_{tag}.json"
-    path.write_text(json.dumps(results, indent=2) + "\n")
-    _plot(results, RESULTS / f"throughput_{tag}.png")
-    print(f"wrote {path}")
+    rate = 1024 * 300 / (time.perf_counter() - t0)
+    print(f"numpy baseline (batch 1024, float64): {rate / 1e6:.3f} M traj-steps/s")
+    return rate
 
 
 def _processes_row(quick):
