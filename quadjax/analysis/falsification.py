@@ -38,7 +38,8 @@ The method: multi-start, batch-parallel projected gradient ascent.
    ``lr`` times the ball's radius (and of the box's half-width) decaying on a cosine
    schedule (optax), then the projection back onto the ball and into the box.
 3. The worst point seen (diverged first, then the margin) is flown once more by the
-   replay path, :func:`replay`, whose numbers are the result.
+   replay path, :func:`replay`, whose numbers are the result. The ascent stops at the first
+   diverged flight (nothing is worse), the budget's rest unspent.
 
 The budget counts flights simulated, the same way for the search and for random
 sampling: a flight whose gradient is taken counts once (the report gives the wall time
@@ -244,13 +245,13 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
         return margin_and_grad(u, s, params, spreads, origin, **static)
 
     best, history, compile_s = _ascend(grad_fn, u, s, centre, spec, spreads, origin, bar)
+    flights = history[-1]["flights"]
     bar.close()
     best_u, best_s, margin, diverged, j = best
     worst = dist.Disturbance(best_u.get("gust_init"), best_u.get("gust"), best_u.get("sensor"),
                              1.0 + spreads * best_s)  # fmt: skip
     norm = float(dist.norm(worst))
     push = norm if centre is None else float(_push(worst, dist.take(centre, j)))
-    flights = spec.explore_count + spec.starts * (spec.steps + 1)
     return WorstCase(
         worst, margin, spec.margin, diverged, None, flights, time.perf_counter() - t_start,
         compile_s, history, explore_worst, norm, push,
@@ -293,7 +294,8 @@ def _radius(spec: WorstCaseSpec) -> float:
 
 def _ascend(grad_fn, u, s, centre, spec: WorstCaseSpec, spreads, origin, bar) -> tuple:
     """Every start's projected gradient ascent: ``(best, history, compile_s)``, best the
-    worst point seen ``(normals, box coordinates, margin, diverged, start)``."""
+    worst point seen ``(normals, box coordinates, margin, diverged, start)``. It stops at the
+    first diverged flight, which no margin can beat."""
     import optax  # loads here, not with the package: 0.07-0.1 s of every command
 
     leaves, radius, k = leaf_names(origin), _radius(spec), spec.starts
@@ -318,7 +320,7 @@ def _ascend(grad_fn, u, s, centre, spec: WorstCaseSpec, spreads, origin, bar) ->
                         "best_margin": max(float(np.max(np.asarray(margin))), worst_so_far),
                         "diverged_found": bool(np.isinf(best_rank))})  # fmt: skip
         bar.update(k, text=f"worst {spec.margin} {history[-1]['best_margin']:.4g}")
-        if step == spec.steps:
+        if step == spec.steps or np.isinf(best_rank):  # a diverged flight: nothing is worse
             break
         # each start's gradient, normalised, as a step of lr x the ball's radius (normals)
         # and of lr x the box's half-width (factors); the origin jumps to the surface first
