@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import sys
@@ -43,6 +44,9 @@ def _run(label, sc, **kw):
     for k in ("design_point", "trace", "worst"):  # arrays: not for the JSON
         r.pop(k, None)
     r["levels"] = [dict(lv) for lv in r["levels"]]
+    for k, v in r.items():  # JSON has no inf (a diverged worst flight's margin)
+        if isinstance(v, float) and not math.isfinite(v):
+            r[k] = None
     r["label"] = label
     ci = f"[{r['ci_low']:.3g}, {r['ci_high']:.3g}]" if r["ci_high"] is not None else "(none)"
     extra = f", beta {r['beta']:.3f}" if r.get("beta") is not None else ""

@@ -47,12 +47,16 @@ def parse_event(text: str) -> tuple:
 
 
 def limit_state(m: Metrics, event: tuple):
-    """(g, failed) per flight: the smooth limit state and the event's indicator."""
+    """(g, failed) per flight: the smooth limit state and the event's indicator, the same
+    event every estimator counts: ``g >= 0`` or diverged. For ``diverged`` that is a flight
+    the guard froze, or one whose tilt passed the flip limit at some instant (``flip_index
+    >= 1``) and came back within the guard's block of 100 steps."""
     kind, x = event
     if kind == "diverged":
-        return m.flip_index - 1.0, m.diverged
-    value = m.max_tilt if kind == "tilt" else m.max_pos_err
-    return value - x, m.diverged | (value > x)
+        g = m.flip_index - 1.0
+    else:
+        g = (m.max_tilt if kind == "tilt" else m.max_pos_err) - x
+    return g, m.diverged | (g >= 0)
 
 
 def margin(m: Metrics, event: tuple):
