@@ -66,7 +66,7 @@ def design_point(sc: Scenario, spec, progress: bool = False) -> dict:
     best, history = None, []
     bar = Progress(spec.form_iterations, progress, unit="iteration")
     for it in range(spec.form_iterations):
-        (_, (g, failed)), grad = _g_and_grad(z, params, template, spreads, **static)
+        (_, (g, failed, _)), grad = _g_and_grad(z, params, template, spreads, **static)
         beta = np.asarray(jnp.linalg.norm(z, axis=0))
         gn = np.asarray(g)
         # the nearest point on or past the surface so far

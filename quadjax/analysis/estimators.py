@@ -78,6 +78,7 @@ import numpy as np
 
 from quadjax._base import files
 from quadjax._base.compiling import jit
+from quadjax._base.results import Result
 from quadjax._base.validation import ValidationError, check_count, check_range, check_seed, fail
 
 Z95 = 1.959963984540054
@@ -89,7 +90,7 @@ MC_BATCH = 8192  # plain Monte Carlo's points per evaluation of g, at most  # Pa
 
 
 @dataclasses.dataclass(frozen=True)
-class ProbabilityEstimate:
+class ProbabilityEstimate(Result):
     """A failure probability with its 95 % interval (``None`` where the method's
     diagnostics cannot back one) and what it rests on."""
 
@@ -108,9 +109,7 @@ class ProbabilityEstimate:
 
     def to_dict(self) -> dict:
         """The JSON-ready summary (no arrays)."""
-        d = dataclasses.asdict(self)
-        for k in ("worst_u", "trace"):
-            d.pop(k)
+        d = {k: v for k, v in super().to_dict().items() if k not in ("worst_u", "trace")}
         d["levels"] = [dict(x) for x in self.levels]
         return d
 

@@ -106,21 +106,11 @@ def _g(params, d, *, ref_fn, config, event):
 
 
 def _g_of_z(z, params, template, spreads, *, ref_fn, config, event):
-    d = _unflatten(z, template, spreads)
-    _, _, m = rollout(params, d, ref_fn, config, remat=True)
-    g, failed = limit_state(m, event)
-    return jnp.sum(g), (g, failed)
-
-
-def _margin_of_z(z, params, template, spreads, *, ref_fn, config, event):
-    """The limit state's sum (its gradient: every flight's own) and the margins."""
+    """The limit state's sum (its gradient: every flight's own) and, per flight, the limit
+    state, the event's indicator and the margin (+inf where the flight diverged)."""
     _, _, m = rollout(params, _unflatten(z, template, spreads), ref_fn, config, remat=True)
-    return jnp.sum(limit_state(m, event)[0]), margin(m, event)
-
-
-_margin_and_grad = jit(
-    jax.value_and_grad(_margin_of_z, has_aux=True), static_argnames=("ref_fn", "config", "event")
-)
+    g, failed = limit_state(m, event)
+    return jnp.sum(g), (g, failed, margin(m, event))
 
 
 _g_and_grad = jit(
@@ -157,14 +147,16 @@ def flight_limit_state(sc: Scenario, spec, chunk: int):
     dim = int(_flatten(template, template.factors).shape[0])
     static = {"ref_fn": sc.ref_fn, "config": cfg, "event": event}
 
-    def g(u):
-        out = []
+    def chunks(u):  # (z of one chunk, sharded and padded; its flights)
         for s in range(0, u.shape[1], chunk):
             z = u[:, s : s + chunk]
             n = z.shape[1]
             z = jnp.pad(z, ((0, 0), (0, chunk - n))) if n < chunk else z
-            out.append(np.asarray(_margin(params, shard_last(z), template, spreads, **static))[:n])
-        return np.concatenate(out)
+            yield shard_last(z), n
+
+    def g(u):
+        return np.concatenate([np.asarray(_margin(params, z, template, spreads, **static))[:n]
+                               for z, n in chunks(u)])  # fmt: skip
 
     def unflatten(u):
         one = dist.zeros(params, cfg, (1,))
@@ -172,11 +164,8 @@ def flight_limit_state(sc: Scenario, spec, chunk: int):
 
     def grad_g(u):
         values, grads = [], []
-        for s in range(0, u.shape[1], chunk):
-            z = u[:, s : s + chunk]
-            n = z.shape[1]
-            z = jnp.pad(z, ((0, 0), (0, chunk - n))) if n < chunk else z
-            (_, m), gz = _margin_and_grad(shard_last(z), params, template, spreads, **static)
+        for z, n in chunks(u):
+            (_, (_, _, m)), gz = _g_and_grad(z, params, template, spreads, **static)
             values.append(np.asarray(m)[:n])
             grads.append(gz[:, :n])
         return np.concatenate(values), jnp.concatenate(grads, axis=1)

@@ -16,6 +16,7 @@ from quadjax._base.validation import ValidationError
 from quadjax.analysis import sampling
 from quadjax.app.inputs import flight_settings, read_json, save_gains
 from quadjax.loop import metrics
+from quadjax.loop.disturbance import from_arrays
 from quadjax.models.battery_presets import DATASHEET_FIELDS
 
 
@@ -190,13 +191,12 @@ def write_sensitivity(out: Path, result, sc, command: str | None = None):
                                         "elasticity_std"],
               [[i + 1, r["parameter"], f"{r['value']:.6g}", f"{r['mean']:.6g}", f"{r['std']:.6g}"]
                for i, r in enumerate(result["rows"])])  # fmt: skip
-    finite = lambda x: x if np.isfinite(x) else None  # noqa: E731
     write_json(out / "summary.json", {
         "metric": result["metric"], "unit": result["unit"], "flights": result["flights"],
         "used": result["used"], "spec": dataclasses.asdict(result["spec"]),
         "flight": flight_settings(sc), "wall_s": result["wall_s"], "command": command,
-        "metric_mean": finite(float(np.mean(result["values"]))),
-        "rows": [{**r, "mean": finite(r["mean"]), "std": finite(r["std"])} for r in result["rows"]],
+        "metric_mean": _finite(float(np.mean(result["values"]))),
+        "rows": [{**r, "mean": _finite(r["mean"]), "std": _finite(r["std"])} for r in result["rows"]],
         "quadjax_version": version("quadjax"), "jax_version": jax.__version__,
     })  # fmt: skip
     save_figures({"tornado": plotting.tornado_figure(result)}, out)
@@ -248,7 +248,7 @@ def load_failure_probability(folder):
     worst = None
     if (folder / "worst.npz").exists():
         with np.load(folder / "worst.npz") as z:
-            worst = _disturbance_of({n: z[n] for n in z.files})
+            worst = from_arrays({n: z[n] for n in z.files})
     try:
         return FailureProbability.of({**s, "levels": tuple(s.get("levels", ())), "worst": worst})
     except TypeError as e:
@@ -265,24 +265,13 @@ def load_worst_case(folder):
     s = read_json(folder / "worst.json", "worst case")
     try:
         with np.load(folder / "worst.npz") as z:
-            d = _disturbance_of({n: z[n] for n in z.files})
+            d = from_arrays({n: z[n] for n in z.files})
         return WorstCase(d, s["margin"], s["margin_name"], s["diverged"], s["metrics"],
                          s["flights"], s["wall_s"], s["compile_s"], s["history"],
                          s["explore_worst"], s["norm"], s.get("push", s["norm"]))  # fmt: skip
     except (OSError, KeyError, ValueError) as e:
         raise ValidationError(f"worst-case folder {folder}: not a worst case's output ({e})",
                               "folder") from None  # fmt: skip
-
-
-def _disturbance_of(leaves: dict):
-    """A :class:`~quadjax.loop.disturbance.Disturbance` from a worst.npz's arrays (an absent
-    leaf: None; the factors are required)."""
-    from quadjax.loop.disturbance import Disturbance
-
-    if "factors" not in leaves:
-        raise ValueError("no factors")
-    return Disturbance(leaves.get("gust_init"), leaves.get("gust"), leaves.get("sensor"),
-                       leaves["factors"])  # fmt: skip
 
 
 def _summary(folder, what: str) -> dict:
@@ -297,8 +286,9 @@ def write_failure_prob(out: Path, result, sc, command: str | None = None):
     from quadjax.analysis.reliability import running
     from quadjax.app import plotting  # deferred: matplotlib loads only when figures are written
 
-    keep = {k: v for k, v in result.to_dict().items() if v is not None or k in ("p", "ci_low", "ci_high")
-            if k not in ("trace", "design_point", "spec", "worst")}  # fmt: skip
+    arrays = ("trace", "design_point", "worst")  # written apart, or not at all
+    keep = {k: v for k, v in result.to_dict().items()
+            if k not in arrays and (v is not None or k in ("p", "ci_low", "ci_high"))}  # fmt: skip
     keep["levels"] = [dict(lv) for lv in keep.get("levels") or ()]
     if "worst_g" in keep:
         keep["worst_g"] = _finite(keep["worst_g"])

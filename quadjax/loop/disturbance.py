@@ -138,6 +138,15 @@ def perturb(params: Params, factors) -> Params:
     return params._replace(plant=plant)
 
 
+def from_arrays(leaves) -> Disturbance:
+    """The disturbance of a worst.npz's arrays (a mapping of leaf names; an absent normals
+    leaf is None, the factors are required)."""
+    if "factors" not in leaves:
+        fail("disturbance.factors", None, "the flight's (4,) factors")
+    return Disturbance(leaves.get("gust_init"), leaves.get("gust"), leaves.get("sensor"),
+                       leaves["factors"])  # fmt: skip
+
+
 def normals(d: Disturbance) -> list:
     """The standard-normal leaves (gust_init, gust, sensor) that are present."""
     return [x for x in (d.gust_init, d.gust, d.sensor) if x is not None]

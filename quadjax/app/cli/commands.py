@@ -91,8 +91,7 @@ def _replay(path) -> tuple:
     sc = api.from_settings(info.get("flight", {}), f"worst case {path}")
     if "factors" not in leaves:
         raise ValidationError(f"replay file {path}: no factors", "replay")
-    d = disturbance.Disturbance(leaves.get("gust_init"), leaves.get("gust"), leaves.get("sensor"),
-                                leaves["factors"])  # fmt: skip
+    d = disturbance.from_arrays(leaves)
     return sc, d, info
 
 
