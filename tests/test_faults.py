@@ -274,8 +274,8 @@ def test_a_damaged_tuning_checkpoint_is_a_clean_error(tmp_path, capsys):
 
 def test_a_full_disk_fails_in_one_line_and_leaves_no_partial_file(tmp_path):
     """RLIMIT_FSIZE (``ulimit -f``): any write past 64 KiB fails with EFBIG, as on a full
-    disk. The run's small files are written, the first large one is not, and the command
-    stops there in one line naming it."""
+    disk. The first large file is not written, the command stops there in one line naming
+    it, and the folder it made is gone: a failed command leaves --out as it found it."""
     out = tmp_path / "o"
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env["XDG_CACHE_HOME"] = str(tmp_path / "cache")  # the CLI's own cache fails to write too
@@ -287,8 +287,7 @@ def test_a_full_disk_fails_in_one_line_and_leaves_no_partial_file(tmp_path):
     assert len(lines) == 1 and "cannot write" in lines[0] and "File too large" in lines[0], err
     failed = Path(lines[0].split("cannot write ")[1].split(" (")[0])
     assert failed.parent == out and not failed.exists()
-    assert not [p for p in out.iterdir() if p.name.endswith(".tmp")]
-    assert (out / files.MANIFEST).exists()  # what fitted is whole
+    assert not out.exists()  # nor run.json, the lock or the files that fitted
 
 
 # -- keys ------------------------------------------------------------------------------

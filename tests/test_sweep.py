@@ -121,10 +121,11 @@ def test_divergence_is_isolated_and_the_summary_stays_finite():
     t, s = r.table, r.summary
     div = t[:, -1] > 0.5
     assert 0 < div.sum() < len(t), div.sum()
-    # every entry finite, except the endurance of a diverged flight, which is undefined
-    end = sweep.COLUMNS.index("endurance_min")
-    assert np.all(np.isfinite(np.delete(t, end, axis=1)))
-    assert np.all(np.isfinite(t[~div, end])) and np.all(np.isnan(t[div, end]))
+    # every entry finite, except a diverged flight's endurance and tracking errors, which
+    # are undefined (NaN: never the 0 m of a flight frozen before it flew)
+    undefined = [sweep.COLUMNS.index(n) for n in ("endurance_min", *quadjax.loop.metrics.ERRORS)]
+    assert np.all(np.isfinite(np.delete(t, undefined, axis=1)))
+    assert np.all(np.isfinite(t[~div][:, undefined])) and np.all(np.isnan(t[div][:, undefined]))
     json.dumps(s, allow_nan=False)  # only finite numbers
     # the healthy trajectories match the same trajectories run without the diverging ones
     healthy = np.where(~div)[0][:3]

@@ -26,12 +26,14 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import ctypes
 import errno
 import fcntl
 import hashlib
 import io
 import json
 import os
+import shutil
 import tempfile
 import zipfile
 from pathlib import Path
@@ -104,7 +106,43 @@ def write_text(path, text: str):
     write_bytes(path, text.encode())
 
 
+class NonFiniteError(ValueError):
+    """A number JSON cannot hold (NaN, infinity) was to be written; nothing was written."""
+
+
+def _non_finite(obj, where: str = ""):
+    """The key path and value of the first NaN or infinity in ``obj``, or None."""
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return where or "the value", obj
+    items = (
+        obj.items()
+        if isinstance(obj, dict)
+        else enumerate(obj)
+        if isinstance(obj, (list, tuple))
+        else ()
+    )
+    for k, v in items:
+        found = _non_finite(
+            v,
+            f"{where}.{k}"
+            if where and isinstance(k, str)
+            else f"{where}[{k}]"
+            if where
+            else str(k),
+        )
+        if found:
+            return found
+    return None
+
+
 def write_json(path, obj):
+    """``obj`` as JSON, atomically. A NaN or infinity is refused (:class:`NonFiniteError`
+    naming the file and the key) before anything is written: a result that may be
+    non-finite is written as null beside a flag that says why."""
+    found = _non_finite(obj)
+    if found:
+        raise NonFiniteError(f"cannot write {path}: {found[0]} is {found[1]}, which JSON "
+                             "cannot hold (nothing was written)")  # fmt: skip
     write_text(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=False) + "\n")
 
 
@@ -194,18 +232,16 @@ def _mkdir(path: Path):
         ) from None
 
 
-def prepare_out(out, default: str, force: bool) -> Path:
-    """The output folder. An explicit ``out`` holding results needs ``force``; the default
-    name never collides (``runs/scenario1``, then ``runs/scenario1-2``, ...)."""
-    if out is None:
-        base = Path(default)
-        cand, i = base, 1
-        while holds_results(cand):
-            i += 1
-            cand = base.with_name(f"{base.name}-{i}")
-        _mkdir(cand)
-        return cand
-    out = Path(out)
+def _free_default(base: Path) -> Path:
+    """``base``, or the first of ``base-2``, ``base-3``, ... that holds no results."""
+    cand, i = base, 1
+    while holds_results(cand):
+        i += 1
+        cand = base.with_name(f"{base.name}-{i}")
+    return cand
+
+
+def _check_out(out: Path, force: bool):
     if out.exists() and not out.is_dir():
         fail("out", str(out), "a folder, not a file")
     if holds_results(out) and not force:
@@ -214,6 +250,18 @@ def prepare_out(out, default: str, force: bool) -> Path:
             "(or force to overwrite)",
             "out",
         )
+
+
+def prepare_out(out, default: str, force: bool) -> Path:
+    """The output folder, created. An explicit ``out`` holding results needs ``force``; the
+    default name never collides (``runs/scenario1``, then ``runs/scenario1-2``, ...).
+    Commands use :class:`RunFolder`, which also removes the folder if they fail."""
+    if out is None:
+        cand = _free_default(Path(default))
+        _mkdir(cand)
+        return cand
+    out = Path(out)
+    _check_out(out, force)
     _mkdir(out)
     return out
 
@@ -269,27 +317,193 @@ def claim_folder(out, command: str, fields: dict, *, resume: bool, force: bool):
     write_json(path, new)
 
 
+def _take_lock(path: Path, where: str) -> int:
+    """An exclusive ``flock`` on ``path`` (created if absent), or a :class:`ValidationError`
+    naming the holder. The lock file may be unlinked by a finishing holder between our open
+    and our lock, so a lock on a file no longer at ``path`` is dropped and taken again."""
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise ValidationError(f"{where} is in use by another quadjax command (process "
+                                  f"{holder}); wait for it or choose another folder",
+                                  "out") from None  # fmt: skip
+        try:
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            return fd
+        os.close(fd)
+
+
+def _clear_temporaries(folder: Path):
+    """Remove the temporary files of :func:`atomic_path` that a killed writer left in
+    ``folder`` (only under its lock: nothing else can be writing them)."""
+    for tmp in folder.rglob(".*.tmp*"):
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+
+
 @contextlib.contextmanager
 def lock_folder(out):
     """Hold an exclusive lock on ``out`` for the block; a second holder is refused at once
     (a :class:`ValidationError` on field ``out`` naming the holder's process id). Once the
     lock is held, temporary files of :func:`atomic_path` left in ``out`` by a killed holder
     are removed: nothing else can be writing them."""
-    path = Path(out) / LOCK
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = _take_lock(Path(out) / LOCK, f"out = {str(out)!r}")
     try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
-            raise ValidationError(f"out = {str(out)!r} is in use by another quadjax command "
-                                  f"(process {holder}); wait for it or choose another folder",
-                                  "out") from None  # fmt: skip
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        for tmp in Path(out).rglob(".*.tmp*"):  # a killed holder's unfinished writes
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
+        _clear_temporaries(Path(out))
         yield
     finally:
         os.close(fd)  # releases the lock
+
+
+def _snapshot(folder: Path) -> dict:
+    """Every path under ``folder`` with its modification time (None for a folder)."""
+    return {
+        q.relative_to(folder): (None if q.is_dir() else q.stat().st_mtime_ns)
+        for q in folder.rglob("*")
+    }
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``); False where the
+    system cannot."""
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    return renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0
+
+
+class RunFolder:
+    """The output folder of one command, as a transaction: a command that fails leaves the
+    folder exactly as it found it.
+
+    Entering it (after the command's inputs have passed) picks the folder
+    (:func:`prepare_out`), locks it (:func:`lock_folder`'s lock) and records what it holds
+    (:func:`claim_folder`); :attr:`path` is where the command writes. Leaving it:
+
+    - after :meth:`finish` (the command succeeded), the results stay. A ``force`` run into a
+      folder that holds results has written beside it (``.NAME.quadjax-new``); the two are
+      swapped in one rename, and the old results removed.
+    - on any other exit (a refusal, an error, KeyboardInterrupt, a full disk), everything the
+      command created is removed, its run.json restored, and the folders it made deleted,
+      with one exception: a run that saved progress under one of ``keep`` (a sweep's chunks,
+      a tuning checkpoint) keeps that progress and its run.json, so that ``--resume`` can
+      continue it; :attr:`kept` says so. A ``force`` run's beside-folder is always removed.
+    """
+
+    def __init__(self, out, default: str, command: str, fields: dict, *, force: bool,
+                 resume: bool = False, keep: tuple = ()):  # fmt: skip
+        self._args = (out, default, command, fields, force, resume)
+        self.keep = tuple(keep)
+        self.path = self.target = Path(out or default)
+        self.staged = self.kept = self._done = False
+        self._fd = None
+
+    def __enter__(self) -> RunFolder:
+        out, default, command, fields, force, resume = self._args
+        target = Path(out) if out is not None else _free_default(Path(default))
+        self.target = target
+        if out is not None:
+            _check_out(target, force or resume)
+        self._made = [d for d in (target, *target.parents) if not d.exists()]
+        _mkdir(target)
+        try:
+            self._lock_new = not (target / LOCK).exists()
+            self._fd = _take_lock(target / LOCK, f"out = {str(target)!r}")
+            _clear_temporaries(target)
+            self.staged = force and not resume and holds_results(target)
+            if self.staged:
+                self.path = target.with_name(f".{target.name}.quadjax-new")
+                shutil.rmtree(self.path, ignore_errors=True)  # a killed forced run's
+                self.path.mkdir()
+            else:
+                self.path = target
+                self._before = _snapshot(target)
+                manifest = target / MANIFEST
+                self._manifest = manifest.read_bytes() if manifest.is_file() else None
+            claim_folder(self.path, command, fields, resume=resume and not self.staged,
+                         force=force)  # fmt: skip
+        except BaseException:
+            self._roll_back()
+            raise
+        return self
+
+    def finish(self):
+        """Mark the command as succeeded: leaving keeps (and, forced, swaps in) its results."""
+        self._done = True
+
+    def __exit__(self, exc_type, exc, tb):
+        if self._done and exc_type is None:
+            self._commit()
+        else:
+            self._roll_back()
+        return False
+
+    def _release(self):
+        if self._fd is None:
+            return
+        if self._lock_new:
+            with contextlib.suppress(FileNotFoundError):
+                (self.target / LOCK).unlink()  # before the close: see _take_lock
+        os.close(self._fd)
+        self._fd = None
+
+    def _commit(self):
+        if self.staged:
+            old = self.target.with_name(f".{self.target.name}.quadjax-old")
+            shutil.rmtree(old, ignore_errors=True)
+            if _exchange(self.path, self.target):
+                os.replace(self.path, old)
+            else:
+                os.replace(self.target, old)
+                os.replace(self.path, self.target)
+            self.path = self.target
+            self._release()
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            self._release()
+
+    def _progress(self) -> bool:
+        """Whether the run saved resumable progress under ``keep`` (new or rewritten files)."""
+        for name in self.keep:
+            root = self.target / name
+            found = [root] if root.is_file() else list(root.rglob("*")) if root.is_dir() else []
+            for q in found:
+                rel = q.relative_to(self.target)
+                if q.is_file() and self._before.get(rel, -1) != q.stat().st_mtime_ns:
+                    return True
+        return False
+
+    def _roll_back(self):
+        if self.staged:
+            shutil.rmtree(self.path, ignore_errors=True)
+        elif self.target.is_dir() and hasattr(self, "_before"):
+            _clear_temporaries(self.target)
+            self.kept = self._progress()
+            kept = {Path(n) for n in self.keep} | ({Path(MANIFEST)} if self.kept else set())
+            for rel in sorted(set(_snapshot(self.target)) - set(self._before), reverse=True):
+                if Path(LOCK) == rel or any(k == rel or k in rel.parents for k in kept):
+                    continue
+                q = self.target / rel
+                with contextlib.suppress(OSError):
+                    q.rmdir() if q.is_dir() else q.unlink()
+            if not self.kept:
+                manifest = self.target / MANIFEST
+                if self._manifest is not None and (
+                    not manifest.is_file() or manifest.read_bytes() != self._manifest
+                ):
+                    write_bytes(manifest, self._manifest)
+        self._release()
+        for d in self._made if hasattr(self, "_made") else ():
+            with contextlib.suppress(OSError):
+                d.rmdir()  # only what this command created, and only if empty

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 
 def sum0(x):
     """Sum over the leading (component) axis, written as adds (no reduction kernel)."""
@@ -20,3 +22,9 @@ def kahan_add(total, comp, x):
     y = x - comp
     t = total + y
     return t, (t - total) - y
+
+
+def finite_or_none(x):
+    """A float for JSON: None where ``x`` is None or not finite (JSON has no inf or NaN;
+    the result beside it says why, such as a divergence flag)."""
+    return float(x) if x is not None and math.isfinite(float(x)) else None

@@ -1,8 +1,10 @@
 """The batch axis over devices: a 1-D mesh, sharding a pytree's last axis over it, and a
 process's contiguous share of a batch (the sweeps, tuning, the searches and the rare-event
-estimators use them alike)."""
+estimators use them alike), and the memory a device has free."""
 
 from __future__ import annotations
+
+import os
 
 import jax
 import numpy as np
@@ -38,3 +40,16 @@ def shard_last(tree):
                                                                     "batch")))  # fmt: skip
 
     return jax.tree_util.tree_map(put, tree)
+
+
+def free_bytes() -> int:
+    """Memory free to one device: its own report, or (CPU devices report nothing) the
+    machine's available memory."""
+    try:
+        stats = jax.local_devices()[0].memory_stats() or {}
+        free = stats.get("bytes_limit", 0) - stats.get("bytes_in_use", 0)
+    except Exception:  # noqa: BLE001 - CPU devices report nothing
+        free = 0
+    if free <= 0:
+        free = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
+    return int(free)

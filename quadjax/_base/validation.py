@@ -51,9 +51,14 @@ def check_range(field, value, lo, hi, lo_open=False, hi_open=True):
     return v
 
 
-def check_count(field, value):
+def check_count(field, value, most: int | None = None, why: str = ""):
+    """A positive integer, at most ``most`` (``why``: what sets that bound) where given: every
+    count a user gives has a bound the machine can meet."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        fail(field, value, "a positive integer (>= 1)")
+        fail(field, value, "a positive integer (>= 1)" if most is None else
+             f"an integer in [1, {most}]{why}")  # fmt: skip
+    if most is not None and value > most:
+        fail(field, value, f"an integer in [1, {most}]{why}")
     return int(value)
 
 

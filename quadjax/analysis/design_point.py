@@ -32,10 +32,12 @@ def is_estimate(failed, log_w, z: float = Z95) -> dict:
                 "failures": 0}  # fmt: skip
     terms = np.where(failed, np.exp(log_w), 0.0)
     p = float(terms.mean())
-    se = float(terms.std(ddof=1) / math.sqrt(n)) if n > 1 else float("inf")
     lw = log_w[failed]
     lse = lambda x: float(np.logaddexp.reduce(x))  # noqa: E731
     ess = math.exp(2 * lse(lw) - lse(2 * lw))  # (sum w)^2 / sum w^2, without underflow
+    if n < 2:  # one sample has no spread: a point, no interval
+        return {"p": p, "se": None, "ci_low": None, "ci_high": None, "ess": ess, "failures": k}
+    se = float(terms.std(ddof=1) / math.sqrt(n))
     return {"p": p, "se": se, "ci_low": max(0.0, p - z * se), "ci_high": p + z * se,
             "ess": ess, "failures": k}  # fmt: skip
 

@@ -72,7 +72,7 @@ class SensitivitySpec(Spec):
     def __post_init__(self):
         if self.metric not in METRICS:
             fail("metric", self.metric, f"one of {', '.join(METRICS)}")
-        self._check("count", check_count, field="seeds")
+        self._check("count", check_count, 10**6, field="seeds")
         for name in ("inertia_spread", "mass_spread"):
             self._check(name, check_range, 0.0, 1.0)
         self._seed("seed")

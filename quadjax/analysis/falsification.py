@@ -125,8 +125,8 @@ class WorstCaseSpec(Spec):
             fail("around", self.around, f"one of {', '.join(AROUND)}")
         for name in ("inertia_spread", "mass_spread"):
             self._check(name, check_range, 0.0, 1.0)
-        for name in ("budget", "starts"):
-            self._check(name, check_count)
+        self._check("budget", check_count, 10**7)
+        self._check("starts", check_count, min(self.budget, 4096), " (at most the budget)")
         self._check("explore", check_range, 0.0, 1.0)
         self._check("lr", check_range, 0.0, 2.0, lo_open=True)
         self._seed("seed")

@@ -124,8 +124,10 @@ class FailureSpec(Spec):
         parse_event(self.event)
         if self.method not in METHODS:
             fail("method", self.method, f"one of {', '.join(METHODS)}")
-        for name in ("flights", "form_starts", "form_iterations", "levels"):
-            self._check(name, check_count)
+        self._check("flights", check_count, 10**9)
+        self._check("form_starts", check_count, min(self.flights, 4096), " (at most flights)")
+        self._check("form_iterations", check_count, 1000)
+        self._check("levels", check_count, 40, " (p0^40 is below any probability a flight has)")
         for name in ("inertia_spread", "mass_spread"):
             self._check(name, check_range, 0.0, 1.0)
         self._seed("seed")

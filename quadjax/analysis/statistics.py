@@ -7,13 +7,14 @@ from typing import Any
 
 import numpy as np
 
-from quadjax.loop.metrics import NAMES, TABLE, Metrics
+from quadjax.loop.metrics import NAMES, TABLE, Metrics, as_reported
 
 
 def to_python(m: Metrics, controller: str) -> dict:
     """Plain Python values of one flight's metrics (None for a non-finite float), and its
     labels."""
     out: dict[str, Any] = {"controller": controller}
+    m = as_reported(m)  # a diverged flight's errors are None, beside diverged True
     for spec in TABLE:
         v = np.asarray(getattr(m, spec.name))
         if spec.kind is bool:

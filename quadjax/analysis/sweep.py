@@ -33,7 +33,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -47,8 +46,9 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from quadjax._base import files
 from quadjax._base.compiling import compile_beside, jit, whole_loop_options, whole_loops_active
+from quadjax._base.numerics import finite_or_none
 from quadjax._base.progress import Progress
-from quadjax._base.sharding import device_mesh, partition
+from quadjax._base.sharding import device_mesh, free_bytes, partition
 from quadjax._base.validation import (
     Spec,
     check_count,
@@ -72,6 +72,9 @@ _BOOL_COLUMNS = frozenset(m.name for m in metrics.TABLE if m.kind is bool)
 _BYTES_PER_TRAJ = 64 * 1024  # conservative device memory per trajectory in a chunk
 
 
+CHUNKS = "chunks"  # the folder of a sweep's checked chunk files, under its --out
+
+
 @dataclasses.dataclass(frozen=True)
 class SweepSpec(Spec):
     """What a sweep computes on a scenario (validated on construction)."""
@@ -83,7 +86,7 @@ class SweepSpec(Spec):
     envelope: int = spec_field(0, "also record the time series of the first K trajectories")
 
     def __post_init__(self):
-        self._check("count", check_count, field="seeds")
+        self._check("count", check_count, 2**31, " (one seed per flight)", field="seeds")
         for name in ("inertia_spread", "mass_spread"):
             self._check(name, check_range, 0.0, 1.0)
         self._seed("base_seed", "seed")
@@ -185,6 +188,7 @@ def batch_rollout(params, gust_keys, factors, ref_fn, config, record=False, prob
 def metrics_table(indices, base_seed, factors, m: metrics.Metrics) -> np.ndarray:
     """Rows of :data:`COLUMNS` (float64; booleans as 0 / 1)."""
     cols = [np.asarray(indices), np.full(len(indices), base_seed), *np.asarray(factors).T]
+    m = metrics.as_reported(m)  # a diverged flight's errors are NaN in the table
     cols += [np.asarray(getattr(m, name)) for name in metrics.NAMES]
     return np.stack([np.asarray(c, dtype=np.float64) for c in cols], axis=1)
 
@@ -202,19 +206,6 @@ def metrics_table(indices, base_seed, factors, m: metrics.Metrics) -> np.ndarray
 LANES = 64
 
 
-def _free_bytes() -> int:
-    """Memory free to one device: its own report, or (CPU devices report nothing) the
-    machine's available memory."""
-    try:
-        stats = jax.local_devices()[0].memory_stats() or {}
-        free = stats.get("bytes_limit", 0) - stats.get("bytes_in_use", 0)
-    except Exception:  # noqa: BLE001 - CPU devices report nothing
-        free = 0
-    if free <= 0:
-        free = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES")
-    return int(free)
-
-
 #: Flights per device in a default CPU chunk. With the steps' loop compiled whole
 #: (:data:`quadjax._base.compiling.WHOLE_LOOPS_FLAG`) a share of 512 keeps a step's arrays in
 #: the core's cache and ran fastest: scenario 1 at 4096 x 10 s, 14.3-15.2 M steps/s in
@@ -228,7 +219,7 @@ def default_chunk(n_devices: int) -> int:
     """Chunk size from memory: metrics-only chunks need O(chunk) memory (a quarter of what
     is free), at most 8192 flights, and on CPU :data:`CPU_SHARE` flights a device."""
     most = CPU_SHARE * n_devices if jax.default_backend() == "cpu" else 8192
-    size = max(n_devices, min(most, _free_bytes() // 4 // _BYTES_PER_TRAJ))
+    size = max(n_devices, min(most, free_bytes() // 4 // _BYTES_PER_TRAJ))
     return int(size // n_devices * n_devices)
 
 
@@ -236,10 +227,10 @@ def check_chunk(chunk: int, n_devices: int) -> int:
     """A chunk size this machine can hold: at most the free memory over the conservative
     per-trajectory estimate, on every device."""
     chunk = check_count("chunk", chunk)
-    most = n_devices * max(1, _free_bytes() // _BYTES_PER_TRAJ)
+    most = n_devices * max(1, free_bytes() // _BYTES_PER_TRAJ)
     if chunk > most:
         fail("chunk", chunk, f"at most {most} trajectories per chunk on this machine "
-             f"({_free_bytes() / 2**30:.1f} GiB free, {_BYTES_PER_TRAJ // 1024} KiB per "
+             f"({free_bytes() / 2**30:.1f} GiB free, {_BYTES_PER_TRAJ // 1024} KiB per "
              "trajectory)")  # fmt: skip
     return chunk
 
@@ -268,7 +259,7 @@ def run_sweep(
     cfg = sc.config.replace(record_every=0)
     run = _Chunks(sc, spec, cfg, _chunk_size(spec, mine, chunk), while_compiling)
     t_start = time.perf_counter()
-    tables = run.fly(mine, None if out is None else Path(out) / "chunks", resume, progress)
+    tables = run.fly(mine, None if out is None else Path(out) / CHUNKS, resume, progress)
     table = np.concatenate(tables) if tables else np.zeros((0, len(COLUMNS)))
     perf = run.performance(time.perf_counter() - t_start)
     if jax.process_count() > 1:
@@ -284,7 +275,9 @@ def run_sweep(
         "scenario": describe(sc),
         **statistics.statistics(table[:, len(DRAW_COLUMNS) :], cfg.controller),
         "seeds": {"base_seed": spec.base_seed, "indices": [0, spec.count - 1]},
-        "performance": {k: (_finite(v) if isinstance(v, float) else v) for k, v in perf.items()},
+        "performance": {
+            k: (finite_or_none(v) if isinstance(v, float) else v) for k, v in perf.items()
+        },
     }
     return SweepResult(table, summary, spec, cfg.controller, run.envelope())
 
@@ -426,10 +419,6 @@ def _gather(table: np.ndarray, count: int) -> np.ndarray:
     every = np.asarray(multihost_utils.process_allgather(padded, tiled=True))
     shares = [len(partition(count, p, n_proc)) for p in range(n_proc)]
     return np.concatenate([every[p * size : p * size + n] for p, n in enumerate(shares)])
-
-
-def _finite(x):
-    return x if math.isfinite(x) else None
 
 
 def _probe_times(cfg) -> np.ndarray:

@@ -7,7 +7,8 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from quadjax._base.validation import check_seed, fail
+from quadjax._base.sharding import free_bytes
+from quadjax._base.validation import ValidationError, check_seed, fail
 from quadjax.analysis import statistics
 from quadjax.analysis.falsification import MARGINS, WorstCase, WorstCaseSpec, search
 from quadjax.app import inputs, reports
@@ -53,6 +54,7 @@ def simulate(
     conditions, reference parameters, the seed or the disturbance never recompiles.
     """
     sc = build(scenario, **overrides)
+    check_recording(sc.config)
     params = as_arrays(sc.params)
     inputs: Any
     flown_seed: int | None
@@ -68,11 +70,37 @@ def simulate(
     return Flight(to_np(samples), to_np(metrics), sc, flown_seed, disturbance)
 
 
+#: Memory a recorded instant takes from the flight to its files: 33 numbers (a
+#: :class:`~quadjax.loop.closed_loop.Sample`) at 8 bytes, 8 times over (the device's record,
+#: the host's copy, the figures' float64 series, the npz being written).
+RECORD_BYTES = 33 * 8 * 8
+
+
+def check_recording(config):
+    """A recorded flight whose samples fit in half the free memory; else the error names
+    ``duration`` and the longest flight this machine records."""
+    if not config.record_every:
+        return
+    records = config.n_steps // config.record_every + 1
+    free = free_bytes()
+    if records * RECORD_BYTES > free // 2:
+        longest = free // 2 // RECORD_BYTES * config.record_every * config.dt
+        fail("duration", config.duration, f"at most {longest:.0f} s for a recorded flight on "
+             f"this machine ({free / 2**30:.1f} GiB free, one sample every "
+             f"{config.record_every * config.dt:g} s; a sweep records none)")  # fmt: skip
+
+
 def from_settings(settings: dict, source: str = "flight settings") -> Scenario:
     """The scenario that :func:`quadjax.app.inputs.flight_settings` describes (a worst case's
     ``flight``), built and validated like any other."""
-    number, kwargs = inputs.build_kwargs_from_settings(settings, source)
-    return build(number, **kwargs)
+    try:
+        number, kwargs = inputs.build_kwargs_from_settings(settings, source)
+        return build(number, **kwargs)
+    except ValidationError as e:  # name the file's entry, never a flag the user did not give
+        if str(e).startswith(source):
+            raise ValidationError(str(e)) from None
+        where = f".{e.field}" if e.field else ""
+        raise ValidationError(f"{source}: flight{where}: {e}") from None
 
 
 def worst_case(scenario: int | Scenario, spec: WorstCaseSpec | None = None, *,

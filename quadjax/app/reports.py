@@ -12,6 +12,7 @@ import jax
 import numpy as np
 
 from quadjax._base.files import save_figure, write_csv, write_json, write_npz
+from quadjax._base.numerics import finite_or_none
 from quadjax._base.validation import ValidationError
 from quadjax.analysis import sampling
 from quadjax.app.inputs import flight_settings, read_json, save_gains
@@ -195,16 +196,11 @@ def write_sensitivity(out: Path, result, sc, command: str | None = None):
         "metric": result["metric"], "unit": result["unit"], "flights": result["flights"],
         "used": result["used"], "spec": dataclasses.asdict(result["spec"]),
         "flight": flight_settings(sc), "wall_s": result["wall_s"], "command": command,
-        "metric_mean": _finite(float(np.mean(result["values"]))),
-        "rows": [{**r, "mean": _finite(r["mean"]), "std": _finite(r["std"])} for r in result["rows"]],
+        "metric_mean": finite_or_none(float(np.mean(result["values"]))),
+        "rows": [{**r, "mean": finite_or_none(r["mean"]), "std": finite_or_none(r["std"])} for r in result["rows"]],
         "quadjax_version": version("quadjax"), "jax_version": jax.__version__,
     })  # fmt: skip
     save_figures({"tornado": plotting.tornado_figure(result)}, out)
-
-
-def _finite(x):
-    """A float for JSON: None where it is not finite (JSON has no inf or NaN)."""
-    return float(x) if x is not None and np.isfinite(x) else None
 
 
 def _event_margin(event: str, g) -> dict:
@@ -215,7 +211,7 @@ def _event_margin(event: str, g) -> dict:
     kind, x = parse_event(event)
     name, offset = {"tilt": ("max_tilt", x), "error": ("max_pos_err", x)}.get(
         kind, ("divergence", 1.0))  # fmt: skip
-    value = _finite(g)
+    value = finite_or_none(g)
     return {"margin_name": name, "margin": None if value is None else value + offset}
 
 
@@ -291,7 +287,7 @@ def write_failure_prob(out: Path, result, sc, command: str | None = None):
             if k not in arrays and (v is not None or k in ("p", "ci_low", "ci_high"))}  # fmt: skip
     keep["levels"] = [dict(lv) for lv in keep.get("levels") or ()]
     if "worst_g" in keep:
-        keep["worst_g"] = _finite(keep["worst_g"])
+        keep["worst_g"] = finite_or_none(keep["worst_g"])
     worst = result.get("worst")
     if worst is not None:  # the largest margin seen: a flight `simulate --replay` flies
         write_npz(out / "worst.npz", **{k: v for k, v in worst._asdict().items() if v is not None})

@@ -17,6 +17,13 @@ from quadjax.models.controllers import Controller, get_controller
 from quadjax.models.wind import check_wind
 from quadjax.params import SUBSYSTEMS, Params, PhysParams, Realism, SimConfig
 
+#: The largest gain accepted: far above any gain that flies (the defaults are at most 225)
+#: and far below float32's overflow, so no gain turns to inf in the flight.
+GAIN_MAX = 1e6
+#: The largest sensor-noise standard deviations: pi rad for an angle, 100 m for a position;
+#: noise beyond them is no sensor.
+NOISE_MAX = (np.pi, np.pi, np.pi, 100.0, 100.0, 100.0)
+
 
 def check_gains(gains, controller: Controller, source="gains"):
     """Every gain of ``controller``'s gains pytree: the shape of its default, finite, and
@@ -31,8 +38,8 @@ def check_gains(gains, controller: Controller, source="gains"):
         if arr.shape != shape:
             fail(f"{source}.{name}", arr.tolist(),
                  f"an array of shape {shape} (phi, theta, psi, z, x, y)")  # fmt: skip
-        if not np.all(np.isfinite(arr)):
-            fail(f"{source}.{name}", arr.tolist(), "finite numbers")
+        if not np.all(np.isfinite(arr)) or not np.all(np.abs(arr) <= GAIN_MAX):
+            fail(f"{source}.{name}", arr.tolist(), f"finite numbers of size at most {GAIN_MAX:g}")
         if name in controller.positive and not np.all(arr > 0):
             fail(f"{source}.{name}", arr.tolist(), "positive numbers (> 0)")
         if name in controller.nonnegative and not np.all(arr >= 0):
@@ -80,6 +87,10 @@ def check_realism(r: Realism, source="realism"):
     if std.shape != (6,) or not np.all(np.isfinite(std)) or not np.all(std >= 0):
         fail(f"{source}.sensor_std", std.tolist(),
              f"6 finite numbers >= 0 ({', '.join(SUBSYSTEMS)}) [rad, m]")  # fmt: skip
+    for name, v, hi in zip(SUBSYSTEMS, std, NOISE_MAX, strict=True):
+        if v > hi:
+            unit = "rad" if hi < 10 else "m"
+            fail(f"{source}.{name}", float(v), f"a standard deviation in [0, {hi:.4g}] {unit}")
     check_range(f"{source}.rotor_tau", r.rotor_tau, 0.0, 1.0, lo_open=True, hi_open=False)
     check_range(f"{source}.sensor_period", r.sensor_period, 0.0, 1.0, lo_open=True, hi_open=False)
 

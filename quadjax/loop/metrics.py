@@ -313,6 +313,20 @@ class Metrics(_MetricsFields):
         return jnp.stack([self.max_err_x, self.max_err_y, self.max_err_z, self.max_err_yaw], -1)
 
 
+#: The tracking-error metrics: meaningless once a flight has diverged (it is frozen where it
+#: diverged, so its errors stop growing; one frozen at the start flew no step at all).
+ERRORS = tuple(m.name for m in TABLE if m.name.startswith(("rms_", "max_err_", "max_pos_err")))
+
+
+def as_reported(m):
+    """``m`` (numpy or JAX values, any batch shape) as every table and file reports it: a
+    diverged flight's tracking errors are NaN (written as nan in csv, null in JSON, beside
+    ``diverged``), never the errors of the steps it flew before it was frozen. The metrics
+    in the graph (the searches' margins, the losses) are unchanged."""
+    nan = lambda x: np.where(np.asarray(m.diverged, bool), np.nan, np.asarray(x, np.float64))  # noqa: E731
+    return m._replace(**{n: nan(getattr(m, n)) for n in ERRORS})
+
+
 def _xp(x):
     """jax.numpy for JAX arrays (traced ones included), NumPy for the rest (floats, NumPy
     arrays, pandas columns)."""

@@ -222,13 +222,33 @@ def endurance(m: BatteryModel, power, valid: Any = True, dt=2.0, max_hours=48.0)
     return jnp.where(ok, k.astype(m.q.dtype) * dt, jnp.nan)
 
 
+#: Per-cell bounds of the datasheet points (low, high, unit): wide enough for any cell of the
+#: chemistries the Shepherd model describes, tight enough that a typo (a capacity in mAh
+#: given as Ah a thousand times over) is refused rather than flown into NaN.
+CELL_BOUNDS = {
+    "v_full": (0.5, 10.0, "V"), "v_exp": (0.5, 10.0, "V"), "v_nom": (0.5, 10.0, "V"),
+    "v_cutoff": (0.1, 10.0, "V"), "q": (1e-3, 1000.0, "Ah"), "q_nom": (1e-3, 1000.0, "Ah"),
+    "q_exp": (1e-4, 1000.0, "Ah"), "r": (0.0, 10.0, "ohm"), "i_typ": (1e-3, 1000.0, "A"),
+}  # fmt: skip
+
+
+def _check_order(f: dict, names: tuple, what: str, source: str):
+    """``f[names[0]] > f[names[1]] > ...``; the first point out of order is named."""
+    for hi, lo in zip(names, names[1:], strict=False):
+        if not f[hi] > f[lo]:
+            got = ", ".join(f"{n} = {f[n]:g}" for n in names)
+            fail(f"{source}.{lo}", f[lo], f"{what} ordered {' > '.join(names)}, so {lo} "
+                 f"below {hi} (got {got})")  # fmt: skip
+
+
 def check_battery(bp: BatteryParams, extraction="matlab", source="battery"):
     """A cell's datasheet points in the order a discharge curve has them, a pack of whole
     cells, and points from which the extraction gives a positive polarisation K. Raises
     :class:`~quadjax._base.validation.ValidationError` naming ``source.field``."""
     for name in ("v_full", "v_exp", "v_nom", "v_cutoff", "q", "q_nom", "q_exp", "i_typ", "tau"):
         check_positive(f"{source}.{name}", getattr(bp, name))
-    check_range(f"{source}.r", bp.r, 0.0, math.inf)
+    for name, (lo, hi, _unit) in CELL_BOUNDS.items():  # a cell that exists, in float32 too
+        check_range(f"{source}.{name}", getattr(bp, name), lo, hi, hi_open=False)
     check_range(f"{source}.kappa", bp.kappa, 0.0, 1.0, lo_open=True, hi_open=False)
     check_range(f"{source}.soc0", bp.soc0, 0.0, 100.0, lo_open=True, hi_open=False)
     for name in ("series", "parallel"):
@@ -236,12 +256,8 @@ def check_battery(bp: BatteryParams, extraction="matlab", source="battery"):
         if n.shape != () or float(n) != int(n) or not 1 <= n <= 1000:
             fail(f"{source}.{name}", getattr(bp, name), "a whole number of cells in [1, 1000]")
     f = {name: float(getattr(bp, name)) for name in bp._fields}
-    if not f["v_full"] > f["v_exp"] > f["v_nom"] > f["v_cutoff"]:
-        fail(f"{source}.v_exp", bp.v_exp, "voltages ordered v_full > v_exp > v_nom > v_cutoff "
-             f"(got {f['v_full']}, {f['v_exp']}, {f['v_nom']}, {f['v_cutoff']})")  # fmt: skip
-    if not f["q"] > f["q_nom"] > f["q_exp"]:
-        fail(f"{source}.q_nom", bp.q_nom, "charges ordered q > q_nom > q_exp "
-             f"(got {f['q']}, {f['q_nom']}, {f['q_exp']})")  # fmt: skip
+    _check_order(f, ("v_full", "v_exp", "v_nom", "v_cutoff"), "voltages", source)
+    _check_order(f, ("q", "q_nom", "q_exp"), "charges", source)
     choice = check_choice("battery_extraction", extraction, BatteryExtraction)
     k = float(extract(pack(BatteryParams(**f)), BatteryExtraction(choice))[1])
     if not (math.isfinite(k) and k > 0):

@@ -57,8 +57,9 @@ class Adversary(Spec):
     )
 
     def __post_init__(self):
-        self._check("count", check_count, field="adversary.count")
-        self._check("steps", check_count, field="adversary.steps")
+        self._check("count", check_count, 4096, field="adversary.count")
+        self._check("steps", check_count, 100, " (each a gradient flight per hardened flight)",
+                    field="adversary.steps")  # fmt: skip
         self._check("radius", check_range, 0.0, 100.0, lo_open=True, field="adversary.radius")
         if self.margin not in MARGINS:
             fail("adversary.margin", self.margin, f"one of {', '.join(MARGINS)}")

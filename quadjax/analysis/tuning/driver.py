@@ -87,8 +87,9 @@ class TuneSpec(Spec):
     )
 
     def __post_init__(self):
-        for name in ("steps", "batch", "val_every", "val_count"):
-            self._check(name, check_count)
+        for name, most in (("steps", 100_000), ("batch", 65_536), ("val_every", 100_000),
+                           ("val_count", 100_000)):  # fmt: skip
+            self._check(name, check_count, most)
         self._seed("base_seed")
         self._check("lr", check_range, 0.0, 10.0, lo_open=True)
         self._check("inertia_spread", check_range, 0.0, 1.0)

@@ -52,20 +52,29 @@ def main(argv=None) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")  # headless figures
     compilation_cache()
     flags = flags_of(parser.commands[a.command])
+    a.folder, a.at_exit = None, None  # the command's RunFolder, and what to say once it is left
     try:
         with contextlib.ExitStack() as a.stack:  # what a command holds (its folder's lock)
             if a.command == "sweep":  # before JAX's first computation
                 if not distributed.initialize_from_env() and a.cluster:
                     distributed.initialize_cluster()
             try:
-                return COMMANDS[a.command](a)
+                rc = COMMANDS[a.command](a)
+                if rc == 0 and a.folder is not None:
+                    a.folder.finish()  # its results stay (forced: swapped in) as it is left
             finally:
                 freeze_heap(a)
+        if a.at_exit is not None:
+            a.at_exit()
+        return rc
     except ValidationError as e:
         sys.stderr.write(f"quadjax {a.command}: error: {flag_message(e, flags)}\n")
         return 2
     except files.WriteError as e:  # disk full, file too large: nothing partial was left
         sys.stderr.write(f"quadjax {a.command}: error: {e.strerror}\n")
+        return 1
+    except files.NonFiniteError as e:  # a result JSON cannot hold; nothing was written
+        sys.stderr.write(f"quadjax {a.command}: error: {e}\n")
         return 1
     except KeyboardInterrupt:
         sys.stderr.write(f"quadjax {a.command}: interrupted\n")

@@ -6,7 +6,6 @@ import dataclasses
 
 import numpy as np
 
-from quadjax._base import files
 from quadjax._base.validation import ValidationError
 from quadjax.analysis import (
     elasticities,
@@ -39,8 +38,7 @@ def cmd_worst_case(a) -> int:
     multiples = _multiples(a.random)
     spec = falsification.WorstCaseSpec(**_spec_kwargs(a, *WORST_CASE_FIELDS))
     sc = _build(a)
-    out = files.prepare_out(a.out, f"runs/worst{a.scenario}", a.force)
-    _hold(a, out, {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc),
+    out = _hold(a, f"runs/worst{a.scenario}", {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc),
                    "random": multiples})  # fmt: skip
     unit = falsification.MARGINS[a.margin].unit
     ball = (f"the ball ||u|| <= {spec.beta:g}" if spec.around == "origin" else
@@ -73,8 +71,8 @@ def cmd_worst_case(a) -> int:
 def cmd_sensitivity(a) -> int:
     spec = elasticities.SensitivitySpec(**_spec_kwargs(a, *SENSITIVITY_FIELDS))
     sc = _build(a)
-    out = files.prepare_out(a.out, f"runs/sensitivity{a.scenario}", a.force)
-    _hold(a, out, {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc)})
+    fields = {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc)}
+    out = _hold(a, f"runs/sensitivity{a.scenario}", fields)
     print(f"quadjax sensitivity: scenario {sc.number}, {sc.config.controller}, d log {a.metric} "
           f"/ d log parameter over {spec.count} flights of {sc.config.duration:g} s -> {out}")  # fmt: skip
     r = elasticities.sensitivity(sc, spec)
@@ -92,8 +90,8 @@ def cmd_failure_prob(a) -> int:
     if a.resume and a.out is None:
         raise ValidationError("resume needs out (the folder of the interrupted run)", "out")
     sc = _build(a)
-    out = files.prepare_out(a.out, f"runs/failure{a.scenario}", a.force or a.resume)
-    _hold(a, out, {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc)})
+    fields = {"spec": dataclasses.asdict(spec), "scenario": sweep.describe(sc)}
+    out = _hold(a, f"runs/failure{a.scenario}", fields, keep=(reliability.CHECKPOINT,))
     print(f"quadjax failure-prob: scenario {sc.number}, {sc.config.controller}, P({a.event}) by "
           f"{a.method} over {spec.flights} flights of {sc.config.duration:g} s -> {out}")  # fmt: skip
     r = reliability.failure_probability(sc, spec, progress=True, out=out, resume=a.resume)

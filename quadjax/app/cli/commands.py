@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
+import zipfile
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -70,28 +71,61 @@ def _build(a, number: int | None = None, **extra):
     )  # fmt: skip
 
 
-def _hold(a, out: Path, fields: dict):
-    """Lock ``out`` until the command returns (a second command on it is refused) and record
-    in its run.json what it holds (a resume of another spec is refused):
-    :func:`quadjax._base.files.lock_folder`, :func:`quadjax._base.files.claim_folder`."""
-    a.stack.enter_context(files.lock_folder(out))
-    files.claim_folder(out, a.command, fields, resume=getattr(a, "resume", False), force=a.force)
+def _hold(a, default: str, fields: dict, keep: tuple = ()) -> Path:
+    """The folder the command writes to, held until it returns: locked (a second command
+    on it is refused), its run.json recording what it holds (a resume of another spec is
+    refused), and left as it was found unless the command succeeds
+    (:class:`quadjax._base.files.RunFolder`; ``keep``: its resumable progress)."""
+    a.folder = a.stack.enter_context(files.RunFolder(
+        a.out, default, a.command, fields, force=a.force,
+        resume=getattr(a, "resume", False), keep=keep,
+    ))  # fmt: skip
+    return a.folder.path
+
+
+def _interrupted(a, saved: str) -> str:
+    """What an interrupted command left: its progress to resume, or nothing."""
+    f = a.folder
+    if f.kept:
+        return (f"{saved} in {f.target}. Resume with the same command plus --resume "
+                f"--out {f.target}")  # fmt: skip
+    return f"nothing was kept; {f.target} is as it was before the command"
 
 
 def _replay(path) -> tuple:
     """A worst case's scenario, disturbance and recorded margin (worst.npz and the
-    worst.json beside it)."""
+    worst.json beside it). Every error names the file and blames ``--replay``."""
     path = Path(path)
-    info = inputs.read_json(path.with_suffix(".json"), "worst case")
+    expected = ("expected a worst case's worst.npz, with its worst.json beside it (written by "
+                "quadjax worst-case or failure-prob)")  # fmt: skip
+    if path.suffix != ".npz":
+        raise ValidationError(f"replay = {str(path)!r}: {expected}, not a "
+                              f"{path.suffix or 'file without suffix'} file", "replay")  # fmt: skip
+    if not path.is_file():
+        raise ValidationError(f"replay = {str(path)!r}: no such file; {expected}", "replay")
     try:
-        with np.load(path) as z:
-            leaves = {k: jnp.asarray(z[k]) for k in z.files}
-    except (OSError, ValueError) as e:
-        raise ValidationError(f"replay file {path}: cannot read ({e})", "replay") from None
-    sc = api.from_settings(info.get("flight", {}), f"worst case {path}")
-    if "factors" not in leaves:
-        raise ValidationError(f"replay file {path}: no factors", "replay")
-    d = disturbance.from_arrays(leaves)
+        info = inputs.read_json(path.with_suffix(".json"), "worst case")
+        if not isinstance(info, dict):
+            raise ValidationError(f"worst case file {path.with_suffix('.json')}: expected a "
+                                  f"JSON object, got {type(info).__name__}")  # fmt: skip
+        try:
+            with np.load(path) as z:
+                leaves = {k: jnp.asarray(z[k]) for k in z.files}
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+            raise ValidationError(f"worst case file {path}: cannot read, not a complete npz "
+                                  f"({e})") from None  # fmt: skip
+        sc = api.from_settings(
+            info.get("flight", {}), f"worst case file {path.with_suffix('.json')}"
+        )
+        if "factors" not in leaves:
+            raise ValidationError(f"worst case file {path}: no factors")
+        d = disturbance.from_arrays(leaves)
+        margin = info.get("margin_name")
+        if margin not in falsification.MARGINS:
+            raise ValidationError(f"worst case file {path.with_suffix('.json')}: margin_name = "
+                                  f"{margin!r}: expected one of {', '.join(falsification.MARGINS)}")  # fmt: skip
+    except ValidationError as e:
+        raise ValidationError(str(e), "replay") from None
     return sc, d, info
 
 
@@ -102,8 +136,15 @@ def cmd_simulate(a) -> int:
         sc = api.build(sc, record_every=None)
     else:
         sc, d = _build(a, dt=a.dt, integrator=a.integrator), None
-    out = files.prepare_out(a.out, f"runs/scenario{sc.number}", a.force)
-    _hold(a, out, {"scenario": sweep.describe(sc), "seed": a.seed, "replay": a.replay})
+    fields = {"scenario": sweep.describe(sc), "seed": a.seed, "replay": a.replay}
+    api.check_recording(sc.config)  # before the folder is taken
+    out = _hold(a, f"runs/scenario{sc.number}", fields)
+    cfg = sc.config
+    what = f"replay of {a.replay}" if a.replay else f"seed {a.seed}"
+    long = f"; {cfg.n_steps:,} steps, which take a while" if cfg.n_steps > 10**6 else ""
+    print(f"quadjax: scenario {sc.number} ({sc.title}), {cfg.controller}, {cfg.duration:g} s at "
+          f"dt = {cfg.dt:g} s, {what}; errors and means for t >= {t_window(cfg):g} s{long}",
+          flush=True)  # fmt: skip
     flight = api.simulate(sc, seed=a.seed, disturbance=d)
     summary = {"scenario": sc.number, "seed": flight.seed, "controller": sc.config.controller,
                "observer_xy": sc.config.observer_xy.value, "battery": a.battery,
@@ -118,10 +159,6 @@ def cmd_simulate(a) -> int:
 
         animate(flight, out / "animation.gif")
     files.write_json(out / "summary.json", summary)
-    cfg = sc.config
-    what = f"replay of {a.replay}" if a.replay else f"seed {a.seed}"
-    print(f"quadjax: scenario {sc.number} ({sc.title}), {cfg.controller}, {cfg.duration:g} s at "
-          f"dt = {cfg.dt:g} s, {what}; errors and means for t >= {t_window(cfg):g} s")  # fmt: skip
     print("\n".join(format_lines(summary["metrics"])))
     if replayed is not None:
         name = replayed["margin_name"]
@@ -164,14 +201,9 @@ def cmd_sweep(a) -> int:
     writer = distributed.is_writer() if worker or a.cluster else True
     if worker:  # the launcher holds the folder: it has prepared, claimed and locked it
         return _sweep_run(a, sc, spec, Path(a.out), writer)
-    out = (
-        files.prepare_out(a.out, f"runs/sweep{a.scenario}", a.force or a.resume)
-        if writer
-        else Path(a.out)
-    )
     if not writer:
-        return _sweep_run(a, sc, spec, out, writer)
-    _hold(a, out, _sweep_fields(sc, spec))
+        return _sweep_run(a, sc, spec, Path(a.out), writer)
+    out = _hold(a, f"runs/sweep{a.scenario}", _sweep_fields(sc, spec), keep=(sweep.CHUNKS,))
     if n_proc > 1:  # start the workers: every one of them runs this command
         argv = _without(_without(a.argv, "--processes", True), "--out", True)
         print(f"quadjax sweep: {n_proc} local processes joined by jax.distributed -> {out}")
@@ -190,10 +222,10 @@ def _sweep_run(a, sc, spec, out: Path, writer: bool) -> int:
                                  progress=writer, while_compiling=compiling.importer(
                                      "quadjax.app.plotting") if writer else None)  # fmt: skip
     except KeyboardInterrupt:
-        sys.stderr.write(
-            f"\nquadjax sweep: interrupted; finished chunks are saved in {out}/chunks. "
-            f"Resume with the same command plus --resume --out {out}\n"
-        )
+        if writer:  # the folder's fate is known once the command has left it: at_exit
+            a.at_exit = lambda: sys.stderr.write(
+                f"\nquadjax sweep: interrupted; {_interrupted(a, 'finished chunks are saved')}\n"
+            )
         return 130
     if not writer:
         return 0
@@ -221,13 +253,9 @@ def cmd_tune(a) -> int:
     if a.resume and a.out is None:
         raise ValidationError("resume needs out (the folder of the interrupted run)", "out")
     label = ",".join(map(str, a.scenario))
-    out = files.prepare_out(a.out, f"runs/tune{label.replace(',', '_')}", a.force or a.resume)
-    started = (out / files.MANIFEST).exists()
-    _hold(
-        a,
-        out,
-        {"spec": reports.tune_spec_dict(spec), "scenarios": [sweep.describe(s) for s in scs]},
-    )
+    started = a.out is not None and (Path(a.out) / files.MANIFEST).exists()
+    fields = {"spec": reports.tune_spec_dict(spec), "scenarios": [sweep.describe(s) for s in scs]}
+    out = _hold(a, f"runs/tune{label.replace(',', '_')}", fields, keep=(tuning.CHECKPOINT,))
     # a run of these options killed before its first step left no checkpoint: start over
     resume = a.resume and not (started and not (out / tuning.CHECKPOINT).exists())
     extra = [n for n, on in (("sensor noise", scs[0].config.sensor_noise),
@@ -239,9 +267,8 @@ def cmd_tune(a) -> int:
         result = tuning.tune(scs, spec, progress=True, checkpoint=out / tuning.CHECKPOINT,
                              resume=resume)  # fmt: skip
     except KeyboardInterrupt:
-        sys.stderr.write(
-            f"\nquadjax tune: interrupted; the last finished step is saved in "
-            f"{out}/{tuning.CHECKPOINT}. Resume with the same command plus --resume --out {out}\n"
+        a.at_exit = lambda: sys.stderr.write(
+            f"\nquadjax tune: interrupted; {_interrupted(a, 'the last finished step is saved')}\n"
         )
         return 130
     reports.write_tune(out, result, spec, scs[0], command=" ".join(["quadjax", *a.argv]))
@@ -274,10 +301,9 @@ def cmd_compare(a) -> int:
         gains["tuned"] = {
             n: inputs.load_gains(Path(a.tuned_dir) / n / "gains.json", n) for n in names
         }
-    out = files.prepare_out(a.out, "runs/compare", a.force)
-    _hold(
+    out = _hold(
         a,
-        out,
+        "runs/compare",
         {
             k: getattr(a, k)
             for k in (
@@ -314,7 +340,6 @@ def cmd_compare(a) -> int:
 def cmd_battery(a) -> int:
     bp = inputs.load_battery(a.params) if a.params else battery_presets.PRESETS[a.preset or "paper"]
     name = a.params or a.preset or "paper"
-    out = files.prepare_out(a.out, "", a.force) if a.out else None
     r = discharge.discharge_to_cutoff(  # checks its inputs before it compiles
         bp, current=a.current, power=a.power, extraction=a.battery_extraction, dt=a.dt,
         max_hours=a.max_hours,
@@ -328,9 +353,10 @@ def cmd_battery(a) -> int:
     else:
         print(f"  time to cut-off ({r['v_cutoff']:g} V): {t_cut:.1f} s ({t_cut / 60:.2f} min), "
               f"energy delivered {r['energy_wh']:.3f} Wh")  # fmt: skip
-    if out is not None:
+    if a.out is not None:
         settings = {"battery": name, "extraction": a.battery_extraction, "current_a": a.current,
                     "power_w": a.power, "dt_s": a.dt}  # fmt: skip
+        out = _hold(a, a.out, settings)
         reports.write_battery(out, r, bp, settings, f"{name}, {load}:")
         print(f"  wrote {out}/discharge.csv, summary.json and discharge.png")
     return 0
