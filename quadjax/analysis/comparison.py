@@ -21,6 +21,7 @@ from quadjax.analysis.sweep import SweepResult, SweepSpec, metrics_table, run_sw
 from quadjax.loop.closed_loop import flight_metrics
 from quadjax.loop.scenarios import build
 from quadjax.models.controllers import get_controller
+from quadjax.params import SimConfig
 
 ROW_FIELDS = (
     "controller", "gains", "scenario", "flights", "diverged", "pos_rms_p50", "pos_rms_p95",
@@ -80,6 +81,18 @@ class CompareResult:
         return pd.DataFrame(self.rows, columns=list(self.fields))
 
 
+def check_compare(controllers, count, duration, inertia_spread, base_seed, envelope) -> SweepSpec:
+    """:func:`compare`'s settings checked (before anything is built or written): the
+    controllers' names, the duration, and the sweep's spec, which is returned."""
+    if not controllers:
+        fail("controllers", controllers, "at least one controller name")
+    for c in controllers:
+        get_controller(c)
+    if duration is not None:
+        SimConfig(duration=duration)  # its range, named duration
+    return SweepSpec(count, inertia_spread, base_seed=base_seed, envelope=envelope)
+
+
 def compare(
     controllers,
     gains: dict | None = None,
@@ -97,11 +110,7 @@ def compare(
     scenario 2 and scenario 3. ``duration`` and ``scenario3_duration`` default to the
     scenarios' own (60 s and 40 s)."""
     gains = {"default": {}} if gains is None else gains
-    if not controllers:
-        fail("controllers", controllers, "at least one controller name")
-    for c in controllers:
-        get_controller(c)
-    spec = SweepSpec(count, inertia_spread, base_seed=base_seed, envelope=envelope)
+    spec = check_compare(controllers, count, duration, inertia_spread, base_seed, envelope)
     rows, sweeps = [], {}
     for label, per_controller in gains.items():
         for c in controllers:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from quadjax._base import files
-from quadjax._base.validation import ValidationError, fail
+from quadjax._base.validation import ValidationError, check_count, check_range, fail
 
 
 def _rotation(phi, theta, psi):
@@ -31,7 +31,18 @@ def animate(flight, path, *, fps: int = 15, seconds: float | None = None, dpi: i
     import matplotlib.pyplot as plt
     from matplotlib import animation
 
-    path = Path(path)
+    if getattr(flight, "samples", None) is None or not hasattr(flight.samples, "pos"):
+        fail("flight", type(flight).__name__, "a recorded quadjax.simulate(...) Flight")
+    if np.asarray(flight.samples.t).ndim != 1 or len(flight.samples.t) < 2:
+        fail("flight", "no recorded samples", "a flight recorded with record_every > 0")
+    check_count("fps", fps, 60)
+    check_range("dpi", dpi, 20, 600, hi_open=False)
+    if seconds is not None:
+        check_range("seconds", seconds, 0.0, float(flight.samples.t[-1]), lo_open=True,
+                    hi_open=False)  # fmt: skip
+    if arm is not None:
+        check_range("arm", arm, 0.0, 100.0, lo_open=True)
+    path = Path(str(path)) if isinstance(path, (str, Path)) else fail("path", path, "a file path")
     if path.suffix not in (".gif", ".mp4"):
         fail("path", str(path), "a .gif or .mp4 file")
     if path.suffix == ".mp4" and not animation.writers.is_available("ffmpeg"):

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax._base.validation import ValidationError, fail
+from quadjax._base.validation import ValidationError, check_range, fail
 from quadjax.app import api, inputs
 from quadjax.loop import metrics
 from quadjax.loop.closed_loop import rollout_jit
@@ -49,6 +49,19 @@ def _require_widgets():
     return ipywidgets
 
 
+def _check_choices(scenario, duration, controller, realism):
+    """The explorer's arguments, checked as the CLI checks them (before any widget exists)."""
+    if isinstance(scenario, bool) or scenario not in SCENARIOS:
+        fail("scenario", scenario, f"one of {', '.join(map(str, SCENARIOS))}")
+    if controller not in CONTROLLERS:
+        fail("controller", controller, f"one of {', '.join(CONTROLLERS)}")
+    if realism not in REALISM:
+        fail("realism", realism, f"one of {', '.join(REALISM)}")
+    if isinstance(duration, bool) or not isinstance(duration, (int, float)):
+        fail("duration", duration, "a number of seconds in (0, 600]")
+    check_range("duration", duration, 0.0, 600.0, lo_open=True, hi_open=False)
+
+
 class Explorer:
     """The state behind :func:`explore`'s panel. Attributes a notebook (or a test) may use:
 
@@ -65,8 +78,7 @@ class Explorer:
     def __init__(self, scenario=1, *, duration=20.0, controller="afbc", realism="off",
                  gains_path="gains.json"):  # fmt: skip
         w = _require_widgets()
-        if realism not in REALISM:
-            fail("realism", realism, f"one of {', '.join(REALISM)}")
+        _check_choices(scenario, duration, controller, realism)
         self._w = w
         self.duration = duration
         self.gains_path = gains_path

@@ -95,7 +95,8 @@ def battery_preset_or_file(name_or_path) -> BatteryParams:
     if not str(name_or_path).endswith(".json") and not Path(name_or_path).exists():
         raise ValidationError(
             f"battery = {name_or_path!r} is invalid: expected a preset "
-            f"({', '.join(battery_presets.PRESETS)}) or a JSON file"
+            f"({', '.join(battery_presets.PRESETS)}) or a JSON file",
+            "battery",
         )
     return load_battery(name_or_path)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
+from quadjax._base.validation import check_count, fail
 from quadjax.loop import metrics
 
 #: Fixed margins (figure fractions) for the figures a sweep writes, in place of
@@ -342,6 +343,11 @@ def plot_sweep(result, bins: int = 6) -> dict:
     (when recorded)."""
     import pandas as pd
 
+    from quadjax.analysis.sweep import SweepResult
+
+    if not isinstance(result, SweepResult):
+        fail("result", type(result).__name__, "a SweepResult (quadjax.run_sweep or load_sweep)")
+    check_count("bins", bins, 100)
     df = result.to_pandas()
     df["pos_rms"] = metrics.pos_rms(df)
     figs = {}

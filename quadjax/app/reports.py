@@ -5,12 +5,14 @@ atomically (:mod:`quadjax._base.files`)."""
 from __future__ import annotations
 
 import dataclasses
+import zipfile
 from importlib.metadata import version
 from pathlib import Path
 
 import jax
 import numpy as np
 
+from quadjax._base import files
 from quadjax._base.files import save_figure, write_csv, write_json, write_npz
 from quadjax._base.numerics import finite_or_none
 from quadjax._base.validation import ValidationError
@@ -58,6 +60,9 @@ def load_sweep(folder):
     from quadjax.analysis.sweep import COLUMNS, SweepResult, SweepSpec
 
     folder = Path(folder)
+    if not folder.is_dir():
+        raise ValidationError(f"folder = {str(folder)!r}: not a folder (expected a sweep's "
+                              "--out)", "folder")  # fmt: skip
     summary = read_json(folder / "summary.json", "sweep summary")
     try:
         if (folder / "table.npz").exists():
@@ -73,13 +78,44 @@ def load_sweep(folder):
         spec = SweepSpec(cfg["count"], cfg["inertia_spread"], cfg["mass_spread"],
                          cfg["base_seed"], cfg.get("envelope", 0))  # fmt: skip
         controller = cfg["controller"]
-    except (OSError, KeyError, ValueError) as e:
-        raise ValidationError(f"sweep folder {folder}: not a sweep's output ({e})") from None
+    except (OSError, KeyError, ValueError, TypeError, EOFError, zipfile.BadZipFile) as e:
+        raise ValidationError(f"sweep folder {folder}: not a sweep's output ({e})",
+                              "folder") from None  # fmt: skip
+    _check_rows(folder, table, spec.count)
     envelope = None
     if (folder / "envelope.npz").exists():
         with np.load(folder / "envelope.npz") as z:
             envelope = {k: z[k] for k in z.files}
     return SweepResult(table, summary, spec, controller, envelope)
+
+
+def _check_rows(folder: Path, table: np.ndarray, count: int):
+    """The table holds one row of every column per flight of the run (run.json's count where
+    the folder has one), and so does metrics.csv: a folder that lost rows is refused."""
+    from quadjax.analysis.sweep import COLUMNS
+
+    run = folder / files.MANIFEST
+    if run.is_file():
+        rec = read_json(run, "sweep record")
+        spec = rec.get("fields", {}).get("spec", {}) if isinstance(rec, dict) else None
+        if not isinstance(spec, dict) or not isinstance(spec.get("count"), int):
+            raise ValidationError(f"sweep folder {folder}: its {files.MANIFEST} names no flight "
+                                  "count; not a sweep's record", "folder")  # fmt: skip
+        count = spec["count"]
+    where = f"sweep folder {folder}"
+    if table.ndim != 2 or table.shape != (count, len(COLUMNS)):
+        raise ValidationError(f"{where}: its table holds {table.shape[0] if table.ndim else 0} "
+                              f"rows of {table.shape[-1] if table.ndim else 0} columns, where "
+                              f"the run flew {count} flights of {len(COLUMNS)} columns; the "
+                              "folder is incomplete (run the sweep again)", "folder")  # fmt: skip
+    csv_path = folder / "metrics.csv"
+    if csv_path.is_file():
+        with open(csv_path, "rb") as f:
+            lines = sum(chunk.count(b"\n") for chunk in iter(lambda: f.read(1 << 20), b""))
+        if lines != count + 1:
+            raise ValidationError(f"{where}: metrics.csv holds {max(lines - 1, 0)} rows, where "
+                                  f"the run flew {count} flights; the file is incomplete "
+                                  "(table.npz holds every row)", "folder")  # fmt: skip
 
 
 def tune_spec_dict(spec) -> dict:

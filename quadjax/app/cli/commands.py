@@ -296,6 +296,8 @@ def cmd_tune(a) -> int:
 
 def cmd_compare(a) -> int:
     names = tuple(n.strip() for n in a.controllers.split(",") if n.strip())
+    comparison.check_compare(names, a.count, a.duration, a.inertia_spread, a.base_seed,
+                             a.envelope)  # fmt: skip
     gains = {"default": {}}
     if a.tuned_dir:
         gains["tuned"] = {
