@@ -315,7 +315,9 @@ class Metrics(_MetricsFields):
 
 #: The tracking-error metrics: meaningless once a flight has diverged (it is frozen where it
 #: diverged, so its errors stop growing; one frozen at the start flew no step at all).
-ERRORS = tuple(m.name for m in TABLE if m.name.startswith(("rms_", "max_err_", "max_pos_err")))
+ERRORS = tuple(
+    m.name for m in TABLE if m.name.startswith(("rms_", "max_err_", "max_pos_err", "tracking_"))
+)
 
 
 def as_reported(m):
