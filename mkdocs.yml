@@ -12,6 +12,7 @@ nav:
   - Modelling decisions: modelling.md
   - Architecture: architecture.md
   - Results: results.md
+  - Vehicles and paths: vehicles.md
   - Performance: performance.md
   - Robustness: robustness.md
   - Reliability: reliability.md

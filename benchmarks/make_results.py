@@ -294,6 +294,26 @@ def _performance() -> list:
     return out
 
 
+def _ci(f: dict) -> str:
+    if f["p"] is None:
+        return "no estimate"
+    hi = "-" if f["ci_high"] is None else f"{f['ci_high']:.2g}"
+    lo = "-" if f["ci_low"] is None else f"{f['ci_low']:.2g}"
+    return f"{f['p']:.2g} [{lo}, {hi}]"
+
+
+def _vehicles() -> list:
+    d = _json("vehicles.json")
+    out = ["| vehicle | gains | held-out: lost | mean / p95 position rms [m] | P(diverged), 95 % "
+           "interval |", "|---|---|---|---|---|"]  # fmt: skip
+    for r in d["rows"]:
+        for label, x in r["sets"].items():
+            h = x["held_out"]
+            out.append(f"| `{r['vehicle']}` | {label} | {h['diverged']} / {h['flights']} | "
+                       f"{h['pos_rms_mean']:.3f} / {h['pos_rms_p95']:.3f} | {_ci(x['failure'])} |")  # fmt: skip
+    return out
+
+
 TUNED = " && ".join(
     f"quadjax tune --controller {c} --scenario 2 --steps 30 --batch 16 --duration 10 "
     f"--out benchmarks/results/tuned/{c} --force"

@@ -8,9 +8,9 @@ from nbclient import NotebookClient
 from nbclient.exceptions import CellExecutionError
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
-# the default suite runs the paper's scenarios; the others (tuning, sweeps, controllers,
+# the default suite runs the paper's scenarios and a new vehicle at a small size; the others (tuning, sweeps, controllers,
 # worst cases, the explorer: a minute or more each) run with -m slow
-DEFAULT = {"01_paper_scenarios"}
+DEFAULT = {"01_paper_scenarios", "06_new_vehicle"}
 
 
 @pytest.mark.parametrize(

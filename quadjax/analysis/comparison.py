@@ -103,23 +103,27 @@ def compare(
     base_seed: int = HELD_OUT_SEED,
     envelope: int = 64,
     scenario3_duration: float | None = None,
+    vehicle=None,
     progress: bool = False,
 ) -> CompareResult:
     """Run every controller in ``controllers`` with each gains set of ``gains`` (``{label:
     {controller: gains or None}}``; None: its defaults; default ``{"default": {}}``) on
     scenario 2 and scenario 3. ``duration`` and ``scenario3_duration`` default to the
-    scenarios' own (60 s and 40 s)."""
+    scenarios' own (60 s and 40 s). ``vehicle``: the airframe every flight flies
+    (:func:`quadjax.loop.scenarios.with_vehicle`; default the paper's)."""
     gains = {"default": {}} if gains is None else gains
     spec = check_compare(controllers, count, duration, inertia_spread, base_seed, envelope)
     rows, sweeps = [], {}
     for label, per_controller in gains.items():
         for c in controllers:
             g = per_controller.get(c)
-            sc2 = build(2, duration=duration, controller=c, gains=g)
+            sc2 = build(2, duration=duration, controller=c, gains=g, vehicle=vehicle)
             r = run_sweep(sc2, spec, progress=progress)
             sweeps[c, label] = r
             rows.append(_row(c, label, 2, r))
-            m3 = flight_metrics(build(3, controller=c, gains=g, duration=scenario3_duration))
+            m3 = flight_metrics(
+                build(3, controller=c, gains=g, duration=scenario3_duration, vehicle=vehicle)
+            )
             one = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], m3)
             table3 = metrics_table([0], 0, [[1.4, 1.4, 1.4, 1.0]], one)  # one flight
             rows.append(_row(c, label, 3, SweepResult(table3, {}, SweepSpec(1, 0.0), c)))

@@ -160,12 +160,14 @@ class SweepResult:
 
 
 def describe(sc: Scenario) -> dict:
-    """The scenario as plain JSON: number, static config and every parameter."""
+    """The scenario as plain JSON: number, static config, every parameter (the vehicle's and
+    the reference's among them) and the reference function's name."""
     cfg = {f.name: getattr(getattr(sc.config, f.name), "value", getattr(sc.config, f.name))
            for f in dataclasses.fields(sc.config)}  # fmt: skip
     leaves = jax.tree_util.tree_flatten_with_path(sc.params)[0]
     params = {jax.tree_util.keystr(path): np.asarray(x, np.float64).tolist() for path, x in leaves}
-    return {"scenario": sc.number, "config": cfg, "params": params}
+    reference = getattr(sc.ref_fn, "__name__", repr(sc.ref_fn))
+    return {"scenario": sc.number, "config": cfg, "params": params, "reference": reference}
 
 
 @jit(static_argnames=("ref_fn", "config", "record", "probe_count"), options=whole_loop_options)

@@ -14,6 +14,7 @@ import numpy as np
 from quadjax._base.validation import ValidationError, check_positive, check_range, fail
 from quadjax.models.battery import check_battery
 from quadjax.models.controllers import Controller, get_controller
+from quadjax.models.vehicles import check_vehicle
 from quadjax.models.wind import check_wind
 from quadjax.params import SUBSYSTEMS, Params, PhysParams, Realism, SimConfig
 
@@ -122,6 +123,7 @@ def check_params(params: Params, config: SimConfig):
     """Validate a whole :class:`~quadjax.params.Params` (concrete values) for ``config``."""
     check_phys(params.plant, "plant")
     check_phys(params.nominal, "nominal")
+    check_vehicle(params.nominal, "vehicle")  # the vehicle the controller is told of
     check_gains(params.gains, get_controller(config.controller))
     check_wind(params.wind)
     check_battery(params.battery, config.battery_extraction)

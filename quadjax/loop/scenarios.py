@@ -4,6 +4,11 @@
 2. Scenario 1 under the Dryden gust.
 3. Spiral, 40 s, plant inertia (Ix, Iy, Iz) +40 %; controller and observer keep the nominal
    model.
+
+Any of them flies another vehicle (:mod:`quadjax.models.vehicles`: the plant and the
+nominal model both become the vehicle, and scenario 3's plant keeps its +40 %) and another
+reference (hover, waypoints, a function of time): :func:`build`'s ``vehicle`` and
+``reference``.
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ from collections.abc import Callable, Mapping
 
 from quadjax._base.validation import fail
 from quadjax.loop.checks import check_params, gains_from_mapping
-from quadjax.models import reference
+from quadjax.models import reference, vehicles
 from quadjax.models.controllers import get_controller
 from quadjax.params import REALISM, Gains, Params, PhysParams, SimConfig
 
@@ -61,6 +66,8 @@ def build(
     gains: Gains | Mapping | None = None,
     params: Params | None = None,
     record_every: int | None = None,
+    vehicle=None,
+    reference=None,
     **config_changes,
 ) -> Scenario:
     """A validated scenario with the given overrides (nothing is compiled here).
@@ -68,6 +75,10 @@ def build(
     ``gains`` is the controller's gains pytree or a mapping of gain names to arrays (any
     subset, as in a gains file); other keywords are :class:`~quadjax.params.SimConfig`
     fields. Switching ``controller`` without ``gains`` takes that controller's defaults.
+    ``vehicle``: a preset name of :data:`quadjax.models.vehicles.PRESETS`, a ``PhysParams``
+    or a mapping of its fields (:func:`with_vehicle`). ``reference``: ``"scenario"`` (its
+    own, the default), ``"hover"``, a :class:`~quadjax.models.reference.WaypointParams`, or
+    a pair ``(fn, params)`` of a function of time (:func:`with_reference`).
     Bad input raises :class:`~quadjax._base.validation.ValidationError` naming the field.
     """
     sc = scenario if isinstance(scenario, Scenario) else get_scenario(scenario)
@@ -95,8 +106,48 @@ def build(
         p = p._replace(gains=controller.gains())
     if gains is not None:
         p = p._replace(gains=gains_from_mapping(gains, controller, base=p.gains))
-    check_params(p, cfg)
-    return sc.replace(params=p, config=cfg)
+    sc = sc.replace(params=p)
+    if vehicle is not None:
+        sc = with_vehicle(sc, vehicle)
+    if reference is not None:
+        sc = with_reference(sc, reference)
+    check_params(sc.params, cfg)
+    return sc.replace(config=cfg)
+
+
+def with_vehicle(sc: Scenario, vehicle) -> Scenario:
+    """``sc`` flown by ``vehicle``: its plant and nominal model, with the scenario's own
+    perturbation of the plant kept (scenario 3: inertia x 1.4 of the nominal)."""
+    v = vehicles.get_vehicle(vehicle)
+    p = sc.params
+    ratio = [float(getattr(p.plant, n)) / float(getattr(p.nominal, n)) for n in ("ix", "iy", "iz")]
+    mass = float(p.plant.m) / float(p.nominal.m)
+    plant = v.scale_inertia(*ratio)._replace(m=v.m * mass)
+    return sc.replace(params=p._replace(plant=plant, nominal=v))
+
+
+#: The references by name: the scenario's own, or hover where it starts (z = 1 m).
+REFERENCES = ("scenario", "hover")
+
+
+def with_reference(sc: Scenario, ref) -> Scenario:
+    """``sc`` tracking ``ref``: ``"scenario"``, ``"hover"`` (at x = y = 0, z = 1 m, psi =
+    0: where every scenario starts), a :class:`~quadjax.models.reference.WaypointParams`,
+    or a pair ``(fn, params)`` of a function ``fn(t, params) -> (x, y, z, psi)``."""
+    if isinstance(ref, str):
+        if ref == "scenario":
+            return sc
+        if ref == "hover":
+            return sc.replace(params=sc.params._replace(reference=reference.HoverParams()),
+                              ref_fn=reference.hover)  # fmt: skip
+        fail("reference", ref, f"one of {', '.join(REFERENCES)}, a waypoint CSV (the CLI) or "
+             "WaypointParams")  # fmt: skip
+    if isinstance(ref, reference.WaypointParams):
+        return sc.replace(params=sc.params._replace(reference=ref), ref_fn=reference.waypoints)
+    if isinstance(ref, tuple) and len(ref) == 2 and callable(ref[0]):
+        return sc.replace(params=sc.params._replace(reference=ref[1]), ref_fn=ref[0])
+    fail("reference", type(ref).__name__, f"one of {', '.join(REFERENCES)}, WaypointParams "
+         "or a pair (fn, params)")  # fmt: skip
 
 
 def scenario_at(number, duration, realism: str, gains=None, **config):

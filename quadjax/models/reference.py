@@ -1,5 +1,5 @@
 r"""Reference trajectories: the paper's circle (scenario 1) and spiral (scenario 3), hover,
-and any user function of time.
+waypoints joined by a clamped cubic spline, and any user function of time.
 
 A reference is a function ``fn(t, params) -> (x, y, z, psi)`` (4,), with ``params`` a
 pytree of arrays (traced: changing them never recompiles). Its rates come from the
@@ -70,6 +70,54 @@ class HoverParams(NamedTuple):
 
 def hover(t, p: HoverParams):
     return jnp.stack([p.x, p.y, p.z, p.psi]) + 0.0 * t
+
+
+class WaypointParams(NamedTuple):
+    """Waypoints ``points`` (n, 4) of (x, y, z, psi) at ``times`` (n,) [s, m, rad], with the
+    spline's second derivatives at them, ``moments`` (n, 4) (:func:`waypoint_params`)."""
+
+    times: jax.Array
+    points: jax.Array
+    moments: jax.Array
+
+
+def waypoint_params(times, points) -> WaypointParams:
+    """The clamped cubic spline through ``points`` (n, 3 or 4: x, y, z[, psi]) at
+    increasing ``times`` (n,), n >= 2: it passes through every point at its time, has
+    continuous position, velocity and acceleration (C2), and starts and ends at rest (zero
+    velocity). Differentiable in ``times`` and ``points``: the moments come from one linear
+    solve (:func:`jax.numpy.linalg.solve`), so a notebook can optimise a path through whole
+    flights. docs/modelling.md §6 argues the choice."""
+    t = jnp.asarray(times)
+    y = jnp.asarray(points)
+    if y.shape[-1] == 3:
+        y = jnp.concatenate([y, jnp.zeros_like(y[:, :1])], axis=1)
+    h = jnp.diff(t)
+    n = t.shape[0]
+    slope = jnp.diff(y, axis=0) / h[:, None]
+    # A M = r, the clamped end conditions (zero velocity) in the first and last rows
+    diag = jnp.concatenate([2 * h[:1], 2 * (h[:-1] + h[1:]), 2 * h[-1:]])
+    a = jnp.diag(diag) + jnp.diag(h, 1) + jnp.diag(h, -1)
+    zero = jnp.zeros_like(slope[:1])
+    r = 6 * (jnp.concatenate([slope, zero]) - jnp.concatenate([zero, slope]))
+    moments = jnp.linalg.solve(a, r) if n > 1 else jnp.zeros_like(y)
+    return WaypointParams(t, y, moments)
+
+
+def waypoints(t, p: WaypointParams):
+    """The spline of :func:`waypoint_params` at ``t``; before the first time and after the
+    last it holds the end point (where the spline is at rest)."""
+    ts, y, m = p.times, p.points, p.moments
+    tc = jnp.clip(t, ts[0], ts[-1])
+    i = jnp.clip(jnp.searchsorted(ts, tc, side="right") - 1, 0, ts.shape[0] - 2)
+    t0, t1 = ts[i], ts[i + 1]
+    h = t1 - t0
+    a, b = t1 - tc, tc - t0
+    return (
+        (m[i] * a**3 + m[i + 1] * b**3) / (6 * h)
+        + (y[i] / h - m[i] * h / 6) * a
+        + (y[i + 1] / h - m[i + 1] * h / 6) * b
+    )
 
 
 def evaluate(fn, t, params):

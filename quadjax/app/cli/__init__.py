@@ -1,5 +1,5 @@
 """Command line: ``quadjax simulate | sweep | tune | compare | worst-case | sensitivity |
-failure-prob | battery``.
+failure-prob | battery | vehicle``.
 
 Bad input is reported as one line on stderr with exit status 2, before anything is
 compiled: the library's :class:`~quadjax._base.validation.ValidationError` names a field, and
@@ -20,7 +20,14 @@ from quadjax.analysis import (
     distributed,
 )
 from quadjax.app.cli.analyses import cmd_failure_prob, cmd_sensitivity, cmd_worst_case
-from quadjax.app.cli.commands import cmd_battery, cmd_compare, cmd_simulate, cmd_sweep, cmd_tune
+from quadjax.app.cli.commands import (
+    cmd_battery,
+    cmd_compare,
+    cmd_simulate,
+    cmd_sweep,
+    cmd_tune,
+    cmd_vehicle,
+)
 from quadjax.app.cli.parser import build_parser, flag_message, flags_of
 from quadjax.app.cli.runtime import (
     compilation_cache,
@@ -33,7 +40,7 @@ from quadjax.app.cli.runtime import (
 COMMANDS = {
     "simulate": cmd_simulate, "sweep": cmd_sweep, "tune": cmd_tune, "compare": cmd_compare,
     "battery": cmd_battery, "worst-case": cmd_worst_case, "sensitivity": cmd_sensitivity,
-    "failure-prob": cmd_failure_prob,
+    "failure-prob": cmd_failure_prob, "vehicle": cmd_vehicle,
 }  # fmt: skip
 
 

@@ -4,6 +4,7 @@ into a spec, running it and printing what it wrote."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 import zipfile
@@ -28,7 +29,8 @@ from quadjax.app.cli.runtime import _processes, _without, freeze_heap
 from quadjax.loop import disturbance, metrics
 from quadjax.loop.metrics import t_window
 from quadjax.loop.scenarios import get_scenario
-from quadjax.models import battery_presets, discharge
+from quadjax.models import battery_presets, discharge, vehicles
+from quadjax.models.controllers import get_controller
 from quadjax.params import Realism
 
 
@@ -62,9 +64,15 @@ def _build(a, number: int | None = None, **extra):
     number = a.scenario if number is None else number
     base = get_scenario(number).params  # validates the scenario number
     params = base._replace(battery=inputs.battery_preset_or_file(a.battery), realism=_realism(a))
-    gains = inputs.load_gains(a.gains, a.controller) if a.gains else None
+    vehicle = inputs.vehicle_preset_or_file(a.vehicle)
+    if a.gains == "similar":  # the defaults carried to the vehicle (docs/vehicles.md)
+        gains = vehicles.similar_gains(get_controller(a.controller).gains(), vehicle)
+    else:
+        gains = inputs.load_gains(a.gains, a.controller) if a.gains else None
     return api.build(
         number, duration=a.duration, gains=gains, params=params, controller=a.controller,
+        vehicle=vehicle,
+        reference=inputs.reference_of(a.reference),
         observer_xy=a.observer_xy, battery_extraction=a.battery_extraction,
         voltage_sag=a.voltage_sag, sensor_noise=a.sensor_noise is not None,
         rotor_lag=a.rotor_tau is not None, **extra,
@@ -298,6 +306,7 @@ def cmd_compare(a) -> int:
     names = tuple(n.strip() for n in a.controllers.split(",") if n.strip())
     comparison.check_compare(names, a.count, a.duration, a.inertia_spread, a.base_seed,
                              a.envelope)  # fmt: skip
+    vehicle = inputs.vehicle_preset_or_file(a.vehicle)
     gains = {"default": {}}
     if a.tuned_dir:
         gains["tuned"] = {
@@ -317,13 +326,14 @@ def cmd_compare(a) -> int:
                 "tuned_dir",
                 "envelope",
             )
-        },
+        }
+        | {"vehicle": vehicles.vehicle_to_dict(vehicle)},
     )
     print(f"quadjax compare: {', '.join(names)} ({', '.join(gains)} gains) on {a.count} draws of "
           f"scenario 2 and on scenario 3 -> {out}")  # fmt: skip
     result = comparison.compare(
         names, gains, count=a.count, duration=a.duration, inertia_spread=a.inertia_spread,
-        base_seed=a.base_seed, envelope=a.envelope, progress=True,
+        base_seed=a.base_seed, envelope=a.envelope, vehicle=vehicle, progress=True,
     )  # fmt: skip
     reports.write_compare(out, result)
     print(
@@ -361,4 +371,18 @@ def cmd_battery(a) -> int:
         out = _hold(a, a.out, settings)
         reports.write_battery(out, r, bp, settings, f"{name}, {load}:")
         print(f"  wrote {out}/discharge.csv, summary.json and discharge.png")
+    return 0
+
+
+def cmd_vehicle(a) -> int:
+    """The presets, or one vehicle as the JSON file a user starts from."""
+    if a.show is None:
+        print("quadjax vehicle: presets (quadjax vehicle --show NAME prints one as a file):")
+        for name, v in vehicles.PRESETS.items():
+            print(f"  {name:>12}: m {v.m:g} kg, arm {v.l:g} m, inertia {v.ix:.3g} / {v.iy:.3g} / "
+                  f"{v.iz:.3g} kg m^2, f_max {v.f_max:g} N per rotor "
+                  f"(thrust / weight {4 * v.f_max / (v.m * v.g):.2f})")  # fmt: skip
+        return 0
+    v = inputs.vehicle_preset_or_file(a.show)
+    print(json.dumps(vehicles.vehicle_to_dict(v), indent=2))
     return 0

@@ -18,7 +18,7 @@ from quadjax.analysis import (
 )
 from quadjax.analysis.sampling import HELD_OUT_SEED
 from quadjax.loop.scenarios import SCENARIOS
-from quadjax.models import battery_presets
+from quadjax.models import battery_presets, vehicles
 from quadjax.models.controllers import CONTROLLERS
 from quadjax.params import (
     ROTOR_TAU_TYPICAL,
@@ -119,11 +119,19 @@ def _common(p, scenario_default: int, scenario_list: bool = False):
     p.add_argument(
         "--duration", type=float, default=None, help="flight length [s] (the scenario's)"
     )
+    _vehicle_flag(p)
+    p.add_argument("--reference", default="scenario", metavar="scenario|hover|CSV",
+                   help="what to track: the scenario's own path, hover (x = y = 0, z = 1 m), "
+                   "or a waypoint CSV with the header t,x,y,z[,psi] (s, m, rad), joined by a "
+                   "clamped cubic spline")  # fmt: skip
     p.add_argument("--controller", choices=tuple(CONTROLLERS), default="afbc",
                    help="the controller in the loop")  # fmt: skip
     p.add_argument(
-        "--gains", default=None, help="JSON file with any subset of the controller's gains"
-    )
+        "--gains", default=None, metavar="FILE|similar",
+        help="JSON file with any subset of the controller's gains, or similar: the defaults "
+        "carried to --vehicle by dynamic similarity (the AFBC's input-unit gains scaled by "
+        "the input-gain ratio; docs/vehicles.md)",
+    )  # fmt: skip
     p.add_argument(
         "--observer-xy", choices=_values(ObserverXY), default=ObserverXY.VIRTUAL.value,
         help="observer x/y channels: virtual (the paper's Eq 37, u5/u6) or thrust "
@@ -170,7 +178,7 @@ def _extraction(p):
 
 #: One line on the command line's help.
 DESCRIPTION = ("Command line: quadjax simulate | sweep | tune | compare | worst-case | "
-               "sensitivity | failure-prob | battery.")  # fmt: skip
+               "sensitivity | failure-prob | battery | vehicle.")  # fmt: skip
 
 
 def build_parser() -> _Parser:
@@ -250,8 +258,21 @@ def _failure_prob_flags(p):
                     "last level or batch, mc from its finished chunks (form and is start over)")  # fmt: skip
 
 
+def _vehicle_flag(p):
+    p.add_argument("--vehicle", default="paper", metavar="PRESET|FILE",
+                   help=f"the airframe: a preset ({', '.join(vehicles.PRESETS)}: the paper's "
+                   "0.486 kg quad, the Crazyflie 2.x, a 1.5 kg 450 mm quad) or a JSON file of "
+                   "PhysParams' fields (quadjax vehicle --show NAME prints one to start from)")  # fmt: skip
+
+
+def _vehicle_command_flags(p):
+    p.add_argument("--show", default=None, metavar="PRESET|FILE",
+                   help="print a preset (or a checked file) as a vehicle file")  # fmt: skip
+
+
 def _compare_flags(p):
     p.add_argument("--controllers", default=",".join(CONTROLLERS), help="comma-separated names")
+    _vehicle_flag(p)
     _flags(p, sweep.SweepSpec, "count", count=1000)
     p.add_argument("--duration", type=float, default=None, help="scenario 2 flight length [s] (60)")
     _flags(p, sweep.SweepSpec, "inertia_spread", "base_seed", base_seed=HELD_OUT_SEED)
@@ -294,6 +315,7 @@ COMMAND_FLAGS = {
     "compare": ("every controller on the same sweep of scenario 2 and on scenario 3: "
         "compare.csv, summary.json, figures", _compare_flags),
     "battery": ("discharge the pack alone at constant current or power to its cut-off", _battery_flags),
+    "vehicle": ("the vehicle presets, or one as a vehicle file (--show)", _vehicle_command_flags),
 }  # fmt: skip
 
 
