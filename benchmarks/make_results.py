@@ -296,7 +296,7 @@ def _performance() -> list:
 
 def _ci(f: dict) -> str:
     if f["p"] is None:
-        return "no estimate"
+        return f"none seen in {f['flights']} flights ({f['method']})"
     hi = "-" if f["ci_high"] is None else f"{f['ci_high']:.2g}"
     lo = "-" if f["ci_low"] is None else f"{f['ci_low']:.2g}"
     return f"{f['p']:.2g} [{lo}, {hi}]"
@@ -347,6 +347,7 @@ TABLES = {
     "tuning-across": Table(
         ("python benchmarks/tuning_report.py",), ("tuning_report.json",), _across
     ),  # fmt: skip
+    "vehicles": Table(("python benchmarks/vehicles.py",), ("vehicles.json",), _vehicles),
     "performance": Table(
         ("python benchmarks/throughput.py",), ("throughput_full.json",), _performance
     ),  # fmt: skip

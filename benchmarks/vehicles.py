@@ -15,6 +15,7 @@ over 2000 flights of 20 s. Writes
 from __future__ import annotations
 
 import json
+import platform
 import subprocess
 import sys
 import tempfile
@@ -81,15 +82,14 @@ def main():
         for v in VEHICLES:
             print(f"vehicles: {v}", flush=True)
             rows.append(run_vehicle(v, Path(tmp) / v))
-    out = {"rows": rows, "machine": {"processor": __import__("platform").machine(),
-                                     "jax": jax.__version__, "devices": len(jax.devices())}}  # fmt: skip
+    machine = {"machine": platform.machine(), "jax": jax.__version__, "devices": len(jax.devices())}
+    out = {"rows": rows, **machine}
     OUT.write_text(json.dumps(out, indent=1) + "\n")
     for r in rows:
-        a, b = r["paper"]["held_out"], r["tuned"]["held_out"]
-        print(
-            f"{r['vehicle']}: paper {a['diverged']} lost, rms {a['pos_rms_mean']:.3f} m; "
-            f"tuned {b['diverged']} lost, rms {b['pos_rms_mean']:.3f} m"
-        )
+        for label, d in r["sets"].items():
+            h = d["held_out"]
+            print(f"{r['vehicle']} {label}: {h['diverged']} of {h['flights']} lost, mean rms "
+                  f"{h['pos_rms_mean']:.3f} m")  # fmt: skip
 
 
 if __name__ == "__main__":

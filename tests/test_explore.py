@@ -46,6 +46,13 @@ def test_animate_writes_a_gif_of_the_flight(tmp_path):
     path = quadjax.animate(quadjax.simulate(1, duration=3), tmp_path / "a.gif")
     with Image.open(path) as im:
         assert im.format == "GIF" and im.n_frames > 10
+        delays = []
+        for i in range(im.n_frames):
+            im.seek(i)
+            delays.append(im.info["duration"])
+        # real time: the frames are 70 ms of flight apart (15 fps in whole hundredths) and
+        # each plays for 70 ms, so the 3 s flight plays in 3 s
+        assert set(delays) == {70} and im.n_frames == len(np.arange(0, 3 + 1e-9, 0.07))
     with pytest.raises(quadjax.ValidationError, match="path"):
         quadjax.animate(quadjax.simulate(1, duration=0.5), tmp_path / "a.png")
 

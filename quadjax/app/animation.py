@@ -23,11 +23,22 @@ def _rotation(phi, theta, psi):
     return r
 
 
+def frame_interval(fps: int, suffix: str = ".gif") -> float:
+    """The time between frames [s], of the flight and of the playback alike. A GIF stores
+    its delays in hundredths of a second, so there it is ``1 / fps`` rounded to whole
+    hundredths (15 fps: 70 ms, 14.3 fps), and both the frames' spacing in flight time and
+    the playback use that, so the animation plays in real time. An MP4 keeps ``1 / fps``."""
+    if suffix != ".gif":
+        return 1.0 / fps
+    return max(2, round(100 / fps)) / 100
+
+
 def animate(flight, path, *, fps: int = 15, seconds: float | None = None, dpi: int = 70,
             arm: float | None = None) -> Path:  # fmt: skip
     """A 3-D animation of ``flight`` written to ``path`` (``.gif``, or ``.mp4`` where ffmpeg
     exists): the body frame, the reference path and the trail, with the time and tilt. One
-    frame every ``1 / fps`` s of flight (of the first ``seconds`` if given)."""
+    frame every :func:`frame_interval` (``1 / fps`` s, in a GIF rounded to its hundredths)
+    of flight (of the first ``seconds`` if given), played at the same pace: real time."""
     import matplotlib.pyplot as plt
     from matplotlib import animation
 
@@ -51,7 +62,8 @@ def animate(flight, path, *, fps: int = 15, seconds: float | None = None, dpi: i
     s = flight.samples
     t = np.asarray(s.t)
     end = t[-1] if seconds is None else min(t[-1], seconds)
-    frames = np.searchsorted(t, np.arange(0.0, end + 1e-9, 1.0 / fps))
+    frame_s = frame_interval(fps, path.suffix)
+    frames = np.searchsorted(t, np.arange(0.0, end + 1e-9, frame_s))
     frames = frames[frames < len(t)]
     pos, ref = np.asarray(s.pos), np.asarray(s.pos_ref)
     att = np.asarray(s.att)
@@ -88,7 +100,7 @@ def animate(flight, path, *, fps: int = 15, seconds: float | None = None, dpi: i
         return trail, arm1, arm2, up, text
 
     anim = animation.FuncAnimation(fig, draw, frames=frames, blit=False)
-    writer = (animation.PillowWriter(fps=fps) if path.suffix == ".gif"
+    writer = (animation.PillowWriter(fps=1.0 / frame_s) if path.suffix == ".gif"
               else animation.FFMpegWriter(fps=fps))  # fmt: skip
     with files.atomic_path(path, keep_suffix=True) as tmp:
         anim.save(str(tmp), writer=writer)

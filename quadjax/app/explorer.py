@@ -17,9 +17,9 @@ saved as a GIF (pillow) or an MP4 (where ffmpeg exists).
 
 from __future__ import annotations
 
+import io
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +37,40 @@ from quadjax.params import REALISM, SUBSYSTEMS, as_arrays
 #: Interval between plotted samples [s]: coarse enough that a redraw stays well under a
 #: second for a 20 s flight, fine enough for the paper's plots.
 PLOT_DT = 0.02
+#: The panel's sizes: every slider's box is at least this wide (its track 150 px or more
+#: beside the label and the readout), and the grid puts as many in a row as the
+#: notebook's width holds (two in a 1000 px notebook, three from 1040 px).
+SLIDER_MIN_PX, LABEL_PX = 330, 90
+FIGURE_DPI = 80
+
+
+def png_of(fig) -> bytes:
+    """``fig`` drawn once by Agg and packed as a quickly compressed PNG: half the time of
+    ``savefig``, which lays the figure out and draws it a second time."""
+    from PIL import Image
+
+    fig.canvas.draw()
+    rgba = Image.frombuffer("RGBA", fig.canvas.get_width_height(), fig.canvas.buffer_rgba())
+    buf = io.BytesIO()
+    rgba.save(buf, "PNG", compress_level=1)
+    return buf.getvalue()
+
+
+def _grid(w, children):
+    """A grid that reflows: as many columns of at least SLIDER_MIN_PX as the width holds."""
+    return w.GridBox(children, layout=w.Layout(
+        grid_template_columns=f"repeat(auto-fill, minmax({SLIDER_MIN_PX}px, 1fr))",
+        grid_gap="2px 12px", width="100%",
+    ))  # fmt: skip
+
+
+def _section(w, title: str):
+    return w.HTML(f"<b>{title}</b>", layout=w.Layout(margin="6px 0 0 0"))
+
+
+def _flow(w, children):
+    """A row that wraps at the notebook's edge."""
+    return w.HBox(children, layout=w.Layout(flex_flow="row wrap", width="100%"))
 
 
 def _require_widgets():
@@ -90,14 +124,17 @@ class Explorer:
         }  # fmt: skip
         self._build_scenario()
         self.sliders = {}
-        self._gain_box = w.VBox()
+        self._gain_box = w.VBox(layout=w.Layout(width="100%"))
         self._make_gain_sliders()
+        wide = {"layout": w.Layout(width="auto", min_width=f"{SLIDER_MIN_PX}px"),
+                "style": {"description_width": f"{LABEL_PX}px"}}  # fmt: skip
         other = {
             **{f"inertia_{a}": w.FloatSlider(value=1.0, min=0.5, max=1.5, step=0.01,
-                                             description=f"I{a} factor") for a in "xyz"},
+                                             description=f"I{a} factor", **wide) for a in "xyz"},
             "gust_scale": w.FloatSlider(value=1.0, min=0.0, max=3.0, step=0.05,
-                                        description="gust scale"),
-            "seed": w.BoundedIntText(value=0, min=0, max=2**31 - 1, description="gust seed"),
+                                        description="gust scale", **wide),
+            "seed": w.BoundedIntText(value=0, min=0, max=2**31 - 1, description="gust seed",
+                                     **wide),
         }  # fmt: skip
         self.sliders.update(other)
         for s in other.values():
@@ -106,14 +143,15 @@ class Explorer:
             p.observe(self._picked, names="value")
         self.save_button = w.Button(description="save gains", icon="save")
         self.save_button.on_click(lambda _: self.save_gains())
-        self.status = w.Label()
-        self.output = w.Output()
+        self.status = w.HTML(layout=w.Layout(width="auto"))
+        self.image = w.Image(format="png", layout=w.Layout(width="100%", max_width="1100px"))
         self._make_figure()
         self.widget = w.VBox([
-            w.HBox(list(self.pickers.values())),
-            w.HBox([self._gain_box, w.VBox([*other.values(), self.save_button, self.status])]),
-            self.output,
-        ])  # fmt: skip
+            _flow(w, [*self.pickers.values(), self.save_button]), self._gain_box,
+            _section(w, "plant and gusts"), _grid(w, list(other.values())), self.status,
+            self.image,
+        ], layout=w.Layout(width="100%"))  # fmt: skip
+        self._honest_controls()
         self.refly()
 
     # -- building ---------------------------------------------------------------------
@@ -125,32 +163,51 @@ class Explorer:
         )  # fmt: skip
 
     def _make_gain_sliders(self):
+        """One log-scale slider per gain and channel, in two groups, each under its heading
+        and all in view: the attitude loops (phi, theta, psi) and the position loops (z, x,
+        y)."""
         w = self._w
         ctrl = get_controller(str(self.pickers["controller"].value))
         gains = self.scenario.params.gains
         for k in [k for k in self.sliders if "." in k]:
             del self.sliders[k]
-        rows = []
+        groups = {"attitude": [], "position": []}
         for name in ctrl.tunable:
             values = np.asarray(getattr(gains, name), float)
             labels = SUBSYSTEMS if values.shape == (6,) else [str(i) for i in range(len(values))]
-            row = []
-            for sub, v in zip(labels, values, strict=True):
-                s = w.FloatLogSlider(value=v, base=10, min=np.log10(v) - 1.5,
-                                     max=np.log10(v) + 1.5, step=0.01,
-                                     description=f"{name} {sub}", readout_format=".3g",
-                                     layout=w.Layout(width="260px"))  # fmt: skip
+            for i, (sub, v) in enumerate(zip(labels, values, strict=True)):
+                s = w.FloatLogSlider(
+                    value=v, base=10, min=np.log10(v) - 1.5, max=np.log10(v) + 1.5, step=0.01,
+                    description=f"{name} {sub}", readout_format=".3g", continuous_update=False,
+                    layout=w.Layout(width="auto", min_width=f"{SLIDER_MIN_PX}px"),
+                    style={"description_width": f"{LABEL_PX}px"},
+                )  # fmt: skip
                 s.observe(self._changed, names="value")
                 self.sliders[f"{name}.{sub}"] = s
-                row.append(s)
-            rows.append(w.HBox(row))
-        self._gain_box.children = rows
+                groups["attitude" if i < 3 else "position"].append(s)
+        self._gain_box.children = [
+            _section(w, "attitude loops (phi, theta, psi)"), _grid(w, groups["attitude"]),
+            _section(w, "position loops (z, x, y)"), _grid(w, groups["position"]),
+        ]  # fmt: skip
+
+    def _honest_controls(self):
+        """Disable, with a tooltip saying why, what cannot act in this scenario."""
+        gusts = self.scenario.config.wind
+        why = "" if gusts else (f"scenario {self.pickers['scenario'].value} has no gusts: "
+                                "pick scenario 2 to fly them")  # fmt: skip
+        for key in ("gust_scale", "seed"):
+            self.sliders[key].disabled = not gusts
+            self.sliders[key].tooltip = why
 
     def _make_figure(self):
-        import matplotlib.pyplot as plt  # deferred: matplotlib loads with the explorer
+        # a Figure of its own, never pyplot's: a notebook then shows no static copy of it
+        # beside the panel, and no session outside one prints its repr
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
 
-        with plt.ioff():
-            fig, axes = plt.subplots(2, 2, figsize=(11, 6))
+        fig = Figure(figsize=(11, 6), dpi=FIGURE_DPI)
+        FigureCanvasAgg(fig)
+        axes = fig.subplots(2, 2)
         self.figure, self.axes, self.lines = fig, axes, {}
         t = [0.0]
         panels = [
@@ -201,15 +258,13 @@ class Explorer:
         self.flight = api.Flight(to_np(samples), to_np(m), sc, int(self.sliders["seed"].value))
         self._redraw()
         self.last_redraw_s = time.perf_counter() - t0
-        m = self.flight.summary()
-        row = SimpleNamespace(**m)
-        self.status.value = (f"pos rms {metrics.pos_rms(row):.4f} m, max tilt "
-                             f"{metrics.max_tilt(row):.1f} deg"
-                             f"{', DIVERGED' if m['diverged'] else ''} ({self.last_redraw_s:.2f} s)")  # fmt: skip
+        m = self.flight.metrics  # the flight's own values (a diverged one's, as it flew)
+        self.status.value = (f"pos rms {float(metrics.pos_rms(m)):.4f} m, max tilt "
+                             f"{float(metrics.max_tilt(m)):.1f} deg"
+                             f"{', DIVERGED' if bool(m.diverged) else ''} "
+                             f"({self.last_redraw_s:.2f} s)")  # fmt: skip
 
     def _redraw(self):
-        from IPython.display import display
-
         s = self.flight.samples
         t = s.t
         series = {
@@ -226,17 +281,20 @@ class Explorer:
         for ax in self.axes.flat:
             ax.relim()
             ax.autoscale_view()
-        self.output.clear_output(wait=True)
-        with self.output:
-            display(self.figure)
+        self.image.value = png_of(self.figure)  # the plots live inside the panel only
 
     def _changed(self, _change):
         self.refly()
 
     def _picked(self, change):
+        config = self.scenario.config
         self._build_scenario()
+        if self.scenario.config != config:  # another loop: compiled once, said first
+            self.status.value = (f"compiling the flight for {change['owner'].description} "
+                                 f"{change['new']} (once; sliders never recompile) ...")  # fmt: skip
         if change["owner"] is self.pickers["controller"]:
             self._make_gain_sliders()
+        self._honest_controls()
         self.refly()
 
     def save_gains(self, path=None) -> Path:
