@@ -100,8 +100,10 @@ def animate(flight, path, *, fps: int = 15, seconds: float | None = None, dpi: i
         return trail, arm1, arm2, up, text
 
     anim = animation.FuncAnimation(fig, draw, frames=frames, blit=False)
-    writer = (animation.PillowWriter(fps=1.0 / frame_s) if path.suffix == ".gif"
-              else animation.FFMpegWriter(fps=fps))  # fmt: skip
+    if path.suffix == ".gif":  # a float rate, for delays in whole hundredths
+        writer = animation.PillowWriter(fps=1.0 / frame_s)  # pyright: ignore[reportArgumentType]
+    else:
+        writer = animation.FFMpegWriter(fps=fps)
     with files.atomic_path(path, keep_suffix=True) as tmp:
         anim.save(str(tmp), writer=writer)
     plt.close(fig)
