@@ -27,6 +27,7 @@ from quadjax.analysis.sweep import SweepResult, SweepSpec, run_sweep
 from quadjax.analysis.tuning import TuneResult, TuneSpec, tune
 from quadjax.app.animation import animate
 from quadjax.app.api import Flight, build, plot_flight, simulate, worst_case
+from quadjax.app.dashboard import explore_sweep
 from quadjax.app.explorer import explore
 from quadjax.app.inputs import load_battery, load_gains, save_gains
 from quadjax.app.reports import (
@@ -63,7 +64,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BATTERY_PRESETS", "BatteryExtraction", "BatteryParams", "CONTROLLERS", "Disturbance",
-    "FailureSpec", "Flight", "Gains", "SensitivitySpec", "SweepResult", "animate", "explore",
+    "FailureSpec", "Flight", "Gains", "SensitivitySpec", "SweepResult", "animate", "explore", "explore_sweep",
     "failure_probability", "FailureProbability", "Sensitivity", "WorstCase",
     "load_failure_probability", "load_sensitivity", "load_worst_case", "estimate_probability", "ProbabilityEstimate", "load_sweep", "plot_sweep", "WorstCaseSpec", "sensitivity", "worst_case",
     "GustCoupling", "InitialConditions", "Integrator", "Metrics", "ObserverXY", "Params",

@@ -85,3 +85,36 @@ def test_a_sweep_is_a_frame_and_its_folder_loads_back(tmp_path, capsys):
 def test_cli_simulate_animate(tmp_path):
     assert main(["simulate", "--duration", "1", "--animate", "--out", str(tmp_path / "o")]) == 0
     assert (tmp_path / "o" / "animation.gif").stat().st_size > 1000
+
+
+def test_the_sweep_dashboard_flies_a_clicked_flight_again():
+    """A click on a sweep's scatter flies that row again: its metrics are the row's (the
+    gust key and factors drawn as the sweep drew them), and its traces are drawn; a worst
+    case opens the same way."""
+    pytest.importorskip("ipympl")
+    from quadjax.analysis import sampling
+    from quadjax.loop import disturbance, metrics
+
+    sc = quadjax.build(2, duration=1.0)
+    r = quadjax.run_sweep(sc, quadjax.SweepSpec(6, 0.4, base_seed=11))
+    drawn = sampling.draw_disturbance(11, np.array([3]), 0.4, 0.0,
+                                      quadjax.params.as_arrays(sc.params), sc.config)  # fmt: skip
+    w = quadjax.explore_sweep(r, scenario=sc, worst={"row 3": disturbance.take(drawn, 0)})
+    d = w.dashboard
+    assert len(d.ax.collections) == 3  # healthy, diverged, the worst case's star
+    for i in (0, 4):
+        f = d.open(i)
+        for name in ("rms_x", "max_pos_err", "energy_j"):
+            np.testing.assert_allclose(getattr(f.metrics, name), r.column(name)[i], rtol=1e-5)
+        assert d.image.value[:4] == b"\x89PNG" and "flight" in d.status.value
+
+    class Pick:  # what ipympl hands the callback for a click on the healthy points
+        artist, ind = d.ax.collections[0], [2]
+
+    d._picked(Pick)
+    np.testing.assert_allclose(d.flight.metrics.rms_y, r.column("rms_y")[2], rtol=1e-5)
+    d.open("row 3")  # a worst case opens as a row does: here row 3's own disturbance
+    assert "row 3" in d.status.value
+    np.testing.assert_allclose(d.flight.metrics.rms_x, r.column("rms_x")[3], rtol=1e-5)
+    d.pickers["x"].value = "energy_j"  # another axis redraws the scatter
+    assert d.ax.get_xlabel() == "energy_j" and metrics.pos_rms(d.flight.metrics) >= 0

@@ -96,6 +96,61 @@ def _check_choices(scenario, duration, controller, realism):
     check_range("duration", duration, 0.0, 600.0, lo_open=True, hi_open=False)
 
 
+class Traces:
+    """The paper's tracking, error, attitude and force plots of one flight, drawn by Agg
+    into PNG bytes (:meth:`show`). A Figure of its own, never pyplot's: a notebook then
+    shows no static copy of it beside a panel, and no session outside one prints its repr.
+    ``lines`` holds the lines by name (``"x"``, ``"x_ref"``, ``"error_x"``, ``"phi"``,
+    ``"F1"``, ...)."""
+
+    def __init__(self, figsize=(11, 6)):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        fig = Figure(figsize=figsize, dpi=FIGURE_DPI)
+        FigureCanvasAgg(fig)
+        axes = fig.subplots(2, 2)
+        self.figure, self.axes, self.lines = fig, axes, {}
+        t = [0.0]
+        panels = [
+            (axes[0, 0], "position [m]", [("x", "C0"), ("y", "C1"), ("z", "C2")], True),
+            (axes[0, 1], "position error [m]", [("error_x", "C0"), ("error_y", "C1"),
+                                                ("error_z", "C2")], False),
+            (axes[1, 0], "attitude [deg]", [("phi", "C0"), ("theta", "C1"), ("psi", "C2")], True),
+            (axes[1, 1], "rotor force [N]", [(f"F{j}", f"C{j - 1}") for j in range(1, 5)], False),
+        ]  # fmt: skip
+        for ax, ylabel, names, with_ref in panels:
+            for name, c in names:
+                (self.lines[name],) = ax.plot(t, t, color=c, lw=1.0, label=name)
+                if with_ref:
+                    (self.lines[f"{name}_ref"],) = ax.plot(t, t, color=c, lw=1.0, ls="--")
+            ax.set_ylabel(ylabel)
+            ax.set_xlabel("t [s]")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="upper right")
+        fig.tight_layout()
+
+    def show(self, flight) -> bytes:
+        """Set the lines to ``flight``'s recorded samples and draw: PNG bytes."""
+        s = flight.samples
+        t = s.t
+        series = {
+            **{a: s.pos[:, i] for i, a in enumerate("xyz")},
+            **{f"{a}_ref": s.pos_ref[:, i] for i, a in enumerate("xyz")},
+            **{f"error_{a}": s.pos[:, i] - s.pos_ref[:, i] for i, a in enumerate("xyz")},
+            **{a: np.degrees(s.att[:, i]) for i, a in enumerate(("phi", "theta", "psi"))},
+            **{f"{a}_ref": np.degrees(s.att_ref[:, i])
+               for i, a in enumerate(("phi", "theta", "psi"))},
+            **{f"F{j + 1}": s.forces[:, j] for j in range(4)},
+        }  # fmt: skip
+        for name, y in series.items():
+            self.lines[name].set_data(t, y)
+        for ax in self.axes.flat:
+            ax.relim()
+            ax.autoscale_view()
+        return png_of(self.figure)
+
+
 class Explorer:
     """The state behind :func:`explore`'s panel. Attributes a notebook (or a test) may use:
 
@@ -200,33 +255,8 @@ class Explorer:
             self.sliders[key].tooltip = why
 
     def _make_figure(self):
-        # a Figure of its own, never pyplot's: a notebook then shows no static copy of it
-        # beside the panel, and no session outside one prints its repr
-        from matplotlib.backends.backend_agg import FigureCanvasAgg
-        from matplotlib.figure import Figure
-
-        fig = Figure(figsize=(11, 6), dpi=FIGURE_DPI)
-        FigureCanvasAgg(fig)
-        axes = fig.subplots(2, 2)
-        self.figure, self.axes, self.lines = fig, axes, {}
-        t = [0.0]
-        panels = [
-            (axes[0, 0], "position [m]", [("x", "C0"), ("y", "C1"), ("z", "C2")], True),
-            (axes[0, 1], "position error [m]", [("error_x", "C0"), ("error_y", "C1"),
-                                                ("error_z", "C2")], False),
-            (axes[1, 0], "attitude [deg]", [("phi", "C0"), ("theta", "C1"), ("psi", "C2")], True),
-            (axes[1, 1], "rotor force [N]", [(f"F{j}", f"C{j - 1}") for j in range(1, 5)], False),
-        ]  # fmt: skip
-        for ax, ylabel, names, with_ref in panels:
-            for name, c in names:
-                (self.lines[name],) = ax.plot(t, t, color=c, lw=1.0, label=name)
-                if with_ref:
-                    (self.lines[f"{name}_ref"],) = ax.plot(t, t, color=c, lw=1.0, ls="--")
-            ax.set_ylabel(ylabel)
-            ax.set_xlabel("t [s]")
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7, loc="upper right")
-        fig.tight_layout()
+        self.traces = Traces()
+        self.figure, self.axes, self.lines = self.traces.figure, self.traces.axes, self.traces.lines
 
     # -- flying -------------------------------------------------------------------------
 
@@ -265,23 +295,7 @@ class Explorer:
                              f"({self.last_redraw_s:.2f} s)")  # fmt: skip
 
     def _redraw(self):
-        s = self.flight.samples
-        t = s.t
-        series = {
-            **{a: s.pos[:, i] for i, a in enumerate("xyz")},
-            **{f"{a}_ref": s.pos_ref[:, i] for i, a in enumerate("xyz")},
-            **{f"error_{a}": s.pos[:, i] - s.pos_ref[:, i] for i, a in enumerate("xyz")},
-            **{a: np.degrees(s.att[:, i]) for i, a in enumerate(("phi", "theta", "psi"))},
-            **{f"{a}_ref": np.degrees(s.att_ref[:, i])
-               for i, a in enumerate(("phi", "theta", "psi"))},
-            **{f"F{j + 1}": s.forces[:, j] for j in range(4)},
-        }  # fmt: skip
-        for name, y in series.items():
-            self.lines[name].set_data(t, y)
-        for ax in self.axes.flat:
-            ax.relim()
-            ax.autoscale_view()
-        self.image.value = png_of(self.figure)  # the plots live inside the panel only
+        self.image.value = self.traces.show(self.flight)  # the plots live inside the panel only
 
     def _changed(self, _change):
         self.refly()

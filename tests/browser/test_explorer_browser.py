@@ -172,6 +172,9 @@ def test_notebook_00_in_a_real_browser(lab):
             errors = [o for o in outputs if "Traceback (most recent call last)" in o
                       or re.search(r"^\w+Error\b", o, re.M)]  # fmt: skip
             assert not errors, errors[0][:2000]
+            # every widget rendered (the explorer and the sweep dashboard's ipympl canvas)
+            broken = [o for o in outputs if "Error displaying widget" in o]
+            assert not broken, broken[0][:500]
 
             # the explorer's cell: its only image is the panel's own
             cell = page.locator(".jp-CodeCell", has_text="quadjax.explore(").first
