@@ -139,13 +139,15 @@ def with_reference(sc: Scenario, ref) -> Scenario:
             return sc
         if ref == "hover":
             return sc.replace(params=sc.params._replace(reference=reference.HoverParams()),
-                              ref_fn=reference.hover)  # fmt: skip
+                              ref_fn=reference.hover, title=f"{sc.title}, tracking hover")  # fmt: skip
         fail("reference", ref, f"one of {', '.join(REFERENCES)}, a waypoint CSV (the CLI) or "
              "WaypointParams")  # fmt: skip
     if isinstance(ref, reference.WaypointParams):
-        return sc.replace(params=sc.params._replace(reference=ref), ref_fn=reference.waypoints)
+        return sc.replace(params=sc.params._replace(reference=ref), ref_fn=reference.waypoints,
+                          title=f"{sc.title}, tracking waypoints")  # fmt: skip
     if isinstance(ref, tuple) and len(ref) == 2 and callable(ref[0]):
-        return sc.replace(params=sc.params._replace(reference=ref[1]), ref_fn=ref[0])
+        return sc.replace(params=sc.params._replace(reference=ref[1]), ref_fn=ref[0],
+                          title=f"{sc.title}, tracking {getattr(ref[0], '__name__', 'a path')}")  # fmt: skip
     fail("reference", type(ref).__name__, f"one of {', '.join(REFERENCES)}, WaypointParams "
          "or a pair (fn, params)")  # fmt: skip
 

@@ -268,6 +268,13 @@ def cmd_tune(a) -> int:
     resume = a.resume and not (started and not (out / tuning.CHECKPOINT).exists())
     extra = [n for n, on in (("sensor noise", scs[0].config.sensor_noise),
                              ("rotor lag", scs[0].config.rotor_lag)) if on]  # fmt: skip
+    ratio = vehicles.input_gains(scs[0].params.nominal) / vehicles.input_gains(
+        vehicles.PRESETS["paper"]
+    )
+    if a.gains is None and a.controller == "afbc" and max(ratio.max(), 1 / ratio.min()) > 3:
+        print(f"quadjax tune: note: this vehicle answers up to {max(ratio.max(), 1 / ratio.min()):.0f} "
+              "times as strongly (or weakly) as the paper's to the AFBC's inputs; "
+              "--gains similar starts from the paper's gains carried to it (docs/vehicles.md)")  # fmt: skip
     print(f"quadjax tune: scenario {label}, {a.controller}, {a.method}, {spec.steps} steps of "
           f"{spec.batch} flights of {scs[0].config.duration:g} s"
           f"{' with ' + ' and '.join(extra) if extra else ''} -> {out}")  # fmt: skip
