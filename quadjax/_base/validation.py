@@ -62,6 +62,26 @@ def check_count(field, value, most: int | None = None, why: str = ""):
     return int(value)
 
 
+def check_keys(d, source: str, allowed, required=()):
+    """``d`` a mapping whose keys are among ``allowed`` and include ``required``; else a
+    :class:`ValidationError` naming ``source``, the first offending key and what is
+    expected (the input files' shared check: gains, noise, battery, vehicle)."""
+    from collections.abc import Mapping
+
+    allowed = tuple(allowed)
+    if not isinstance(d, Mapping):
+        fail(source, type(d).__name__, f"a JSON object with {', '.join(allowed)}")
+    unknown = sorted(set(d) - set(allowed))
+    if unknown:
+        raise ValidationError(f"{source}: unknown key {unknown[0]!r}: expected "
+                              f"{', '.join(allowed)}", f"{source}.{unknown[0]}")  # fmt: skip
+    missing = [k for k in required if k not in d]
+    if missing:
+        raise ValidationError(f"{source}: missing {', '.join(missing)}: expected all of "
+                              f"{', '.join(required)}", f"{source}.{missing[0]}")  # fmt: skip
+    return d
+
+
 def check_seed(seed, field="seed"):
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**31:
         fail(field, seed, f"an integer in [0, {2**31 - 1}]")

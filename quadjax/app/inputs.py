@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from quadjax._base.files import write_json
-from quadjax._base.validation import ValidationError, fail
+from quadjax._base.validation import ValidationError, check_keys, fail
 from quadjax.loop.checks import gains_from_mapping, gains_to_dict, realism_from_dict
 from quadjax.loop.scenarios import REFERENCES, get_scenario
 from quadjax.models import battery_presets, reference, vehicles
@@ -61,18 +61,8 @@ def load_sensor_noise(path):
 def battery_from_dict(d: dict, source: str = "battery") -> BatteryParams:
     """A cell's datasheet and pack layout from a mapping with exactly the keys of
     :data:`quadjax.models.battery_presets.DATASHEET_FIELDS` (volts, amp-hours, ohms, amps per cell)."""
-    if not isinstance(d, dict):
-        raise ValidationError(f"{source}: expected a JSON object, got {type(d).__name__}")
     fields = battery_presets.DATASHEET_FIELDS
-    unknown = sorted(set(d) - set(fields))
-    if unknown:
-        raise ValidationError(
-            f"{source}: unknown key {unknown[0]!r}: expected exactly {', '.join(fields)}"
-        )
-    missing = [f for f in fields if f not in d]
-    if missing:
-        raise ValidationError(f"{source}: missing {', '.join(missing)}: expected all of "
-                              f"{', '.join(fields)}")  # fmt: skip
+    check_keys(d, source, fields, required=fields)
     values = {}
     for key in fields:
         v = d[key]

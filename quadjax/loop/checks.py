@@ -11,7 +11,13 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from quadjax._base.validation import ValidationError, check_positive, check_range, fail
+from quadjax._base.validation import (
+    ValidationError,
+    check_keys,
+    check_positive,
+    check_range,
+    fail,
+)
 from quadjax.models.battery import check_battery
 from quadjax.models.controllers import Controller, get_controller
 from quadjax.models.vehicles import check_vehicle
@@ -100,13 +106,7 @@ def realism_from_dict(d, source="sensor noise") -> Realism:
     """Sensor noise from a mapping of any subset of the channel names (per-channel standard
     deviations: phi, theta, psi [rad], z, x, y [m]) and ``period`` (the sensor's sample
     period [s]); the rest keep the cited defaults (:class:`~quadjax.params.Realism`)."""
-    keys = (*SUBSYSTEMS, "period")
-    if not isinstance(d, Mapping):
-        fail(source, type(d).__name__, f"a JSON object with any of {', '.join(keys)}")
-    unknown = sorted(set(d) - set(keys))
-    if unknown:
-        raise ValidationError(f"{source}: unknown key {unknown[0]!r}: expected any of "
-                              f"{', '.join(keys)}", f"{source}.{unknown[0]}")  # fmt: skip
+    check_keys(d, source, (*SUBSYSTEMS, "period"))
     std = np.array(Realism().sensor_std, dtype=float)
     for name, value in d.items():
         v = value if isinstance(value, (int, float)) and not isinstance(value, bool) else None

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 
-from quadjax._base.validation import ValidationError, check_range, fail
+from quadjax._base.validation import check_keys, check_range, fail
 from quadjax.params import PhysParams
 
 #: The rotors together must give this multiple of the weight: at 1.2 a hovering vehicle
@@ -129,16 +129,7 @@ def similar_gains(gains, vehicle, base: PhysParams | None = None):
 def vehicle_from_dict(d, source: str = "vehicle") -> PhysParams:
     """A vehicle from a mapping with the field names of ``PhysParams`` (all but g
     required), checked by :func:`check_vehicle`."""
-    if not isinstance(d, dict):
-        fail(source, type(d).__name__, f"a JSON object with {', '.join(FIELDS)}")
-    unknown = sorted(set(d) - set(FIELDS))
-    if unknown:
-        raise ValidationError(f"{source}: unknown key {unknown[0]!r}: expected "
-                              f"{', '.join(FIELDS)} (g optional)", f"{source}.{unknown[0]}")  # fmt: skip
-    missing = [n for n in FIELDS if n not in d and n != "g"]
-    if missing:
-        raise ValidationError(f"{source}: missing {', '.join(missing)}: a vehicle gives all "
-                              f"of {', '.join(FIELDS)} (g optional)", f"{source}.{missing[0]}")  # fmt: skip
+    check_keys(d, source, FIELDS, required=[n for n in FIELDS if n != "g"])
     values = {}
     for name, v in d.items():
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
