@@ -257,3 +257,25 @@ def test_load_sweep_refuses_a_folder_that_lost_rows(tmp_path):
     (out / "table.npz").unlink()
     with pytest.raises(quadjax.ValidationError, match="not a sweep's output"):
         quadjax.load_sweep(out)
+
+
+def test_the_smallest_valid_settings_are_accepted():
+    """Bounds that relate counts never refuse a default the user did not set: one IS
+    flight keeps FORM's default starts (its search is counted on top of the flights)."""
+    from quadjax.analysis import falsification, reliability
+
+    assert reliability.FailureSpec(flights=1, method="is").form_starts == 8
+    assert falsification.WorstCaseSpec(budget=48, starts=16).steps == 1
+    assert quadjax.TuneSpec(steps=1, batch=1).val_every == 5
+
+
+def test_a_gradient_flight_has_a_bounded_length():
+    sc = quadjax.build(2, duration=3601.0, record_every=0)
+    from quadjax.analysis import elasticities, falsification
+
+    for call in (lambda: quadjax.tune(sc, quadjax.TuneSpec(steps=1, batch=1)),
+                 lambda: falsification.search(sc, falsification.WorstCaseSpec()),
+                 lambda: elasticities.sensitivity(sc)):  # fmt: skip
+        with pytest.raises(quadjax.ValidationError, match="at most 3600 s") as e:
+            call()
+        assert e.value.field == "duration"

@@ -43,6 +43,7 @@ from quadjax._base.validation import (
     spec_field,
 )
 from quadjax.analysis.sampling import draw_disturbance
+from quadjax.loop.checks import check_gradient_duration
 from quadjax.loop.closed_loop import rollout
 from quadjax.loop.metrics import MARGINS, NAMES, TABLE
 from quadjax.loop.scenarios import Scenario
@@ -119,6 +120,7 @@ def sensitivity(sc: Scenario, spec: SensitivitySpec | None = None) -> Sensitivit
     spec = SensitivitySpec() if spec is None else spec
     if not isinstance(spec, SensitivitySpec):
         fail("spec", spec, "a quadjax.analysis.elasticities.SensitivitySpec")
+    check_gradient_duration(sc.config)
     t0 = time.perf_counter()
     params = as_arrays(sc.params)
     cfg = sc.config.replace(record_every=0)

@@ -74,6 +74,7 @@ from quadjax.analysis import sampling
 from quadjax.analysis.sampling import draw_disturbance, stream_seed
 from quadjax.analysis.sweep import SweepSpec, run_sweep
 from quadjax.loop import disturbance as dist
+from quadjax.loop.checks import check_gradient_duration
 from quadjax.loop.closed_loop import rollout
 from quadjax.loop.metrics import MARGINS, Margin, Metrics  # noqa: F401 - the search's margins
 from quadjax.loop.scenarios import Scenario
@@ -231,6 +232,7 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     batch); :func:`quadjax.app.api.worst_case` flies it again alone, as a replay does."""
     if not isinstance(spec, WorstCaseSpec):
         fail("spec", spec, "a quadjax.analysis.falsification.WorstCaseSpec")
+    check_gradient_duration(sc.config)
     t_start = time.perf_counter()
     params = as_arrays(sc.params)
     cfg = sc.config.replace(record_every=0)

@@ -85,6 +85,7 @@ from quadjax.analysis.estimators import wilson
 from quadjax.analysis.flight_space import flight_limit_state, limit_state, margin, parse_event  # noqa: F401
 from quadjax.analysis.sweep import SweepSpec, describe, run_sweep
 from quadjax.loop import disturbance as dist
+from quadjax.loop.checks import check_gradient_duration
 from quadjax.loop.scenarios import Scenario
 
 METHODS = ("auto", "subset", "mc", "form", "is")
@@ -125,7 +126,7 @@ class FailureSpec(Spec):
         if self.method not in METHODS:
             fail("method", self.method, f"one of {', '.join(METHODS)}")
         self._check("flights", check_count, 10**9)
-        self._check("form_starts", check_count, min(self.flights, 4096), " (at most flights)")
+        self._check("form_starts", check_count, 4096)
         self._check("form_iterations", check_count, 1000)
         self._check("levels", check_count, 40, " (p0^40 is below any probability a flight has)")
         for name in ("inertia_spread", "mass_spread"):
@@ -250,6 +251,8 @@ def _estimate(sc: Scenario, spec: FailureSpec | None, progress: bool, chunk: int
     if not isinstance(spec, FailureSpec):
         fail("spec", spec, "a quadjax.analysis.reliability.FailureSpec")
     event = parse_event(spec.event)
+    if spec.method in ("form", "is"):  # a design-point search by gradient
+        check_gradient_duration(sc.config)
     t0 = time.perf_counter()
     base = {"method": spec.method, "event": spec.event}
     if spec.method in ("auto", "subset"):

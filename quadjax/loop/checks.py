@@ -119,6 +119,20 @@ def realism_from_dict(d, source="sensor noise") -> Realism:
     return r
 
 
+#: The longest flight a gradient is taken through (tuning, the worst-case search, FORM,
+#: sensitivities) [s]: the backward pass keeps a state per block of steps, so its memory
+#: and time grow with the length, and a gradient through hours of chaotic gusts says
+#: nothing a shorter one does not.
+GRADIENT_DURATION_MAX = 3600.0
+
+
+def check_gradient_duration(config: SimConfig):
+    """A flight short enough for a gradient through it (:data:`GRADIENT_DURATION_MAX`)."""
+    if config.duration > GRADIENT_DURATION_MAX:
+        fail("duration", config.duration, f"at most {GRADIENT_DURATION_MAX:g} s for a flight "
+             "that a gradient goes through (tuning, worst cases, sensitivities, FORM)")  # fmt: skip
+
+
 def check_params(params: Params, config: SimConfig):
     """Validate a whole :class:`~quadjax.params.Params` (concrete values) for ``config``."""
     check_phys(params.plant, "plant")

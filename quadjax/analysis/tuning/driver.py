@@ -31,6 +31,7 @@ from quadjax.analysis.tuning.loss import LossWeights, training_config, with_log_
 from quadjax.analysis.tuning.ordering import order_bound, order_ok, order_ratios
 from quadjax.analysis.tuning.validation import TAIL_COUNT, Validator, energy_refs, mean_score
 from quadjax.loop import disturbance as dist
+from quadjax.loop.checks import check_gradient_duration
 from quadjax.loop.scenarios import Scenario
 from quadjax.models.controllers import get_controller
 from quadjax.params import SUBSYSTEMS, as_arrays
@@ -391,6 +392,8 @@ def _check_tune_inputs(scenarios, spec, checkpoint, resume) -> tuple:
     scs = (scenarios,) if isinstance(scenarios, Scenario) else tuple(scenarios)
     if not scs or not all(isinstance(s, Scenario) for s in scs):
         fail("scenarios", scenarios, "a Scenario or a list of them")
+    for s in scs:
+        check_gradient_duration(s.config)
     if any(s.config.controller != scs[0].config.controller for s in scs):
         fail("scenarios", [s.config.controller for s in scs], "scenarios with one controller")
     controller = get_controller(scs[0].config.controller)
