@@ -279,3 +279,15 @@ def test_a_gradient_flight_has_a_bounded_length():
         with pytest.raises(quadjax.ValidationError, match="at most 3600 s") as e:
             call()
         assert e.value.field == "duration"
+
+
+def test_force_into_the_current_folder_swaps_it_too(tmp_path, monkeypatch):
+    """``--out .`` (a path with no name of its own) is written beside and swapped in."""
+    out = tmp_path / "here"
+    _finished(out)
+    monkeypatch.chdir(out)
+    with files.RunFolder(".", "unused", "simulate", {}, force=True) as f:
+        (f.path / "summary.json").write_text("new")
+        f.finish()
+    assert (out / "summary.json").read_text() == "new" and not (out / "chunks").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["here"]

@@ -423,7 +423,8 @@ class RunFolder:
             _clear_temporaries(target)
             self.staged = force and not resume and holds_results(target)
             if self.staged:
-                self.path = target.with_name(f".{target.name}.quadjax-new")
+                real = target.resolve()  # "." and "dir/.." have no name of their own
+                self.path = real.with_name(f".{real.name}.quadjax-new")
                 shutil.rmtree(self.path, ignore_errors=True)  # a killed forced run's
                 self.path.mkdir()
             else:
@@ -460,13 +461,14 @@ class RunFolder:
 
     def _commit(self):
         if self.staged:
-            old = self.target.with_name(f".{self.target.name}.quadjax-old")
+            real = self.target.resolve()
+            old = real.with_name(f".{real.name}.quadjax-old")
             shutil.rmtree(old, ignore_errors=True)
-            if _exchange(self.path, self.target):
+            if _exchange(self.path, real):
                 os.replace(self.path, old)
             else:
-                os.replace(self.target, old)
-                os.replace(self.path, self.target)
+                os.replace(real, old)
+                os.replace(self.path, real)
             self.path = self.target
             self._release()
             shutil.rmtree(old, ignore_errors=True)
