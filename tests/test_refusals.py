@@ -291,3 +291,13 @@ def test_force_into_the_current_folder_swaps_it_too(tmp_path, monkeypatch):
         f.finish()
     assert (out / "summary.json").read_text() == "new" and not (out / "chunks").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["here"]
+
+
+def test_a_folder_that_cannot_be_locked_is_a_clean_error(tmp_path):
+    out = tmp_path / "out"
+    (out / files.LOCK).mkdir(parents=True)  # the lock's name taken by a folder
+    before = _tree(out)
+    with pytest.raises(quadjax.ValidationError, match="cannot write in it") as e:
+        with files.RunFolder(out, "unused", "simulate", {}, force=False):
+            pass
+    assert e.value.field == "out" and _tree(out) == before

@@ -322,7 +322,10 @@ def _take_lock(path: Path, where: str) -> int:
     naming the holder. The lock file may be unlinked by a finishing holder between our open
     and our lock, so a lock on a file no longer at ``path`` is dropped and taken again."""
     while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:  # a folder this user may not write in
+            raise ValidationError(f"{where}: cannot write in it ({e.strerror})", "out") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -426,7 +429,11 @@ class RunFolder:
                 real = target.resolve()  # "." and "dir/.." have no name of their own
                 self.path = real.with_name(f".{real.name}.quadjax-new")
                 shutil.rmtree(self.path, ignore_errors=True)  # a killed forced run's
-                self.path.mkdir()
+                try:
+                    self.path.mkdir()
+                except OSError as e:
+                    raise WriteError(e.errno or errno.EIO, f"cannot write beside {target}, "
+                                     f"where --force writes first ({e.strerror})") from None  # fmt: skip
             else:
                 self.path = target
                 self._before = _snapshot(target)
