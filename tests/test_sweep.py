@@ -1,6 +1,7 @@
 """Sweeps: sampling invariances, device invariance, batch = single run, divergence
 isolation, resume, and the multi-host partition."""
 
+import csv
 import json
 import os
 import subprocess
@@ -115,17 +116,26 @@ np.save(sys.argv[1], t)
     np.testing.assert_allclose(np.load(out), base, rtol=1e-4)
 
 
-def test_divergence_is_isolated_and_the_summary_stays_finite():
+def test_divergence_is_isolated_and_the_summary_stays_finite(tmp_path):
     sc = quadjax.build(1, duration=1.5)
     r = sweep.run_sweep(sc, SweepSpec(16, 0.99, base_seed=0), chunk=8)
     t, s = r.table, r.summary
     div = t[:, -1] > 0.5
     assert 0 < div.sum() < len(t), div.sum()
-    # every entry finite, except a diverged flight's endurance and tracking errors, which
-    # are undefined (NaN: never the 0 m of a flight frozen before it flew)
-    undefined = [sweep.COLUMNS.index(n) for n in ("endurance_min", *quadjax.loop.metrics.ERRORS)]
-    assert np.all(np.isfinite(np.delete(t, undefined, axis=1)))
-    assert np.all(np.isfinite(t[~div][:, undefined])) and np.all(np.isnan(t[div][:, undefined]))
+    # every entry finite, except the endurance of a diverged flight, which is undefined
+    end = sweep.COLUMNS.index("endurance_min")
+    assert np.all(np.isfinite(np.delete(t, end, axis=1)))
+    assert np.all(np.isfinite(t[~div, end])) and np.all(np.isnan(t[div, end]))
+    # as reported (metrics.csv), a diverged flight's tracking errors are nan, never the
+    # 0 m of a flight frozen before it flew
+    from quadjax.app import reports
+
+    reports.write_sweep(tmp_path, r)
+    with open(tmp_path / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    for row, d in zip(rows, div, strict=True):
+        for n in quadjax.loop.metrics.ERRORS:
+            assert np.isnan(float(row[n])) == d, (n, row[n])
     json.dumps(s, allow_nan=False)  # only finite numbers
     # the healthy trajectories match the same trajectories run without the diverging ones
     healthy = np.where(~div)[0][:3]

@@ -190,7 +190,6 @@ def batch_rollout(params, gust_keys, factors, ref_fn, config, record=False, prob
 def metrics_table(indices, base_seed, factors, m: metrics.Metrics) -> np.ndarray:
     """Rows of :data:`COLUMNS` (float64; booleans as 0 / 1)."""
     cols = [np.asarray(indices), np.full(len(indices), base_seed), *np.asarray(factors).T]
-    m = metrics.as_reported(m)  # a diverged flight's errors are NaN in the table
     cols += [np.asarray(getattr(m, name)) for name in metrics.NAMES]
     return np.stack([np.asarray(c, dtype=np.float64) for c in cols], axis=1)
 

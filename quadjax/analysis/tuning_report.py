@@ -14,13 +14,11 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from types import SimpleNamespace
 
 import numpy as np
 
 from quadjax.analysis import tuning
 from quadjax.analysis.sampling import HELD_OUT_SEED
-from quadjax.analysis.statistics import to_python
 from quadjax.analysis.sweep import SweepSpec, run_sweep
 from quadjax.loop import metrics
 from quadjax.loop.closed_loop import flight_metrics
@@ -68,11 +66,10 @@ def across_scenarios(gains, held_out_flights: int = 256) -> dict:
     out = {}
     for number in (1, 3):
         sc = build(number, gains=gains)
-        m = to_python(flight_metrics(sc), sc.config.controller)
-        row = SimpleNamespace(**m)
+        m = flight_metrics(sc)  # a diverged flight at the errors it flew
         out[f"scenario{number}"] = {
-            "pos_rms": float(metrics.pos_rms(row)), "max_tilt_deg": float(metrics.max_tilt(row)),
-            "energy_j": m["energy_j"], "diverged": bool(m["diverged"]),
+            "pos_rms": float(metrics.pos_rms(m)), "max_tilt_deg": float(metrics.max_tilt(m)),
+            "energy_j": float(m.energy_j), "diverged": bool(m.diverged),
         }  # fmt: skip
     sc2 = build(2, gains=gains)
     h = held_out(sc2, sc2.params.gains, held_out_flights)

@@ -30,13 +30,14 @@ AXES = ("pos_rms", "max_tilt", *(m.name for m in metrics.TABLE if m.kind is floa
 
 
 def _require():
+    """ipywidgets (as the explorer asks for it), and ipympl for the scatter's clicks."""
+    w = explorer._require_widgets()
     try:
         import ipympl.backend_nbagg  # noqa: F401
-        import ipywidgets
     except ImportError:  # pragma: no cover - depends on the environment
-        raise ImportError("quadjax.explore_sweep needs ipywidgets and ipympl: pip install "
+        raise ImportError("quadjax.explore_sweep needs ipympl: pip install "
                           "'quadjax[jupyter]'") from None  # fmt: skip
-    return ipywidgets
+    return w
 
 
 def _scenario_of(result: SweepResult, scenario):

@@ -41,8 +41,12 @@ def write_sweep(out: Path, result):
     ints = {"index", "seed", *(m.name for m in metrics.TABLE if m.kind is bool)}
     n_draw = len(columns) - len(metrics.NAMES)  # the draw columns come first, then the metrics
     header = [*columns[:n_draw], *metrics.LABELS, *columns[n_draw:]]
+    # as reported: a diverged flight's tracking errors are nan (table.npz keeps the values
+    # the analyses read, a diverged flight at the errors it flew)
+    shown = metrics.as_reported(result.metrics)
+    csv_table = np.column_stack([table[:, :n_draw], *(getattr(shown, n) for n in metrics.NAMES)])
     rows = []
-    for r in table:
+    for r in csv_table:
         vals = [int(x) if c in ints else f"{x:.9g}" for c, x in zip(columns, r, strict=True)]
         rows.append([*vals[:n_draw], result.controller, *vals[n_draw:]])
     write_csv(out / "metrics.csv", header, rows)

@@ -323,8 +323,10 @@ ERRORS = tuple(
 def as_reported(m):
     """``m`` (numpy or JAX values, any batch shape) as every table and file reports it: a
     diverged flight's tracking errors are NaN (written as nan in csv, null in JSON, beside
-    ``diverged``), never the errors of the steps it flew before it was frozen. The metrics
-    in the graph (the searches' margins, the losses) are unchanged."""
+    ``diverged``), never the errors of the steps it flew before it was frozen. Only the
+    reports apply it (metrics.csv, JSON, printouts): the metrics in the graph and a sweep's
+    table (the searches' margins, the losses, the comparisons) keep a diverged flight at
+    the errors it flew."""
     nan = lambda x: np.where(np.asarray(m.diverged, bool), np.nan, np.asarray(x, np.float64))  # noqa: E731
     return m._replace(**{n: nan(getattr(m, n)) for n in ERRORS})
 
