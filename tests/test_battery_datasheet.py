@@ -151,6 +151,53 @@ def test_endurance_agrees_with_a_flight_to_the_cutoff():
                                                                      rel=0.02)  # fmt: skip
 
 
+def _numpy_time_to_cutoff(bp: BatteryParams, power: float, dt: float) -> float:
+    """An independent NumPy discharge of the pack at constant rotor power (explicit Euler
+    of the charge and the current filter, the current from the last voltage)."""
+    s, p = bp.series, bp.parallel
+    q, r, v_cut = bp.q * p, bp.r * s / p, bp.v_cutoff * s
+    a, b = (bp.v_full - bp.v_exp) * s, 3.0 / (bp.q_exp * p)
+    e0 = bp.v_full * s + r * bp.i_typ * p - a  # MATLAB's extraction, as the module's docs
+    k = ((e0 - bp.v_nom * s - r * bp.i_typ * p + a * math.exp(-b * bp.q_nom * p))
+         * (q - bp.q_nom * p) / (q * (bp.q_nom * p + bp.i_typ * p)))  # fmt: skip
+    it, i_f, t = (1 - bp.soc0 / 100) * q, 0.0, 0.0
+    v = e0 - k * q / (q - it) * it + a * math.exp(-b * it)
+    while v > v_cut and it < 0.999 * q:
+        i = power / (bp.kappa * v)
+        it, i_f, t = it + i * dt / 3600, i_f + dt / bp.tau * (i - i_f), t + dt
+        h = k * q / (q - min(it, 0.999 * q))
+        v = e0 - h * i_f - h * it + a * math.exp(-b * it) - r * i
+    return t
+
+
+SMALL_PACK = BatteryParams(q=0.08, q_nom=0.904 * 0.08, q_exp=0.049 * 0.08, i_typ=0.08 / 2.3)
+
+
+@pytest.mark.parametrize("pack, watts", [(BatteryParams(), 5.0), (BatteryParams(), 50.0),
+                                         (BatteryParams(), 150.0), (SMALL_PACK, 8.0)])  # fmt: skip
+def test_endurance_is_the_time_to_the_cutoff_of_an_independent_discharge(pack, watts):
+    """battery.endurance (steps of charge) against a NumPy discharge in steps of 0.25 s of
+    time, from 5.5 hours to 8 minutes: within 0.1 %."""
+    truth = _numpy_time_to_cutoff(pack, watts, 1.0 if watts < 10 and pack.q > 1 else 0.25)
+    got = float(battery.endurance(battery.derive(pack), np.float32(watts)))
+    assert got == pytest.approx(truth, rel=1e-3)
+
+
+def test_endurance_is_computed_flight_by_flight():
+    """Each entry of a batch is its own discharge (NaN where invalid or not positive), and
+    nothing in its program reduces over the batch (which made a sharded sweep's devices wait
+    on one another once per Euler step of the longest discharge)."""
+    m = battery.derive(BatteryParams())
+    power = np.asarray([20.0, -1.0, np.nan, 80.0, 20.0], np.float32)
+    valid = np.asarray([True, True, True, True, False])
+    both = np.asarray(battery.endurance(m, power, valid=valid))
+    alone = [float(battery.endurance(m, np.float32(p))) for p in (20.0, 80.0)]
+    np.testing.assert_allclose(both[[0, 3]], alone, rtol=1e-6)
+    assert np.isnan(both[[1, 2, 4]]).all() and both[0] > 3 * both[3]
+    jaxpr = str(jax.make_jaxpr(lambda p: battery.endurance(m, p))(power))
+    assert "scan" in jaxpr and "while" not in jaxpr and "reduce_" not in jaxpr
+
+
 def test_voltage_sag_caps_the_rotor_forces():
     """With the sag on, a nearly empty pack (V well below V_full) caps every rotor force at
     F_max (V / V_full)^2; without it the same flight keeps the full limit."""

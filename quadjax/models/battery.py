@@ -190,36 +190,63 @@ def step(s: BatteryState, inputs: BatteryInputs, m: BatteryModel, config: SimCon
     return advance(s, current, m, config.dt), current
 
 
-def endurance(m: BatteryModel, power, valid: Any = True, dt=2.0, max_hours=48.0):
+#: Steps of :func:`endurance`'s discharge, equal in charge, from a full pack to 0.999 Q.
+ENDURANCE_STEPS = 1024
+
+
+def _draw(m: BatteryModel, it, i_filt, p_cell):
+    """Current and terminal voltage at charge ``it`` and filtered current ``i_filt`` on a
+    draw of ``p_cell`` = P / kappa [W]: V = c - R I with c = :func:`voltage`'s other terms
+    and V I = p_cell, so I = 2 p_cell / (c + sqrt(c^2 - 4 R p_cell)) (the smaller root:
+    the current's own voltage, no step's lag). Where the pack cannot deliver that power
+    (no real root) the voltage is -1: below any cut-off."""
+    c = voltage(m, it, i_filt, 0.0)
+    disc = c * c - 4.0 * m.r * p_cell
+    current = 2.0 * p_cell / (c + jnp.sqrt(jnp.maximum(disc, 0.0)))
+    return current, jnp.where(disc >= 0, p_cell / current, -1.0)
+
+
+def endurance(m: BatteryModel, power, valid: Any = True, max_hours=48.0):
     """Seconds from :func:`init` to the cut-off at constant rotor ``power`` [W].
 
-    A ``while_loop`` of Euler steps of ``dt`` (2 s: the current lag is 30 s and a discharge
-    takes hours, so the step costs under 0.1 % of the time); ``max_hours`` when the cut-off
-    is never reached. NaN where ``valid`` is False or the power is not positive (a diverged
-    flight has no meaningful mean power); such entries stop at once. ``power`` may be a
-    batch: the loop runs until its longest member ends, each counting its own steps. Not
-    differentiable: the power goes through ``stop_gradient``.
+    The discharge in steps of charge instead of time: :data:`ENDURANCE_STEPS` equal steps
+    from a full pack to 0.999 Q. At each, the current that delivers the power at its own
+    voltage (:func:`_draw`); the step then lasts 3600 d(it) / I, over which the current
+    filter moves exactly as it does under a constant current (i* -> I + (i* - I)
+    e^(-dt / tau)). The cut-off is interpolated between the two steps around it. A
+    discharge's steps follow its charge, which varies little, so a thousand of them give
+    what Euler steps of 0.25 s in time give (tests/test_battery_datasheet.py), whether it
+    lasts minutes or hours. Every flight's number is its own and costs the same whatever
+    its endurance: no loop runs until a batch's longest discharge ends and nothing is
+    reduced over the batch, so a sharded sweep's devices never wait on one another
+    (docs/performance.md#endurance).
+
+    Capped at ``max_hours``. NaN where ``valid`` is False or the power is not positive (a
+    diverged flight has no meaningful mean power). Not differentiable: the power goes
+    through ``stop_gradient``.
     """
     power = jax.lax.stop_gradient(power)
     ok = valid & (power > 0) & jnp.isfinite(power)
-    max_steps = int(max_hours * 3600.0 / dt)
+    p_cell = jnp.where(ok, power, 1.0) / m.kappa
+    full = init(m, jnp.shape(power))
+    d_it = (_IT_MAX * m.q - full.it) / ENDURANCE_STEPS
 
-    def cond(c):
-        s, _, n = c
-        return jnp.any(~s.empty) & (n < max_steps)
+    def step(j, c):
+        t, i_filt, v, end = c
+        it = full.it + j.astype(d_it.dtype) * d_it
+        current, v_next = _draw(m, it + d_it, i_filt, p_cell)
+        dt = 3600.0 * d_it / current
+        crossed = jnp.isnan(end) & (v_next <= m.v_cutoff)
+        end = jnp.where(crossed, t + dt * (v - m.v_cutoff) / jnp.maximum(v - v_next, 1e-30), end)
+        i_filt = current + (i_filt - current) * jnp.exp(-dt / m.tau)
+        return t + dt, i_filt, v_next, end
 
-    def body(c):
-        s, k, n = c
-        running = ~s.empty  # a pack that reached its cut-off stays there, its count stops
-        s2 = advance(s, power_current(s, power, m), m, dt)
-        s2 = jax.tree_util.tree_map(lambda new, old: jnp.where(running, new, old), s2, s)
-        return s2, k + running.astype(jnp.int32), n + 1
-
-    s0 = init(m, jnp.shape(power))
-    s0 = s0._replace(empty=s0.empty | ~ok)
-    zero = jnp.zeros(jnp.shape(power), jnp.int32)
-    _, k, _ = jax.lax.while_loop(cond, body, (s0, zero, jnp.zeros((), jnp.int32)))
-    return jnp.where(ok, k.astype(m.q.dtype) * dt, jnp.nan)
+    _, v0 = _draw(m, full.it, full.i_filt, p_cell)
+    nan = jnp.full(jnp.shape(power), jnp.nan, full.it.dtype)
+    start = (jnp.zeros_like(nan), full.i_filt, v0, jnp.where(v0 <= m.v_cutoff, 0.0, nan))
+    t, _, _, end = jax.lax.fori_loop(0, ENDURANCE_STEPS, step, start)
+    seconds = jnp.where(jnp.isnan(end), t, end)  # no cut-off before 0.999 Q: the charge's end
+    return jnp.where(ok, jnp.minimum(seconds, max_hours * 3600.0), jnp.nan)
 
 
 #: Per-cell bounds of the datasheet points (low, high, unit): wide enough for any cell of the
