@@ -24,7 +24,7 @@ from quadjax.app.cli import main
 # 4 chunks of 128 flights of 4 s: long enough (about a second each on 2 cores) that a kill
 # lands between chunks, short enough for the default suite
 SWEEP = ["sweep", "--scenario", "1", "--seeds", "512", "--inertia-spread", "0.4",
-         "--duration", "4", "--chunk", "128", "--envelope", "0"]  # fmt: skip
+         "--duration", "4", "--chunk", "128", "--save-every", "128", "--envelope", "0"]  # fmt: skip
 TUNE = ["tune", "--scenario", "2", "--steps", "4", "--batch", "4", "--duration", "0.5",
         "--val-every", "2", "--val-count", "4", "--val-duration", "0.5"]  # fmt: skip
 

@@ -69,6 +69,7 @@ COMMANDS = {
                **COMMON_VALID},
               {"--seeds": COUNT_BAD, "--inertia-spread": ["1.0", "-0.1", "nan", "2"],
                "--mass-spread": ["1", "-1"], "--chunk": ["0", "-1", "1000000000000"],
+               "--save-every": ["0", "-1", "x"],
                "--envelope": ["-1", "x"], "--processes": ["0", "1000"], **COMMON_BAD}),
     "tune": ({"--scenario": ["2"], "--steps": ["2"], "--batch": ["4"], **COMMON_VALID},
              {"--steps": COUNT_BAD, "--batch": COUNT_BAD, "--lr": ["0", "nan", "100", "x"],

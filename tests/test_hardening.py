@@ -151,7 +151,7 @@ def test_sigint_then_resume_gives_the_uninterrupted_metrics(tmp_path):
     # chunks long enough (128 flights of 4 s, a second or so each) that the signal lands
     # mid-sweep; a CPU chunk is at least 64 flights per device (quadjax.analysis.sweep.LANES)
     args = ["sweep", "--scenario", "1", "--seeds", "384", "--inertia-spread", "0.4",
-            "--duration", "4", "--chunk", "128", "--envelope", "0"]  # fmt: skip
+            "--duration", "4", "--chunk", "128", "--save-every", "128", "--envelope", "0"]  # fmt: skip
     full = tmp_path / "full"
     assert _cli(*args, "--out", str(full)).returncode == 0
     n_chunks = len(list((full / "chunks").glob("*.npz")))

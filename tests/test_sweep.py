@@ -153,12 +153,16 @@ def test_divergence_is_isolated_and_the_summary_stays_finite(tmp_path):
     )
 
 
-def test_resume_gives_the_uninterrupted_result(sc2, base, tmp_path, monkeypatch):
-    monkeypatch.setattr(sweep, "LANES", 1)  # chunks of 4 flights (2 per device), three files
+@pytest.mark.parametrize("chunks_a_file, files", [(1, 3), (2, 2)])
+def test_resume_gives_the_uninterrupted_result(sc2, base, tmp_path, monkeypatch,
+                                               chunks_a_file, files):  # fmt: skip
+    monkeypatch.setattr(sweep, "LANES", 1)  # chunks of 4 flights (2 per device)
+    steps = sc2.config.n_steps  # a file holds one chunk, or two (the last one chunk)
+    monkeypatch.setattr(sweep, "SEGMENT_FLIGHT_STEPS", chunks_a_file * 4 * steps)
     full = sweep.run_sweep(sc2, SweepSpec(12, 0.4, base_seed=3), chunk=4, out=tmp_path).table
     chunks = sorted((tmp_path / "chunks").glob("*.npz"))
-    assert len(chunks) == 3
-    chunks[1].unlink()  # as if interrupted after chunks 0 and 2
+    assert len(chunks) == files
+    chunks[1].unlink()  # as if interrupted after the first file and the last
     resumed = sweep.run_sweep(
         sc2, SweepSpec(12, 0.4, base_seed=3), chunk=4, out=tmp_path, resume=True
     ).table
@@ -175,7 +179,8 @@ def test_partition_covers_every_trajectory_once(count, procs):
     assert max(map(len, parts)) - min(map(len, parts)) <= 1
 
 
-def test_cli_sweep_writes_the_contract(tmp_path):
+def test_cli_sweep_writes_the_contract(tmp_path, monkeypatch, capsys):
+    from quadjax.app import reports
     from quadjax.app.cli import main
 
     out = tmp_path / "sw"
@@ -228,6 +233,18 @@ def test_cli_sweep_writes_the_contract(tmp_path):
     before = (out / "metrics.csv").read_bytes()
     assert main(args) == 2  # refuses a full --out
     assert (out / "metrics.csv").read_bytes() == before
+    # above a size (here 5 rows) the csv is written only when asked; table.npz names its
+    # columns and load_sweep reads it alone; asked, the csv is the one written by default
+    monkeypatch.setattr(reports, "CSV_MAX_ROWS", 5)
+    quiet = tmp_path / "quiet"
+    assert main([*args[:-1], str(quiet)]) == 0
+    assert not (quiet / "metrics.csv").exists() and "no metrics.csv" in capsys.readouterr().out
+    with np.load(quiet / "table.npz") as z:
+        assert tuple(z["columns"]) == sweep.COLUMNS and len(z["table"]) == 6
+    np.testing.assert_array_equal(reports.load_sweep(quiet).table, reports.load_sweep(out).table)
+    asked = tmp_path / "asked"
+    assert main([*args[:-1], str(asked), "--csv", "yes"]) == 0
+    assert (asked / "metrics.csv").read_bytes() == before
 
 
 def test_inertia_sweep_of_scenario2_keeps_every_flight_with_the_paper_observer():

@@ -30,7 +30,6 @@ import ctypes
 import errno
 import fcntl
 import hashlib
-import io
 import json
 import os
 import shutil
@@ -94,12 +93,20 @@ def atomic_path(path, keep_suffix: bool = False):
         raise
 
 
-def write_bytes(path, data: bytes):
+@contextlib.contextmanager
+def _durable(path, mode: str = "wb", **kwargs):
+    """A file opened at a temporary path beside ``path``, flushed and fsynced, then renamed
+    onto ``path`` (:func:`atomic_path`): writers stream into it, nothing is held whole."""
     with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            f.write(data)
+        with open(tmp, mode, **kwargs) as f:
+            yield f
             f.flush()
             os.fsync(f.fileno())
+
+
+def write_bytes(path, data: bytes):
+    with _durable(path) as f:
+        f.write(data)
 
 
 def write_text(path, text: str):
@@ -146,22 +153,17 @@ def write_json(path, obj):
     write_text(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=False) + "\n")
 
 
-def _npz_bytes(arrays: dict) -> bytes:
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    return buf.getvalue()
-
-
 def write_npz(path, **arrays):
-    write_bytes(path, _npz_bytes({k: np.asarray(v) for k, v in arrays.items()}))
+    with _durable(path) as f:
+        np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
 
 
 def write_csv(path, header, rows):
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
-    w.writerows(rows)
-    write_text(path, buf.getvalue())
+    """A csv of ``header`` and ``rows`` (any iterable of rows, written as it is read)."""
+    with _durable(path, "w", newline="") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(header)
+        w.writerows(rows)
 
 
 def save_figure(fig, path, dpi=110):
@@ -183,7 +185,7 @@ def write_checked_npz(path, owner: str, **arrays):
     ``owner`` and the SHA-256 of the arrays."""
     arrays = {k: np.asarray(v) for k, v in arrays.items()}
     extra = {_OWNER: np.asarray(owner), _CHECKSUM: np.asarray(_checksum(arrays))}
-    write_bytes(path, _npz_bytes({**arrays, **extra}))
+    write_npz(path, **arrays, **extra)
 
 
 def read_checked_npz(path, owner: str) -> dict:

@@ -236,11 +236,24 @@ def check_chunk(chunk: int, n_devices: int) -> int:
     return chunk
 
 
+#: Flight-steps of work per saved file of a sweep: about ten seconds of both cores. A
+#: segment is a whole number of chunks, at least one; an interrupted sweep loses at most
+#: one segment's work, and a million 1 s flights write eight files instead of a thousand
+#: (docs/performance.md#segments).
+SEGMENT_FLIGHT_STEPS = 2**27
+
+
+def segment_size(chunk: int, n_steps: int) -> int:
+    """Flights per saved file: the whole chunks that make up :data:`SEGMENT_FLIGHT_STEPS`."""
+    return chunk * max(1, SEGMENT_FLIGHT_STEPS // (chunk * n_steps))
+
+
 def run_sweep(
     sc: Scenario,
     spec: SweepSpec,
     *,
     chunk: int | None = None,
+    save_every: int | None = None,
     out: Path | None = None,
     resume: bool = False,
     progress: bool = False,
@@ -249,8 +262,9 @@ def run_sweep(
     """Run ``spec`` on ``sc``; returns a :class:`SweepResult` (with the envelope's time
     series if ``spec.envelope``).
 
-    With ``out``, finished chunks are saved under ``out/chunks`` as they complete (and reused
-    with ``resume``). ``while_compiling``: a task that the caller needs done after the
+    With ``out``, finished chunks are saved under ``out/chunks`` (and reused with
+    ``resume``), ``save_every`` flights a file (rounded up to whole chunks; by default
+    :func:`segment_size`). ``while_compiling``: a task that the caller needs done after the
     chunk's compilation, run beside it (:func:`quadjax._base.compiling.compile_beside`: the sweep
     command's figures' imports, the tuning command's first gradient).
     """
@@ -258,7 +272,12 @@ def run_sweep(
         fail("spec", spec, "a quadjax.analysis.sweep.SweepSpec")
     mine = partition(spec.count, jax.process_index(), jax.process_count())
     cfg = sc.config.replace(record_every=0)
-    run = _Chunks(sc, spec, cfg, _chunk_size(spec, mine, chunk), while_compiling)
+    chunk = _chunk_size(spec, mine, chunk)
+    if save_every is None:
+        segment = segment_size(chunk, cfg.n_steps)
+    else:
+        segment = chunk * math.ceil(check_count("save_every", save_every) / chunk)
+    run = _Chunks(sc, spec, cfg, chunk, segment, while_compiling)
     t_start = time.perf_counter()
     tables = run.fly(mine, None if out is None else Path(out) / CHUNKS, resume, progress)
     table = np.concatenate(tables) if tables else np.zeros((0, len(COLUMNS)))
@@ -299,8 +318,8 @@ class _Chunks:
     """A sweep's chunks: flown (compiled once, the first beside ``while_compiling``) or
     reused from disk, with the steady-state timing and the envelope's probes."""
 
-    def __init__(self, sc, spec: SweepSpec, cfg, chunk: int, while_compiling):
-        self.sc, self.spec, self.cfg, self.chunk = sc, spec, cfg, chunk
+    def __init__(self, sc, spec: SweepSpec, cfg, chunk: int, segment: int, while_compiling):
+        self.sc, self.spec, self.cfg, self.chunk, self.segment = sc, spec, cfg, chunk, segment
         self.while_compiling = while_compiling
         self.params = as_arrays(sc.params)
         self.dtype = str(jnp.result_type(float))
@@ -313,34 +332,51 @@ class _Chunks:
         self.env_parts: dict[int, np.ndarray] = {}  # first flight index -> (T, flights)
         self.compiled, self.compile_s = None, None
         self.steady_time, self.steady_traj = 0.0, 0
+        self.t_last = None  # when the last chunk's results were read
 
     def fly(self, mine: range, chunk_dir: Path | None, resume: bool, progress: bool) -> list:
-        """Every chunk of ``mine``'s table, in order."""
+        """Every chunk of ``mine``'s table, in order.
+
+        The chunks are flown one ahead: the next is launched before the last one's results
+        are read, so the draws, the table and the files are made while the devices fly.
+        Finished rows are saved (with ``chunk_dir``) a segment of whole chunks at a time:
+        one checked file per segment."""
         bar = Progress(len(mine), progress)
-        tables = []
-        for start in range(mine.start, mine.stop, self.chunk):
-            idx = np.arange(start, min(start + self.chunk, mine.stop))
+        tables, segment = [], self.segment
+        for seg in range(mine.start, mine.stop, segment):
+            seg_idx = np.arange(seg, min(seg + segment, mine.stop))
             path = (
-                None if chunk_dir is None else chunk_dir / f"{self.key}_{start:09d}_{len(idx)}.npz"
+                None
+                if chunk_dir is None
+                else chunk_dir / f"{self.key}_{seg:09d}_{len(seg_idx)}.npz"
             )
             table = None
             if resume and path is not None and path.exists():
-                table = _reuse_chunk(path, self.key, idx, bar.write)
-                if start < self.n_env:
-                    self.env_parts.clear()  # a reused chunk was not probed: flown apart
-            if table is None:
-                table, rate = self.run(start, idx)
-                if path is not None:
-                    files.write_checked_npz(path, self.key, table=table)
-                bar.update(len(idx), rate)
-            else:
-                bar.update(len(idx))
+                table = _reuse_chunk(path, self.key, seg_idx, bar.write)
+                if seg < self.n_env:
+                    self.env_parts.clear()  # a reused segment was not probed: flown apart
+            if table is not None:
+                tables.append(table)
+                bar.update(len(seg_idx))
+                self.t_last = None  # reading files is not the steady state
+                continue
+            flown, pending = [], None
+            for start in range(seg, seg + len(seg_idx), self.chunk):
+                launched = self.launch(start, seg_idx[start - seg : start - seg + self.chunk])
+                if pending is not None:
+                    flown.append(self.collect(pending, bar))
+                pending = launched
+            flown.append(self.collect(pending, bar))  # the segment's last, before its file
+            table = np.concatenate(flown)
+            if path is not None:
+                files.write_checked_npz(path, self.key, table=table)
             tables.append(table)
         bar.close()
         return tables
 
-    def run(self, start: int, idx: np.ndarray) -> tuple:
-        """One chunk's table and its flights per second."""
+    def launch(self, start: int, idx: np.ndarray) -> tuple:
+        """Start one chunk on the devices (JAX dispatches asynchronously): what
+        :meth:`collect` needs to read its table."""
         spec = self.spec
         # keep one compiled shape: pad a short last chunk by repeating its last trajectory
         idx_run = np.concatenate([idx, np.full(self.chunk - len(idx), idx[-1])])
@@ -354,16 +390,23 @@ class _Chunks:
                                           probe_count=self.probe_count)  # fmt: skip
             self.compiled = compile_beside(lowered, self.while_compiling)
             self.compile_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        probed, m = self.compiled(self.params, gkeys, f_dev)
-        m = jax.block_until_ready(m)
+        if self.t_last is None:  # the steady state starts with the first chunk after compiling
+            self.t_last = time.perf_counter()
+        return start, idx, factors, self.compiled(self.params, gkeys, f_dev)
+
+    def collect(self, launched: tuple, bar: Progress) -> np.ndarray:
+        """A launched chunk's table, once its devices are done; the steady-state clock
+        counts the time since the previous chunk's results."""
+        start, idx, factors, (probed, m) = launched
+        m = jax.tree_util.tree_map(lambda x: np.asarray(x)[: len(idx)], m)
         if start < self.n_env:
             self.env_parts[start] = np.asarray(probed)[:, : min(self.n_env - start, len(idx))]
-        dt_run = time.perf_counter() - t0
+        now = time.perf_counter()
+        dt_run, self.t_last = now - self.t_last, now
         self.steady_time += dt_run
-        self.steady_traj += len(idx_run)
-        m = jax.tree_util.tree_map(lambda x: np.asarray(x)[: len(idx)], m)
-        return metrics_table(idx, spec.base_seed, factors[: len(idx)], m), len(idx_run) / dt_run
+        self.steady_traj += self.chunk
+        bar.update(len(idx), self.chunk / dt_run)
+        return metrics_table(idx, self.spec.base_seed, factors[: len(idx)], m)
 
     def performance(self, wall: float) -> dict:
         steady_traj, steady_time, compile_s = self.steady_traj, self.steady_time, self.compile_s

@@ -32,29 +32,53 @@ def save_figures(figs: dict, out_dir):
         plt.close(fig)
 
 
-def write_sweep(out: Path, result):
-    """A sweep's metrics.csv, summary.json, table.npz (the exact table), envelope.npz and
-    figures, each written atomically."""
+#: Flights above which a sweep's metrics.csv is written only when asked (``--csv yes``):
+#: 100,000 rows are about 30 MB of text and 5 s of formatting; table.npz holds every row
+#: (docs/performance.md#segments).
+CSV_MAX_ROWS = 100_000
+
+
+def writes_csv(rows: int, csv: str = "auto") -> bool:
+    """Whether a sweep of ``rows`` flights writes metrics.csv: ``csv`` is "yes", "no", or
+    "auto" (up to :data:`CSV_MAX_ROWS`)."""
+    return csv == "yes" or (csv == "auto" and rows <= CSV_MAX_ROWS)
+
+
+def write_sweep(out: Path, result, csv: str = "auto"):
+    """A sweep's summary.json, table.npz (the exact table, and its column names),
+    envelope.npz, figures and, as :func:`writes_csv` says, metrics.csv; each written
+    atomically, the csv a block of rows at a time."""
     from quadjax.app import plotting  # deferred: matplotlib loads only when figures are written
 
+    table, columns = result.table, result.columns
+    if writes_csv(len(table), csv):
+        _write_metrics_csv(out / "metrics.csv", result)
+    write_json(out / "summary.json", result.summary)
+    write_npz(out / "table.npz", table=table, columns=np.asarray(columns))  # for load_sweep
+    if result.envelope is not None:
+        write_npz(out / "envelope.npz", **result.envelope)
+    save_figures(plotting.sweep_figures(table, columns, result.envelope), out)
+
+
+def _write_metrics_csv(path: Path, result, block: int = 65_536):
+    """metrics.csv as reported (a diverged flight's tracking errors are nan; table.npz keeps
+    the values the analyses read, a diverged flight at the errors it flew)."""
     table, columns = result.table, result.columns
     ints = {"index", "seed", *(m.name for m in metrics.TABLE if m.kind is bool)}
     n_draw = len(columns) - len(metrics.NAMES)  # the draw columns come first, then the metrics
     header = [*columns[:n_draw], *metrics.LABELS, *columns[n_draw:]]
-    # as reported: a diverged flight's tracking errors are nan (table.npz keeps the values
-    # the analyses read, a diverged flight at the errors it flew)
     shown = metrics.as_reported(result.metrics)
-    csv_table = np.column_stack([table[:, :n_draw], *(getattr(shown, n) for n in metrics.NAMES)])
-    rows = []
-    for r in csv_table:
-        vals = [int(x) if c in ints else f"{x:.9g}" for c, x in zip(columns, r, strict=True)]
-        rows.append([*vals[:n_draw], result.controller, *vals[n_draw:]])
-    write_csv(out / "metrics.csv", header, rows)
-    write_json(out / "summary.json", result.summary)
-    write_npz(out / "table.npz", table=table)  # the exact table, for load_sweep
-    if result.envelope is not None:
-        write_npz(out / "envelope.npz", **result.envelope)
-    save_figures(plotting.sweep_figures(table, columns, result.envelope), out)
+    reported = [table[:, i] for i in range(n_draw)] + [getattr(shown, n) for n in metrics.NAMES]
+    is_int = [c in ints for c in columns]
+
+    def rows():
+        for lo in range(0, len(table), block):
+            cols = [c[lo : lo + block].tolist() for c in reported]
+            for r in zip(*cols, strict=True):
+                vals = [int(x) if i else f"{x:.9g}" for i, x in zip(is_int, r, strict=True)]
+                yield [*vals[:n_draw], result.controller, *vals[n_draw:]]
+
+    write_csv(path, header, rows())
 
 
 def load_sweep(folder):

@@ -226,7 +226,8 @@ def _sweep_run(a, sc, spec, out: Path, writer: bool) -> int:
           f"inertia spread {spec.inertia_spread:g}, {sc.config.duration:g} s -> {out}")  # fmt: skip
     try:
         # the report's figures are loaded while the chunk compiles (compiling.compile_beside)
-        result = sweep.run_sweep(sc, spec, chunk=a.chunk, out=out, resume=a.resume,
+        result = sweep.run_sweep(sc, spec, chunk=a.chunk, save_every=a.save_every, out=out,
+                                 resume=a.resume,
                                  progress=writer, while_compiling=compiling.importer(
                                      "quadjax.app.plotting") if writer else None)  # fmt: skip
     except KeyboardInterrupt:
@@ -238,7 +239,7 @@ def _sweep_run(a, sc, spec, out: Path, writer: bool) -> int:
     if not writer:
         return 0
     freeze_heap(a)  # before the figures (and again, for what they made, before the exit)
-    reports.write_sweep(out, result)
+    reports.write_sweep(out, result, a.csv)
     s = result.summary
     print(f"  {s['count']} trajectories, {s['diverged']} diverged; over the healthy ones:")
     for spec_m in metrics.TABLE:
@@ -251,7 +252,12 @@ def _sweep_run(a, sc, spec, out: Path, writer: bool) -> int:
         print(f"  {perf['traj_steps_per_s'] / 1e6:.2f} M trajectory-steps/s steady state, compile "
               f"{perf['compile_s']:.1f} s, wall {perf['wall_s']:.1f} s on "
               f"{len(perf['devices'])} device(s)")  # fmt: skip
-    print(f"  wrote {out}/metrics.csv, summary.json and figures")
+    if reports.writes_csv(s["count"], a.csv):
+        print(f"  wrote {out}/metrics.csv, table.npz, summary.json and figures")
+    else:
+        print(f"  wrote {out}/table.npz, summary.json and figures; no metrics.csv for "
+              f"{s['count']} flights (--csv yes writes it; quadjax.load_sweep reads the "
+              "table)")  # fmt: skip
     return 0
 
 

@@ -17,6 +17,7 @@ from quadjax.analysis import (
     tuning,
 )
 from quadjax.analysis.sampling import HELD_OUT_SEED
+from quadjax.app.reports import CSV_MAX_ROWS
 from quadjax.loop.scenarios import SCENARIOS
 from quadjax.models import battery_presets, vehicles
 from quadjax.models.controllers import CONTROLLERS
@@ -217,7 +218,13 @@ def _sweep_flags(p):
     p.add_argument("--chunk", type=int, default=None,
                    help="trajectories per compiled batch (default: 512 a device on CPU, "
                         "at most a quarter of the free memory)")  # fmt: skip
+    p.add_argument("--save-every", type=int, default=None, metavar="FLIGHTS",
+                   help="flights per saved file of finished chunks, rounded up to whole "
+                        "chunks (default: about ten seconds of work)")  # fmt: skip
     _flags(p, sweep.SweepSpec, "envelope", envelope=32)
+    p.add_argument("--csv", choices=("auto", "yes", "no"), default="auto",
+                   help="write metrics.csv beside table.npz (auto: up to "
+                        f"{CSV_MAX_ROWS:,} flights)")  # fmt: skip
     p.add_argument("--resume", action="store_true", help="reuse the finished chunks in --out")
     p.add_argument("--processes", default="1",
                    help="local processes joined by jax.distributed, each with cores / N "
