@@ -191,7 +191,7 @@ def step(s: BatteryState, inputs: BatteryInputs, m: BatteryModel, config: SimCon
 
 
 #: Steps of :func:`endurance`'s discharge, equal in charge, from a full pack to 0.999 Q.
-ENDURANCE_STEPS = 1024
+ENDURANCE_STEPS = 256
 
 
 def _draw(m: BatteryModel, it, i_filt, p_cell):
@@ -214,8 +214,8 @@ def endurance(m: BatteryModel, power, valid: Any = True, max_hours=48.0):
     voltage (:func:`_draw`); the step then lasts 3600 d(it) / I, over which the current
     filter moves exactly as it does under a constant current (i* -> I + (i* - I)
     e^(-dt / tau)). The cut-off is interpolated between the two steps around it. A
-    discharge's steps follow its charge, which varies little, so a thousand of them give
-    what Euler steps of 0.25 s in time give (tests/test_battery_datasheet.py), whether it
+    discharge's current varies little with its charge, so 256 such steps agree to 0.1 %
+    with Euler steps of 0.25 s in time (tests/test_battery_datasheet.py), whether it
     lasts minutes or hours. Every flight's number is its own and costs the same whatever
     its endurance: no loop runs until a batch's longest discharge ends and nothing is
     reduced over the batch, so a sharded sweep's devices never wait on one another
