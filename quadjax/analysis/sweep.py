@@ -170,27 +170,38 @@ def describe(sc: Scenario) -> dict:
     return {"scenario": sc.number, "config": cfg, "params": params, "reference": reference}
 
 
-@jit(static_argnames=("ref_fn", "config", "record", "probe_count"), options=whole_loop_options)
-def batch_rollout(params, gust_keys, factors, ref_fn, config, record=False, probe_count=0):
+@jit(static_argnames=("ref_fn", "config", "record", "probe_count", "stacked"),
+     options=whole_loop_options)  # fmt: skip
+def batch_rollout(params, gust_keys, factors, ref_fn, config, record=False, probe_count=0,
+                  stacked=False):  # fmt: skip
     """The batch of flights with gust keys ``gust_keys`` (B,) and perturbation ``factors``
     (B, 4) (rows as :func:`~quadjax.analysis.sampling.sample_factors` gives them): metrics (each
     (B,)), and samples if asked (batch last: ``pos`` is (T, 3, B)), or with ``probe_count``
     the position error of the batch's first ``probe_count`` flights at every block's start
     and at the end, (T, probe_count), read inside the same compiled loop
-    (:func:`quadjax.loop.closed_loop.position_error`)."""
+    (:func:`quadjax.loop.closed_loop.position_error`). ``stacked``: the metrics as one array
+    (len(NAMES), B) in the float dtype, booleans as 0 / 1, read back from the devices at
+    once (a sweep's chunks: 40 arrays gathered one by one cost 6 ms a chunk)."""
 
     def probe(s, p):
         return position_error(s, p, ref_fn, config)[:probe_count]
 
     _, samples, m = rollout(perturb(params, factors.T), gust_keys, ref_fn, config,
                             probe=probe if probe_count else None)  # fmt: skip
+    if stacked:
+        dtype = jnp.result_type(float)
+        m = jnp.stack([jnp.asarray(getattr(m, n), dtype) for n in metrics.NAMES])
     return (samples if record or probe_count else None), m
 
 
-def metrics_table(indices, base_seed, factors, m: metrics.Metrics) -> np.ndarray:
-    """Rows of :data:`COLUMNS` (float64; booleans as 0 / 1)."""
+def metrics_table(indices, base_seed, factors, m: metrics.Metrics | np.ndarray) -> np.ndarray:
+    """Rows of :data:`COLUMNS` (float64; booleans as 0 / 1), from the metrics or from their
+    stacked array (:func:`batch_rollout`'s ``stacked``)."""
     cols = [np.asarray(indices), np.full(len(indices), base_seed), *np.asarray(factors).T]
-    cols += [np.asarray(getattr(m, name)) for name in metrics.NAMES]
+    if isinstance(m, np.ndarray):
+        cols += list(m)
+    else:
+        cols += [np.asarray(getattr(m, name)) for name in metrics.NAMES]
     return np.stack([np.asarray(c, dtype=np.float64) for c in cols], axis=1)
 
 
@@ -321,10 +332,13 @@ class _Chunks:
     def __init__(self, sc, spec: SweepSpec, cfg, chunk: int, segment: int, while_compiling):
         self.sc, self.spec, self.cfg, self.chunk, self.segment = sc, spec, cfg, chunk, segment
         self.while_compiling = while_compiling
-        self.params = as_arrays(sc.params)
         self.dtype = str(jnp.result_type(float))
         self.key = spec.key(sc, self.dtype)
-        self.sharding = NamedSharding(device_mesh(), PartitionSpec("batch"))
+        mesh = device_mesh()
+        self.sharding = NamedSharding(mesh, PartitionSpec("batch"))
+        # on every device once, not copied there again by every chunk's call (about 70
+        # leaves: 11 ms of a chunk's host time, docs/performance.md#segments)
+        self.params = jax.device_put(as_arrays(sc.params), NamedSharding(mesh, PartitionSpec()))
         # the envelope's flights (the sweep's first ones) are probed inside the chunks that
         # fly them: no second rollout, no second compilation
         self.n_env = min(spec.envelope, spec.count)
@@ -361,8 +375,11 @@ class _Chunks:
                 self.t_last = None  # reading files is not the steady state
                 continue
             flown, pending = [], None
-            for start in range(seg, seg + len(seg_idx), self.chunk):
-                launched = self.launch(start, seg_idx[start - seg : start - seg + self.chunk])
+            gkeys, factors = self.draw(seg_idx)  # a segment's at once: a fifth of the time
+            for lo in range(0, len(seg_idx), self.chunk):
+                part = slice(lo, lo + self.chunk)
+                idx = seg_idx[part]
+                launched = self.launch(idx, gkeys[part], factors[part])
                 if pending is not None:
                     flown.append(self.collect(pending, bar))
                 pending = launched
@@ -374,31 +391,37 @@ class _Chunks:
         bar.close()
         return tables
 
-    def launch(self, start: int, idx: np.ndarray) -> tuple:
-        """Start one chunk on the devices (JAX dispatches asynchronously): what
-        :meth:`collect` needs to read its table."""
+    def draw(self, idx: np.ndarray) -> tuple:
+        """The gust keys and factors of flights ``idx``, padded to whole chunks by repeating
+        the last flight (one compiled shape)."""
         spec = self.spec
-        # keep one compiled shape: pad a short last chunk by repeating its last trajectory
-        idx_run = np.concatenate([idx, np.full(self.chunk - len(idx), idx[-1])])
-        gkeys, _ = trajectory_keys(spec.base_seed, idx_run)
-        factors = sample_factors(spec.base_seed, idx_run, spec.inertia_spread, spec.mass_spread)
+        padded = np.concatenate([idx, np.full(-len(idx) % self.chunk, idx[-1])])
+        gkeys, _ = trajectory_keys(spec.base_seed, padded)
+        factors = sample_factors(spec.base_seed, padded, spec.inertia_spread, spec.mass_spread)
+        return gkeys, factors
+
+    def launch(self, idx: np.ndarray, gkeys, factors) -> tuple:
+        """Start the chunk of flights ``idx`` (its keys and factors from :meth:`draw`, a
+        whole chunk's) on the devices, which JAX does asynchronously: what :meth:`collect`
+        needs to read its table."""
         gkeys = jax.device_put(gkeys, self.sharding)
         f_dev = jax.device_put(np.asarray(factors, self.dtype), self.sharding)
         if self.compiled is None:
             t0 = time.perf_counter()
             lowered = batch_rollout.lower(self.params, gkeys, f_dev, self.sc.ref_fn, self.cfg,
-                                          probe_count=self.probe_count)  # fmt: skip
+                                          probe_count=self.probe_count, stacked=True)  # fmt: skip
             self.compiled = compile_beside(lowered, self.while_compiling)
             self.compile_s = time.perf_counter() - t0
         if self.t_last is None:  # the steady state starts with the first chunk after compiling
             self.t_last = time.perf_counter()
-        return start, idx, factors, self.compiled(self.params, gkeys, f_dev)
+        return idx, factors, self.compiled(self.params, gkeys, f_dev)
 
     def collect(self, launched: tuple, bar: Progress) -> np.ndarray:
         """A launched chunk's table, once its devices are done; the steady-state clock
         counts the time since the previous chunk's results."""
-        start, idx, factors, (probed, m) = launched
-        m = jax.tree_util.tree_map(lambda x: np.asarray(x)[: len(idx)], m)
+        idx, factors, (probed, m) = launched
+        start = int(idx[0])
+        m = np.asarray(m)[:, : len(idx)]
         if start < self.n_env:
             self.env_parts[start] = np.asarray(probed)[:, : min(self.n_env - start, len(idx))]
         now = time.perf_counter()
