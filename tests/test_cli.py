@@ -159,25 +159,32 @@ def test_compare_runs_from_the_command_line(tmp_path):
     assert "Traceback" not in r.stderr
 
 
-def test_the_tuning_command_compiles_its_gradients_loops_of_steps_whole(monkeypatch):
-    """The rule of cli.runtime.tune_loops_flag: a tuning run by adam on the CPU gets the flag sized
-    for the flights each device differentiates (two devices here), in float32 bytes; an
-    adversarial run, another method or another platform gets none."""
+def test_every_gradient_command_compiles_its_loops_of_steps_whole_by_one_rule(monkeypatch):
+    """The rule of cli.runtime.gradient_loops_flag: the tuner by adam and the searches get
+    the flag sized for the flights each device differentiates (two devices here; a batch
+    that does not divide stays whole on one), in float32 bytes; an adversarial run,
+    another method, a command without gradients or another platform gets none."""
     from quadjax._base import compiling
 
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
     monkeypatch.delenv("JAX_PLATFORMS", raising=False)
 
     def flag(*argv):
-        return cli.runtime.tune_loops_flag(cli.parser.build_parser().parse_args(["tune", *argv]))
+        return cli.runtime.gradient_loops_flag(cli.parser.build_parser().parse_args(argv))
 
     with jax.enable_x64(False):
-        assert flag("--batch", "64") == compiling.step_loops_flag(32)
-        assert flag("--batch", "16") == compiling.step_loops_flag(16)
-        assert flag("--batch", "64", "--adversarial") is None
-        assert flag("--method", "cmaes") is None
-        assert flag("--batch", "-3") is None  # refused by the command's own checks
+        assert flag("tune", "--batch", "64") == compiling.step_loops_flag(32)
+        assert flag("tune", "--batch", "16") == compiling.step_loops_flag(16)
+        assert flag("tune", "--batch", "64", "--adversarial") is None
+        assert flag("tune", "--method", "cmaes") is None
+        assert flag("tune", "--batch", "-3") is None  # refused by the command's own checks
+        assert flag("worst-case") == compiling.step_loops_flag(8)  # 16 starts
+        assert flag("worst-case", "--starts", "5") == compiling.step_loops_flag(5)
+        assert flag("sensitivity", "--seeds", "64") == compiling.step_loops_flag(32)
+        assert flag("failure-prob", "--method", "form") == compiling.step_loops_flag(4)
+        assert flag("failure-prob", "--method", "subset") is None
+        assert flag("simulate") is None and flag("sweep") is None
         monkeypatch.setenv("JAX_PLATFORMS", "cuda")
-        assert flag("--batch", "64") is None
+        assert flag("tune", "--batch", "64") is None
     assert compiling.step_loops_flag(32).endswith("=800000")
     assert compiling.step_loops_flag(32, itemsize=8).endswith("=1600000")

@@ -32,6 +32,7 @@ import numpy as np
 
 from quadjax._base.compiling import jit
 from quadjax._base.results import Result, pandas
+from quadjax._base.sharding import shard_last
 from quadjax._base.validation import (
     Spec,
     check_count,
@@ -127,7 +128,9 @@ def sensitivity(sc: Scenario, spec: SensitivitySpec | None = None) -> Sensitivit
     dtype = jnp.result_type(float)
     b = spec.count
     idx = np.arange(b)
-    d = draw_disturbance(spec.seed, idx, spec.inertia_spread, spec.mass_spread, params, cfg)
+    # split over the devices, as the CLI sizes its gradient's compilation (gradient_loops_flag)
+    d = shard_last(draw_disturbance(spec.seed, idx, spec.inertia_spread, spec.mass_spread,
+                                    params, cfg))  # fmt: skip
     zeros = lambda *core: jnp.zeros(core + (b,), dtype)  # noqa: E731
     lam = {
         "plant": {k: zeros() for k in params.plant._fields},
@@ -135,7 +138,7 @@ def sensitivity(sc: Scenario, spec: SensitivitySpec | None = None) -> Sensitivit
         "gust": zeros() if cfg.wind else None,
         "sensor": zeros() if cfg.sensor_noise else None,
     }
-    lam = {k: v for k, v in lam.items() if v is not None}
+    lam = shard_last({k: v for k, v in lam.items() if v is not None})
     name = spec.metric
 
     def total(lam):

@@ -56,7 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax._base.compiling import jit
+from quadjax._base.compiling import QUICK_COMPILE_OPTIONS, jit, quick_compile_pays
 from quadjax._base.progress import Progress
 from quadjax._base.results import pandas
 from quadjax._base.sharding import shard_last
@@ -210,11 +210,17 @@ def _objective(normals, s, params, spreads, template, *, ref_fn, config, name):
 
 
 #: The margins and their gradients in the normals and the box coordinates: compiled once
-#: per (reference, config, margin); gains, factors, beta and seeds are traced.
+#: per (reference, config, margin); gains, factors, beta, seeds and budgets are traced.
 margin_and_grad = jit(
     jax.value_and_grad(_objective, argnums=(0, 1), has_aux=True),
     static_argnames=("ref_fn", "config", "name"),
 )
+#: ... compiled for a short search (:func:`quadjax._base.compiling.quick_compile_pays`, the
+#: tuning step's rule: LLVM at -O1), as its few steps do not repay -O3.
+margin_and_grad_quick = jit(
+    jax.value_and_grad(_objective, argnums=(0, 1), has_aux=True),
+    static_argnames=("ref_fn", "config", "name"), options=QUICK_COMPILE_OPTIONS,
+)  # fmt: skip
 
 
 @jit(static_argnames=("ref_fn", "config", "name"))
@@ -243,8 +249,11 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     u, s, centre, explore_worst = _starts(params, cfg, spec, spreads, origin, static)
     bar.update(spec.explore_count)
 
+    quick = quick_compile_pays((spec.budget - spec.explore_count) * cfg.n_steps)
+    value_and_grad = margin_and_grad_quick if quick else margin_and_grad
+
     def grad_fn(u, s):
-        return margin_and_grad(u, s, params, spreads, origin, **static)
+        return value_and_grad(u, s, params, spreads, origin, **static)
 
     best, history, compile_s = _ascend(grad_fn, u, s, centre, spec, spreads, origin, bar)
     flights = history[-1]["flights"]

@@ -33,7 +33,7 @@ from quadjax.app.cli.runtime import (
     compilation_cache,
     expose_cpu_cores,
     freeze_heap,
-    tune_loops_flag,
+    gradient_loops_flag,
     whole_loops_pay,
 )
 
@@ -54,7 +54,7 @@ def main(argv=None) -> int:
         expose_cpu_cores()
     if whole_loops_pay(a):
         compiling.whole_loops()
-    elif (flag := tune_loops_flag(a)) is not None:
+    elif (flag := gradient_loops_flag(a)) is not None:
         compiling.whole_loops(flag)
     os.environ.setdefault("MPLBACKEND", "Agg")  # headless figures
     compilation_cache()

@@ -14,11 +14,15 @@ import jax
 
 from quadjax._base import compiling
 from quadjax._base.validation import ValidationError
-from quadjax.analysis import (
-    distributed,
-)
+from quadjax.analysis import distributed, elasticities, falsification, reliability
 from quadjax.analysis.tuning.driver import step_flights_per_device
-from quadjax.app.cli.parser import _tune_spec
+from quadjax.app.cli.parser import (
+    FAILURE_FIELDS,
+    SENSITIVITY_FIELDS,
+    WORST_CASE_FIELDS,
+    _spec_kwargs,
+    _tune_spec,
+)
 from quadjax.loop.scenarios import get_scenario
 
 #: The commands whose loops are compiled whole (compiling.WHOLE_LOOPS_FLAG, every loop
@@ -128,27 +132,51 @@ def _without(argv: list[str], flag: str, takes_value: bool) -> list[str]:
     return out
 
 
-def tune_loops_flag(a) -> str | None:
-    """For a tuning command by adam on the CPU (parsed, not yet validated): the XLA flag that
-    compiles its gradient's loops of steps whole for the flights each device differentiates
-    (:func:`quadjax._base.compiling.step_loops_flag`, with the devices :func:`expose_cpu_cores`
-    gives); None for other commands, and for an adversarial run, whose ascent
-    differentiates a few flights (at the batch's threshold their loops of blocks would
-    compile whole too, for LLVM's 15-20 s). Bad values say None here and fail in the
-    command's own checks."""
-    if a.command != "tune" or a.method != "adam" or a.adversarial:
+def gradient_flights_per_device(a, n_devices: int) -> int | None:
+    """The most flights one device differentiates at once in command ``a`` (parsed, not yet
+    validated), or None where it takes no gradient: a tuning step by adam
+    (:func:`quadjax.analysis.tuning.driver.step_flights_per_device`), a worst-case search's
+    starts, a sensitivity's flights, FORM's starts (``failure-prob --method form|is``),
+    each batch split over the devices where it divides evenly (``shard_last``). An
+    adversarial tuning run gets None: its ascent differentiates the few hardened flights,
+    and at their size the backward's loop of blocks would compile whole too (LLVM's 15-20
+    s for it)."""
+    if a.command == "tune":
+        if a.method != "adam" or a.adversarial:
+            return None
+        return step_flights_per_device(_tune_spec(a), len(a.scenario), n_devices)
+    batch = {
+        "worst-case": lambda: falsification.WorstCaseSpec(**_spec_kwargs(
+            a, *WORST_CASE_FIELDS)).starts,
+        "sensitivity": lambda: elasticities.SensitivitySpec(**_spec_kwargs(
+            a, *SENSITIVITY_FIELDS)).count,
+        "failure-prob": lambda: reliability.FailureSpec(**_spec_kwargs(
+            a, *FAILURE_FIELDS)).form_starts if a.method in ("form", "is") else None,
+    }.get(a.command)  # fmt: skip
+    flights = None if batch is None else batch()
+    if flights is None:
         return None
+    return flights // n_devices if flights % n_devices == 0 else flights
+
+
+def gradient_loops_flag(a) -> str | None:
+    """For a command that differentiates flights on the CPU (parsed, not yet validated):
+    the XLA flag that compiles its gradient's loops of steps whole for the flights each
+    device differentiates (:func:`gradient_flights_per_device`, with the devices
+    :func:`expose_cpu_cores` gives; :func:`quadjax._base.compiling.step_loops_flag`), one
+    rule for the tuner and the searches; None for other commands and platforms. Bad
+    values say None here and fail in the command's own checks."""
     if os.environ.get("JAX_PLATFORMS", "cpu") != "cpu":
-        return None
-    try:
-        spec = _tune_spec(a)
-    except (TypeError, ValueError, ValidationError):
         return None
     found = re.search(
         r"xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", "")
     )
-    n_devices = int(found.group(1)) if found else 1
-    flights = step_flights_per_device(spec, len(a.scenario), n_devices)
+    try:
+        flights = gradient_flights_per_device(a, int(found.group(1)) if found else 1)
+    except (TypeError, ValueError, ValidationError):
+        return None
+    if flights is None:
+        return None
     return compiling.step_loops_flag(flights, 8 if jax.config.read("jax_enable_x64") else 4)
 
 
