@@ -291,6 +291,20 @@ def _performance() -> list:
         f"| the tuning command's first step (traced and compiled beside the validation) "
         f"| {grad['tune_first_step_s']:.1f} s after {grad['tune_traced_s']:.1f} s | |"
     )
+    out.append(f"| the tuning command (`{grad['command']}`) from an empty cache, start-up "
+               f"included | {grad['command_wall_s']:.1f} s | |")  # fmt: skip
+    if "short_flights" in d:
+        sf, wc = d["short_flights"], d["worst_case"]
+        out.append(f"| many short flights (`{sf['command']}`, start-up and report included; "
+                   f"{sf['peak_rss_bytes'] / 2**30:.2f} GiB peak, "
+                   f"{sf['bytes_written'] / 2**20:.0f} MiB in {sf['files']} files) | "
+                   f"{sf['wall_s']:.0f} s, {sf['traj_steps_per_s'] / 1e6:.1f} M steps/s | "
+                   f"{sf['traj_steps_per_s'] / c:.2f}x its steps/s; {sf['vs_long_sweep']:.2f} of "
+                   "the 4096 x 10 s sweep's rate |")  # fmt: skip
+        out.append(f"| a worst-case search's steady cost per added budget flight (`{wc['command']}`"
+                   f", budgets {wc['budgets'][0]} and {wc['budgets'][1]}) | "
+                   f"{wc['s_per_budget_flight'] * 1e3:.1f} ms | {wc['vs_sweep_flight']:.1f}x a "
+                   "flight of the 4096 x 10 s sweep |")  # fmt: skip
     return out
 
 

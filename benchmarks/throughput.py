@@ -5,10 +5,14 @@ core, with the spread of its two runs); the README's sweep command end to end (`
 sweep --scenario 2 --seeds 1000 --inertia-spread 0.4 --duration 60`` in a fresh process,
 start-up, compilation, envelope and figures included) against the C loop's time for the
 same 60 M steps; the fixed cost per step and the cost per flight-step; a tuning step's
-cost per flight-step against a forward sweep's; ``--processes 2`` against one process; the
-NumPy baseline; and a GPU row where JAX finds a GPU.
+cost per flight-step against a forward sweep's, and the tuning command's wall time from an
+empty cache; a million 1 s flights (``quadjax sweep --seeds 1000000 --duration 1``: wall,
+rate, peak memory, bytes written) against the 4096 x 10 s sweep's steady rate; a
+worst-case search's cost per added budget flight against a flight of that sweep;
+``--processes 2`` against one process; the NumPy baseline; and a GPU row where JAX finds a
+GPU.
 
-    python benchmarks/throughput.py            # full table (about 10 minutes on 2 cores)
+    python benchmarks/throughput.py            # full table (about 15 minutes on 2 cores)
     python benchmarks/throughput.py --quick    # small sizes
 
 Writes ``benchmarks/results/throughput_<full|quick>.json`` and ``.png``. Every CPU core is
@@ -30,6 +34,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results"
@@ -104,6 +110,72 @@ def _end_to_end(seeds, duration):
             "warm_wall_s": runs[1]["wall_s"], "compile_s": runs[0]["compile_s"],
             "traj_steps_per_s": runs[0]["traj_steps_per_s"], "runs": runs,
             "steps": seeds * round(duration / 1e-3)}  # fmt: skip
+
+
+def _peak_run(cmd, env) -> tuple:
+    """Run ``cmd`` to its end: (wall seconds, the peak resident memory of its process [B])
+    read by a parent of its own, so that no other child's peak counts."""
+    probe = ("import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=True, "
+             "capture_output=True); print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")  # fmt: skip
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", probe, *cmd], env=env, check=True,
+                         capture_output=True, text=True)  # fmt: skip
+    return time.perf_counter() - t0, int(out.stdout.split()[-1]) * 1024
+
+
+def _bytes_under(folder: Path) -> int:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+
+
+def _short_flights(seeds: int):
+    """Many short flights, as the sweep command runs them in a fresh process (its own
+    compilation cache, warmed by a first run): ``quadjax sweep --scenario 2 --seeds SEEDS
+    --inertia-spread 0.4 --duration 1``, its wall time, flight-steps per second of that
+    wall, peak resident memory and bytes written (docs/performance.md#segments)."""
+    tmp, env = _fresh_user()
+    runs = []
+    for label in ("warm-up", "measured"):
+        out = tmp / f"short-{label}"
+        cmd = [sys.executable, "-m", "quadjax", "sweep", "--scenario", "2", "--seeds", str(seeds),
+               "--inertia-spread", "0.4", "--duration", "1", "--out", str(out)]  # fmt: skip
+        wall, peak = _peak_run(cmd, env)
+        perf = json.loads((out / "summary.json").read_text())["performance"]
+        runs.append({"wall_s": wall, "peak_rss_bytes": peak, "bytes_written": _bytes_under(out),
+                     "files": sum(1 for _ in out.rglob("*")), "compile_s": perf["compile_s"],
+                     "steady_traj_steps_per_s": perf["traj_steps_per_s"]})  # fmt: skip
+    row = dict(runs[-1], command=" ".join(["quadjax"] + cmd[3:-2]), steps=seeds * 1000,
+               traj_steps_per_s=seeds * 1000 / runs[-1]["wall_s"])  # fmt: skip
+    print(f"  `{row['command']}`: {row['wall_s']:.1f} s wall, {row['traj_steps_per_s'] / 1e6:.2f} "
+          f"M flight-steps/s of it, {row['peak_rss_bytes'] / 2**30:.2f} GiB peak, "
+          f"{row['bytes_written'] / 2**20:.0f} MiB in {row['files']} files", flush=True)  # fmt: skip
+    return row
+
+
+def _worst_case_row(budgets=(320, 640), duration=10.0, repeats=2):
+    """A worst-case search's steady cost per budget flight: ``quadjax worst-case --scenario 2
+    --duration 10 --budget B`` for the two budgets, each run ``repeats`` times in fresh
+    processes on one compilation cache (the first run of each warms it), the best of its
+    wall time less its first step's (worst.json's ``wall_s - compile_s``); the difference
+    over the budgets' difference."""
+    tmp, env = _fresh_user()
+    best = {}
+    for r in range(repeats + 1):
+        for b in budgets:
+            out = tmp / f"worst-{b}-{r}"
+            cmd = [sys.executable, "-m", "quadjax", "worst-case", "--scenario", "2", "--duration",
+                   str(duration), "--budget", str(b), "--out", str(out)]  # fmt: skip
+            subprocess.run(cmd, env=env, check=True, capture_output=True)
+            w = json.loads((out / "worst.json").read_text())
+            if r:
+                best[b] = min(best.get(b, np.inf), w["wall_s"] - w["compile_s"])
+    lo, hi = budgets
+    per_flight = (best[hi] - best[lo]) / (hi - lo)
+    print(f"  worst-case search, {duration:g} s flights: {best[lo]:.1f} s at budget {lo}, "
+          f"{best[hi]:.1f} s at {hi} (its first step excluded): {per_flight * 1e3:.1f} ms per "
+          "added budget flight", flush=True)  # fmt: skip
+    return {"command": f"quadjax worst-case --scenario 2 --duration {duration:g} --budget B",
+            "budgets": list(budgets), "steady_s": [best[lo], best[hi]],
+            "s_per_budget_flight": per_flight, "duration": duration}  # fmt: skip
 
 
 def _gradient_row(batch, duration):
@@ -221,7 +293,10 @@ def _child_main(a):
         return
     if a.child == "e2e":
         seeds, dur = (64, 2.0) if a.quick else (1000, 60.0)
-        print("RESULT " + json.dumps(_end_to_end(seeds, dur)))
+        out = _end_to_end(seeds, dur)
+        out["short_flights"] = _short_flights(20_000 if a.quick else 1_000_000)
+        out["worst_case"] = _worst_case_row(*(((32, 64), 1.0, 1) if a.quick else ()))
+        print("RESULT " + json.dumps(out))
         return
     out = _measure(a.child, batches, (1, 2), duration)
     if a.child == "float32":
@@ -274,6 +349,18 @@ def _goals(a, env, child, results) -> float:
         print(f"  end to end: {e2e['wall_s']:.1f} s cold, {e2e['warm_wall_s']:.1f} s warm, "
               f"against {c_time:.1f} s for the C loop's {e2e['steps'] / 1e6:.1f} M steps "
               f"({e2e['vs_c_loop_time']:.2f} / {e2e['vs_c_loop_time_warm']:.2f} of its time)")  # fmt: skip
+    if e2e:
+        short, worst = e2e.pop("short_flights"), e2e.pop("worst_case")
+        s2 = next(r for r in goal if r["scenario"] == 2)
+        short["vs_long_sweep"] = short["traj_steps_per_s"] / s2["traj_steps_per_s"]
+        flight_s = s2["duration"] / 1e-3 / s2["traj_steps_per_s"]  # a long sweep's flight
+        worst["vs_sweep_flight"] = worst["s_per_budget_flight"] / (
+            worst["duration"] / s2["duration"] * flight_s
+        )
+        print(f"  short flights: {short['vs_long_sweep']:.2f} of the {s2['batch']} x "
+              f"{s2['duration']:g} s sweep's steady rate; worst-case: "
+              f"{worst['vs_sweep_flight']:.1f} x a flight of that sweep", flush=True)  # fmt: skip
+        results["short_flights"], results["worst_case"] = short, worst
     results["end_to_end"] = e2e
     return goal_out["gradient_forward_s"]
 

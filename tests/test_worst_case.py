@@ -198,18 +198,24 @@ def test_cli_sensitivity_writes_a_ranked_table_and_a_tornado(tmp_path, capsys):
 
 
 @pytest.mark.xdist_group("small_worst_case")  # one worker builds the fixture
-def test_a_new_beta_gain_or_seed_does_not_recompile_the_search(small_worst_case):
-    """After the command's search (0.5 s flights, 8 starts), searches with other beta, gains
-    and seeds reuse its compiled gradient."""
+def test_a_new_beta_gain_seed_or_budget_does_not_recompile_the_search(small_worst_case):
+    """After the command's search (0.5 s flights, 8 starts), searches with other beta, gains,
+    seeds and budgets reuse its compiled gradient (short searches compile at -O1, both of
+    these among them)."""
     sc = quadjax.build(2, duration=0.5)
-    before = jit_cache_size(falsification.margin_and_grad)
-    for beta, c2x, seed in ((2.0, 10.0, 0), (4.0, 12.0, 1)):
+
+    def compiled():
+        return (jit_cache_size(falsification.margin_and_grad)
+                + jit_cache_size(falsification.margin_and_grad_quick))  # fmt: skip
+
+    before = compiled()
+    for beta, c2x, seed, budget in ((2.0, 10.0, 0, 24), (4.0, 12.0, 1, 40)):
         gains = sc.params.gains._replace(c2=sc.params.gains.c2.copy())
         gains.c2[4] = c2x
-        spec = falsification.WorstCaseSpec(beta=beta, budget=24, starts=8, seed=seed)
+        spec = falsification.WorstCaseSpec(beta=beta, budget=budget, starts=8, seed=seed)
         found = quadjax.worst_case(quadjax.build(sc, gains=gains), spec)
-        assert found.norm <= beta * (1 + 1e-5) and found.flights <= 24
-    assert before >= 1 and jit_cache_size(falsification.margin_and_grad) == before
+        assert found.norm <= beta * (1 + 1e-5) and found.flights <= budget
+    assert before >= 1 and compiled() == before
 
 
 @pytest.mark.xdist_group("small_worst_case")
