@@ -155,7 +155,7 @@ def write_json(path, obj):
 
 def write_npz(path, **arrays):
     with _durable(path) as f:
-        np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})
+        np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})  # pyright: ignore[reportArgumentType]
 
 
 def write_csv(path, header, rows):

@@ -56,7 +56,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax._base.compiling import QUICK_COMPILE_OPTIONS, jit, quick_compile_pays
+from quadjax._base.compiling import (
+    QUICK_COMPILE_OPTIONS,
+    compile_beside,
+    jit,
+    quick_compile_pays,
+)
 from quadjax._base.progress import Progress
 from quadjax._base.results import pandas
 from quadjax._base.sharding import shard_last
@@ -161,7 +166,7 @@ class WorstCase(NamedTuple):
     metrics: dict | None  # every metric of the replay (quadjax.analysis.statistics.to_python)
     flights: int  # flights simulated by the search
     wall_s: float  # the search's wall time, compilation included
-    compile_s: float
+    compile_s: float  # both programs' compilation (side by side) and the first step
     history: list  # per step: the best margin so far, the flights so far
     explore_worst: float  # the worst margin of the exploration batch
     norm: float  # ||u|| of the worst point (<= beta around the origin)
@@ -246,16 +251,22 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     static = {"ref_fn": sc.ref_fn, "config": cfg, "name": spec.margin}
     bar = Progress(spec.budget, progress, unit="flight")
     origin = dist.zeros(params, cfg, (spec.starts,))
-    u, s, centre, explore_worst = _starts(params, cfg, spec, spreads, origin, static)
-    bar.update(spec.explore_count)
-
     quick = quick_compile_pays((spec.budget - spec.explore_count) * cfg.n_steps)
     value_and_grad = margin_and_grad_quick if quick else margin_and_grad
 
     def grad_fn(u, s):
         return value_and_grad(u, s, params, spreads, origin, **static)
 
-    best, history, compile_s = _ascend(grad_fn, u, s, centre, spec, spreads, origin, bar)
+    def prepare():  # the ascent's gradient, at the starts' shapes and placement
+        u0 = shard_last({n: getattr(origin, n) for n in leaf_names(origin)})
+        s0 = shard_last(jnp.zeros((4, spec.starts), spreads.dtype))
+        value_and_grad.lower(u0, s0, params, spreads, origin, **static).compile()
+
+    u, s, centre, explore_worst, compiling_s = _starts(params, cfg, spec, spreads, origin,
+                                                       static, prepare)  # fmt: skip
+    bar.update(spec.explore_count)
+    best, history, first_s = _ascend(grad_fn, u, s, centre, spec, spreads, origin, bar)
+    compile_s = compiling_s + first_s
     flights = history[-1]["flights"]
     bar.close()
     best_u, best_s, margin, diverged, j = best
@@ -269,17 +280,23 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     )  # fmt: skip
 
 
-def _starts(params, cfg, spec: WorstCaseSpec, spreads, origin, static) -> tuple:
-    """The random batch and the starts of the ascent: ``(u, s, centre, explore_worst)``.
-    Around the origin the starts are the origin (its first step goes to the ball's surface
-    along the gradient) and the worst flights' factors with their normals scaled into the
-    ball; around draws, the worst flights as they are, each the centre of its own ball."""
+def _starts(params, cfg, spec: WorstCaseSpec, spreads, origin, static, prepare) -> tuple:
+    """The random batch and the starts of the ascent: ``(u, s, centre, explore_worst,
+    compile_s)``. Around the origin the starts are the origin (its first step goes to the
+    ball's surface along the gradient) and the worst flights' factors with their normals
+    scaled into the ball; around draws, the worst flights as they are, each the centre of
+    its own ball. ``prepare`` (the ascent's gradient) is traced and compiled beside the
+    random batch's program (:func:`quadjax._base.compiling.compile_beside`); ``compile_s``
+    is the time of the two."""
     seed = stream_seed(spec.seed, EXPLORE_STREAM)  # a stream of its own, not the sweep's
     idx = np.arange(spec.explore_count)
     explore_d = shard_last(
         draw_disturbance(seed, idx, spec.inertia_spread, spec.mass_spread, params, cfg)
     )
-    margins, div = jax.block_until_ready(_margins(params, explore_d, **static))
+    t0 = time.perf_counter()
+    flights = compile_beside(_margins.lower(params, explore_d, **static), prepare)
+    compile_s = time.perf_counter() - t0
+    margins, div = jax.block_until_ready(flights(params, explore_d))
     draws, k = spec.around == "draws", spec.starts
     top = np.argsort(-np.asarray(_rank(margins, div)), kind="stable")[: k if draws else k - 1]
     leaves = leaf_names(origin)
@@ -296,7 +313,7 @@ def _starts(params, cfg, spec: WorstCaseSpec, spreads, origin, static) -> tuple:
         s = jnp.concatenate([jnp.zeros((4, 1), box.dtype), box], axis=-1)
     d, s = project(origin._replace(**u), s, _radius(spec), spreads, centre)
     u, s = shard_last(({n: getattr(d, n) for n in leaves}, s))
-    return u, s, centre, float(np.max(np.asarray(margins)))
+    return u, s, centre, float(np.max(np.asarray(margins))), compile_s
 
 
 def _radius(spec: WorstCaseSpec) -> float:

@@ -374,14 +374,13 @@ class _Chunks:
                 bar.update(len(seg_idx))
                 self.t_last = None  # reading files is not the steady state
                 continue
-            flown, pending = [], None
             gkeys, factors = self.draw(seg_idx)  # a segment's at once: a fifth of the time
-            for lo in range(0, len(seg_idx), self.chunk):
-                part = slice(lo, lo + self.chunk)
-                idx = seg_idx[part]
-                launched = self.launch(idx, gkeys[part], factors[part])
-                if pending is not None:
-                    flown.append(self.collect(pending, bar))
+            parts = [slice(lo, lo + self.chunk) for lo in range(0, len(seg_idx), self.chunk)]
+            pending = self.launch(seg_idx[parts[0]], gkeys[parts[0]], factors[parts[0]])
+            flown = []
+            for part in parts[1:]:
+                launched = self.launch(seg_idx[part], gkeys[part], factors[part])
+                flown.append(self.collect(pending, bar))
                 pending = launched
             flown.append(self.collect(pending, bar))  # the segment's last, before its file
             table = np.concatenate(flown)
@@ -425,7 +424,7 @@ class _Chunks:
         if start < self.n_env:
             self.env_parts[start] = np.asarray(probed)[:, : min(self.n_env - start, len(idx))]
         now = time.perf_counter()
-        dt_run, self.t_last = now - self.t_last, now
+        dt_run, self.t_last = now - (now if self.t_last is None else self.t_last), now
         self.steady_time += dt_run
         self.steady_traj += self.chunk
         bar.update(len(idx), self.chunk / dt_run)
