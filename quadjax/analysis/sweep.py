@@ -11,8 +11,9 @@ Execution: each chunk is one jitted batch :func:`~quadjax.loop.closed_loop.rollo
 (``jax.sharding``). On a CPU-only machine the CLI exposes every core as a
 device (``--xla_force_host_platform_device_count``) unless the user set ``XLA_FLAGS`` or
 ``JAX_PLATFORMS``. Metrics are computed in the graph, so memory is O(chunk), not
-O(chunk x steps). Finished chunks are saved under ``DIR/chunks/``, named by the hash of
-the spec and the scenario, each with a checksum and that hash inside
+O(chunk x steps). Finished chunks are saved under ``DIR/chunks/`` a segment of whole chunks
+a file (:data:`SEGMENT_FLIGHT_STEPS`, about ten seconds of work), named by the hash of the
+spec and the scenario, each with a checksum and that hash inside
 (:func:`quadjax._base.files.write_checked_npz`); ``resume=True`` reuses those that verify, which
 gives exactly the results of an uninterrupted run, and sets aside (renames) and recomputes
 any that do not.
