@@ -29,8 +29,8 @@ from quadjax.loop.scenarios import get_scenario
 #: below 1 GB): the sweeps. Gradients compile 2-2.5x slower with it, as their loops of
 #: blocks go whole too: tuning's steps ran 1.8-2x faster, but the README's tuning run took
 #: 46 s against 39 s (its first step 26 s against 10 s), and the searches (worst-case,
-#: failure-prob) 38 against 25 s and 26 against 18 s in small runs. So the searches go
-#: without, and the tuning command takes its loops of steps alone (:func:`tune_loops_flag`).
+#: failure-prob) 38 against 25 s and 26 against 18 s in small runs. So the commands that
+#: differentiate flights take their loops of steps alone (:func:`gradient_loops_flag`).
 #: A single flight (simulate) gained nothing (docs/performance.md#whole-loops).
 WHOLE_LOOP_COMMANDS = ("sweep", "compare")
 
