@@ -53,6 +53,14 @@ CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_prefer_ve
 #: tuning step takes it, and only for a short run (:func:`quick_compile_pays`).
 QUICK_COMPILE_OPTIONS = {"xla_backend_optimization_level": 1}
 
+
+def quick_compile_options() -> dict | None:
+    """:data:`QUICK_COMPILE_OPTIONS` as a ``jit``'s ``options``, or None where the process
+    compiles with most of XLA's optimisations off already (``JAX_DISABLE_MOST_OPTIMIZATIONS``,
+    as the test suite does), which -O1 would raise."""
+    return None if jax.config.read("jax_disable_most_optimizations") else QUICK_COMPILE_OPTIONS
+
+
 #: The gradient flight-steps of a run (steps x flights x steps a flight) below which the
 #: tuning step takes :data:`QUICK_COMPILE_OPTIONS`: smoke runs and tests, whose compilation
 #: is most of their time. Above it the step's own cost rules: it is what every step of a

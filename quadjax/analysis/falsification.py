@@ -57,9 +57,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax._base.compiling import (
-    QUICK_COMPILE_OPTIONS,
     compile_beside,
     jit,
+    quick_compile_options,
     quick_compile_pays,
 )
 from quadjax._base.progress import Progress
@@ -224,7 +224,7 @@ margin_and_grad = jit(
 #: tuning step's rule: LLVM at -O1), as its few steps do not repay -O3.
 margin_and_grad_quick = jit(
     jax.value_and_grad(_objective, argnums=(0, 1), has_aux=True),
-    static_argnames=("ref_fn", "config", "name"), options=QUICK_COMPILE_OPTIONS,
+    static_argnames=("ref_fn", "config", "name"), options=quick_compile_options,
 )  # fmt: skip
 
 

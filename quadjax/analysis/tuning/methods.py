@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax._base import layout
-from quadjax._base.compiling import QUICK_COMPILE_OPTIONS, jit
+from quadjax._base.compiling import jit, quick_compile_options
 from quadjax._base.sharding import device_mesh
 from quadjax._base.validation import ValidationError
 from quadjax.analysis.tuning.loss import (
@@ -220,7 +220,7 @@ _ADAM_STATIC = ("ref_fns", "configs", "weights", "cvar", "opt")
 #: The adam step compiled, as a run needs it, and as a smoke run does (LLVM -O1, which
 #: compiles a second faster and runs 8 % slower: :func:`quadjax._base.compiling.quick_compile_pays`).
 _adam_step = jit(_adam_update, static_argnames=_ADAM_STATIC)
-_adam_step_quick = jit(_adam_update, options=QUICK_COMPILE_OPTIONS, static_argnames=_ADAM_STATIC)
+_adam_step_quick = jit(_adam_update, options=quick_compile_options, static_argnames=_ADAM_STATIC)
 
 
 @functools.lru_cache(maxsize=16)
