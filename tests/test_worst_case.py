@@ -235,3 +235,31 @@ def test_around_draws_starts_at_the_random_batchs_worst_and_stays_within_the_rad
     assert np.all(f[:3] >= 0.6 - 1e-6) and np.all(f[:3] <= 1.4 + 1e-6)
     with pytest.raises(quadjax.ValidationError, match="around"):
         falsification.WorstCaseSpec(around="ball")
+
+
+@pytest.mark.slow  # two commands in fresh processes, from an empty cache
+def test_a_new_beta_seed_or_gains_file_reuses_the_persistent_cache(tmp_path):
+    """Two ``quadjax worst-case`` commands in fresh processes on one empty compilation cache
+    (XLA's options as the users have them): the second, with another beta, seed and gains
+    file at the same budget, writes no new entry, so every program it ran was loaded."""
+    import os
+    import subprocess
+    import sys
+
+    cache = tmp_path / "cache"
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache), JAX_DISABLE_MOST_OPTIMIZATIONS="0")
+    env.pop("XLA_FLAGS", None)
+    gains = tmp_path / "gains.json"
+    gains.write_text(json.dumps({"c2": [12.0, 12.0, 10.0, 10.0, 10.0, 10.0]}))
+    base = ["worst-case", "--scenario", "2", "--duration", "0.5", "--budget", "40", "--starts",
+            "8", "--random", "0"]  # fmt: skip
+
+    def run(*extra, out):
+        r = subprocess.run([sys.executable, "-m", "quadjax", *base, *extra, "--out", str(out)],
+                           env=env, capture_output=True, text=True)  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        return {p.name for p in cache.rglob("*") if p.is_file()}
+
+    first = run("--beta", "3", "--seed", "0", out=tmp_path / "a")
+    second = run("--beta", "4", "--seed", "5", "--gains", str(gains), out=tmp_path / "b")
+    assert first and second == first
