@@ -77,7 +77,7 @@ def _search(label, sc, spec, multiples=(1, 4)):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=10.0)
-    ap.add_argument("--budget", type=int, default=160)
+    ap.add_argument("--budget", type=int, default=640)
     ap.add_argument("--starts", type=int, default=16)
     ap.add_argument("--quick", action="store_true", help="1 s flights, a tiny budget")
     ap.add_argument("--out", default=str(HERE / "robustness.json"))

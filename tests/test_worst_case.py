@@ -109,6 +109,61 @@ def test_bad_worst_case_settings_name_the_field():
         quadjax.simulate(sc, disturbance=bad)
 
 
+@pytest.mark.parametrize("around", ["origin", "draws"])
+def test_the_line_search_climbs_a_linear_margin_to_its_maximum_on_the_ball_and_box(around):
+    """The ascent (gradients, trials along them, moves, projection) on a margin of closed
+    form, linear in the normals and the box coordinates: a . u + c . s. Its maximum over
+    ``||u - u0|| <= R`` and the box is a . u0 + R ||a|| + sum |c| (around draws, the
+    best start's u0), and every flight flown (gradient or trial) lies inside both."""
+    sc = quadjax.build(2, duration=0.05, record_every=0)
+    p, cfg = as_arrays(sc.params), sc.config.replace(record_every=0)
+    spec = falsification.WorstCaseSpec(beta=3.0, around=around, radius=2.0, budget=200,
+                                       starts=4, trials=5, mass_spread=0.1)  # fmt: skip
+    spreads = jnp.asarray(spec.spreads, jnp.float32)
+    rng = np.random.default_rng(0)
+    origin = dist.zeros(p, cfg, (spec.starts,))
+    names = falsification.leaf_names(origin)
+    a = {n: jnp.asarray(rng.normal(size=getattr(origin, n).shape[:-1] + (1,)), jnp.float32)
+         for n in names}  # fmt: skip
+    c = jnp.asarray([[1.0], [-0.5], [0.2], [-2.0]], jnp.float32)
+    radius = spec.beta if around == "origin" else spec.radius
+    flown = []
+
+    def margin(u, s):
+        return sum(jnp.sum((a[n] * u[n]).reshape((-1, u[n].shape[-1])), 0) for n in names) + \
+            jnp.sum(c * s, 0)  # fmt: skip
+
+    def grad_fn(u, s):
+        flown.append((u, s))
+        m = margin(u, s)
+        g = ({n: jnp.broadcast_to(a[n], u[n].shape) for n in names}, jnp.broadcast_to(c, s.shape))
+        return (jnp.sum(m), (m, jnp.zeros(m.shape, bool))), g
+
+    def forward(d):
+        u, s = {n: getattr(d, n) for n in names}, (d.factors - 1.0) / spreads[:, None]
+        flown.append((u, s))
+        m = margin(u, s)
+        return m, jnp.zeros(m.shape, bool)
+
+    start = {n: jnp.asarray(rng.normal(size=getattr(origin, n).shape), jnp.float32) for n in names}
+    centre = None if around == "origin" else origin._replace(**start)
+    u0 = {n: jnp.zeros_like(x) for n, x in start.items()} if centre is None else start
+    s0 = jnp.zeros((4, spec.starts), jnp.float32)
+    template = dist.zeros(p, cfg, (spec.batch,))
+    ascent = falsification._Ascent(grad_fn, forward, spec, spreads, centre, template)
+    best, history, _ = ascent.run(u0, s0, falsification.Progress(spec.budget, False))
+    norm_a = float(np.sqrt(sum(float(jnp.sum(x**2)) for x in a.values())))
+    top = float(jnp.max(margin(u0, s0))) + radius * norm_a + float(jnp.sum(jnp.abs(c)))
+    assert best[2] == pytest.approx(top, rel=1e-3)
+    assert history[-1]["flights"] == spec.explore_count + spec.steps * spec.step_flights <= 200
+    for u, s in flown:  # flight i of a batch climbed from start i % starts
+        reps = s.shape[-1] // spec.starts
+        offset = {n: u[n] - (0.0 if centre is None else jnp.tile(getattr(centre, n), reps))
+                  for n in names}  # fmt: skip
+        assert float(jnp.max(dist.norm(origin._replace(**offset, factors=s)))) <= radius * 1.0001
+        assert float(jnp.max(jnp.abs(s))) <= 1.0 + 1e-6
+
+
 @pytest.fixture(scope="module")
 def small_worst_case(tmp_path_factory):
     out = tmp_path_factory.mktemp("wc") / "w"

@@ -33,23 +33,34 @@ The method: multi-start, batch-parallel projected gradient ascent.
    are the factors of its worst flights with their normals scaled into the ball, plus the
    gradient's direction at the origin (no gust, nominal plant) taken to the ball's surface
    (``around="draws"``: its worst flights as they are, the centres of their balls).
-2. Every start climbs at once (one batch-last rollout and its gradient per step): the
-   gradient of the normals and of the factors, each normalised per start, a step of
-   ``lr`` times the ball's radius (and of the box's half-width) decaying on a cosine
-   schedule (optax), then the projection back onto the ball and into the box.
+2. Every start climbs at once. Per step, one batch-last rollout and its gradient of all
+   starts, each start's gradient normalised (the normals' and, apart, the factors'), then a
+   line search along it in one forward batch: ``trials`` points per start, at 4, 2, 1, 1/2
+   ... times its step length (a fraction of the ball's radius and of the box's
+   half-width, ``lr`` to begin with; the origin's first step reaches the ball's surface),
+   each projected back onto the ball and into the box. A start moves to its best trial
+   where that beats it, and its step length becomes that trial's; where none does, it
+   stays and its step length shrinks fourfold.
 3. The worst point seen (diverged first, then the margin) is flown once more by the
    replay path, :func:`replay`, whose numbers are the result. The ascent stops at the first
    diverged flight (nothing is worse), the budget's rest unspent.
 
 The budget counts flights simulated, the same way for the search and for random
-sampling: a flight whose gradient is taken counts once (the report gives the wall time
-beside it, and a gradient flight costs several forward ones).
+sampling: a flight whose gradient is taken counts once, and so does a trial. A gradient
+flight of the starts' small batch costs about 10 forward flights of a large sweep, a trial
+about one, which is why the line search is forward flights: at the defaults (16 starts, 3
+trials) a step's 64 flights cost about what 12 gradient flights would
+(docs/performance.md#worst-case). The random batch and the trials are one compiled
+program (the random batch is flown in batches of ``starts x trials``, rounded up to whole
+ones), so a new budget compiles nothing.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -88,6 +99,10 @@ from quadjax.params import as_arrays
 #: Random draws of the search's exploration batch use this stream of the seed, so they
 #: never repeat the sweep's flights with the same seed.
 EXPLORE_STREAM = 0xBAD
+#: The line search's points per start and step where the spec does not say: measured on
+#: scenario 2 (docs/robustness.md#the-method), 3, 4 and 5 find the same worst flights at an
+#: equal budget, and 5 spends the most of it on forward flights.
+TRIALS = 5
 AROUND = ("origin", "draws")
 
 
@@ -115,9 +130,15 @@ class WorstCaseSpec(Spec):
     inertia_spread: float = inertia_spread_field()
     mass_spread: float = mass_spread_field()
     budget: int = spec_field(
-        512, "flights simulated (a flight whose gradient is taken counts once)"
+        512, "flights simulated (a flight whose gradient is taken counts once, as a trial does)"
     )
     starts: int = spec_field(16, "ascents run in one batch")
+    trials: int | None = spec_field(
+        None,
+        f"points of each start's line search per step, at 4, 2, 1, 1/2 ... times its step "
+        f"(default: {TRIALS}, fewer where the budget holds no step of {TRIALS})",
+        type=int,
+    )
     explore: float = 0.25  # share of the budget spent on the random batch
     lr: float = 0.3  # first step, as a fraction of beta and of the box's half-width
     seed: int = seed_field()
@@ -133,23 +154,47 @@ class WorstCaseSpec(Spec):
             self._check(name, check_range, 0.0, 1.0)
         self._check("budget", check_count, 10**7)
         self._check("starts", check_count, min(self.budget, 4096), " (at most the budget)")
+        if self.trials is None:  # the most trials, up to TRIALS, that leave a step
+            fits = [t for t in range(TRIALS, 0, -1) if self._steps(t) >= 1]
+            object.__setattr__(self, "trials", fits[0] if fits else 1)
+        self._check("trials", check_count, 16)
         self._check("explore", check_range, 0.0, 1.0)
         self._check("lr", check_range, 0.0, 2.0, lo_open=True)
         self._seed("seed")
         if self.steps < 1:
-            fail("budget", self.budget, f"at least {self.explore_count + 2 * self.starts} "
-                 f"flights: the random batch ({self.explore_count}) and two evaluations of "
-                 f"{self.starts} starts (one step)")  # fmt: skip
+            fail("budget", self.budget, f"at least {self.explore_count + self.step_flights} "
+                 f"flights: the random batch ({self.explore_count}) and one step of "
+                 f"{self.starts} starts ({self.step_flights}: their gradients and "
+                 f"{self.trials} trials each)")  # fmt: skip
+
+    def _explore_count(self, trials: int) -> int:
+        wanted = max(self.starts, int(round(self.explore * self.budget)))
+        batch = self.starts * trials
+        return -(-wanted // batch) * batch
+
+    def _steps(self, trials: int) -> int:
+        return (self.budget - self._explore_count(trials)) // (self.starts * (1 + trials))
+
+    @property
+    def batch(self) -> int:
+        """Flights of one forward batch: a step's trials, and the random batch's parts."""
+        return self.starts * int(self.trials or TRIALS)
 
     @property
     def explore_count(self) -> int:
-        return max(self.starts, int(round(self.explore * self.budget)))
+        """The random batch: ``explore`` of the budget (at least the starts), rounded up to
+        whole forward batches."""
+        return self._explore_count(int(self.trials or TRIALS))
+
+    @property
+    def step_flights(self) -> int:
+        """Flights of one ascent step: every start's gradient and its trials."""
+        return self.starts * (1 + int(self.trials or TRIALS))
 
     @property
     def steps(self) -> int:
-        """Ascent steps of every start: the starts are evaluated ``steps + 1`` times (with
-        their gradients) after the random batch, within the budget."""
-        return (self.budget - self.explore_count) // self.starts - 1
+        """Ascent steps after the random batch, within the budget."""
+        return self._steps(int(self.trials or TRIALS))
 
     @property
     def spreads(self) -> np.ndarray:
@@ -251,7 +296,7 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     static = {"ref_fn": sc.ref_fn, "config": cfg, "name": spec.margin}
     bar = Progress(spec.budget, progress, unit="flight")
     origin = dist.zeros(params, cfg, (spec.starts,))
-    quick = quick_compile_pays((spec.budget - spec.explore_count) * cfg.n_steps)
+    quick = quick_compile_pays(spec.steps * spec.starts * cfg.n_steps)
     value_and_grad = margin_and_grad_quick if quick else margin_and_grad
 
     def grad_fn(u, s):
@@ -262,10 +307,13 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
         s0 = shard_last(jnp.zeros((4, spec.starts), spreads.dtype))
         value_and_grad.lower(u0, s0, params, spreads, origin, **static).compile()
 
-    u, s, centre, explore_worst, compiling_s = _starts(params, cfg, spec, spreads, origin,
-                                                       static, prepare)  # fmt: skip
-    bar.update(spec.explore_count)
-    best, history, first_s = _ascend(grad_fn, u, s, centre, spec, spreads, origin, bar)
+    u, s, centre, explore_worst, forward, compiling_s = _starts(
+        params, cfg, spec, spreads, origin, static, prepare, bar
+    )
+    ascent = _Ascent(
+        grad_fn, forward, spec, spreads, centre, dist.zeros(params, cfg, (spec.batch,))
+    )
+    best, history, first_s = ascent.run(u, s, bar)
     compile_s = compiling_s + first_s
     flights = history[-1]["flights"]
     bar.close()
@@ -280,23 +328,27 @@ def search(sc: Scenario, spec: WorstCaseSpec, *, progress: bool = False) -> Wors
     )  # fmt: skip
 
 
-def _starts(params, cfg, spec: WorstCaseSpec, spreads, origin, static, prepare) -> tuple:
+def _starts(params, cfg, spec: WorstCaseSpec, spreads, origin, static, prepare, bar) -> tuple:
     """The random batch and the starts of the ascent: ``(u, s, centre, explore_worst,
-    compile_s)``. Around the origin the starts are the origin (its first step goes to the
-    ball's surface along the gradient) and the worst flights' factors with their normals
-    scaled into the ball; around draws, the worst flights as they are, each the centre of
-    its own ball. ``prepare`` (the ascent's gradient) is traced and compiled beside the
-    random batch's program (:func:`quadjax._base.compiling.compile_beside`); ``compile_s``
-    is the time of the two."""
+    forward, compile_s)``. Around the origin the starts are the origin (its first step goes
+    to the ball's surface along the gradient) and the worst flights' factors with their
+    normals scaled into the ball; around draws, the worst flights as they are, each the
+    centre of its own ball. The random batch is flown in forward batches of
+    ``spec.batch`` flights, by ``forward``, the program the trials fly too; ``prepare`` (the
+    ascent's gradient) is traced and compiled beside it
+    (:func:`quadjax._base.compiling.compile_beside`); ``compile_s`` is the time of the two."""
     seed = stream_seed(spec.seed, EXPLORE_STREAM)  # a stream of its own, not the sweep's
-    idx = np.arange(spec.explore_count)
-    explore_d = shard_last(
-        draw_disturbance(seed, idx, spec.inertia_spread, spec.mass_spread, params, cfg)
-    )
+    explore_d = draw_disturbance(seed, np.arange(spec.explore_count), spec.inertia_spread,
+                                 spec.mass_spread, params, cfg)  # fmt: skip
+    parts = [shard_last(dist.take(explore_d, slice(i, i + spec.batch)))
+             for i in range(0, spec.explore_count, spec.batch)]  # fmt: skip
     t0 = time.perf_counter()
-    flights = compile_beside(_margins.lower(params, explore_d, **static), prepare)
+    forward = compile_beside(_margins.lower(params, parts[0], **static), prepare)
     compile_s = time.perf_counter() - t0
-    margins, div = jax.block_until_ready(flights(params, explore_d))
+    flown = [forward(params, d) for d in parts]  # dispatched together, read after
+    margins = np.concatenate([np.asarray(m) for m, _ in flown])
+    div = np.concatenate([np.asarray(d) for _, d in flown])
+    bar.update(spec.explore_count)
     draws, k = spec.around == "draws", spec.starts
     top = np.argsort(-np.asarray(_rank(margins, div)), kind="stable")[: k if draws else k - 1]
     leaves = leaf_names(origin)
@@ -313,57 +365,121 @@ def _starts(params, cfg, spec: WorstCaseSpec, spreads, origin, static, prepare) 
         s = jnp.concatenate([jnp.zeros((4, 1), box.dtype), box], axis=-1)
     d, s = project(origin._replace(**u), s, _radius(spec), spreads, centre)
     u, s = shard_last(({n: getattr(d, n) for n in leaves}, s))
-    return u, s, centre, float(np.max(np.asarray(margins))), compile_s
+    return u, s, centre, float(np.max(margins)), partial(forward, params), compile_s
 
 
 def _radius(spec: WorstCaseSpec) -> float:
     return spec.radius if spec.around == "draws" else spec.beta
 
 
-def _ascend(grad_fn, u, s, centre, spec: WorstCaseSpec, spreads, origin, bar) -> tuple:
-    """Every start's projected gradient ascent: ``(best, history, compile_s)``, best the
-    worst point seen ``(normals, box coordinates, margin, diverged, start)``. It stops at the
-    first diverged flight, which no margin can beat."""
-    import optax  # loads here, not with the package: 0.07-0.1 s of every command
+@jit
+def _trials(u, s, g_u, g_s, lengths, radius, spreads, centre, template):
+    """The line search's points: for every start (the last axis) and step length
+    (``lengths``, shape (trials, starts), fractions of the radius and of the box's
+    half-width), the start moved along its normalised gradient and projected, the trials'
+    flights ordered trial by trial: ``(normals, box coordinates, disturbance)``."""
+    unit_u = normalised(g_u)
+    unit_s = g_s / jnp.maximum(jnp.max(jnp.abs(g_s), axis=0, keepdims=True), 1e-30)
+    n = lengths.size
 
-    leaves, radius, k = leaf_names(origin), _radius(spec), spec.starts
-    opt = optax.sgd(optax.cosine_decay_schedule(spec.lr, max(spec.steps, 1), alpha=0.1))
-    state = opt.init((u, s))
-    best_rank, best, history = -np.inf, None, []
-    flights, compile_s = spec.explore_count, None
-    for step in range(spec.steps + 1):
-        t0 = time.perf_counter()
-        (_, (margin, diverged)), (g_u, g_s) = grad_fn(u, s)
-        r = np.asarray(_rank(margin, diverged))
-        if compile_s is None:
-            compile_s = time.perf_counter() - t0
-        j = int(np.argmax(r))
-        if r[j] > best_rank:
-            best_rank = r[j]
-            best = ({n: u[n][..., j] for n in leaves}, s[:, j], float(margin[j]),
-                    bool(diverged[j]), j)  # fmt: skip
-        flights += k
-        worst_so_far = history[-1]["best_margin"] if history else -np.inf
-        history.append({"step": step, "flights": flights,
-                        "best_margin": max(float(np.max(np.asarray(margin))), worst_so_far),
-                        "diverged_found": bool(np.isinf(best_rank))})  # fmt: skip
-        bar.update(k, text=f"worst {spec.margin} {history[-1]['best_margin']:.4g}")
-        if step == spec.steps or np.isinf(best_rank):  # a diverged flight: nothing is worse
-            break
-        # each start's gradient, normalised, as a step of lr x the ball's radius (normals)
-        # and of lr x the box's half-width (factors); the origin jumps to the surface first
-        unit_u = normalised(g_u)
-        unit_s = g_s / jnp.maximum(jnp.max(jnp.abs(g_s), axis=0, keepdims=True), 1e-30)
-        updates, state = opt.update(
-            (jax.tree_util.tree_map(lambda x: -radius * x, unit_u), -2.0 * unit_s), state
-        )
-        u, s = optax.apply_updates((u, s), updates)  # pyright: ignore[reportGeneralTypeIssues]
-        if step == 0 and centre is None:
-            u = {n: u[n].at[..., 0].set(spec.beta * unit_u[n][..., 0]) for n in leaves}  # pyright: ignore
-            s = s.at[:, 0].set(jnp.sign(g_s[:, 0]))  # pyright: ignore
-        d, s = project(origin._replace(**u), s, radius, spreads, centre)
-        u = {n: getattr(d, n) for n in leaves}
-    return best, history, compile_s
+    def along(x, unit, scale):  # (..., starts) -> (..., trials x starts)
+        moved = x[..., None, :] + scale * lengths * unit[..., None, :]
+        return moved.reshape((*x.shape[:-1], n))
+
+    u_t = {name: along(x, unit_u[name], radius) for name, x in u.items()}
+    s_t = along(s, unit_s, 2.0)
+    repeat = lambda x: jnp.broadcast_to(x[..., None, :], (*x.shape[:-1], *lengths.shape))  # noqa: E731
+    centre_t = None if centre is None else jax.tree_util.tree_map(
+        lambda x: repeat(x).reshape((*x.shape[:-1], n)), centre)  # fmt: skip
+    d, s_t = project(template._replace(**u_t), s_t, radius, spreads, centre_t)
+    return {name: getattr(d, name) for name in u}, s_t, d
+
+
+class _Ascent(NamedTuple):
+    """Every start's projected gradient ascent with its line search (the module docstring),
+    from the starts of :func:`_starts`."""
+
+    grad_fn: Callable  # (normals, box coordinates) -> ((sum, (margins, diverged)), gradients)
+    forward: Callable  # a forward batch's disturbance -> (margins, diverged)
+    spec: WorstCaseSpec
+    spreads: jax.Array
+    centre: dist.Disturbance | None
+    template: dist.Disturbance  # zeros, one forward batch
+
+    def run(self, u, s, bar) -> tuple:
+        """``(best, history, compile_s)``, best the worst point seen ``(normals, box
+        coordinates, margin, diverged, start)``. It stops at the first diverged flight,
+        which no margin can beat."""
+        spec, k = self.spec, self.spec.starts
+        multiples = 2.0 ** ((spec.trials - 1) / 2 - np.arange(spec.trials))  # 4, 2, 1, 1/2 ...
+        length = np.full(k, spec.lr)
+        if self.centre is None:  # the origin: its longest first trial reaches the ball's surface
+            length[0] = 1.0 / multiples[0]
+        worst = _Worst()
+        history, flights, compile_s = [], spec.explore_count, None
+        for step in range(spec.steps):
+            before = flights
+            t0 = time.perf_counter()
+            (_, (margin, diverged)), (g_u, g_s) = self.grad_fn(u, s)
+            rank = np.asarray(_rank(margin, diverged))
+            if compile_s is None:
+                compile_s = time.perf_counter() - t0
+            worst.see(rank, margin, diverged, u, s, np.arange(k))
+            flights += k
+            if not worst.diverged:
+                lengths = multiples[:, None] * length[None, :]
+                u_t, s_t, d_t = _trials(u, s, g_u, g_s, jnp.asarray(lengths, s.dtype),
+                                        _radius(spec), self.spreads, self.centre,
+                                        self.template)  # fmt: skip
+                m_t, div_t = self.forward(shard_last(d_t))
+                rank_t = np.asarray(_rank(m_t, div_t))
+                worst.see(rank_t, m_t, div_t, u_t, s_t, np.tile(np.arange(k), spec.trials))
+                flights += spec.batch
+                by_start = rank_t.reshape(spec.trials, k)
+                pick = np.argmax(by_start, axis=0)
+                better = by_start[pick, np.arange(k)] > rank
+                length = np.where(better, length * multiples[pick], length / 4)
+                take = jnp.asarray(np.where(better, pick * k + np.arange(k), -1))
+                u, s = shard_last(_move((u, s), (u_t, s_t), take))
+            history.append({"step": step, "flights": flights, "best_margin": worst.margin_so_far,
+                            "diverged_found": worst.diverged})  # fmt: skip
+            bar.update(flights - before, text=f"worst {spec.margin} {worst.margin_so_far:.4g}")
+            if worst.diverged:  # nothing is worse
+                break
+        return worst.best, history, compile_s
+
+
+@jit
+def _move(here, trials, take):
+    """Each start at its trial ``take`` (an index of the trials' flights), or where it is
+    (-1)."""
+
+    def one(x, x_t):
+        return jnp.where(take >= 0, x_t[..., jnp.maximum(take, 0)], x)
+
+    return jax.tree_util.tree_map(one, here, trials)
+
+
+class _Worst:
+    """The worst flight seen: its rank, ``best`` (normals, box coordinates, margin,
+    diverged, start) and the worst margin so far."""
+
+    def __init__(self):
+        self.rank, self.best, self.margin_so_far = -np.inf, None, -np.inf
+
+    @property
+    def diverged(self) -> bool:
+        return bool(np.isinf(self.rank))
+
+    def see(self, rank, margin, diverged, u, s, starts):
+        """A batch of flights ``(normals u, box coordinates s)``, flight i climbed from
+        start ``starts[i]``."""
+        self.margin_so_far = max(self.margin_so_far, float(np.max(np.asarray(margin))))
+        i = int(np.argmax(rank))
+        if rank[i] > self.rank:
+            self.rank = rank[i]
+            self.best = ({n: x[..., i] for n, x in u.items()}, s[:, i], float(margin[i]),
+                         bool(diverged[i]), int(starts[i]))  # fmt: skip
 
 
 def _push(d: dist.Disturbance, centre: dist.Disturbance):

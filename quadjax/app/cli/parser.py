@@ -46,7 +46,7 @@ SWEEP_FIELDS = ("count", "inertia_spread", "mass_spread", "base_seed", "envelope
 ADVERSARY_FIELDS = ("count", "steps", "radius", "margin")
 
 WORST_CASE_FIELDS = ("margin", "beta", "around", "radius", "inertia_spread", "mass_spread",
-                     "budget", "starts", "seed")  # fmt: skip
+                     "budget", "starts", "trials", "seed")  # fmt: skip
 
 SENSITIVITY_FIELDS = ("metric", "count", "inertia_spread", "mass_spread", "seed")
 
