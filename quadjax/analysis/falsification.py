@@ -176,25 +176,30 @@ class WorstCaseSpec(Spec):
         return (self.budget - self._explore_count(trials)) // (self.starts * (1 + trials))
 
     @property
+    def trial_count(self) -> int:
+        """``trials``, as the spec resolved it."""
+        return int(self.trials or TRIALS)
+
+    @property
     def batch(self) -> int:
         """Flights of one forward batch: a step's trials, and the random batch's parts."""
-        return self.starts * int(self.trials or TRIALS)
+        return self.starts * self.trial_count
 
     @property
     def explore_count(self) -> int:
         """The random batch: ``explore`` of the budget (at least the starts), rounded up to
         whole forward batches."""
-        return self._explore_count(int(self.trials or TRIALS))
+        return self._explore_count(self.trial_count)
 
     @property
     def step_flights(self) -> int:
         """Flights of one ascent step: every start's gradient and its trials."""
-        return self.starts * (1 + int(self.trials or TRIALS))
+        return self.starts * (1 + self.trial_count)
 
     @property
     def steps(self) -> int:
         """Ascent steps after the random batch, within the budget."""
-        return self._steps(int(self.trials or TRIALS))
+        return self._steps(self.trial_count)
 
     @property
     def spreads(self) -> np.ndarray:
@@ -411,7 +416,9 @@ class _Ascent(NamedTuple):
         coordinates, margin, diverged, start)``. It stops at the first diverged flight,
         which no margin can beat."""
         spec, k = self.spec, self.spec.starts
-        multiples = 2.0 ** ((spec.trials - 1) / 2 - np.arange(spec.trials))  # 4, 2, 1, 1/2 ...
+        multiples = 2.0 ** (
+            (spec.trial_count - 1) / 2 - np.arange(spec.trial_count)
+        )  # 4, 2, 1, 1/2 ...
         length = np.full(k, spec.lr)
         if self.centre is None:  # the origin: its longest first trial reaches the ball's surface
             length[0] = 1.0 / multiples[0]
@@ -433,9 +440,9 @@ class _Ascent(NamedTuple):
                                         self.template)  # fmt: skip
                 m_t, div_t = self.forward(shard_last(d_t))
                 rank_t = np.asarray(_rank(m_t, div_t))
-                worst.see(rank_t, m_t, div_t, u_t, s_t, np.tile(np.arange(k), spec.trials))
+                worst.see(rank_t, m_t, div_t, u_t, s_t, np.tile(np.arange(k), spec.trial_count))
                 flights += spec.batch
-                by_start = rank_t.reshape(spec.trials, k)
+                by_start = rank_t.reshape(spec.trial_count, k)
                 pick = np.argmax(by_start, axis=0)
                 better = by_start[pick, np.arange(k)] > rank
                 length = np.where(better, length * multiples[pick], length / 4)
