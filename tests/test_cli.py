@@ -162,7 +162,8 @@ def test_compare_runs_from_the_command_line(tmp_path):
 def test_every_gradient_command_compiles_its_loops_of_steps_whole_by_one_rule(monkeypatch):
     """The rule of cli.runtime.gradient_loops_flag: the tuner by adam and the searches get
     the flag sized for the flights each device differentiates (two devices here; a batch
-    that does not divide stays whole on one), in float32 bytes; an adversarial run,
+    that does not divide stays whole on one), in float32 bytes, or for a worst-case
+    search's trials beside them, up to five times as many; an adversarial run,
     another method, a command without gradients or another platform gets none."""
     from quadjax._base import compiling
 
@@ -178,8 +179,11 @@ def test_every_gradient_command_compiles_its_loops_of_steps_whole_by_one_rule(mo
         assert flag("tune", "--batch", "64", "--adversarial") is None
         assert flag("tune", "--method", "cmaes") is None
         assert flag("tune", "--batch", "-3") is None  # refused by the command's own checks
-        assert flag("worst-case") == compiling.step_loops_flag(8)  # 16 starts
-        assert flag("worst-case", "--starts", "5") == compiling.step_loops_flag(5)
+        # 16 starts, 8 a device; 80 trials beside them, 40 a device, at most 5 x 8
+        assert flag("worst-case") == compiling.step_loops_flag(40)
+        assert flag("worst-case", "--trials", "2") == compiling.step_loops_flag(16)
+        assert flag("worst-case", "--trials", "8") == compiling.step_loops_flag(40)
+        assert flag("worst-case", "--starts", "5", "--trials", "1") == compiling.step_loops_flag(5)
         assert flag("sensitivity", "--seeds", "64") == compiling.step_loops_flag(32)
         assert flag("failure-prob", "--method", "form") == compiling.step_loops_flag(4)
         assert flag("failure-prob", "--method", "subset") is None

@@ -159,24 +159,52 @@ def gradient_flights_per_device(a, n_devices: int) -> int | None:
     return flights // n_devices if flights % n_devices == 0 else flights
 
 
+#: The most flights a device may fly forward in a loop that the gradient's flag compiles
+#: whole, per flight it differentiates: a worst-case search's trials (``starts x trials``,
+#: five times its starts by default). The flag's threshold grows with them, and it must
+#: stay below the gradient's loop of blocks (at least 156 kB a flight, 6 times the
+#: threshold's 25 kB: compiling.STEP_LOOP_BYTES_PER_FLIGHT), which LLVM takes 15-20 s to
+#: compile whole. Measured (scenario 2, 16 starts x 10 s, 80 trials, 2 cores): the trials'
+#: batch flew in 43 ms against 103 ms, the gradient's steps and compilation unchanged
+#: (docs/performance.md#worst-case).
+FORWARD_PER_GRADIENT_FLIGHT = 5
+
+
+def forward_flights_per_device(a, n_devices: int) -> int | None:
+    """The most flights one device flies forward in one batch beside the gradient, in
+    command ``a`` (parsed, not yet validated): a worst-case search's trials and random
+    batch (``WorstCaseSpec.batch``), split as :func:`gradient_flights_per_device` splits;
+    None for other commands."""
+    if a.command != "worst-case":
+        return None
+    batch = falsification.WorstCaseSpec(**_spec_kwargs(a, *WORST_CASE_FIELDS)).batch
+    return batch // n_devices if batch % n_devices == 0 else batch
+
+
 def gradient_loops_flag(a) -> str | None:
     """For a command that differentiates flights on the CPU (parsed, not yet validated):
     the XLA flag that compiles its gradient's loops of steps whole for the flights each
     device differentiates (:func:`gradient_flights_per_device`, with the devices
     :func:`expose_cpu_cores` gives; :func:`quadjax._base.compiling.step_loops_flag`), one
-    rule for the tuner and the searches; None for other commands and platforms. Bad
-    values say None here and fail in the command's own checks."""
+    rule for the tuner and the searches, sized up for a forward batch beside it
+    (:func:`forward_flights_per_device`, at most :data:`FORWARD_PER_GRADIENT_FLIGHT` times
+    as many); None for other commands and platforms. Bad values say None here and fail in
+    the command's own checks."""
     if os.environ.get("JAX_PLATFORMS", "cpu") != "cpu":
         return None
     found = re.search(
         r"xla_force_host_platform_device_count=(\d+)", os.environ.get("XLA_FLAGS", "")
     )
+    devices = int(found.group(1)) if found else 1
     try:
-        flights = gradient_flights_per_device(a, int(found.group(1)) if found else 1)
+        flights = gradient_flights_per_device(a, devices)
+        forward = forward_flights_per_device(a, devices) if flights else None
     except (TypeError, ValueError, ValidationError):
         return None
     if flights is None:
         return None
+    if forward is not None:
+        flights = max(flights, min(forward, FORWARD_PER_GRADIENT_FLIGHT * flights))
     return compiling.step_loops_flag(flights, 8 if jax.config.read("jax_enable_x64") else 4)
 
 
