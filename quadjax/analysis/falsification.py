@@ -47,9 +47,9 @@ The method: multi-start, batch-parallel projected gradient ascent.
 
 The budget counts flights simulated, the same way for the search and for random
 sampling: a flight whose gradient is taken counts once, and so does a trial. A gradient
-flight of the starts' small batch costs about 10 forward flights of a large sweep, a trial
-about one, which is why the line search is forward flights: at the defaults (16 starts, 3
-trials) a step's 64 flights cost about what 12 gradient flights would
+flight of the starts' small batch costs about 13 flights of a large sweep, a trial less
+than one, which is why the line search is forward flights: at the defaults (16 starts, 5
+trials) a step's 96 flights cost 1.4 times its 16 gradients alone
 (docs/performance.md#worst-case). The random batch and the trials are one compiled
 program (the random batch is flown in batches of ``starts x trials``, rounded up to whole
 ones), so a new budget compiles nothing.
