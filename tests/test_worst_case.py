@@ -293,10 +293,11 @@ def test_around_draws_starts_at_the_random_batchs_worst_and_stays_within_the_rad
 
 
 @pytest.mark.slow  # two commands in fresh processes, from an empty cache
-def test_a_new_beta_seed_or_gains_file_reuses_the_persistent_cache(tmp_path):
+def test_a_new_beta_seed_gains_file_or_budget_reuses_the_persistent_cache(tmp_path):
     """Two ``quadjax worst-case`` commands in fresh processes on one empty compilation cache
-    (XLA's options as the users have them): the second, with another beta, seed and gains
-    file at the same budget, writes no new entry, so every program it ran was loaded."""
+    (XLA's options as the users have them): the second, with another beta, seed, gains
+    file and budget (the same trials), writes no new entry, so every program it ran was
+    loaded: the random batch is flown in the trials' batches."""
     import os
     import subprocess
     import sys
@@ -307,7 +308,7 @@ def test_a_new_beta_seed_or_gains_file_reuses_the_persistent_cache(tmp_path):
     gains = tmp_path / "gains.json"
     gains.write_text(json.dumps({"c2": [12.0, 12.0, 10.0, 10.0, 10.0, 10.0]}))
     base = ["worst-case", "--scenario", "2", "--duration", "0.5", "--budget", "40", "--starts",
-            "8", "--random", "0"]  # fmt: skip
+            "8", "--trials", "2", "--random", "0"]  # fmt: skip
 
     def run(*extra, out):
         r = subprocess.run([sys.executable, "-m", "quadjax", *base, *extra, "--out", str(out)],
@@ -316,5 +317,7 @@ def test_a_new_beta_seed_or_gains_file_reuses_the_persistent_cache(tmp_path):
         return {p.name for p in cache.rglob("*") if p.is_file()}
 
     first = run("--beta", "3", "--seed", "0", out=tmp_path / "a")
-    second = run("--beta", "4", "--seed", "5", "--gains", str(gains), out=tmp_path / "b")
+    second = run(
+        "--beta", "4", "--seed", "5", "--gains", str(gains), "--budget", "64", out=tmp_path / "b"
+    )
     assert first and second == first
