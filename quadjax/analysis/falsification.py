@@ -35,12 +35,13 @@ The method: multi-start, batch-parallel projected gradient ascent.
    (``around="draws"``: its worst flights as they are, the centres of their balls).
 2. Every start climbs at once. Per step, one batch-last rollout and its gradient of all
    starts, each start's gradient normalised (the normals' and, apart, the factors'), then a
-   line search along it in one forward batch: ``trials`` points per start, at 4, 2, 1, 1/2
-   ... times its step length (a fraction of the ball's radius and of the box's
-   half-width, ``lr`` to begin with; the origin's first step reaches the ball's surface),
-   each projected back onto the ball and into the box. A start moves to its best trial
-   where that beats it, and its step length becomes that trial's; where none does, it
-   stays and its step length shrinks fourfold.
+   line search along it in one forward batch: ``trials`` points per start, at
+   :math:`2^{(trials - 1)/2 - i}` times its step length (five trials: 4, 2, 1, 1/2 and
+   1/4), each projected back onto the ball and into the box. The step length is a
+   fraction of the ball's radius and of the box's half-width, ``lr`` to begin with (the
+   origin's longest first trial reaches the ball's surface). A start moves to its best
+   trial where that beats it, and its step length becomes that trial's; where none does,
+   it stays and its step length shrinks fourfold.
 3. The worst point seen (diverged first, then the margin) is flown once more by the
    replay path, :func:`replay`, whose numbers are the result. The ascent stops at the first
    diverged flight (nothing is worse), the budget's rest unspent.
@@ -135,8 +136,9 @@ class WorstCaseSpec(Spec):
     starts: int = spec_field(16, "ascents run in one batch")
     trials: int | None = spec_field(
         None,
-        f"points of each start's line search per step, at 4, 2, 1, 1/2 ... times its step "
-        f"(default: {TRIALS}, fewer where the budget holds no step of {TRIALS})",
+        f"points of each start's line search per step, centred geometrically on its step "
+        f"length (5: 4, 2, 1, 1/2, 1/4 times it; default: {TRIALS}, fewer where the "
+        f"budget holds no step of {TRIALS})",
         type=int,
     )
     explore: float = 0.25  # share of the budget spent on the random batch
