@@ -281,3 +281,35 @@ def test_a_gradient_with_its_loops_of_steps_compiled_whole_is_the_same():
         g, h = np.asarray(g), np.asarray(on["grad"][k])
         assert np.all(np.isfinite(g)) and np.any(g != 0)
         np.testing.assert_allclose(h, g, rtol=1e-9, atol=1e-12)
+
+
+def test_then_runs_in_the_callers_thread_after_the_compilation_while_the_task_may_run():
+    """``Beside(task, then)``: ``then`` runs in the calling thread once the program has
+    compiled, while the task (in its thread) is still going; the call returns only when the
+    task has ended, and a ``then`` that raises leaves the program to be returned."""
+    import threading
+
+    events, release = [], threading.Event()
+
+    class Lowered:  # a compilation that records when it ends
+        def compile(self):
+            events.append(("compiled", threading.current_thread().name))
+            return "program"
+
+    def task():
+        release.wait(10)  # held until `then` has run: the two overlap
+        events.append(("task", threading.current_thread().name))
+
+    def then():
+        events.append(("then", threading.current_thread().name))
+        release.set()
+
+    main = threading.current_thread().name
+    beside = compiling.Beside(task, then)
+    assert compiling.compile_beside(Lowered(), beside) == "program"
+    assert events == [("compiled", main), ("then", main), ("task", "quadjax-beside")]
+
+    def fails():
+        raise RuntimeError("no figures here")
+
+    assert compiling.compile_beside(Lowered(), compiling.Beside(None, fails)) == "program"

@@ -30,7 +30,8 @@ import functools
 import importlib
 import os
 import threading
-from typing import Any
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 
@@ -168,9 +169,20 @@ def jit(fun=None, *, options=None, **kwargs) -> Any:
     return _Jit(fun, kwargs, options)
 
 
+class Beside(NamedTuple):
+    """Work around a compilation (:func:`compile_beside`): ``task`` in a thread while it
+    compiles, and ``then`` in the caller's thread once it has, while that thread may still
+    run (the tuning command imports its report's figures there while its first gradient
+    compiles)."""
+
+    task: Callable[[], Any] | None = None
+    then: Callable[[], Any] | None = None
+
+
 def compile_beside(lowered, task=None):
     """``lowered.compile()``, with ``task()`` run in a thread meanwhile, and that thread
-    joined before it returns.
+    joined before it returns; ``task`` may be a :class:`Beside`, whose ``then`` runs in this
+    thread between the compilation and the join.
 
     XLA compiles without holding Python's lock and, on two cores, leaves part of one idle,
     so a command can do there what it needs only after the compilation:
@@ -179,29 +191,43 @@ def compile_beside(lowered, task=None):
       compiles (:func:`importer`), which took 0.2-1.3 s (0.7 s on average) off the README's
       cold sweep;
     - the tuning command traces and lowers its first step's gradient while the starting
-      gains' validation sweep compiles (:mod:`quadjax.analysis.tuning.driver`).
+      gains' validation sweep compiles (:mod:`quadjax.analysis.tuning.driver`), and imports
+      its figures' code once that sweep has compiled and the gradient still compiles.
 
     The flights gain nothing from this: work beside the run or the tracing competes with
     them for the cores and for the lock (measured, not kept; see the history of docs/results.md).
     The task runs with the caller's float64 setting (JAX keeps it per thread). A task that
     fails is left to fail again where its work is needed, with that caller's own error."""
+    task, then = (task.task, task.then) if isinstance(task, Beside) else (task, None)
     if task is None:
-        return lowered.compile()
+        compiled = lowered.compile()
+        _quietly(then)
+        return compiled
     x64 = jax.config.read("jax_enable_x64")
 
     def run():
-        try:
-            with jax.enable_x64(x64):
-                task()
-        except Exception:  # noqa: BLE001 - raised again where the work is needed
-            pass
+        with jax.enable_x64(x64):
+            _quietly(task)
 
     thread = threading.Thread(target=run, name="quadjax-beside", daemon=True)
     thread.start()
     try:
-        return lowered.compile()
+        compiled = lowered.compile()
+        _quietly(then)
+        return compiled
     finally:
         thread.join()
+
+
+def _quietly(task):
+    """``task()`` (if any); an exception is left to be raised again where the work is
+    needed."""
+    if task is None:
+        return
+    try:
+        task()
+    except Exception:  # noqa: BLE001 - raised again where the work is needed
+        pass
 
 
 def importer(*modules):

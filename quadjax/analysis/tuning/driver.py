@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax._base.compiling import quick_compile_pays
+from quadjax._base.compiling import Beside, quick_compile_pays
 from quadjax._base.progress import Progress
 from quadjax._base.validation import (
     Spec,
@@ -284,10 +284,11 @@ class TuningRun:
     def _fresh_state(self):
         return self.method.init(self.log_gains0, jax.random.key(self.spec.base_seed))
 
-    def init(self) -> RunState:
+    def init(self, meanwhile: Callable[[], Any] | None = None) -> RunState:
         """Validate the starting gains. Where the method can, the first step's gradient is
         traced, lowered and compiled meanwhile, on the core XLA leaves idle for most of the
-        validation's compilation (:func:`quadjax._base.compiling.compile_beside`)."""
+        validation's compilation (:func:`quadjax._base.compiling.compile_beside`), and
+        ``meanwhile`` runs once that compilation is done while the gradient's may go on."""
         state = self._fresh_state()
         g0 = self.gains_of(self.log_gains0)
         ahead = None
@@ -302,7 +303,8 @@ class TuningRun:
 
             ahead = trace_first_step
 
-        start_vals = self.validator.sweeps(g0, while_compiling=ahead)
+        beside = meanwhile if ahead is None else Beside(ahead, meanwhile)
+        start_vals = self.validator.sweeps(g0, while_compiling=beside)
         refs = energy_refs(start_vals)
         best = Best(mean_score(start_vals, refs), 0, g0)
         row = _row(0, None, best.score, g0, self.names)
@@ -414,15 +416,18 @@ def tune(
     checkpoint: Path | str | None = None,
     resume: bool = False,
     on_step: Callable[[int], None] | None = None,
+    meanwhile: Callable[[], Any] | None = None,
 ) -> TuneResult:
     """Tune ``spec.names`` of the controller's gains on ``scenarios`` (one, or a mixture
     whose every step draws from each; they share the controller and the gains); see
     :mod:`quadjax.analysis.tuning`. With ``checkpoint`` (a file path) the run is saved after every
     step and ``resume`` continues it to the same result. ``on_step(step)`` runs after each
-    step's checkpoint."""
+    step's checkpoint; ``meanwhile`` once the starting gains' validation has compiled,
+    beside the first gradient's compilation (the command imports its figures' code there).
+    """
     run = TuningRun(_check_tune_inputs(scenarios, spec, checkpoint, resume), spec)
     path = None if checkpoint is None else Path(checkpoint)
-    rs = run.restore(path) if resume and path is not None else run.init()
+    rs = run.restore(path) if resume and path is not None else run.init(meanwhile)
     wall0 = rs.wall_s
     bar = Progress(spec.steps, progress, unit="step")
     bar.update(rs.step)

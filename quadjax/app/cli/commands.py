@@ -285,8 +285,9 @@ def cmd_tune(a) -> int:
           f"{spec.batch} flights of {scs[0].config.duration:g} s"
           f"{' with ' + ' and '.join(extra) if extra else ''} -> {out}")  # fmt: skip
     try:
+        # the report's figures are loaded while the first gradient compiles
         result = tuning.tune(scs, spec, progress=True, checkpoint=out / tuning.CHECKPOINT,
-                             resume=resume)  # fmt: skip
+                             resume=resume, meanwhile=compiling.importer("quadjax.app.plotting"))  # fmt: skip
     except KeyboardInterrupt:
         a.at_exit = lambda: sys.stderr.write(
             f"\nquadjax tune: interrupted; {_interrupted(a, 'the last finished step is saved')}\n"
