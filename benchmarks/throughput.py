@@ -295,7 +295,7 @@ def _child_main(a):
         seeds, dur = (64, 2.0) if a.quick else (1000, 60.0)
         out = _end_to_end(seeds, dur)
         out["short_flights"] = _short_flights(20_000 if a.quick else 1_000_000)
-        out["worst_case"] = _worst_case_row(*(((96, 160), 1.0, 1) if a.quick else ()))
+        out["worst_case"] = _worst_case_row(*(((176, 272), 1.0, 1) if a.quick else ()))
         print("RESULT " + json.dumps(out))
         return
     out = _measure(a.child, batches, (1, 2), duration)

@@ -199,24 +199,23 @@ def compile_beside(lowered, task=None):
     The task runs with the caller's float64 setting (JAX keeps it per thread). A task that
     fails is left to fail again where its work is needed, with that caller's own error."""
     task, then = (task.task, task.then) if isinstance(task, Beside) else (task, None)
-    if task is None:
-        compiled = lowered.compile()
-        _quietly(then)
-        return compiled
-    x64 = jax.config.read("jax_enable_x64")
+    thread = None
+    if task is not None:
+        x64 = jax.config.read("jax_enable_x64")
 
-    def run():
-        with jax.enable_x64(x64):
-            _quietly(task)
+        def run():
+            with jax.enable_x64(x64):
+                _quietly(task)
 
-    thread = threading.Thread(target=run, name="quadjax-beside", daemon=True)
-    thread.start()
+        thread = threading.Thread(target=run, name="quadjax-beside", daemon=True)
+        thread.start()
     try:
         compiled = lowered.compile()
         _quietly(then)
         return compiled
     finally:
-        thread.join()
+        if thread is not None:
+            thread.join()
 
 
 def _quietly(task):

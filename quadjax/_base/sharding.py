@@ -28,13 +28,19 @@ def device_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(jax.local_devices() if devices is None else devices), ("batch",))
 
 
+def per_device(batch: int, n_devices: int) -> int:
+    """The flights of a batch that each of ``n_devices`` holds under :func:`shard_last`: a
+    share where the batch divides evenly, else the whole batch on one device."""
+    return batch // n_devices if batch % n_devices == 0 else batch
+
+
 def shard_last(tree):
     """Every leaf's last (batch) axis split over the local devices where it divides evenly
     (the sweep's layout; the CLI makes a CPU's cores its devices)."""
     mesh, n = device_mesh(), len(jax.local_devices())
 
     def put(x):
-        if x is None or x.ndim == 0 or x.shape[-1] % n:
+        if x is None or x.ndim == 0 or x.shape[-1] % n:  # per_device's rule
             return x
         return jax.device_put(x, NamedSharding(mesh, PartitionSpec(*([None] * (x.ndim - 1)),
                                                                     "batch")))  # fmt: skip

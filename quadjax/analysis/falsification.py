@@ -384,7 +384,7 @@ def _trials(u, s, g_u, g_s, lengths, radius, spreads, centre, template):
     """The line search's points: for every start (the last axis) and step length
     (``lengths``, shape (trials, starts), fractions of the radius and of the box's
     half-width), the start moved along its normalised gradient and projected, the trials'
-    flights ordered trial by trial: ``(normals, box coordinates, disturbance)``."""
+    flights ordered trial by trial: ``(box coordinates, disturbance)``."""
     unit_u = normalised(g_u)
     unit_s = g_s / jnp.maximum(jnp.max(jnp.abs(g_s), axis=0, keepdims=True), 1e-30)
     n = lengths.size
@@ -399,7 +399,7 @@ def _trials(u, s, g_u, g_s, lengths, radius, spreads, centre, template):
     centre_t = None if centre is None else jax.tree_util.tree_map(
         lambda x: repeat(x).reshape((*x.shape[:-1], n)), centre)  # fmt: skip
     d, s_t = project(template._replace(**u_t), s_t, radius, spreads, centre_t)
-    return {name: getattr(d, name) for name in u}, s_t, d
+    return s_t, d
 
 
 class _Ascent(NamedTuple):
@@ -437,9 +437,9 @@ class _Ascent(NamedTuple):
             flights += k
             if not worst.diverged:
                 lengths = multiples[:, None] * length[None, :]
-                u_t, s_t, d_t = _trials(u, s, g_u, g_s, jnp.asarray(lengths, s.dtype),
-                                        _radius(spec), self.spreads, self.centre,
-                                        self.template)  # fmt: skip
+                s_t, d_t = _trials(u, s, g_u, g_s, jnp.asarray(lengths, s.dtype), _radius(spec),
+                                   self.spreads, self.centre, self.template)  # fmt: skip
+                u_t = {n: getattr(d_t, n) for n in u}
                 m_t, div_t = self.forward(shard_last(d_t))
                 rank_t = np.asarray(_rank(m_t, div_t))
                 worst.see(rank_t, m_t, div_t, u_t, s_t, np.tile(np.arange(k), spec.trial_count))

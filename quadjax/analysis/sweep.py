@@ -425,7 +425,8 @@ class _Chunks:
         if start < self.n_env:
             self.env_parts[start] = np.asarray(probed)[:, : min(self.n_env - start, len(idx))]
         now = time.perf_counter()
-        dt_run, self.t_last = now - (now if self.t_last is None else self.t_last), now
+        assert self.t_last is not None  # set by the launch of this chunk or an earlier one
+        dt_run, self.t_last = now - self.t_last, now
         self.steady_time += dt_run
         self.steady_traj += self.chunk
         bar.update(len(idx), self.chunk / dt_run)

@@ -13,6 +13,7 @@ from pathlib import Path
 import jax
 
 from quadjax._base import compiling
+from quadjax._base.sharding import per_device
 from quadjax._base.validation import ValidationError
 from quadjax.analysis import distributed, elasticities, falsification, reliability
 from quadjax.analysis.tuning.driver import step_flights_per_device
@@ -137,7 +138,7 @@ def gradient_flights_per_device(a, n_devices: int) -> int | None:
     validated), or None where it takes no gradient: a tuning step by adam
     (:func:`quadjax.analysis.tuning.driver.step_flights_per_device`), a worst-case search's
     starts, a sensitivity's flights, FORM's starts (``failure-prob --method form|is``),
-    each batch split over the devices where it divides evenly (``shard_last``). An
+    each batch split over the devices as ``shard_last`` splits it (``per_device``). An
     adversarial tuning run gets None: its ascent differentiates the few hardened flights,
     and at their size the backward's loop of blocks would compile whole too (LLVM's 15-20
     s for it)."""
@@ -154,9 +155,7 @@ def gradient_flights_per_device(a, n_devices: int) -> int | None:
             a, *FAILURE_FIELDS)).form_starts if a.method in ("form", "is") else None,
     }.get(a.command)  # fmt: skip
     flights = None if batch is None else batch()
-    if flights is None:
-        return None
-    return flights // n_devices if flights % n_devices == 0 else flights
+    return None if flights is None else per_device(flights, n_devices)
 
 
 #: The most flights a device may fly forward in a loop that the gradient's flag compiles
@@ -177,8 +176,9 @@ def forward_flights_per_device(a, n_devices: int) -> int | None:
     None for other commands."""
     if a.command != "worst-case":
         return None
-    batch = falsification.WorstCaseSpec(**_spec_kwargs(a, *WORST_CASE_FIELDS)).batch
-    return batch // n_devices if batch % n_devices == 0 else batch
+    return per_device(
+        falsification.WorstCaseSpec(**_spec_kwargs(a, *WORST_CASE_FIELDS)).batch, n_devices
+    )
 
 
 def gradient_loops_flag(a) -> str | None:
