@@ -166,6 +166,14 @@ def test_order_ratios_are_the_pole_rates_of_observer_and_loop():
         assert float(tune.order_penalty(fast, bound)) == pytest.approx(expect, rel=1e-12)
         grad = jax.grad(lambda k1: tune.order_penalty(fast._replace(k1=k1), bound))(g.k1)
         assert np.all(np.isfinite(grad)) and grad[3] < 0  # a faster observer lowers it
+    # the host's gains (NumPy, as a run checks them between steps) give the same ratios
+    # without JAX: NumPy arrays out, equal to the traced path's float64
+    host = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), quadjax.Gains())
+    r_host = tune.order_ratios(host)
+    assert type(r_host) is np.ndarray and np.allclose(r_host, r, rtol=1e-12, atol=0)
+    assert type(tune.ordering.order_bound(host)) is np.ndarray
+    assert tune.ordering.order_ok(host, tune.ordering.order_bound(host))
+    assert not tune.ordering.order_ok(host._replace(c1=host.c1 * 0 + 12.0), np.ones(6))
 
 
 def _interrupt_at(step):
@@ -226,22 +234,34 @@ def test_a_mixture_of_scenarios_tunes_on_both():
     assert res.scenarios == (2, 3) and res.history[1]["flights"] == 4
 
 
-def test_the_first_step_finds_its_gradient_traced_beside_the_validation(monkeypatch):
-    """The first step's gradient is traced once, in the thread beside the starting gains'
-    validation sweep's compilation, and the step reuses that trace (its arguments are the
-    step's own); a run's later steps trace nothing either."""
-    threads = []
+def test_the_first_step_finds_its_gradient_compiled_beside_the_validation(monkeypatch):
+    """The first step's gradient is traced once, before the starting gains' validation
+    sweep, and compiled in the thread beside it; the step reuses that trace and its
+    executable (its arguments are the step's own), and a run's later steps trace nothing
+    either."""
+    events = []
     inner = tune.methods._flight_gradients_split
+    compile_ = jax.stages.Lowered.compile
 
     def counted(*args, **kwargs):  # runs when the step is traced, not when it runs
-        threads.append(threading.current_thread().name)
+        events.append(("trace", threading.current_thread().name))
         return inner(*args, **kwargs)
 
+    def compiled(self, *args, **kwargs):
+        events.append(("compile", threading.current_thread().name))
+        return compile_(self, *args, **kwargs)
+
     monkeypatch.setattr(tune.methods, "_flight_gradients_split", counted)
+    monkeypatch.setattr(jax.stages.Lowered, "compile", compiled)
     sc = quadjax.build(2, duration=0.3)  # a length no other test traces the step for
     spec = tune.TuneSpec(steps=3, batch=4, val_every=100, val_count=4, val_duration=0.3)
     res = quadjax.tune(sc, spec)
-    assert threads == ["quadjax-beside"], threads
+    # the gradient's trace first, then its compilation in the thread, and the validation's
+    # in this one (the end-of-run validation reuses it)
+    assert events[0] == ("trace", "MainThread"), events
+    assert [e for e in events if e[0] == "trace"] == [("trace", "MainThread")], events
+    assert ("compile", "quadjax-beside") in events, events
+    assert ("compile", "MainThread") in events, events
     assert res.traced_s is not None and res.traced_s > 0 and res.quick_compile
 
 

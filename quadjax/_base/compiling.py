@@ -190,32 +190,43 @@ def compile_beside(lowered, task=None):
     - the sweep command imports its figures' code (matplotlib, 0.5 s) while its chunk
       compiles (:func:`importer`), which took 0.2-1.3 s (0.7 s on average) off the README's
       cold sweep;
-    - the tuning command traces and lowers its first step's gradient while the starting
-      gains' validation sweep compiles (:mod:`quadjax.analysis.tuning.driver`), and imports
-      its figures' code once that sweep has compiled and the gradient still compiles.
+    - the tuning command imports its figures' code once its starting gains' validation
+      sweep has compiled, while its first gradient, started before that sweep in a
+      :class:`Background` thread, still compiles (:mod:`quadjax.analysis.tuning.driver`).
 
     The flights gain nothing from this: work beside the run or the tracing competes with
     them for the cores and for the lock (measured, not kept; see the history of docs/results.md).
     The task runs with the caller's float64 setting (JAX keeps it per thread). A task that
     fails is left to fail again where its work is needed, with that caller's own error."""
     task, then = (task.task, task.then) if isinstance(task, Beside) else (task, None)
-    thread = None
-    if task is not None:
+    background = None if task is None else Background(task)
+    try:
+        compiled = lowered.compile()
+        _quietly(then)
+        return compiled
+    finally:
+        if background is not None:
+            background.join()
+
+
+class Background:
+    """``task()`` in a thread from now until :meth:`join`, with the caller's float64 setting
+    (JAX keeps it per thread); a task that fails is left to fail again where its work is
+    needed (:func:`compile_beside`'s task, and the tuning run's first gradient, compiled
+    while the run validates its starting gains)."""
+
+    def __init__(self, task: Callable[[], Any]):
         x64 = jax.config.read("jax_enable_x64")
 
         def run():
             with jax.enable_x64(x64):
                 _quietly(task)
 
-        thread = threading.Thread(target=run, name="quadjax-beside", daemon=True)
-        thread.start()
-    try:
-        compiled = lowered.compile()
-        _quietly(then)
-        return compiled
-    finally:
-        if thread is not None:
-            thread.join()
+        self._thread = threading.Thread(target=run, name="quadjax-beside", daemon=True)
+        self._thread.start()
+
+    def join(self):
+        self._thread.join()
 
 
 def _quietly(task):

@@ -278,7 +278,7 @@ def run_sweep(
     ``resume``), ``save_every`` flights a file (rounded up to whole chunks; by default
     :func:`segment_size`). ``while_compiling``: a task that the caller needs done after the
     chunk's compilation, run beside it (:func:`quadjax._base.compiling.compile_beside`: the sweep
-    command's figures' imports, the tuning command's first gradient).
+    command's figures' imports, the tuning command's once its validation has compiled).
     """
     if not isinstance(spec, SweepSpec):
         fail("spec", spec, "a quadjax.analysis.sweep.SweepSpec")

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax._base.compiling import Beside, quick_compile_pays
+from quadjax._base.compiling import Background, Beside, quick_compile_pays
 from quadjax._base.progress import Progress
 from quadjax._base.validation import (
     Spec,
@@ -205,6 +205,12 @@ def _row(step, info, val, gains, names) -> dict:
     return row
 
 
+def _host(gains):
+    """``gains`` in float64 NumPy arrays: the ordering's checks of a run's gains between its
+    steps run on the host (:mod:`~quadjax.analysis.tuning.ordering`)."""
+    return jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), gains)
+
+
 def _gains_dict(gains) -> dict:
     return {k: np.asarray(v, np.float64).tolist() for k, v in gains._asdict().items()}
 
@@ -252,7 +258,7 @@ class TuningRun:
         self.draws = _split(spec.draws_per_step, len(scs))
         self.quick = spec.method == "adam" and short_run(spec, self.configs)
         self.method = spec.make_method(self.log_gains0, self.quick)
-        self.bound = order_bound(as_arrays(self.user_gains))
+        self.bound = order_bound(_host(self.user_gains))
         self.train_seeds = [stream_seed(spec.base_seed, TRAIN_STREAM + j) for j in range(len(scs))]
         self.validator = Validator.of(scs, spec.base_seed, spec.val_count, spec.tail_count,
                                       spec.inertia_spread, spec.val_duration)  # fmt: skip
@@ -286,25 +292,30 @@ class TuningRun:
 
     def init(self, meanwhile: Callable[[], Any] | None = None) -> RunState:
         """Validate the starting gains. Where the method can, the first step's gradient is
-        traced, lowered and compiled meanwhile, on the core XLA leaves idle for most of the
-        validation's compilation (:func:`quadjax._base.compiling.compile_beside`), and
-        ``meanwhile`` runs once that compilation is done while the gradient's may go on."""
+        traced and lowered first, then compiled in a thread while the validation sweep
+        traces, compiles and flies (:class:`quadjax._base.compiling.Background`): the
+        gradient is the longer compilation, and traced before the sweep its Python has the
+        interpreter's lock to itself. ``meanwhile`` runs once the sweep has compiled, while
+        the gradient's compilation may go on (:func:`quadjax._base.compiling.compile_beside`)."""
         state = self._fresh_state()
         g0 = self.gains_of(self.log_gains0)
-        ahead = None
+        background = None
         prepare = self.method.prepare
         if prepare is not None and self.spec.adversary is None:
             self.drawn[1] = self.step_draws(1)
+            t = time.perf_counter()
+            compile_first = prepare(state, self.problem(self.drawn[1]))
 
-            def trace_first_step():
-                t = time.perf_counter()
-                prepare(state, self.problem(self.drawn[1]))
+            def compile_first_step():
+                compile_first()
                 self.traced_s = time.perf_counter() - t
 
-            ahead = trace_first_step
-
-        beside = meanwhile if ahead is None else Beside(ahead, meanwhile)
-        start_vals = self.validator.sweeps(g0, while_compiling=beside)
+            background = Background(compile_first_step)
+        try:
+            start_vals = self.validator.sweeps(g0, while_compiling=Beside(None, meanwhile))
+        finally:
+            if background is not None:
+                background.join()
         refs = energy_refs(start_vals)
         best = Best(mean_score(start_vals, refs), 0, g0)
         row = _row(0, None, best.score, g0, self.names)
@@ -358,7 +369,7 @@ class TuningRun:
         if step % spec.val_every == 0 or step == spec.steps:
             val = self.validator.score(gains, rs.refs)
             val_flights += spec.val_count * len(self.scs)
-            if val < best.score and order_ok(as_arrays(gains), self.bound):
+            if val < best.score and order_ok(_host(gains), self.bound):
                 if spec.tail_count:  # the tail screen
                     tail = self.validator.tail_losses(gains)
                     val_flights += spec.tail_count * len(self.scs)
@@ -373,7 +384,7 @@ class TuningRun:
         return nxt, info, val, tail
 
     def result(self, rs: RunState, wall_s: float) -> TuneResult:
-        r = order_ratios(as_arrays(rs.best.gains))
+        r = order_ratios(_host(rs.best.gains))
         order = None if r is None else {
             "ratio": np.asarray(r, np.float64).tolist(), "bound": np.asarray(self.bound).tolist()
         }  # fmt: skip

@@ -67,7 +67,7 @@ class Problem(NamedTuple):
     (hashable: the references, the configs, the loss weights and the CVaR fraction)."""
 
     legs: tuple
-    bound: jax.Array
+    bound: Any  # (6,) the ordering's bound (NumPy from the driver)
     ref_fns: tuple
     configs: tuple
     weights: Any
@@ -91,9 +91,9 @@ class Method(NamedTuple):
     init: Callable  # init(x0, key) -> state
     step: Callable  # step(state, key, problem) -> (state, StepInfo)
     current: Callable  # current(state) -> log-gains dict
-    # prepare(state, problem): trace, lower and compile the program of a step from
-    # ``state`` on ``problem``, flying nothing, so that the step finds it ready (adam); or
-    # None
+    # prepare(state, problem): trace and lower the program of a step from ``state`` on
+    # ``problem``, flying nothing, and return the call that compiles it, so that the step
+    # finds it ready (adam); or None
     prepare: Callable | None = None
 
 
@@ -254,7 +254,9 @@ def adam(lr: float = 0.05, quick: bool = False) -> Method:
         # the step's own arguments: jax keeps the trace, the lowering and the executable
         # for its call
         lg, os = _replicated(state, problem.legs)
-        adam_step.lower(lg, os, problem.legs, problem.bound, opt=opt, **problem.static).compile()
+        return adam_step.lower(
+            lg, os, problem.legs, problem.bound, opt=opt, **problem.static
+        ).compile
 
     return Method("adam", init, step, lambda state: state[0], prepare)
 
