@@ -347,3 +347,37 @@ def test_envelope_percentiles_are_nanpercentile_with_and_without_nan():
     got = plotting._percentiles(e, q)
     np.testing.assert_array_equal(got, np.nanpercentile(e, q, axis=0))
     np.testing.assert_array_equal(got[:, 200], np.percentile(np.delete(e[:, 200], 3), q))
+
+
+def test_the_summary_statistics_are_numpys_over_the_healthy_finite_values():
+    """statistics() over a strided view of a table (a sweep's metric columns, as run_sweep
+    passes them) equals NumPy's mean / std / percentiles / max of each column's healthy,
+    finite values computed from a contiguous copy, and the flags' counts over all flights;
+    a column with no such value gives None."""
+    from quadjax.analysis.statistics import statistics
+    from quadjax.loop.metrics import NAMES, TABLE
+
+    rng = np.random.default_rng(3)
+    n = 1000
+    table = rng.lognormal(size=(n, len(sweep.DRAW_COLUMNS) + len(NAMES)))
+    metric = table[:, len(sweep.DRAW_COLUMNS) :]  # a strided view, not a copy
+    col = {m: i for i, m in enumerate(NAMES)}
+    flags = [m.name for m in TABLE if m.kind is bool]
+    for name in flags:
+        metric[:, col[name]] = rng.random(n) < 0.1
+    some = [m.name for m in TABLE if m.kind is float]
+    metric[::7, col[some[0]]] = np.nan  # non-finite values are left out
+    metric[:, col[some[1]]] = np.inf  # no finite value at all
+    s = statistics(metric, "afbc")
+    copy = np.array(metric)
+    ok = copy[:, col["diverged"]] < 0.5
+    assert s["count"] == n and s["diverged"] == int((~ok).sum())
+    for name in flags:
+        assert s["metrics"][name]["count"] == int(copy[:, col[name]].sum())
+    assert s["metrics"][some[1]] is None
+    for name in some[:1] + some[2:]:
+        v = copy[ok, col[name]]
+        v = v[np.isfinite(v)]
+        st = s["metrics"][name]
+        assert st["mean"] == v.mean() and st["std"] == v.std() and st["max"] == v.max(), name
+        assert [st["p5"], st["p50"], st["p95"]] == list(np.percentile(v, [5, 50, 95])), name

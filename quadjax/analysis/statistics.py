@@ -29,11 +29,16 @@ def statistics(values: np.ndarray, controller: str) -> dict:
     """Statistics over flights of a table whose columns are :data:`NAMES` (one row per
     flight): ``count``, ``diverged`` and, per metric, mean / std / p5 / p50 / p95 / max
     over the healthy flights (the finite values), or for a boolean metric its count and
-    fraction over every flight; the labels as they are."""
-    values = np.asarray(values, np.float64).reshape(-1, len(NAMES))
+    fraction over every flight; the labels as they are.
+
+    One column at a time: beside the table (a view of a sweep's, not copied) it holds one
+    column's healthy values, 8 bytes a flight, so a sweep of 10^6 flights summarises in
+    about 16 MB more rather than twice its table."""
+    values = np.asarray(values)
+    if values.ndim != 2 or values.shape[1] != len(NAMES):
+        values = np.asarray(values, np.float64).reshape(-1, len(NAMES))
     col = {n: i for i, n in enumerate(NAMES)}
     diverged = values[:, col["diverged"]] > 0.5
-    ok = values[~diverged]
     stats: dict[str, Any] = {"controller": controller}
     for spec in TABLE:
         if spec.kind is bool:
@@ -41,7 +46,7 @@ def statistics(values: np.ndarray, controller: str) -> dict:
             stats[spec.name] = {"count": int(flag.sum()),
                                 "fraction": float(flag.mean()) if len(flag) else None}  # fmt: skip
             continue
-        v = ok[:, col[spec.name]]
+        v = np.asarray(values[:, col[spec.name]][~diverged], np.float64)
         v = v[np.isfinite(v)]
         if len(v) == 0:
             stats[spec.name] = None

@@ -291,8 +291,7 @@ def run_sweep(
         segment = chunk * math.ceil(check_count("save_every", save_every) / chunk)
     run = _Chunks(sc, spec, cfg, chunk, segment, while_compiling)
     t_start = time.perf_counter()
-    tables = run.fly(mine, None if out is None else Path(out) / CHUNKS, resume, progress)
-    table = np.concatenate(tables) if tables else np.zeros((0, len(COLUMNS)))
+    table = run.fly(mine, None if out is None else Path(out) / CHUNKS, resume, progress)
     perf = run.performance(time.perf_counter() - t_start)
     if jax.process_count() > 1:
         table = _gather(table, spec.count)
@@ -349,15 +348,16 @@ class _Chunks:
         self.steady_time, self.steady_traj = 0.0, 0
         self.t_last = None  # when the last chunk's results were read
 
-    def fly(self, mine: range, chunk_dir: Path | None, resume: bool, progress: bool) -> list:
-        """Every chunk of ``mine``'s table, in order.
+    def fly(self, mine: range, chunk_dir: Path | None, resume: bool, progress: bool) -> np.ndarray:
+        """``mine``'s table (one row per flight, in order), filled a segment at a time into
+        one array: the rows are held once, never copied into a second table.
 
         The chunks are flown one ahead: the next is launched before the last one's results
         are read, so the draws, the table and the files are made while the devices fly.
         Finished rows are saved (with ``chunk_dir``) a segment of whole chunks at a time:
         one checked file per segment."""
         bar = Progress(len(mine), progress)
-        tables, segment = [], self.segment
+        whole, segment = np.empty((len(mine), len(COLUMNS))), self.segment
         for seg in range(mine.start, mine.stop, segment):
             seg_idx = np.arange(seg, min(seg + segment, mine.stop))
             path = (
@@ -370,8 +370,9 @@ class _Chunks:
                 table = _reuse_chunk(path, self.key, seg_idx, bar.write)
                 if seg < self.n_env:
                     self.env_parts.clear()  # a reused segment was not probed: flown apart
+            rows = slice(seg - mine.start, seg - mine.start + len(seg_idx))
             if table is not None:
-                tables.append(table)
+                whole[rows] = table
                 bar.update(len(seg_idx))
                 self.t_last = None  # reading files is not the steady state
                 continue
@@ -387,9 +388,9 @@ class _Chunks:
             table = np.concatenate(flown)
             if path is not None:
                 files.write_checked_npz(path, self.key, table=table)
-            tables.append(table)
+            whole[rows] = table
         bar.close()
-        return tables
+        return whole
 
     def draw(self, idx: np.ndarray) -> tuple:
         """The gust keys and factors of flights ``idx``, padded to whole chunks by repeating

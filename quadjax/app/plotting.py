@@ -132,18 +132,22 @@ def flight_figures(arrays: dict, scenario: int, wind: bool) -> dict:
 
 
 def sweep_figures(table, columns, envelope=None) -> dict:
-    """Distributions of the errors and energy; error envelope over time (percentile bands)."""
+    """Distributions of the errors and energy; error envelope over time (percentile bands).
+    Each histogram reads its own column's healthy values (the table is never copied whole)."""
     col = {c: i for i, c in enumerate(columns)}
-    ok = table[table[:, col["diverged"]] < 0.5]
+    healthy = table[:, col["diverged"]] < 0.5
+    n_ok = int(healthy.sum())
     figs = {}
     fig, axes = plt.subplots(2, 3, figsize=(11, 6))
     for ax, name in zip(
         axes.flat, ("rms_x", "rms_y", "rms_z", "rms_yaw", "max_pos_err", "energy_j"), strict=True
     ):
-        ax.hist(ok[:, col[name]], bins=30, color="tab:blue", alpha=0.8, histtype="stepfilled")
+        ax.hist(
+            table[healthy, col[name]], bins=30, color="tab:blue", alpha=0.8, histtype="stepfilled"
+        )
         ax.set_title(name, y=1.0)  # a fixed height (see _finish)
         ax.grid(alpha=0.3)
-    fig.suptitle(f"{len(ok)} trajectories ({len(table) - len(ok)} diverged)")
+    fig.suptitle(f"{n_ok} trajectories ({len(table) - n_ok} diverged)")
     fig.subplots_adjust(**GRID_2X3)
     figs["distributions"] = fig
     if envelope is not None and len(envelope["pos_err"]):
@@ -158,7 +162,7 @@ def sweep_figures(table, columns, envelope=None) -> dict:
                                    f"Error envelope over the first {e.shape[0]} trajectories",
                                    margins=SINGLE_PANEL)  # fmt: skip
     if "endurance_min" in col:
-        v = ok[:, col["endurance_min"]]
+        v = table[healthy, col["endurance_min"]]
         v = v[np.isfinite(v)]
         if len(v):
             fig, ax = plt.subplots(figsize=(7, 3.5))
