@@ -245,6 +245,50 @@ def test_cli_sweep_writes_the_contract(tmp_path, monkeypatch, capsys):
     asked = tmp_path / "asked"
     assert main([*args[:-1], str(asked), "--csv", "yes"]) == 0
     assert (asked / "metrics.csv").read_bytes() == before
+    # above HOLD_MAX_FLIGHTS the command holds no table: its rows come back from its
+    # segment files (here three, of 64, 64 and 22 flights), and every file it writes is the
+    # held run's: the table to the bit, the csv byte for byte, the summary's counts and
+    # percentiles exactly and its moments to rounding
+    more = [
+        *args[:-2],
+        "--seeds",
+        "150",
+        "--chunk",
+        "64",
+        "--save-every",
+        "64",
+        "--csv",
+        "yes",
+        "--out",
+    ]
+    held, streamed = tmp_path / "held", tmp_path / "streamed"
+    assert main([*more, str(held)]) == 0
+    monkeypatch.setattr(sweep, "HOLD_MAX_FLIGHTS", 149)
+    results, run = [], sweep.run_sweep
+    monkeypatch.setattr(
+        sweep, "run_sweep", lambda *a, **k: results.append(run(*a, **k)) or results[-1]
+    )
+    assert main([*more, str(streamed)]) == 0
+    assert results[0].table is None and len(results[0]) == 150  # the rows were not held
+    assert len(list((streamed / sweep.CHUNKS).glob("*.npz"))) == 3
+    assert (streamed / "metrics.csv").read_bytes() == (held / "metrics.csv").read_bytes()
+    np.testing.assert_array_equal(reports.load_sweep(streamed).table,
+                                  reports.load_sweep(held).table)  # fmt: skip
+    held_s = json.loads((held / "summary.json").read_text())["metrics"]
+    streamed_s = json.loads((streamed / "summary.json").read_text())["metrics"]
+    assert held_s.keys() == streamed_s.keys()
+    for name, held_m in held_s.items():
+        if not isinstance(held_m, dict):
+            assert streamed_s[name] == held_m
+            continue
+        for k, v in held_m.items():
+            w = streamed_s[name][k]
+            assert w == (pytest.approx(v, rel=1e-12, abs=1e-300) if k in ("mean", "std") else v), (
+                name,
+                k,
+            )
+    for fig in ("distributions.png", "envelope.png", "endurance.png"):
+        assert (streamed / fig).exists() == (held / fig).exists(), fig
 
 
 def test_inertia_sweep_of_scenario2_keeps_every_flight_with_the_paper_observer():
@@ -381,3 +425,47 @@ def test_the_summary_statistics_are_numpys_over_the_healthy_finite_values():
         st = s["metrics"][name]
         assert st["mean"] == v.mean() and st["std"] == v.std() and st["max"] == v.max(), name
         assert [st["p5"], st["p50"], st["p95"]] == list(np.percentile(v, [5, 50, 95])), name
+    # given as blocks of rows (a sweep's segment files, uneven), in passes that hold one
+    # block: the same percentiles, maxima and counts exactly, the moments to rounding,
+    # with negative values, signed zeros and ties among them
+    metric[:, col[some[2]]] *= -1.0
+    metric[: n // 2, col[some[3]]] = 0.0
+    metric[n // 2 : n // 2 + 10, col[some[3]]] = -0.0
+    metric[:, col[some[4]]] = np.round(metric[:, col[some[4]]], 1)
+    held = statistics(metric, "afbc")
+    edges = [0, 1, 300, 301, 777, n]
+    blocks = [metric[a:b] for a, b in zip(edges[:-1], edges[1:], strict=True)]
+    streamed = statistics(lambda: iter(blocks), "afbc")
+    assert streamed["count"] == held["count"] and streamed["diverged"] == held["diverged"]
+    for name, st in held["metrics"].items():
+        if not isinstance(st, dict) or "mean" not in st:
+            assert streamed["metrics"][name] == st, name
+            continue
+        for k, v in st.items():
+            exact = k not in ("mean", "std")
+            assert streamed["metrics"][name][k] == (v if exact else pytest.approx(v, rel=1e-12)), (
+                name,
+                k,
+            )
+
+
+def test_an_npz_written_a_block_of_rows_at_a_time_reads_back_whole(tmp_path):
+    """files.write_npz_rows: np.load reads the rows of uneven blocks (one larger than a
+    write) as the one array, with the arrays beside it; rows that do not fill the shape,
+    or overflow it, are refused and leave no file."""
+    from quadjax._base import files
+
+    rng = np.random.default_rng(1)
+    table = rng.standard_normal((files._ROWS_A_WRITE + 7, 5))
+    cuts = [0, 3, 4, len(table)]
+    blocks = (table[a:b] for a, b in zip(cuts[:-1], cuts[1:], strict=True))
+    files.write_npz_rows(
+        tmp_path / "t.npz", "table", table.shape, blocks, names=np.asarray(list("abcde"))
+    )
+    with np.load(tmp_path / "t.npz") as z:
+        np.testing.assert_array_equal(z["table"], table)
+        assert list(z["names"]) == list("abcde")
+    for rows in ([table[:3]], [table, table[:1]]):
+        with pytest.raises(ValueError, match="rows"):
+            files.write_npz_rows(tmp_path / "bad.npz", "table", table.shape, iter(rows))
+        assert not list(tmp_path.glob("*bad.npz*"))

@@ -158,6 +158,36 @@ def write_npz(path, **arrays):
         np.savez(f, **{k: np.asarray(v) for k, v in arrays.items()})  # pyright: ignore[reportArgumentType]
 
 
+_ROWS_A_WRITE = 65_536
+
+
+def write_npz_rows(path, name: str, shape: tuple, blocks, **arrays):
+    """An npz that ``np.load`` reads as :func:`write_npz`'s, whose array ``name`` (float64,
+    ``shape``) is written from ``blocks`` of its rows as they come, never held whole (a
+    large sweep's table from its segment files); ``arrays`` beside it, as in
+    :func:`write_npz`. Fewer or more rows than ``shape`` say is a ValueError, and nothing
+    is written."""
+    rows = 0
+    with _durable(path) as f, zipfile.ZipFile(f, "w", zipfile.ZIP_STORED, allowZip64=True) as z:
+        with z.open(f"{name}.npy", "w", force_zip64=True) as entry:
+            header = {"descr": np.lib.format.dtype_to_descr(np.dtype(np.float64)),
+                      "fortran_order": False, "shape": tuple(shape)}  # fmt: skip
+            np.lib.format.write_array_header_2_0(entry, header)
+            for block in blocks:
+                block = np.ascontiguousarray(block, np.float64)
+                if block.shape[1:] != tuple(shape[1:]) or rows + len(block) > shape[0]:
+                    raise ValueError(f"{path}: rows of shape {block.shape} after {rows} rows "
+                                     f"do not fit {name} {tuple(shape)}")  # fmt: skip
+                for lo in range(0, len(block), _ROWS_A_WRITE):  # no copy of a large block
+                    entry.write(block[lo : lo + _ROWS_A_WRITE].data.cast("B"))
+                rows += len(block)
+        if rows != shape[0]:
+            raise ValueError(f"{path}: {rows} rows for {name} {tuple(shape)}")
+        for key, value in arrays.items():
+            with z.open(f"{key}.npy", "w", force_zip64=True) as entry:
+                np.lib.format.write_array(entry, np.asarray(value), allow_pickle=False)
+
+
 def write_csv(path, header, rows):
     """A csv of ``header`` and ``rows`` (any iterable of rows, written as it is read)."""
     with _durable(path, "w", newline="") as f:

@@ -52,6 +52,7 @@ from quadjax._base.progress import Progress
 from quadjax._base.sharding import device_mesh, free_bytes, partition
 from quadjax._base.validation import (
     Spec,
+    ValidationError,
     check_count,
     check_range,
     fail,
@@ -74,6 +75,12 @@ _BYTES_PER_TRAJ = 64 * 1024  # conservative device memory per trajectory in a ch
 
 
 CHUNKS = "chunks"  # the folder of a sweep's checked chunk files, under its --out
+
+#: The most flights whose table the sweep command holds in memory (248 MB at 31 float64
+#: columns); a larger sweep in one process reads its rows back from its segment files for
+#: the summary, table.npz, the figures and metrics.csv (``run_sweep(hold=False)``), so its
+#: memory does not grow with its flights (docs/performance.md#segments).
+HOLD_MAX_FLIGHTS = 1_000_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,20 +118,35 @@ class SweepResult:
     """A sweep's table and summary: one row per flight, columns by name (:data:`COLUMNS`:
     the draws, then every metric of :data:`quadjax.loop.metrics.TABLE`)."""
 
-    table: np.ndarray  # (count, len(COLUMNS)) float64; booleans as 0 / 1
+    # (count, len(COLUMNS)) float64, booleans as 0 / 1; None where the sweep did not hold
+    # it (run_sweep's hold=False): its rows are then in its segment files
+    table: np.ndarray | None
     summary: dict  # what summary.json holds
     spec: SweepSpec
     controller: str
     envelope: dict | None = None  # {"t": (T,), "pos_err": (K, T)} of the first K flights
     columns: tuple = COLUMNS
+    segments: tuple = ()  # the segment files that hold the rows, in order, where not held
 
     def __len__(self) -> int:
-        return len(self.table)
+        return self.summary["count"] if self.table is None else len(self.table)
+
+    def blocks(self):
+        """The table a block of rows at a time, in order: the held table as one block, or
+        each segment file's rows (one file in memory at a time)."""
+        if self.table is not None:
+            yield self.table
+        else:
+            yield from _rows_of(self.segments)
 
     def column(self, name: str) -> np.ndarray:
         """One column by name (booleans as bool)."""
         if name not in self.columns:
             fail("column", name, f"one of {', '.join(self.columns)}")
+        if self.table is None:
+            raise ValidationError(
+                f"column: this sweep of {len(self)} flights did not hold its table (hold=False); "
+                "read its rows with blocks(), or the whole table with quadjax.load_sweep", "column")  # fmt: skip
         x = self.table[:, self.columns.index(name)]
         return x > 0.5 if name in _BOOL_COLUMNS else x
 
@@ -270,6 +292,7 @@ def run_sweep(
     resume: bool = False,
     progress: bool = False,
     while_compiling: Callable[[], Any] | None = None,
+    hold: bool = True,
 ) -> SweepResult:
     """Run ``spec`` on ``sc``; returns a :class:`SweepResult` (with the envelope's time
     series if ``spec.envelope``).
@@ -279,9 +302,18 @@ def run_sweep(
     :func:`segment_size`). ``while_compiling``: a task that the caller needs done after the
     chunk's compilation, run beside it (:func:`quadjax._base.compiling.compile_beside`: the sweep
     command's figures' imports, the tuning command's once its validation has compiled).
+
+    ``hold=False`` (with ``out``, in one process): the rows are not held in memory but read
+    back from the segment files, a file at a time, for the summary's statistics (exact, in
+    four passes: :func:`quadjax.analysis.statistics.statistics`); the result's ``table`` is
+    None and :meth:`SweepResult.blocks` reads them. Memory then stays that of one segment
+    whatever the flight count (the sweep command, above :data:`HOLD_MAX_FLIGHTS`).
     """
     if not isinstance(spec, SweepSpec):
         fail("spec", spec, "a quadjax.analysis.sweep.SweepSpec")
+    if not hold and (out is None or jax.process_count() > 1):
+        fail("hold", hold, "True without out (the segment files hold the rows) or over "
+             "several processes (the writer gathers the table)")  # fmt: skip
     mine = partition(spec.count, jax.process_index(), jax.process_count())
     cfg = sc.config.replace(record_every=0)
     chunk = _chunk_size(spec, mine, chunk)
@@ -291,10 +323,16 @@ def run_sweep(
         segment = chunk * math.ceil(check_count("save_every", save_every) / chunk)
     run = _Chunks(sc, spec, cfg, chunk, segment, while_compiling)
     t_start = time.perf_counter()
-    table = run.fly(mine, None if out is None else Path(out) / CHUNKS, resume, progress)
+    table = run.fly(mine, None if out is None else Path(out) / CHUNKS, resume, progress, hold)
     perf = run.performance(time.perf_counter() - t_start)
-    if jax.process_count() > 1:
-        table = _gather(table, spec.count)
+    segments = () if hold else tuple(run.paths)
+    if table is not None:
+        if jax.process_count() > 1:
+            table = _gather(table, spec.count)
+        values = table[:, len(DRAW_COLUMNS) :]
+    else:
+        values = lambda: (rows[:, len(DRAW_COLUMNS) :] for rows in _rows_of(segments))  # noqa: E731
+
     summary = {
         "config": {
             **dataclasses.asdict(spec),
@@ -304,13 +342,13 @@ def run_sweep(
             "duration": cfg.duration,
         },  # fmt: skip
         "scenario": describe(sc),
-        **statistics.statistics(table[:, len(DRAW_COLUMNS) :], cfg.controller),
+        **statistics.statistics(values, cfg.controller),
         "seeds": {"base_seed": spec.base_seed, "indices": [0, spec.count - 1]},
         "performance": {
             k: (finite_or_none(v) if isinstance(v, float) else v) for k, v in perf.items()
         },
     }
-    return SweepResult(table, summary, spec, cfg.controller, run.envelope())
+    return SweepResult(table, summary, spec, cfg.controller, run.envelope(), segments=segments)
 
 
 def _chunk_size(spec: SweepSpec, mine: range, chunk: int | None) -> int:
@@ -347,17 +385,20 @@ class _Chunks:
         self.compiled, self.compile_s = None, None
         self.steady_time, self.steady_traj = 0.0, 0
         self.t_last = None  # when the last chunk's results were read
+        self.paths: list[Path] = []  # the segment files flown or reused, in order
 
-    def fly(self, mine: range, chunk_dir: Path | None, resume: bool, progress: bool) -> np.ndarray:
+    def fly(self, mine: range, chunk_dir: Path | None, resume: bool, progress: bool,
+            hold: bool = True) -> np.ndarray | None:  # fmt: skip
         """``mine``'s table (one row per flight, in order), filled a segment at a time into
-        one array: the rows are held once, never copied into a second table.
+        one array: the rows are held once, never copied into a second table. Not held
+        (``hold=False``): None, the rows in the segment files alone (:attr:`paths`).
 
         The chunks are flown one ahead: the next is launched before the last one's results
         are read, so the draws, the table and the files are made while the devices fly.
         Finished rows are saved (with ``chunk_dir``) a segment of whole chunks at a time:
         one checked file per segment."""
         bar = Progress(len(mine), progress)
-        whole, segment = np.empty((len(mine), len(COLUMNS))), self.segment
+        whole, segment = np.empty((len(mine) if hold else 0, len(COLUMNS))), self.segment
         for seg in range(mine.start, mine.stop, segment):
             seg_idx = np.arange(seg, min(seg + segment, mine.stop))
             path = (
@@ -371,8 +412,11 @@ class _Chunks:
                 if seg < self.n_env:
                     self.env_parts.clear()  # a reused segment was not probed: flown apart
             rows = slice(seg - mine.start, seg - mine.start + len(seg_idx))
+            if path is not None:
+                self.paths.append(path)
             if table is not None:
-                whole[rows] = table
+                if hold:
+                    whole[rows] = table
                 bar.update(len(seg_idx))
                 self.t_last = None  # reading files is not the steady state
                 continue
@@ -388,9 +432,10 @@ class _Chunks:
             table = np.concatenate(flown)
             if path is not None:
                 files.write_checked_npz(path, self.key, table=table)
-            whole[rows] = table
+            if hold:
+                whole[rows] = table
         bar.close()
-        return whole
+        return whole if hold else None
 
     def draw(self, idx: np.ndarray) -> tuple:
         """The gust keys and factors of flights ``idx``, padded to whole chunks by repeating
@@ -457,6 +502,14 @@ class _Chunks:
             return {"t": _probe_times(self.cfg), "pos_err": err}
         # its chunk was reused from disk, or flown by another process
         return envelope_series(self.sc, self.params, self.spec)
+
+
+def _rows_of(paths):
+    """The rows of segment files, a file at a time (this sweep's own: written or checked
+    by it, so not checked again at every pass)."""
+    for path in paths:
+        with np.load(path) as z:
+            yield np.asarray(z["table"])
 
 
 def _reuse_chunk(path: Path, key: str, idx: np.ndarray, note) -> np.ndarray | None:

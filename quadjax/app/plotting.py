@@ -131,23 +131,52 @@ def flight_figures(arrays: dict, scenario: int, wind: bool) -> dict:
     return figs
 
 
-def sweep_figures(table, columns, envelope=None) -> dict:
-    """Distributions of the errors and energy; error envelope over time (percentile bands).
-    Each histogram reads its own column's healthy values (the table is never copied whole)."""
+def _histograms(blocks, columns, names, bins: int = 30) -> tuple:
+    """The healthy flights' histograms of the columns ``names`` (counts and edges, as
+    ``np.histogram(x, bins)`` gives them for each column's finite values), with the
+    healthy and all flights' counts, from ``blocks()`` of the table's rows: two passes (the
+    ranges, then the counts), one block in memory at a time."""
     col = {c: i for i, c in enumerate(columns)}
-    healthy = table[:, col["diverged"]] < 0.5
-    n_ok = int(healthy.sum())
+    lo, hi = dict.fromkeys(names, np.inf), dict.fromkeys(names, -np.inf)
+    n_all = n_ok = 0
+
+    def healthy(b, name):
+        v = b[:, col[name]][b[:, col["diverged"]] < 0.5]
+        return v[np.isfinite(v)]
+
+    for b in blocks():
+        n_all, n_ok = n_all + len(b), n_ok + int((b[:, col["diverged"]] < 0.5).sum())
+        for name in names:
+            v = healthy(b, name)
+            if len(v):
+                lo[name], hi[name] = min(lo[name], v.min()), max(hi[name], v.max())
+    edges = {n: np.histogram_bin_edges([lo[n], hi[n]] if lo[n] <= hi[n] else [], bins)
+             for n in names}  # fmt: skip
+    counts = {n: np.zeros(bins, np.int64) for n in names}
+    for b in blocks():
+        for name in names:
+            counts[name] += np.histogram(healthy(b, name), edges[name])[0]
+    return {n: (counts[n], edges[n]) for n in names}, n_ok, n_all
+
+
+def sweep_figures(table, columns, envelope=None, endurance=None) -> dict:
+    """Distributions of the errors and energy; error envelope over time (percentile bands);
+    the endurance's distribution, with ``endurance``'s p5 / p50 / p95 marked where given
+    (the summary's statistics of ``endurance_min``). ``table``: the sweep's table, or a
+    function that yields its rows a block at a time
+    (:meth:`quadjax.analysis.sweep.SweepResult.blocks`): the histograms are counted a block
+    at a time, and the table is never copied whole."""
+    blocks = table if callable(table) else lambda: iter((table,))
+    names = ("rms_x", "rms_y", "rms_z", "rms_yaw", "max_pos_err", "energy_j")
+    more = ("endurance_min",) if "endurance_min" in columns else ()
+    hists, n_ok, n_all = _histograms(blocks, columns, names + more)
     figs = {}
     fig, axes = plt.subplots(2, 3, figsize=(11, 6))
-    for ax, name in zip(
-        axes.flat, ("rms_x", "rms_y", "rms_z", "rms_yaw", "max_pos_err", "energy_j"), strict=True
-    ):
-        ax.hist(
-            table[healthy, col[name]], bins=30, color="tab:blue", alpha=0.8, histtype="stepfilled"
-        )
+    for ax, name in zip(axes.flat, names, strict=True):
+        ax.stairs(*hists[name], fill=True, color="tab:blue", alpha=0.8)
         ax.set_title(name, y=1.0)  # a fixed height (see _finish)
         ax.grid(alpha=0.3)
-    fig.suptitle(f"{n_ok} trajectories ({len(table) - n_ok} diverged)")
+    fig.suptitle(f"{n_ok} trajectories ({n_all - n_ok} diverged)")
     fig.subplots_adjust(**GRID_2X3)
     figs["distributions"] = fig
     if envelope is not None and len(envelope["pos_err"]):
@@ -161,18 +190,16 @@ def sweep_figures(table, columns, envelope=None) -> dict:
         figs["envelope"] = _finish(fig, ax, "t [s]", "|position error| [m]",
                                    f"Error envelope over the first {e.shape[0]} trajectories",
                                    margins=SINGLE_PANEL)  # fmt: skip
-    if "endurance_min" in col:
-        v = table[healthy, col["endurance_min"]]
-        v = v[np.isfinite(v)]
-        if len(v):
-            fig, ax = plt.subplots(figsize=(7, 3.5))
-            ax.hist(v, bins=30, color="tab:green", alpha=0.8, histtype="stepfilled")
-            for q, ls in ((5, ":"), (50, "-"), (95, "--")):
-                x = np.percentile(v, q)
+    if more and hists["endurance_min"][0].sum():
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        ax.stairs(*hists["endurance_min"], fill=True, color="tab:green", alpha=0.8)
+        for q, ls in ((5, ":"), (50, "-"), (95, "--")):
+            x = None if endurance is None else endurance[f"p{q}"]
+            if x is not None:
                 ax.axvline(x, color="k", ls=ls, lw=1, label=f"p{q} {x:.1f} min")
-            figs["endurance"] = _finish(fig, ax, "endurance at the flight's mean power [min]",
-                                        "flights", "Endurance to the battery cut-off",
-                                        margins=SINGLE_PANEL)  # fmt: skip
+        figs["endurance"] = _finish(fig, ax, "endurance at the flight's mean power [min]",
+                                    "flights", "Endurance to the battery cut-off",
+                                    legend=bool(endurance), margins=SINGLE_PANEL)  # fmt: skip
     return figs
 
 

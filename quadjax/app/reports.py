@@ -13,7 +13,7 @@ import jax
 import numpy as np
 
 from quadjax._base import files
-from quadjax._base.files import save_figure, write_csv, write_json, write_npz
+from quadjax._base.files import save_figure, write_csv, write_json, write_npz, write_npz_rows
 from quadjax._base.numerics import finite_or_none
 from quadjax._base.validation import ValidationError
 from quadjax.analysis import sampling
@@ -47,36 +47,41 @@ def writes_csv(rows: int, csv: str = "auto") -> bool:
 def write_sweep(out: Path, result, csv: str = "auto"):
     """A sweep's summary.json, table.npz (the exact table, and its column names),
     envelope.npz, figures and, as :func:`writes_csv` says, metrics.csv; each written
-    atomically, the csv a block of rows at a time."""
+    atomically, and each from the table's blocks of rows (``result.blocks()``: the held
+    table, or a sweep's segment files one at a time), so nothing is held whole."""
     from quadjax.app import plotting  # deferred: matplotlib loads only when figures are written
 
-    table, columns = result.table, result.columns
-    if writes_csv(len(table), csv):
+    columns = result.columns
+    if writes_csv(len(result), csv):
         _write_metrics_csv(out / "metrics.csv", result)
     write_json(out / "summary.json", result.summary)
-    write_npz(out / "table.npz", table=table, columns=np.asarray(columns))  # for load_sweep
+    write_npz_rows(out / "table.npz", "table", (len(result), len(columns)), result.blocks(),
+                   columns=np.asarray(columns))  # for load_sweep  # fmt: skip
     if result.envelope is not None:
         write_npz(out / "envelope.npz", **result.envelope)
-    save_figures(plotting.sweep_figures(table, columns, result.envelope), out)
+    endurance = result.summary["metrics"].get("endurance_min")
+    save_figures(plotting.sweep_figures(result.blocks, columns, result.envelope, endurance), out)
 
 
 def _write_metrics_csv(path: Path, result, block: int = 65_536):
     """metrics.csv as reported (a diverged flight's tracking errors are nan; table.npz keeps
     the values the analyses read, a diverged flight at the errors it flew)."""
-    table, columns = result.table, result.columns
+    columns = result.columns
     ints = {"index", "seed", *(m.name for m in metrics.TABLE if m.kind is bool)}
     n_draw = len(columns) - len(metrics.NAMES)  # the draw columns come first, then the metrics
     header = [*columns[:n_draw], *metrics.LABELS, *columns[n_draw:]]
-    shown = metrics.as_reported(result.metrics)
-    reported = [table[:, i] for i in range(n_draw)] + [getattr(shown, n) for n in metrics.NAMES]
     is_int = [c in ints for c in columns]
 
     def rows():
-        for lo in range(0, len(table), block):
-            cols = [c[lo : lo + block].tolist() for c in reported]
-            for r in zip(*cols, strict=True):
-                vals = [int(x) if i else f"{x:.9g}" for i, x in zip(is_int, r, strict=True)]
-                yield [*vals[:n_draw], result.controller, *vals[n_draw:]]
+        for table in result.blocks():
+            for lo in range(0, len(table), block):
+                part = table[lo : lo + block]
+                shown = metrics.as_reported(metrics.Metrics(*part[:, n_draw:].T))
+                cols = [part[:, i].tolist() for i in range(n_draw)]
+                cols += [np.asarray(getattr(shown, n)).tolist() for n in metrics.NAMES]
+                for r in zip(*cols, strict=True):
+                    vals = [int(x) if i else f"{x:.9g}" for i, x in zip(is_int, r, strict=True)]
+                    yield [*vals[:n_draw], result.controller, *vals[n_draw:]]
 
     write_csv(path, header, rows())
 

@@ -10,6 +10,7 @@ import sys
 import zipfile
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -226,8 +227,9 @@ def _sweep_run(a, sc, spec, out: Path, writer: bool) -> int:
           f"inertia spread {spec.inertia_spread:g}, {sc.config.duration:g} s -> {out}")  # fmt: skip
     try:
         # the report's figures are loaded while the chunk compiles (compiling.compile_beside)
+        hold = jax.process_count() > 1 or spec.count <= sweep.HOLD_MAX_FLIGHTS
         result = sweep.run_sweep(sc, spec, chunk=a.chunk, save_every=a.save_every, out=out,
-                                 resume=a.resume,
+                                 resume=a.resume, hold=hold,
                                  progress=writer, while_compiling=compiling.importer(
                                      "quadjax.app.plotting") if writer else None)  # fmt: skip
     except KeyboardInterrupt:
