@@ -6,10 +6,10 @@ a time (a large sweep's segment files, :func:`quadjax.analysis.sweep.run_sweep` 
 ``hold=False``), in memory that does not grow with the flights: a few passes over the
 blocks, each holding one block. The percentiles are exact either way, NumPy's linear
 interpolation between two order statistics, and each order statistic is found by its
-float64 key, 16 bits a pass (:func:`_order_statistics`): a pass counts the values by their
-next 16 bits among those that share the bits found so far, and the count up to the
-wanted rank gives the next 16. The moments are the blocks' sums; they agree with NumPy's
-one-array ones to rounding."""
+float64 key, 16 bits a pass (:class:`_Select`): a pass counts the values by their next 16
+bits among those that share the bits found so far, and the count up to the wanted rank
+gives the next 16. The moments are the blocks' sums; they agree with NumPy's one-array
+ones to rounding."""
 
 from __future__ import annotations
 
@@ -125,12 +125,10 @@ def statistics(values: np.ndarray | Callable[[], Iterable[np.ndarray]], controll
     flags = [m.name for m in TABLE if m.kind is bool]
 
     def healthy(b, name):
-        v = np.asarray(b[:, col[name]][b[:, col["diverged"]] <= 0.5], np.float64)
+        v = np.asarray(b[:, col[name]][~(b[:, col["diverged"]] > 0.5)], np.float64)
         return v[np.isfinite(v)]
 
-    def summary(n, mean, std, p, top) -> dict | None:
-        if n == 0:
-            return None
+    def summary(mean, std, p, top) -> dict:
         return {"mean": float(mean), "std": float(std), "p5": float(p[0]), "p50": float(p[1]),
                 "p95": float(p[2]), "max": float(top)}  # fmt: skip
 
@@ -142,7 +140,7 @@ def statistics(values: np.ndarray | Callable[[], Iterable[np.ndarray]], controll
         count, raised = len(table), {n: int((table[:, col[n]] > 0.5).sum()) for n in flags}
         for name in floats:
             v = healthy(table, name)
-            out[name] = summary(len(v), v.mean(), v.std(), np.percentile(v, PERCENTILES),
+            out[name] = summary(v.mean(), v.std(), np.percentile(v, PERCENTILES),
                                 v.max()) if len(v) else None  # fmt: skip
     else:
         count, raised = 0, dict.fromkeys(flags, 0)
@@ -174,7 +172,7 @@ def statistics(values: np.ndarray | Callable[[], Iterable[np.ndarray]], controll
                 lo, hi, t = _percentile_ranks(n[name])
                 p = _interpolate(select[name].values(), lo, hi, t)
                 mean = total[name] / n[name]
-                out[name] = summary(n[name], mean, np.sqrt(squares[name] / n[name]), p, top[name])
+                out[name] = summary(mean, np.sqrt(squares[name] / n[name]), p, top[name])
             else:
                 out[name] = None
     stats: dict[str, Any] = {"controller": controller}
