@@ -179,8 +179,9 @@ class WorstCaseSpec(Spec):
 
     @property
     def trial_count(self) -> int:
-        """``trials``, as the spec resolved it."""
-        return int(self.trials or TRIALS)
+        """``trials``, as ``__post_init__`` resolved it (never None after it)."""
+        assert self.trials is not None
+        return self.trials
 
     @property
     def batch(self) -> int:
@@ -478,7 +479,8 @@ class _Worst:
 
     @property
     def diverged(self) -> bool:
-        return bool(np.isinf(self.rank))
+        """Whether a diverged flight has been seen (its rank is +inf, :func:`_rank`)."""
+        return bool(np.isposinf(self.rank))
 
     def see(self, rank, margin, diverged, u, s, starts):
         """A batch of flights ``(normals u, box coordinates s)``, flight i climbed from

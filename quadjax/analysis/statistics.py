@@ -36,6 +36,14 @@ def to_python(m: Metrics, controller: str) -> dict:
     return out
 
 
+def healthy_values(rows: np.ndarray, column: int, diverged: int) -> np.ndarray:
+    """Column ``column`` of a table's ``rows`` over the healthy flights (column
+    ``diverged`` not set) where it is finite, as float64: what the summary's statistics and
+    the sweep's histograms are taken over."""
+    v = np.asarray(rows[:, column][~(rows[:, diverged] > 0.5)], np.float64)
+    return v[np.isfinite(v)]
+
+
 #: The summary's percentiles (p5, p50, p95).
 PERCENTILES = (5, 50, 95)
 _SIGN = np.uint64(1 << 63)
@@ -125,8 +133,7 @@ def statistics(values: np.ndarray | Callable[[], Iterable[np.ndarray]], controll
     flags = [m.name for m in TABLE if m.kind is bool]
 
     def healthy(b, name):
-        v = np.asarray(b[:, col[name]][~(b[:, col["diverged"]] > 0.5)], np.float64)
-        return v[np.isfinite(v)]
+        return healthy_values(b, col[name], col["diverged"])
 
     def summary(mean, std, p, top) -> dict:
         return {"mean": float(mean), "std": float(std), "p5": float(p[0]), "p50": float(p[1]),

@@ -13,6 +13,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from quadjax._base.validation import check_count, fail
+from quadjax.analysis.statistics import healthy_values
 from quadjax.loop import metrics
 
 #: Fixed margins (figure fractions) for the figures a sweep writes, in place of
@@ -141,11 +142,10 @@ def _histograms(blocks, columns, names, bins: int = 30) -> tuple:
     n_all = n_ok = 0
 
     def healthy(b, name):
-        v = b[:, col[name]][b[:, col["diverged"]] < 0.5]
-        return v[np.isfinite(v)]
+        return healthy_values(b, col[name], col["diverged"])
 
     for b in blocks():
-        n_all, n_ok = n_all + len(b), n_ok + int((b[:, col["diverged"]] < 0.5).sum())
+        n_all, n_ok = n_all + len(b), n_ok + int((~(b[:, col["diverged"]] > 0.5)).sum())
         for name in names:
             v = healthy(b, name)
             if len(v):
