@@ -14,7 +14,7 @@ import pytest
 
 import quadjax
 import quadjax.loop.metrics
-from quadjax._base import sharding
+from quadjax._base import compiling, sharding
 from quadjax.analysis import sampling, sweep
 from quadjax.analysis.sweep import SweepSpec
 from quadjax.loop.closed_loop import block_length, rollout_jit
@@ -49,6 +49,19 @@ def test_chunk_size_does_not_change_a_single_bit():
     one = sweep.run_sweep(sc, SweepSpec(160, 0.4, base_seed=9), chunk=256).table
     two = sweep.run_sweep(sc, SweepSpec(160, 0.4, base_seed=9), chunk=128).table
     np.testing.assert_array_equal(one, two)
+
+
+def test_the_default_chunk_is_smaller_where_the_steps_loop_compiles_whole(monkeypatch):
+    """A default CPU chunk holds CPU_SHARE flights a device, CPU_SHARE_WHOLE where this
+    process compiles the steps' loops whole (the large sweeps' flag), and never more than a
+    quarter of the free memory holds."""
+    monkeypatch.setattr(sweep, "free_bytes", lambda: 2**40)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    assert sweep.default_chunk(2) == 2 * sweep.CPU_SHARE
+    monkeypatch.setenv("XLA_FLAGS", compiling.WHOLE_LOOPS_FLAG)
+    assert sweep.default_chunk(2) == 2 * sweep.CPU_SHARE_WHOLE < 2 * sweep.CPU_SHARE
+    monkeypatch.setattr(sweep, "free_bytes", lambda: 4 * 101 * sweep._BYTES_PER_TRAJ)
+    assert sweep.default_chunk(2) == 100
 
 
 def test_factors_cover_the_spread():

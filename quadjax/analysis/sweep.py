@@ -241,19 +241,29 @@ def metrics_table(indices, base_seed, factors, m: metrics.Metrics | np.ndarray) 
 LANES = 64
 
 
-#: Flights per device in a default CPU chunk. With the steps' loop compiled whole
-#: (:data:`quadjax._base.compiling.WHOLE_LOOPS_FLAG`) a share of 512 keeps a step's arrays in
-#: the core's cache and ran fastest: scenario 1 at 4096 x 10 s, 14.3-15.2 M steps/s in
-#: chunks of 2 x 512 against 13.3-13.5 in one chunk of 2 x 2048, scenario 2 9.9-10.0
-#: against 8.4-8.6. Without it 2 x 512 was as fast or faster too (9.3 against 8.5 for
-#: scenario 2, one process; docs/performance.md#chunks).
+#: Flights per device in a default CPU chunk where the steps' loop runs as kernels
+#: dispatched one by one: each step pays the dispatch of some 270 kernels whatever the
+#: batch, so a larger share amortises it, up to where a step's arrays leave the cache:
+#: scenario 2 at 2048 x 10 s ran 8.5-9.5 M steps/s in 2 x 512, 7.5-10.0 in 2 x 256 and
+#: 6.6-8.7 in 2 x 128 (three alternated rounds; 2 x 2048 was slower than 2 x 512).
 CPU_SHARE = 512
+
+#: ... and where the steps' loop compiles whole
+#: (:data:`quadjax._base.compiling.WHOLE_LOOPS_FLAG`, the large sweeps), which calls its
+#: kernels directly: a step's arrays then stay in the core's cache. At 4096 x 10 s (2
+#: cores, one process, five alternated rounds; docs/performance.md#chunks) chunks of 2 x
+#: 256 ran scenario 1 at 20.5-22.3 M steps/s against 17.5-18.8 in 2 x 512, and scenario 2
+#: at 12.8-15.4 against 10.8-13.7; 2 x 1024 and 2 x 2048 were slower still, and 2 x 64
+#: no faster. A million 1 s flights' chunks lose nothing to it.
+CPU_SHARE_WHOLE = 256
 
 
 def default_chunk(n_devices: int) -> int:
     """Chunk size from memory: metrics-only chunks need O(chunk) memory (a quarter of what
-    is free), at most 8192 flights, and on CPU :data:`CPU_SHARE` flights a device."""
-    most = CPU_SHARE * n_devices if jax.default_backend() == "cpu" else 8192
+    is free), at most 8192 flights, and on CPU :data:`CPU_SHARE` flights a device
+    (:data:`CPU_SHARE_WHOLE` where this process compiles the steps' loops whole)."""
+    share = CPU_SHARE_WHOLE if whole_loops_active() else CPU_SHARE
+    most = share * n_devices if jax.default_backend() == "cpu" else 8192
     size = max(n_devices, min(most, free_bytes() // 4 // _BYTES_PER_TRAJ))
     return int(size // n_devices * n_devices)
 
