@@ -3,6 +3,9 @@ differences in float64), the worst-case search (inside the ball and the box, abo
 origin, reproduced by its replay) and its command."""
 
 import json
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -162,6 +165,50 @@ def test_the_line_search_climbs_a_linear_margin_to_its_maximum_on_the_ball_and_b
                   for n in names}  # fmt: skip
         assert float(jnp.max(dist.norm(origin._replace(**offset, factors=s)))) <= radius * 1.0001
         assert float(jnp.max(jnp.abs(s))) <= 1.0 + 1e-6
+
+
+_TRIALS_CODE = """
+import sys, numpy as np, jax, jax.numpy as jnp, quadjax
+from quadjax._base.sharding import shard_last
+from quadjax.analysis import falsification as F
+from quadjax.loop import disturbance as dist
+from quadjax.params import as_arrays
+sc = quadjax.build(2, duration=0.05, record_every=0)
+p, cfg = as_arrays(sc.params), sc.config.replace(record_every=0)
+spec = F.WorstCaseSpec(beta=3.0, budget=200, starts=4, trials=3)
+spreads = jnp.asarray(spec.spreads, jnp.float32)
+origin = dist.zeros(p, cfg, (spec.starts,))
+rng = np.random.default_rng(1)
+two = __name__ == "__main__"  # the subprocess, on two devices
+put = shard_last if two else (lambda t: t)
+draw = lambda shape, scale: jnp.asarray(rng.normal(size=shape) * scale, jnp.float32)
+u = put({n: draw(getattr(origin, n).shape, 0.1) for n in F.leaf_names(origin)})
+g = put({n: draw(getattr(origin, n).shape, 1.0) for n in F.leaf_names(origin)})
+s, g_s = put(draw((4, spec.starts), 0.5)), put(draw((4, spec.starts), 1.0))
+lengths = jnp.asarray(np.outer([2.0, 1.0, 0.5], [0.3, 0.3, 1.0, 0.1]), jnp.float32)
+s_t, d_t = F._trials(u, s, g, g_s, lengths, 3.0, spreads, None, dist.zeros(p, cfg, (spec.batch,)))
+moved = F._move((u, s), ({n: getattr(d_t, n) for n in u}, s_t), jnp.asarray([3, -1, 9, 0]))
+out = {"s_t": s_t, "gust": d_t.gust, "factors": d_t.factors, "moved": moved[0]["gust"]}
+if two:
+    for x in out.values():
+        assert tuple(x.sharding.spec)[-1:] == ("batch",), x.sharding
+    np.savez(sys.argv[1], **{k: np.asarray(v) for k, v in out.items()})
+"""
+
+
+def test_the_line_search_points_are_split_over_two_devices_as_on_one(tmp_path):
+    """The trials' points and the moves to them come back split over the devices, as the
+    forward batch flies them (each device computes its own), equal to one device's."""
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env.pop("JAX_PLATFORMS", None)
+    path = tmp_path / "two.npz"
+    subprocess.run([sys.executable, "-c", _TRIALS_CODE, str(path)], check=True, env=env,
+                   timeout=600)  # fmt: skip
+    one = {"__name__": "one"}
+    exec(_TRIALS_CODE, one)  # this process's one device
+    two = np.load(path)
+    for k, v in one["out"].items():
+        np.testing.assert_allclose(two[k], np.asarray(v), rtol=1e-6, atol=1e-7, err_msg=k)
 
 
 @pytest.fixture(scope="module")

@@ -37,13 +37,23 @@ def per_device(batch: int, n_devices: int) -> int:
 def shard_last(tree):
     """Every leaf's last (batch) axis split over the local devices where it divides evenly
     (the sweep's layout; the CLI makes a CPU's cores its devices)."""
+    return _last_split(tree, jax.device_put)
+
+
+def constrain_last(tree):
+    """:func:`shard_last`'s layout asked of a traced function's values
+    (``with_sharding_constraint``): each device computes its share of them, and the
+    function's outputs come back already in that layout."""
+    return _last_split(tree, jax.lax.with_sharding_constraint)
+
+
+def _last_split(tree, place):
     mesh, n = device_mesh(), len(jax.local_devices())
 
     def put(x):
         if x is None or x.ndim == 0 or x.shape[-1] % n:  # per_device's rule
             return x
-        return jax.device_put(x, NamedSharding(mesh, PartitionSpec(*([None] * (x.ndim - 1)),
-                                                                    "batch")))  # fmt: skip
+        return place(x, NamedSharding(mesh, PartitionSpec(*([None] * (x.ndim - 1)), "batch")))
 
     return jax.tree_util.tree_map(put, tree)
 

@@ -76,7 +76,7 @@ from quadjax._base.compiling import (
 )
 from quadjax._base.progress import Progress
 from quadjax._base.results import pandas
-from quadjax._base.sharding import shard_last
+from quadjax._base.sharding import constrain_last, shard_last
 from quadjax._base.validation import (
     Spec,
     check_count,
@@ -400,7 +400,9 @@ def _trials(u, s, g_u, g_s, lengths, radius, spreads, centre, template):
     centre_t = None if centre is None else jax.tree_util.tree_map(
         lambda x: repeat(x).reshape((*x.shape[:-1], n)), centre)  # fmt: skip
     d, s_t = project(template._replace(**u_t), s_t, radius, spreads, centre_t)
-    return s_t, d
+    # split over the devices as the forward batch flies them (XLA replicated them: each
+    # device computed every trial, then they were split)
+    return constrain_last((s_t, d))
 
 
 class _Ascent(NamedTuple):
@@ -467,7 +469,7 @@ def _move(here, trials, take):
     def one(x, x_t):
         return jnp.where(take >= 0, x_t[..., jnp.maximum(take, 0)], x)
 
-    return jax.tree_util.tree_map(one, here, trials)
+    return constrain_last(jax.tree_util.tree_map(one, here, trials))
 
 
 class _Worst:
