@@ -1,8 +1,21 @@
-"""Numerical helpers of the traced core: sums written as adds, and compensated sums."""
+"""Numerical helpers of the traced core: sums written as adds, compensated sums, and the
+array module of a value (jax.numpy or NumPy)."""
 
 from __future__ import annotations
 
 import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def array_module(*xs):
+    """jax.numpy where any leaf of ``xs`` is a JAX array (traced ones included), NumPy for
+    the rest (floats, NumPy arrays, pandas columns): one formula serves the traced core
+    and the host, which then computes without a dispatch (and, on a cold cache, a
+    compilation) per operation."""
+    return jnp if any(isinstance(x, jax.Array) for x in jax.tree_util.tree_leaves(xs)) else np
 
 
 def sum0(x):

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax._base import numerics
-from quadjax._base.numerics import sum0
+from quadjax._base.numerics import array_module, sum0
 from quadjax.models import battery
 
 
@@ -331,23 +331,17 @@ def as_reported(m):
     return m._replace(**{n: nan(getattr(m, n)) for n in ERRORS})
 
 
-def _xp(x):
-    """jax.numpy for JAX arrays (traced ones included), NumPy for the rest (floats, NumPy
-    arrays, pandas columns)."""
-    return jnp if isinstance(x, jax.Array) else np
-
-
 def max_tilt(m):
     """The larger of the max roll and pitch [deg] of anything with the metrics' columns as
     attributes (:class:`Metrics`, a DataFrame of metrics.csv): the one place tilt is
     computed from the table."""
-    return _xp(m.max_roll_deg).maximum(m.max_roll_deg, m.max_pitch_deg)
+    return array_module(m.max_roll_deg).maximum(m.max_roll_deg, m.max_pitch_deg)
 
 
 def pos_rms(m):
     """sqrt(rms_x^2 + rms_y^2 + rms_z^2) [m], as :func:`max_tilt` reads its columns: the
     one place the position rms is computed from the table."""
-    return _xp(m.rms_x).sqrt(m.rms_x**2 + m.rms_y**2 + m.rms_z**2)
+    return array_module(m.rms_x).sqrt(m.rms_x**2 + m.rms_y**2 + m.rms_z**2)
 
 
 class Margin(NamedTuple):

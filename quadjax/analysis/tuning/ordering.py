@@ -16,28 +16,20 @@ returned as best. A controller that declares no loop polynomial has no penalty.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
-import numpy as np
 
+from quadjax._base.numerics import array_module
 from quadjax.models.controllers import controller_of
 
 ORDER_WEIGHT = 100.0  # w_o
 ORDER_SLACK = 0.02  # a validated point more than this below the bound is not returned
 
 
-def _xp(*xs):
-    """The array module for ``xs``: jax.numpy where any is a JAX array (traced inside the
-    tuning step, or on a device), NumPy for the host's gains, which a run orders before its
-    first step without a dispatch (and a compilation, on a cold cache) per operation."""
-    return jnp if any(isinstance(x, jax.Array) for x in jax.tree_util.tree_leaves(xs)) else np
-
-
 def slowest_rate(a1, a0):
     """The slowest decay rate of the roots of s^2 + a1 s + a0 (a1, a0 > 0): (a1 - sqrt(a1^2 -
     4 a0)) / 2 for real roots, a1 / 2 for complex ones; the square root's gradient is kept
     finite on both sides (double where)."""
-    xp = _xp(a1, a0)
+    xp = array_module(a1, a0)
     disc = a1**2 - 4.0 * a0
     real = disc > 0
     root = xp.sqrt(xp.where(real, disc, 1.0))
@@ -56,7 +48,7 @@ def order_ratios(gains):
 def order_bound(gains):
     """r_min per channel for starting ``gains``: min(1, r_start) (ones without a loop)."""
     r0 = order_ratios(gains)
-    return _xp(gains).ones(6) if r0 is None else _xp(r0).minimum(1.0, r0)
+    return array_module(gains).ones(6) if r0 is None else array_module(r0).minimum(1.0, r0)
 
 
 def order_penalty(gains, bound):
@@ -70,4 +62,4 @@ def order_penalty(gains, bound):
 def order_ok(gains, bound) -> bool:
     """Whether ``gains`` keep the ordering within ``ORDER_SLACK`` of ``bound``."""
     r = order_ratios(gains)
-    return r is None or bool(_xp(r, bound).all(r >= bound - ORDER_SLACK))
+    return r is None or bool(array_module(r, bound).all(r >= bound - ORDER_SLACK))
