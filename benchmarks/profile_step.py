@@ -14,7 +14,10 @@ scenario N > 1):
   vector instructions (``<N x float>``), from XLA's dump;
 - each kernel's share of the step's time (``jax.profiler``'s trace of one run at B =
   4096): the kernels run once per step and once per block of steps, the largest with
-  their operations.
+  their operations;
+- with wind, the gust draws alone (``quadjax._base.rng``), per flight-step at B = 4096:
+  their Threefry words, the words' map to normals, and both, each its own compiled
+  program, against the step's cost per flight-step measured beside them.
 
 ``python benchmarks/profile_step.py [--scenario 1] [--duration 2]`` (about 2 minutes on 2
 cores). Compile time is reported apart from the steady state; the machine is noisy, so read
@@ -44,8 +47,11 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import quadjax  # noqa: E402
+from quadjax._base import rng  # noqa: E402
+from quadjax._base.compiling import jit  # noqa: E402
 from quadjax.analysis.sampling import sample_factors, trajectory_keys  # noqa: E402
 from quadjax.loop.closed_loop import perturb, rollout_jit  # noqa: E402
+from quadjax.models import wind  # noqa: E402
 from quadjax.params import as_arrays  # noqa: E402
 
 HERE = Path(__file__).parent / "results"
@@ -164,6 +170,52 @@ def _kernel_shares(sc, b, top=15) -> dict:
     return rows
 
 
+def _best(f, x, repeats=5) -> tuple:
+    """``(seconds, cores busy)`` of the best of ``repeats`` calls of the compiled ``f(x)``."""
+    jax.block_until_ready(f(x))
+    best, cores = np.inf, np.nan
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        jax.block_until_ready(f(x))
+        wall = time.perf_counter() - t0
+        if wall < best:
+            best, cores = wall, (time.process_time() - c0) / wall
+    return best, cores
+
+
+def _draw_costs(b: int, steps: int = 500) -> dict:
+    """The gust draws of ``steps`` steps of ``b`` flights, as a block draws them
+    (:func:`quadjax._base.rng.block_normals`, ``wind.N_STATES`` normals a step), in three
+    compiled programs: the words (:func:`~quadjax._base.rng.counter_words`), their map to
+    normals (:func:`~quadjax._base.rng.normals_from_bits`, on the words precomputed) and
+    both. Per flight-step: nanoseconds of the wall clock, and of the cores busy (XLA's idle
+    threads spin, so read it as an upper bound)."""
+    keys = jax.random.split(jax.random.key(0), b)
+    ks = jnp.arange(steps, dtype=jnp.int32)[:, None]
+    n, dtype = wind.N_STATES, jnp.result_type(float)
+    wide = jnp.finfo(dtype).bits == 64
+    words_of = jit(lambda k: jnp.stack(rng.counter_words(k, ks, n, wide), axis=1))
+    words = words_of(keys)
+    parts = {
+        "words": (words_of, keys),
+        "map": (
+            jit(
+                lambda w: jnp.stack(
+                    [rng.normals_from_bits(w[:, i], dtype) for i in range(n)], axis=1
+                )
+            ),
+            words,
+        ),  # fmt: skip
+        "both": (jit(lambda k: rng.block_normals(k, 0, steps, n, dtype)), keys),
+    }
+    out = {}
+    for name, (f, x) in parts.items():
+        s, cores = _best(f, x)
+        ns = 1e9 * s / (steps * b)
+        out[name] = {"ns_per_flight_step": ns, "cores_busy": cores, "core_ns": ns * cores}
+    return out
+
+
 def _vectorised() -> dict:
     ir = sorted(DUMP.glob("*.ll")) + sorted(DUMP.glob("*ir-with-opt*"))
     functions = vector = 0
@@ -202,6 +254,7 @@ def main(argv=None) -> int:
         )
     kernels = _step_kernels(sc, 4096)
     shares = _kernel_shares(sc, 4096)
+    draws = _draw_costs(4096) if sc.config.wind else None
     out = {
         "machine": {"platform": platform.platform(), "cpu_mhz": mhz,
                     "jax": jax.__version__, "dtype": str(jnp.result_type(float))},
@@ -213,6 +266,7 @@ def main(argv=None) -> int:
         rows[4096]["ns_per_flight_step"] * rows[4096]["cores_busy"] * mhz / 1e3,
         "vectorisation": _vectorised(),
         "kernel_shares_4096": shares,
+        "gust_draws_4096": draws,
     }  # fmt: skip
     print(
         f"kernels in the step ({kernels['step_computation']}): {kernels['kernels_total']}, "
@@ -243,6 +297,13 @@ def main(argv=None) -> int:
                 f"  {100 * row['share']:5.1f} %  {row['ns_per_flight_step']:6.1f} ns  "
                 f"{row['kernel'][:34]:34s} {mix[:70]}"
             )
+    if draws is not None:  # shares of the wall clock: both ran on the one device, as XLA runs them
+        step = rows[4096]["ns_per_flight_step"]
+        print(f"the gust draws alone, B = 4096 (the step: {step:.1f} ns per flight-step):")
+        for name, r in draws.items():
+            print(f"  {name:5s} {r['ns_per_flight_step']:5.1f} ns per flight-step, "
+                  f"{100 * r['ns_per_flight_step'] / step:.0f} % of the step "
+                  f"({r['cores_busy']:.2f} cores busy)")  # fmt: skip
     Path(a.out).write_text(json.dumps(out, indent=2))
     print(f"wrote {a.out}")
     return 0

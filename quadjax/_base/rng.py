@@ -105,12 +105,12 @@ def normal(keys, n: int, dtype=None):
     if written_out(keys):
         words = jax.random.key_data(keys)
         bits = random_words(words[..., 0], words[..., 1], n, jnp.finfo(dtype).bits == 64)
-        return _normals_from_bits(bits, dtype)
+        return normals_from_bits(bits, dtype)
     draws = jax.vmap(lambda k: jax.random.normal(k, (n,), dtype))(keys.reshape(-1))
     return draws.T.reshape((n,) + keys.shape)
 
 
-def _normals_from_bits(bits, dtype):
+def normals_from_bits(bits, dtype):
     """jax.random's bits-to-normal map: fill a float's mantissa in [1, 2), shift to a uniform
     in (-1, 1), then sqrt(2) erfinv."""
     finfo = jnp.finfo(dtype)
@@ -163,20 +163,15 @@ def threefry2x32(k1, k2, x1, x2):
     return x1, x2
 
 
-def counter_normals(keys, counter, n: int, dtype=None, axis: int = 0):
-    """``n`` standard normals per (key, counter) pair, stacked on ``axis`` of ``shape``, the
-    broadcast of ``keys.shape`` and ``jnp.shape(counter)`` (by default ``(n, *shape)``): the
-    Threefry hash of the key at the counter pairs ``(counter, m)``, both output words used
-    (float32: ``ceil(n / 2)`` hashes for ``n`` normals; float64: one per normal, its two
-    words making 64 bits), and jax.random's bits-to-normal map. A pure function of (key,
-    counter), the gust stream of :mod:`quadjax.models.wind`: half the hashes of
-    ``normal(fold_in(key, counter), (n,))``."""
-    dtype = jnp.dtype(dtype or jnp.result_type(float))
+def counter_words(keys, counter, n: int, wide: bool = False) -> list:
+    """The random words behind :func:`counter_normals`: ``n`` arrays (uint32, or uint64 if
+    ``wide``) of the broadcast of ``keys.shape`` and ``jnp.shape(counter)``, the Threefry
+    hash of each key at the counter pairs ``(counter, m)``: both output words of each hash
+    used (``ceil(n / 2)`` hashes), or, ``wide``, one hash per word, its two words joined."""
     shape = jnp.broadcast_shapes(keys.shape, jnp.shape(counter))
     words32 = jax.random.key_data(keys)  # (*keys.shape, 2) uint32
     k1, k2 = (jnp.broadcast_to(words32[..., i], shape) for i in (0, 1))
     c = jnp.broadcast_to(jnp.asarray(counter).astype(jnp.uint32), shape)
-    wide = jnp.finfo(dtype).bits == 64
     words = []
     for m in range(n if wide else -(-n // 2)):
         h1, h2 = threefry2x32(k1, k2, c, jnp.full(shape, m, jnp.uint32))
@@ -184,9 +179,22 @@ def counter_normals(keys, counter, n: int, dtype=None, axis: int = 0):
             words.append((h1.astype(jnp.uint64) << np.uint64(32)) | h2.astype(jnp.uint64))
         else:
             words.extend([h1, h2])
+    return words[:n]
+
+
+def counter_normals(keys, counter, n: int, dtype=None, axis: int = 0):
+    """``n`` standard normals per (key, counter) pair, stacked on ``axis`` of ``shape``, the
+    broadcast of ``keys.shape`` and ``jnp.shape(counter)`` (by default ``(n, *shape)``): the
+    words of :func:`counter_words` (float32: ``ceil(n / 2)`` hashes for ``n`` normals;
+    float64: one per normal, its two words making 64 bits) through jax.random's
+    bits-to-normal map (:func:`normals_from_bits`). A pure function of (key, counter), the
+    gust stream of :mod:`quadjax.models.wind`: half the hashes of ``normal(fold_in(key,
+    counter), (n,))``."""
+    dtype = jnp.dtype(dtype or jnp.result_type(float))
+    words = counter_words(keys, counter, n, jnp.finfo(dtype).bits == 64)
     # each word becomes a normal on its own array, then they are stacked: the same map on
     # the stacked words ran 3x slower (docs/performance.md#draws)
-    return jnp.stack([_normals_from_bits(w, dtype) for w in words[:n]], axis=axis)
+    return jnp.stack([normals_from_bits(w, dtype) for w in words], axis=axis)
 
 
 def block_normals(keys, k0, steps: int, n: int, dtype=None, hold=1):
