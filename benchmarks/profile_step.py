@@ -195,19 +195,10 @@ def _draw_costs(b: int, steps: int = 500) -> dict:
     n, dtype = wind.N_STATES, jnp.result_type(float)
     wide = jnp.finfo(dtype).bits == 64
     words_of = jit(lambda k: jnp.stack(rng.counter_words(k, ks, n, wide), axis=1))
+    map_of = jit(lambda w: jnp.stack([rng.normals_from_bits(w[:, i], dtype) for i in range(n)], 1))
+    both_of = jit(lambda k: rng.block_normals(k, 0, steps, n, dtype))
     words = words_of(keys)
-    parts = {
-        "words": (words_of, keys),
-        "map": (
-            jit(
-                lambda w: jnp.stack(
-                    [rng.normals_from_bits(w[:, i], dtype) for i in range(n)], axis=1
-                )
-            ),
-            words,
-        ),  # fmt: skip
-        "both": (jit(lambda k: rng.block_normals(k, 0, steps, n, dtype)), keys),
-    }
+    parts = {"words": (words_of, keys), "map": (map_of, words), "both": (both_of, keys)}
     out = {}
     for name, (f, x) in parts.items():
         s, cores = _best(f, x)
