@@ -37,6 +37,13 @@ os.environ.setdefault("QUADJAX_CACHE", "off")
 _SUITE_UNOPTIMIZED = jax.config.read("jax_disable_most_optimizations")
 
 
+def pytest_collection_modifyitems(config, items):
+    """The tests marked ``optimized`` run last, in collection order otherwise: a worker
+    switches mode once (``_optimized`` clears JAX's in-memory caches at each switch, and
+    every program after it is traced, lowered and read from the persistent cache again)."""
+    items.sort(key=lambda item: item.get_closest_marker("optimized") is not None)
+
+
 @pytest.fixture(autouse=True)
 def _optimized(request, monkeypatch):
     """Tests marked ``optimized`` compile with XLA's optimisations on, in this process and
