@@ -36,11 +36,16 @@ def to_python(m: Metrics, controller: str) -> dict:
     return out
 
 
+def healthy_rows(rows: np.ndarray, diverged: int) -> np.ndarray:
+    """Which of a table's ``rows`` are healthy flights: column ``diverged`` not set."""
+    return ~(rows[:, diverged] > 0.5)
+
+
 def healthy_values(rows: np.ndarray, column: int, diverged: int) -> np.ndarray:
-    """Column ``column`` of a table's ``rows`` over the healthy flights (column
-    ``diverged`` not set) where it is finite, as float64: what the summary's statistics and
-    the sweep's histograms are taken over."""
-    v = np.asarray(rows[:, column][~(rows[:, diverged] > 0.5)], np.float64)
+    """Column ``column`` of a table's ``rows`` over the healthy flights
+    (:func:`healthy_rows`) where it is finite, as float64: what the summary's statistics
+    and the sweep's histograms are taken over."""
+    v = np.asarray(rows[:, column][healthy_rows(rows, diverged)], np.float64)
     return v[np.isfinite(v)]
 
 

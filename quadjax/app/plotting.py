@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from quadjax._base.validation import check_count, fail
-from quadjax.analysis.statistics import healthy_values
+from quadjax.analysis.statistics import healthy_rows, healthy_values
 from quadjax.loop import metrics
 
 #: Fixed margins (figure fractions) for the figures a sweep writes, in place of
@@ -145,7 +145,7 @@ def _histograms(blocks, columns, names, bins: int = 30) -> tuple:
         return healthy_values(b, col[name], col["diverged"])
 
     for b in blocks():
-        n_all, n_ok = n_all + len(b), n_ok + int((~(b[:, col["diverged"]] > 0.5)).sum())
+        n_all, n_ok = n_all + len(b), n_ok + int(healthy_rows(b, col["diverged"]).sum())
         for name in names:
             v = healthy(b, name)
             if len(v):
