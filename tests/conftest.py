@@ -7,7 +7,10 @@ import tempfile
 # tolerances; the last bits are not the users' program's, so the tests of exact bit
 # equality between two compiled programs (chunkings, --processes 2, the CLI against the
 # library, the key path, one device against two) and the check against the NumPy reference
-# carry the ``optimized`` marker and compile as the users do (see ``_optimized``). Set
+# carry the ``optimized`` marker and compile as the users do (see ``_optimized``). So do
+# the few tests whose time is in running small programs, not compiling them: subset
+# simulation's coverage in 1,000 dimensions (30 estimates a toy) took 45 s at -O0 against
+# 10 s optimized, from a cold cache (docs/performance.md#tests). Set
 # JAX_DISABLE_MOST_OPTIMIZATIONS=0 to run every test optimized. Read by jax at import.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
