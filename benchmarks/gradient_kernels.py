@@ -43,6 +43,7 @@ from quadjax._base import files  # noqa: E402
 from quadjax._base.sharding import shard_last  # noqa: E402
 from quadjax.analysis import falsification as F  # noqa: E402
 from quadjax.loop import disturbance as dist  # noqa: E402
+from quadjax.loop.closed_loop import block_length  # noqa: E402
 from quadjax.loop.scenarios import build  # noqa: E402
 from quadjax.params import as_arrays  # noqa: E402
 
@@ -128,7 +129,8 @@ def main(argv=None) -> int:
             jax.block_until_ready(grad(u, s0, params, spreads, origin))
             times[k].append(time.perf_counter() - t)
     times = {k: v[1:] for k, v in times.items()}  # the first calls warm up
-    steps = [lp for lp in found if lp["trips"] == 100 and "while/body" in lp["name"]]
+    # the loops of steps: a block's steps, inside the loops of blocks
+    steps = [lp for lp in found if lp["trips"] == block_length(cfg) and "while/body" in lp["name"]]
     print(f"gradient of {a.starts} starts x {a.duration:g} s, {len(jax.devices())} devices, "
           f"compiled in {compile_s:.1f} s")  # fmt: skip
     for lp in found:
