@@ -9,8 +9,8 @@ import tempfile
 # library, the key path, one device against two) and the check against the NumPy reference
 # carry the ``optimized`` marker and compile as the users do (see ``_optimized``). So do
 # the few tests whose time is in running small programs, not compiling them: subset
-# simulation's coverage in 1,000 dimensions (30 estimates a toy) took 45 s at -O0 against
-# 10 s optimized, from a cold cache (docs/performance.md#tests). Set
+# simulation's coverage in 1,000 dimensions (30 estimates a toy): the three took 45 s at -O0,
+# 9.3 s optimized, from a cold cache (docs/performance.md#tests). Set
 # JAX_DISABLE_MOST_OPTIMIZATIONS=0 to run every test optimized. Read by jax at import.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 

@@ -59,7 +59,7 @@ def _check_coverage(results, p, low):
     assert low <= covered <= 0.995, covered
 
 
-@pytest.mark.optimized  # 90 estimates: their time is running, not compiling (4.5x faster)
+@pytest.mark.optimized  # 30 estimates a toy: their time is in running, not compiling
 @pytest.mark.parametrize("toy", list(TOYS))
 def test_subset_simulation_covers_p_in_a_thousand_dimensions(toy):
     """30 repeats at p = 3e-4 in 1,000 dimensions with 4,000 evaluations each: the
