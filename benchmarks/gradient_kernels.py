@@ -38,6 +38,7 @@ os.environ.setdefault(
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from hlo_text import computations, op  # noqa: E402 - beside this script
 
 from quadjax._base import files  # noqa: E402
 from quadjax._base.sharding import shard_last  # noqa: E402
@@ -51,27 +52,10 @@ RESULTS = Path(__file__).parent / "results"
 TRIVIAL = {"parameter", "get-tuple-element", "tuple", "constant", "bitcast"}
 
 
-def _computations(hlo: str) -> dict:
-    """Each computation's instruction lines, by name."""
-    comps, cur = {}, None
-    for line in hlo.splitlines():
-        head = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
-        if head:
-            cur = comps.setdefault(head.group(1), [])
-        elif cur is not None and line.startswith("  "):
-            cur.append(line)
-    return comps
-
-
-def _op(line: str) -> str | None:
-    found = re.search(r"=\s+(?:\([^=]*\)|\S+)\s+([\w\-]+)\(", line)
-    return found.group(1) if found else None
-
-
 def loops(hlo: str) -> list[dict]:
     """Every while loop of ``hlo``: its trip count, what JAX named it, and its body's
     instructions a trip."""
-    comps, out = _computations(hlo), []
+    comps, out = computations(hlo)[0], []
     for line in hlo.splitlines():
         if " while(" not in line:
             continue
@@ -80,14 +64,14 @@ def loops(hlo: str) -> list[dict]:
         trips = re.search(r'known_trip_count":\{"n":"(\d+)"', line)
         ops, roots = collections.Counter(), collections.Counter()
         for inst in comps.get(body, []):
-            op = _op(inst)
-            if op is None or op in TRIVIAL:
+            kind = op(inst)
+            if kind is None or kind in TRIVIAL:
                 continue
-            ops[op] += 1
-            callee = re.search(r"calls=%?([\w.\-]+)", inst) if op == "fusion" else None
+            ops[kind] += 1
+            callee = re.search(r"calls=%?([\w.\-]+)", inst) if kind == "fusion" else None
             root = [r for r in comps.get(callee.group(1), []) if "ROOT" in r] if callee else []
             if root:
-                roots[_op(root[0]) or "?"] += 1
+                roots[op(root[0]) or "?"] += 1
         out.append({"name": name.group(1) if name else body, "trips": int(trips.group(1)) if trips else None,
                     "instructions": sum(ops.values()), "by_op": dict(ops.most_common()),
                     "fusion_roots": dict(roots.most_common())})  # fmt: skip
@@ -113,7 +97,7 @@ def main(argv=None) -> int:
         "push 0.3": {
             n: 0.3 * jax.random.normal(jax.random.fold_in(key, i), getattr(origin, n).shape)
             for i, n in enumerate(names)
-        },  # fmt: skip
+        },
     }
     s0 = shard_last(jnp.zeros((4, a.starts), spreads.dtype))
     t0 = time.perf_counter()

@@ -45,6 +45,7 @@ os.environ["XLA_FLAGS"] = (
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from hlo_text import computations  # noqa: E402 - beside this script
 
 import quadjax  # noqa: E402
 from quadjax._base import rng  # noqa: E402
@@ -84,13 +85,7 @@ def _time(sc, b, repeats=3):
     compiled = _compiled(sc, p, k)
     jax.block_until_ready(compiled(p, k))
     compile_s = time.perf_counter() - t0
-    best, cpu = np.inf, np.nan
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        jax.block_until_ready(compiled(p, k))
-        wall = time.perf_counter() - t0
-        if wall < best:
-            best, cpu = wall, (time.process_time() - c0) / wall
+    best, cpu = _best(lambda pk: compiled(*pk), (p, k), repeats)
     # XLA splits a large kernel over the CPU's cores (its outer dimension, in partitions),
     # and the thread pool's idle threads spin: ``cpu`` is the cores busy on average during
     # the best run, so that the cost per flight-step can be read per busy core too
@@ -101,17 +96,10 @@ def _step_kernels(sc, b) -> dict:
     """Kernels of the step: the optimised HLO's computation with the most fusions is the
     scan body of a block of steps' inner loop; its fusions and wrapped single ops, by kind."""
     p, k = _batch(sc, b)
-    hlo = _compiled(sc, p, k).as_text()
-    comps, name = {}, None
-    for line in hlo.split("\n"):
-        if line and not line.startswith(" ") and line.rstrip().endswith("{"):
-            name = line.split(" ", 1)[0]
-            comps[name] = []
-        elif name is not None:
-            comps[name].append(line)
+    comps, entry = computations(_compiled(sc, p, k).as_text())
     # the entry computation (outside every loop) can hold more fusions than the step
     body = max(
-        (c for c in comps if c != "ENTRY"), key=lambda c: sum(" fusion(" in x for x in comps[c])
+        (c for c in comps if c != entry), key=lambda c: sum(" fusion(" in x for x in comps[c])
     )
     kinds = {}
     for line in comps[body]:
