@@ -398,7 +398,8 @@ def stamp_of(name: str) -> dict:
 def _stamp_line(name: str) -> str:
     s = stamp_of(name)
     cmds = "; ".join(f"`{c}`" for c in TABLES[name].commands)
-    where = ", ".join(str(s[k]) for k in ("machine", "jax", "dtype") if k in s)
+    labels = {"machine": "{}", "jax": "JAX {}", "dtype": "{}"}
+    where = ", ".join(label.format(s[k]) for k, label in labels.items() if k in s)
     return f"*Measured at commit {s['commit']} ({where}) by {cmds}.*"
 
 
