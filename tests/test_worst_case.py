@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import quadjax
+from quadjax._base import layout
 from quadjax._base.compiling import jit
 from quadjax.analysis import falsification, sampling
 from quadjax.app.cli import main
@@ -55,6 +56,27 @@ def test_the_key_path_and_the_drawn_disturbance_fly_the_same_bits(batch, realism
     if realism:  # one normal per held sample (the sensor's period over the step)
         hold = dist.sensor_hold(p, sc.config)
         assert hold == 10 and d.sensor.shape == (-(-sc.config.n_steps // hold), 6, batch)
+
+
+def test_taking_flights_is_indexing_in_one_compiled_program():
+    """dist.take (layout.take_last): flight i, or flights in a given order, exactly as
+    indexing gives them, from one compiled program per tree of shapes, whatever the index."""
+    sc = quadjax.build(2, duration=0.05, sensor_noise=True)
+    p = as_arrays(sc.params)
+    gk, f = _keys_and_factors(6)
+    d = dist.draw(gk, f, p, sc.config)
+    dist.take(d, 0)
+    size = jit_cache_size(layout.take_last)
+    for i in (0, 3, 5):
+        one = dist.take(d, i)
+        for name in ("gust_init", "gust", "sensor", "factors"):
+            np.testing.assert_array_equal(np.asarray(getattr(one, name)),
+                                          np.asarray(getattr(d, name))[..., i], err_msg=name)  # fmt: skip
+    assert one.batch_shape == () and jit_cache_size(layout.take_last) == size
+    for order in ([4, 1], [0, 5]):
+        some = dist.take(d, np.asarray(order))
+        np.testing.assert_array_equal(np.asarray(some.gust), np.asarray(d.gust)[..., order])
+    assert jit_cache_size(layout.take_last) == size + 1  # one more for the arrays of two
 
 
 def test_a_new_seed_draws_from_the_same_compiled_program():

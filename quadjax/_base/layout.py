@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from quadjax._base.compiling import jit
+
 
 def lift(x, batch_ndim: int):
     """``x`` with ``batch_ndim`` trailing singleton axes (broadcasts against a batch)."""
@@ -78,3 +80,13 @@ def select(cond, on_true, on_false):
     on_true, on_false = jnp.asarray(on_true, dtype), jnp.asarray(on_false, dtype)
     shape = jnp.broadcast_shapes(jnp.shape(cond), on_true.shape, on_false.shape)
     return lax.select(*(jnp.broadcast_to(x, shape) for x in (cond, on_true, on_false)))
+
+
+@jit
+def take_last(tree, i):
+    """Flight(s) ``i`` of a pytree whose leaves have one batch axis, the last: ``i`` a
+    non-negative int (the axis dropped) or an array of them (the flights in that order).
+    One compiled program per tree of shapes, whatever the index: indexing op by op
+    (``x[..., i]``) compiled a few small programs per leaf shape the first time, some
+    hundred in a cold search command."""
+    return jax.tree_util.tree_map(lambda x: jnp.take(x, i, axis=-1), tree)

@@ -76,7 +76,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax._base import files
+from quadjax._base import files, layout
 from quadjax._base.compiling import jit
 from quadjax._base.results import Result
 from quadjax._base.validation import ValidationError, check_count, check_range, check_seed, fail
@@ -212,7 +212,7 @@ class _Worst:
     def see(self, u, gu: np.ndarray):
         j = int(np.argmax(gu))
         if gu[j] > self.g:
-            self.g, self.u = float(gu[j]), np.asarray(u[:, j])
+            self.g, self.u = float(gu[j]), np.asarray(layout.take_last(u, j))
 
 
 def level_size(flights: int, p0: float, levels: int) -> int:
@@ -411,10 +411,17 @@ def _states_of(flat_idx, u, g_level):
     chains)): level 0's ``u`` holds one column per sample, a later level's ``u`` the
     stacked states (steps, dim, chains)."""
     if u.ndim == 2:
-        return u[:, np.asarray(flat_idx)]
+        return layout.take_last(u, np.asarray(flat_idx))
     steps, chains = g_level.shape
     t, c = np.divmod(np.asarray(flat_idx), chains)
-    return u[t, :, c].T
+    return _stacked_states(u, t, c)
+
+
+@jit
+def _stacked_states(u, t, c):
+    """The states ``u[t_i, :, c_i]`` of stacked states ``u`` (steps, dim, chains), as
+    columns (dim, len(t)): one compiled program, not op by op."""
+    return jnp.moveaxis(u, 1, 0)[:, t, c]
 
 
 def _level(g, key, seeds, g_seeds, b, ns, lam, worst, grad_g=None):

@@ -68,6 +68,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from quadjax._base import layout
 from quadjax._base.compiling import (
     compile_beside,
     jit,
@@ -234,9 +235,10 @@ def _margin_and_flag(metrics: Metrics, name: str):
     return MARGINS[name].of(metrics), metrics.diverged
 
 
-def _rank(margin, diverged):
-    """Order of badness: a diverged flight beats any margin."""
-    return jnp.where(diverged, jnp.inf, margin)
+def _rank(margin, diverged) -> np.ndarray:
+    """Order of badness: a diverged flight beats any margin (in NumPy: the search ranks on
+    the host)."""
+    return np.where(np.asarray(diverged), np.inf, np.asarray(margin))
 
 
 def project(d: dist.Disturbance, s, beta, spreads, centre: dist.Disturbance | None = None):
@@ -348,7 +350,7 @@ def _starts(params, cfg, spec: WorstCaseSpec, spreads, origin, static, prepare, 
     seed = stream_seed(spec.seed, EXPLORE_STREAM)  # a stream of its own, not the sweep's
     explore_d = draw_disturbance(seed, np.arange(spec.explore_count), spec.inertia_spread,
                                  spec.mass_spread, params, cfg)  # fmt: skip
-    parts = [shard_last(dist.take(explore_d, slice(i, i + spec.batch)))
+    parts = [shard_last(dist.take(explore_d, np.arange(i, i + spec.batch)))
              for i in range(0, spec.explore_count, spec.batch)]  # fmt: skip
     t0 = time.perf_counter()
     forward = compile_beside(_margins.lower(params, parts[0], **static), prepare)
@@ -358,7 +360,7 @@ def _starts(params, cfg, spec: WorstCaseSpec, spreads, origin, static, prepare, 
     div = np.concatenate([np.asarray(d) for _, d in flown])
     bar.update(spec.explore_count)
     draws, k = spec.around == "draws", spec.starts
-    top = np.argsort(-np.asarray(_rank(margins, div)), kind="stable")[: k if draws else k - 1]
+    top = np.argsort(-_rank(margins, div), kind="stable")[: k if draws else k - 1]
     leaves = leaf_names(origin)
     picked = dist.take(explore_d, jnp.asarray(top))
     half = jnp.maximum(spreads[:, None], 1e-30)
@@ -433,7 +435,7 @@ class _Ascent(NamedTuple):
             before = flights
             t0 = time.perf_counter()
             (_, (margin, diverged)), (g_u, g_s) = self.grad_fn(u, s)
-            rank = np.asarray(_rank(margin, diverged))
+            rank = _rank(margin, diverged)
             if compile_s is None:
                 compile_s = time.perf_counter() - t0
             worst.see(rank, margin, diverged, u, s, np.arange(k))
@@ -444,7 +446,7 @@ class _Ascent(NamedTuple):
                                    self.spreads, self.centre, self.template)  # fmt: skip
                 u_t = {n: getattr(d_t, n) for n in u}
                 m_t, div_t = self.forward(shard_last(d_t))
-                rank_t = np.asarray(_rank(m_t, div_t))
+                rank_t = _rank(m_t, div_t)
                 worst.see(rank_t, m_t, div_t, u_t, s_t, np.tile(np.arange(k), spec.trial_count))
                 flights += spec.batch
                 by_start = rank_t.reshape(spec.trial_count, k)
@@ -487,12 +489,13 @@ class _Worst:
     def see(self, rank, margin, diverged, u, s, starts):
         """A batch of flights ``(normals u, box coordinates s)``, flight i climbed from
         start ``starts[i]``."""
-        self.margin_so_far = max(self.margin_so_far, float(np.max(np.asarray(margin))))
+        margin, diverged = np.asarray(margin), np.asarray(diverged)
+        self.margin_so_far = max(self.margin_so_far, float(np.max(margin)))
         i = int(np.argmax(rank))
         if rank[i] > self.rank:
             self.rank = rank[i]
-            self.best = ({n: x[..., i] for n, x in u.items()}, s[:, i], float(margin[i]),
-                         bool(diverged[i]), int(starts[i]))  # fmt: skip
+            best_u, best_s = layout.take_last((u, s), i)
+            self.best = (best_u, best_s, float(margin[i]), bool(diverged[i]), int(starts[i]))
 
 
 def _push(d: dist.Disturbance, centre: dist.Disturbance):

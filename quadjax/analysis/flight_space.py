@@ -99,6 +99,14 @@ def _unflatten(z, template: dist.Disturbance, spreads):
     return template._replace(**out, factors=_factors(zf, spreads))
 
 
+@jit
+def _one_point(u, one, spreads):
+    """The disturbance (batch shape ()) of one standard-normal point ``u`` (n,), ``one`` a
+    template of batch (1,): one compiled program (op by op, the factors' map alone compiled
+    some fifteen small ones)."""
+    return dist.take(_unflatten(u[:, None], one, spreads), 0)
+
+
 @jit(static_argnames=("ref_fn", "config", "event"))
 def _g(params, d, *, ref_fn, config, event):
     _, _, m = rollout(params, d, ref_fn, config)
@@ -159,8 +167,7 @@ def flight_limit_state(sc: Scenario, spec, chunk: int):
                                for z, n in chunks(u)])  # fmt: skip
 
     def unflatten(u):
-        one = dist.zeros(params, cfg, (1,))
-        return dist.take(_unflatten(jnp.asarray(u)[:, None], one, spreads), 0)
+        return _one_point(jnp.asarray(u), dist.zeros(params, cfg, (1,)), spreads)
 
     def grad_g(u):
         values, grads = [], []

@@ -160,8 +160,9 @@ def norm(d: Disturbance) -> jax.Array:
 
 
 def take(d: Disturbance, i) -> Disturbance:
-    """Flight(s) ``i`` of a batch with one batch axis (an int gives one flight, shape ())."""
-    return jax.tree_util.tree_map(lambda x: x[..., i], d)
+    """Flight(s) ``i`` of a batch with one batch axis (an int gives one flight, shape (); an
+    array of ints, those flights), in one compiled program (:func:`quadjax._base.layout.take_last`)."""
+    return layout.take_last(d, i)
 
 
 def stack(ds) -> Disturbance:
