@@ -362,7 +362,7 @@ def _starts(params, cfg, spec: WorstCaseSpec, spreads, origin, static, prepare, 
     draws, k = spec.around == "draws", spec.starts
     top = np.argsort(-_rank(margins, div), kind="stable")[: k if draws else k - 1]
     leaves = leaf_names(origin)
-    picked = dist.take(explore_d, jnp.asarray(top))
+    picked = dist.take(explore_d, top)
     half = jnp.maximum(spreads[:, None], 1e-30)
     box = jnp.where(spreads[:, None] > 0, (picked.factors - 1.0) / half, 0.0)
     if draws:
